@@ -1,0 +1,35 @@
+# Every target installs into .venv by itself when needed, so each works on a fresh clone.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+TASKS   := $(wildcard tasks/*.yaml)
+
+.PHONY: all install test lint bench reproduce clean
+
+all: test
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run.py --out results
+
+reproduce: $(STAMP)
+	@mkdir -p results
+	@for t in $(TASKS); do echo "== $$t"; $(BIN)/bb run $$t || exit 1; done
+	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
+
+clean:
+	rm -rf runs results .pytest_cache

@@ -1,0 +1,85 @@
+"""Per-stage parameters with documented defaults (the ``params:`` section of a task file).
+
+Each stage has a frozen dataclass; a task file may override any field.  Unknown stages or
+keys are input errors, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class RoadmapParams:
+    """Step 1: structure, self-motion paths and connection paths."""
+
+    step: float = 0.01
+    """Arc-length step Δψ_d of the self-motion tracer (eq. 7), in W-norm radians."""
+    newton_tol: float = 1e-12
+    """Task error the Newton–Raphson correction drives each traced sample below."""
+    singular_step: float = 2e-3
+    """First step off a singular configuration along a feasible direction (Section 4.4)."""
+    connection_samples: int = 401
+    """Samples over t of each singularity connection path."""
+    endpoint_tol: float = 1e-9
+    """A task endpoint closer than this (radius) to a coregular circle lies on it."""
+    tangency_tol: float = 1e-6
+    """A local extremum of |x(t)| closer than this to a coregular radius is a tangency."""
+
+
+STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams}
+
+
+def _coerce(stage: str, cls: type, values: Any) -> Any:
+    if values is None:
+        return cls()
+    if not isinstance(values, dict):
+        raise InputError(f"params.{stage}", f"must be a mapping of parameter names, got {values!r}")
+    known = {f.name: f for f in fields(cls)}
+    out = {}
+    for key, value in values.items():
+        if key not in known:
+            raise InputError(
+                f"params.{stage}.{key}",
+                f"unknown parameter; known ones are: {', '.join(sorted(known))}",
+            )
+        default = known[key].default
+        kind = type(default)
+        if kind is bool:
+            ok = isinstance(value, bool)
+        elif kind is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif kind is float:
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        else:
+            ok = isinstance(value, kind)
+        if not ok:
+            raise InputError(f"params.{stage}.{key}", f"must be {kind.__name__}, got {value!r}")
+        if isinstance(value, int | float) and not isinstance(value, bool) and value <= 0:
+            raise InputError(f"params.{stage}.{key}", f"must be positive, got {value!r}")
+        out[key] = value
+    return cls(**out)
+
+
+def parse_params(raw: Any) -> dict[str, Any]:
+    """Parse the ``params:`` mapping into one dataclass instance per stage."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise InputError("params", f"must be a mapping of stage names, got {raw!r}")
+    for stage in raw:
+        if stage not in STAGE_PARAMS:
+            raise InputError(
+                f"params.{stage}", f"unknown stage; known ones are: {', '.join(STAGE_PARAMS)}"
+            )
+    return {stage: _coerce(stage, cls, raw.get(stage)) for stage, cls in STAGE_PARAMS.items()}
+
+
+def params_dict(p: Any) -> dict[str, Any]:
+    """A stage's parameters as a plain dict (for hashing and for the artifact)."""
+    return dataclasses.asdict(p)

@@ -1,0 +1,222 @@
+"""Manipulator models: kinematics and weights, no algorithm knowledge.
+
+Shapes follow the spatialmath convention: configurations are ``(..., n)`` arrays, task points
+``(..., 2)``; every function is vectorised over the leading axes.
+
+The algorithm only talks to a :class:`Manipulator`: forward kinematics ``fk``, ``jacobian``,
+the weight matrix ``W`` of the cost ``G = ∫ ½ q̇ᵀ W q̇ dt`` and the derived weighted
+pseudoinverse (eq. 3) and W-unit null-space vector (eq. 7).  A planar 4R arm with a
+fixed-orientation task plugs in as a 3R wrist-position task with the full weight matrix
+``Aᵀ W₄ A`` (see :func:`wrist_reduction`), so nothing downstream assumes a diagonal ``W``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from fractions import Fraction
+from typing import Protocol
+
+import numpy as np
+
+PAPER_LINKS = (6 / 15, 5 / 15, 4 / 15)
+
+
+class Manipulator(Protocol):
+    """What the algorithm needs from a robot with one degree of redundancy."""
+
+    links: np.ndarray
+    W: np.ndarray
+
+    @property
+    def dof(self) -> int: ...
+
+    @property
+    def task_dim(self) -> int: ...
+
+    def fk(self, q: np.ndarray) -> np.ndarray: ...
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray: ...
+
+    def pinv(self, q: np.ndarray) -> np.ndarray: ...
+
+    def null_vector(self, q: np.ndarray) -> np.ndarray: ...
+
+
+def transmission_weights(links: np.ndarray) -> np.ndarray:
+    """Section 7.1: ρ_i = total link length beyond joint i, W = diag(ρ²)."""
+    links = np.asarray(links, dtype=float)
+    rho = np.cumsum(links[::-1])[::-1]
+    return np.diag(rho**2)
+
+
+def check_weight_matrix(W: np.ndarray, n: int) -> np.ndarray:
+    """Return ``W`` as a float (n, n) array or raise ValueError saying what is wrong."""
+    W = np.asarray(W, dtype=float)
+    if W.ndim == 1:
+        W = np.diag(W)
+    if W.shape != (n, n):
+        raise ValueError(f"must be {n} diagonal entries or an {n}x{n} matrix, got shape {W.shape}")
+    if not np.allclose(W, W.T, rtol=0, atol=1e-12 * max(1.0, np.abs(W).max())):
+        raise ValueError("must be symmetric")
+    if np.linalg.eigvalsh(W).min() <= 0:
+        raise ValueError("must be positive definite")
+    return 0.5 * (W + W.T)
+
+
+def _sym_sqrt(W: np.ndarray, power: float) -> np.ndarray:
+    vals, vecs = np.linalg.eigh(W)
+    return (vecs * vals**power) @ vecs.T
+
+
+@dataclass(frozen=True, eq=False)
+class PlanarArm:
+    """Planar serial arm with revolute joints; relative joint angles ``q``.
+
+    Parameters
+    ----------
+    links : sequence of float, shape (n,)
+        Link lengths l_i (the paper's arm: 6/15, 5/15, 4/15).
+    W : ndarray of shape (n, n) or (n,), optional
+        Symmetric positive-definite weight matrix of the cost; a vector is its diagonal.
+        Default: the transmission weights of Section 7.1, ``diag(ρ²)``.
+    name : str
+        A label for summaries.
+    """
+
+    links: np.ndarray
+    W: np.ndarray = None  # type: ignore[assignment]
+    name: str = "planar-arm"
+    _W_inv: np.ndarray = field(init=False, repr=False)
+    _W_inv_sqrt: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        links = np.asarray(self.links, dtype=float).reshape(-1)
+        if links.size < 2 or np.any(links <= 0):
+            raise ValueError("links must be at least two positive lengths")
+        W = transmission_weights(links) if self.W is None else check_weight_matrix(self.W, links.size)
+        object.__setattr__(self, "links", links)
+        object.__setattr__(self, "W", W)
+        object.__setattr__(self, "_W_inv", np.linalg.inv(W))
+        object.__setattr__(self, "_W_inv_sqrt", _sym_sqrt(W, -0.5))
+
+    # -- sizes -------------------------------------------------------------------------
+    @property
+    def dof(self) -> int:
+        return int(self.links.size)
+
+    @property
+    def task_dim(self) -> int:
+        return 2
+
+    @property
+    def reach(self) -> tuple[float, float]:
+        """Inner and outer workspace radius (critical values)."""
+        total = float(self.links.sum())
+        return max(0.0, 2 * float(self.links.max()) - total), total
+
+    # -- kinematics --------------------------------------------------------------------
+    def absolute_angles(self, q: np.ndarray) -> np.ndarray:
+        """Absolute link angles φ_i = q_1 + … + q_i, shape like ``q``."""
+        return np.cumsum(np.asarray(q, dtype=float), axis=-1)
+
+    def joint_positions(self, q: np.ndarray) -> np.ndarray:
+        """Positions of joints 1..n and the end effector, shape ``(..., n + 1, 2)``."""
+        phi = self.absolute_angles(q)
+        steps = self.links[:, None] * np.stack([np.cos(phi), np.sin(phi)], axis=-1)  # (..., n, 2)
+        zero = np.zeros(steps.shape[:-2] + (1, 2))
+        return np.concatenate([zero, np.cumsum(steps, axis=-2)], axis=-2)
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """End-effector position f(q), shape ``(..., 2)``."""
+        phi = self.absolute_angles(q)
+        return np.stack(
+            [(self.links * np.cos(phi)).sum(-1), (self.links * np.sin(phi)).sum(-1)], axis=-1
+        )
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """J = ∂f/∂q, shape ``(..., 2, n)``; column i is the planar twist of joint i."""
+        phi = self.absolute_angles(q)
+        cx = self.links * np.cos(phi)
+        sy = self.links * np.sin(phi)
+        # d x / d q_i = -sum_{j>=i} l_j sin φ_j ; d y / d q_i = sum_{j>=i} l_j cos φ_j
+        tail_s = np.cumsum(sy[..., ::-1], axis=-1)[..., ::-1]
+        tail_c = np.cumsum(cx[..., ::-1], axis=-1)[..., ::-1]
+        return np.stack([-tail_s, tail_c], axis=-2)
+
+    def pinv(self, q: np.ndarray) -> np.ndarray:
+        """Weighted pseudoinverse J† = W⁻¹Jᵀ(JW⁻¹Jᵀ)⁻¹ (eq. 3), shape ``(..., n, 2)``."""
+        J = self.jacobian(q)
+        WiJt = self._W_inv @ J.swapaxes(-1, -2)
+        return WiJt @ np.linalg.inv(J @ WiJt)
+
+    def null_vector(self, q: np.ndarray) -> np.ndarray:
+        """W-unit null-space direction W^{-1/2} n̂ of eq. (7), shape ``(..., n)``.
+
+        Only for one degree of redundancy (n = 3).  The orientation is global: the vector is
+        the cross product of the Jacobian rows, normalised, so self-motions have a consistent
+        positive direction everywhere away from singularities.
+        """
+        c = self.null_raw(q)
+        norm = np.sqrt(np.einsum("...i,ij,...j->...", c, self.W, c))
+        return c / norm[..., None]
+
+    def null_raw(self, q: np.ndarray) -> np.ndarray:
+        """Unnormalised null vector J₁ × J₂ (vanishes exactly at singularities)."""
+        if self.dof != 3:
+            raise ValueError("null_vector needs one degree of redundancy (a 3-link planar arm)")
+        J = self.jacobian(q)
+        return np.cross(J[..., 0, :], J[..., 1, :])
+
+    def manipulability(self, q: np.ndarray) -> np.ndarray:
+        """Smallest singular value of J W^{-1/2}: the singularity measure of the planner."""
+        JW = self.jacobian(q) @ self._W_inv_sqrt
+        return np.linalg.svd(JW, compute_uv=False)[..., -1]
+
+    def w_norm(self, dq: np.ndarray) -> np.ndarray:
+        """‖dq‖_W = sqrt(dqᵀ W dq) over the last axis."""
+        return np.sqrt(np.einsum("...i,ij,...j->...", dq, self.W, dq))
+
+    @property
+    def W_inv(self) -> np.ndarray:
+        return self._W_inv
+
+    @property
+    def W_inv_sqrt(self) -> np.ndarray:
+        return self._W_inv_sqrt
+
+    def describe(self) -> dict:
+        return {"name": self.name, "links": self.links.tolist(), "W": self.W.tolist()}
+
+
+def paper_arm() -> PlanarArm:
+    """The 3R arm of Section 7.1: links 6/15, 5/15, 4/15, W = diag(ρ²), ρ = (1, 9/15, 4/15)."""
+    return PlanarArm(np.array(PAPER_LINKS), name="paper-3r")
+
+
+BUILTIN_ROBOTS = {"paper-3r": paper_arm}
+
+
+def wrist_reduction(W4: np.ndarray) -> np.ndarray:
+    """Weight matrix of a 4R arm with fixed end-effector orientation, seen as a 3R arm.
+
+    With φ = q₁+q₂+q₃+q₄ held constant, q̇₄ = −(q̇₁+q̇₂+q̇₃), so q̇ = A q̇₃ with
+    A = [I₃; −1 −1 −1] and the cost becomes q̇₃ᵀ (Aᵀ W₄ A) q̇₃: a full 3×3 matrix.  The wrist
+    point x − l₄(cos φ, sin φ) is then a 3R position task.
+    """
+    W4 = check_weight_matrix(W4, 4)
+    A = np.vstack([np.eye(3), -np.ones((1, 3))])
+    return A.T @ W4 @ A
+
+
+def parse_number(value: object) -> float:
+    """Accept numbers and fraction strings like ``"6/15"``; raise ValueError otherwise."""
+    if isinstance(value, bool):
+        raise ValueError(f"expected a number, got {value!r}")
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(Fraction(value.strip()))
+        except (ValueError, ZeroDivisionError):
+            pass
+    raise ValueError(f"expected a number or a fraction like 6/15, got {value!r}")
