@@ -123,125 +123,135 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
     subs = st.subtasks
     K = len(subs)
     layer_times = [subs[0].t0] + [s.t1 for s in subs]
-    say(f"{len([c for c in st.crossings if c.direction])} crossings, {K} sub-tasks")
+    say(f"{len([c for c in st.crossings if c.direction])} crossings, {K} sub-tasks: "
+        "tracing bb-node self-motions")
 
-    # -- bb-node self-motions ----------------------------------------------------------------
+    # -- bb-node self-motions: all bifurcation branches in one batch ---------------------------
     nodes: dict[tuple[int, int], SelfMotionPath] = {}
+    coreg_layers, xs, q_s = [], [], []
     for layer in range(K + 1):
         t = layer_times[layer]
         x = path.x(t)
         crossing = subs[0].start if layer == 0 else subs[layer - 1].end
         if crossing is None:
             w = subs[0].w if layer == 0 else subs[-1].w
-            paths = regular_manifolds(robot, x, w, step=params.step, tol=params.newton_tol)
+            for i, p in enumerate(regular_manifolds(robot, x, w, step=params.step,
+                                                    tol=params.newton_tol)):
+                p.t = float(t)
+                nodes[(layer, i)] = p
         else:
-            theta = float(np.arctan2(x[1], x[0]))
-            q_s = singular_configuration(st.coregular[crossing.coregular], theta)
-            paths = trace_branches(robot, x, q_s, step=params.step,
-                                   first_step=params.singular_step, tol=params.newton_tol)
-        for i, p in enumerate(paths):
-            p.t = float(t)
-            nodes[(layer, i)] = p
-    say(f"traced {len(nodes)} bb-node self-motions")
+            coreg_layers.append(layer)
+            xs.append(x)
+            q_s.append(singular_configuration(st.coregular[crossing.coregular],
+                                              float(np.arctan2(x[1], x[0]))))
+    if coreg_layers:
+        pairs = trace_branches(robot, np.array(xs), np.array(q_s), step=params.step,
+                               first_step=params.singular_step, tol=params.newton_tol)
+        for layer, pair in zip(coreg_layers, pairs, strict=True):
+            for i, p in enumerate(pair):
+                p.t = float(layer_times[layer])
+                nodes[(layer, i)] = p
 
     # -- connection paths --------------------------------------------------------------------
+    say("connection paths")
     connections = {
         s.index: homotopy.connection_paths(robot, s.constraint, path.x, s.t0, s.t1,
                                            params.connection_samples)
         for s in subs if s.kind == "C"
     }
 
-    # -- physical labelling ------------------------------------------------------------------
-    labels: dict[int, SubtaskLabels] = {}
-    for s in subs:
-        labels[s.index] = _label_subtask(robot, task, s, nodes, params)
-        _order_regular_endpoints(robot, task, s, nodes, K)
+    # -- physical labelling by probe paths -----------------------------------------------------
+    say("labelling sub-task roadmaps")
+    _order_regular_endpoints(robot, task, subs, nodes, K)
+    labels = _label_subtasks(robot, task, subs, nodes, params)
     specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm) for s in subs]
     periodic = task.boundary.kind == "periodic"
     G = roadmap.build_bb_roadmap(specs, periodic=periodic)
     n_classes = roadmap.count_routes(G, periodic=periodic)
-    say(f"{n_classes:,} homotopy classes")
     return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n_classes)
 
 
-def _probe(robot: PlanarArm, task: Task, q0: np.ndarray, t0: float, t1: float,
-           steps: int = 600):
-    res = resolve(robot, task.path, q0, t0, t1, steps=steps, singular_threshold=0.0)
-    return res.t[0], res.q[0]
+PROBE_STEPS = 600
 
 
-def _order_regular_endpoints(robot: PlanarArm, task: Task, s: Subtask,
+def _probes(robot: PlanarArm, task: Task, q0: list[np.ndarray], t0: list[float],
+            t1: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Instantaneous resolutions (q̇_N = 0) of several probe paths in one batch."""
+    res = resolve(robot, task.path, np.array(q0), np.array(t0), np.array(t1),
+                  steps=PROBE_STEPS, singular_threshold=0.0)
+    return res.t, res.q
+
+
+def _order_regular_endpoints(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
                              nodes: dict[tuple[int, int], SelfMotionPath], K: int) -> None:
-    """Number regular endpoint manifolds after the branch (or manifold) they connect to.
+    """Number regular endpoint manifolds after the node they connect to (w = 2 only).
 
     S2: start manifold k reaches branch k.  T2: branch k reaches end manifold k.  F2: start
-    manifold k reaches end manifold k.  (With one manifold there is nothing to order.)
+    manifold k reaches end manifold k.
     """
-    if s.w != 2 or s.kind == "C":
-        return
-    if s.kind in ("S", "F"):
-        # start manifold -> which node at the end of this sub-task
+    for s in (subs[0], subs[-1]):
+        if s.w != 2 or s.kind == "C" or (s.kind == "F" and s is subs[-1] and K > 1):
+            continue
+        if s.kind in ("S", "F"):
+            starts = [nodes[(0, i)].q[0] for i in range(2)]
+        else:
+            starts = [_branch_midpoint(nodes[(s.index, i)]) for i in range(2)]
         ends = [nodes[(s.index + 1, i)] for i in range(2)]
-        starts = [nodes[(0, i)] for i in range(2)]
-        reach = []
-        for m in starts:
-            _, q = _probe(robot, task, m.q[0], s.t0, s.t1)
-            reach.append(nearest_node(robot, ends, q[-1]))
+        _, q = _probes(robot, task, starts, [s.t0] * 2, [s.t1] * 2)
+        reach = [nearest_node(robot, ends, q[i, -1]) for i in range(2)]
         if sorted(reach) != [0, 1]:
-            raise RuntimeError("both start manifolds reach the same bb-node")
+            raise RuntimeError(f"sub-task {s.index}: both probes reach the same bb-node")
         if s.kind == "S":
-            nodes[(0, 0)], nodes[(0, 1)] = starts[reach.index(0)], starts[reach.index(1)]
+            first, second = nodes[(0, reach.index(0))], nodes[(0, reach.index(1))]
+            nodes[(0, 0)], nodes[(0, 1)] = first, second
         else:
             nodes[(K, 0)], nodes[(K, 1)] = ends[reach[0]], ends[reach[1]]
-    if s.kind == "T":
-        starts = [nodes[(s.index, i)] for i in range(2)]
-        ends = [nodes[(K, i)] for i in range(2)]
-        reach = []
-        for b in starts:
-            _, q = _probe(robot, task, _branch_midpoint(b), s.t0, s.t1)
-            reach.append(nearest_node(robot, ends, q[-1]))
-        if sorted(reach) != [0, 1]:
-            raise RuntimeError("both branches reach the same end manifold")
-        nodes[(K, 0)], nodes[(K, 1)] = ends[reach[0]], ends[reach[1]]
 
 
-def _label_subtask(robot: PlanarArm, task: Task, s: Subtask,
-                   nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams
-                   ) -> SubtaskLabels:
-    """Measure A/B naming and the end permutation of a C sub-task (identity otherwise)."""
-    if s.kind != "C":
-        return SubtaskLabels()
-    start_branch = nodes[(s.index, 0)]
-    ends = [nodes[(s.index + 1, i)] for i in range(2)]
-    t, q = _probe(robot, task, _branch_midpoint(start_branch), s.t0, s.t1)
-    events = homotopy.find_crossings(robot, s.constraint, t, q)
-    arrival = nearest_node(robot, ends, q[-1])
-    # At mid-sub-task, find which connection solution bounds the probe's current strip (C1) or
-    # lies on its manifold (C2), by tracing the self-motion through the probe point.
-    i_mid = len(t) // 2
-    t_mid, q_mid = t[i_mid], q[i_mid]
-    x_mid = task.path.x(t_mid)
-    traced = trace_batch(robot, x_mid[None], q_mid[None], robot.null_vector(q_mid)[None],
-                         step=params.step, close=True, tol=params.newton_tol)[0]
-    loop = traced[1]
-    sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[None], sg)[0]
-            for sg in (1.0, -1.0)]
-    if s.w == 2:
-        d = [torus_distance(robot, loop, sol).min() for sol in sols]
-        a_solution = int(np.argmin(d))
-        if min(d) > 2 * params.step or max(d) < 2 * params.step:
-            raise RuntimeError(f"sub-task {s.index}: connection paths do not separate cylinders")
-        end_perm = (arrival, 1 - arrival)
-        return SubtaskLabels(a_solution, end_perm, events)
-    parity_mid = sum(1 for e in events if e.t <= t_mid) % 2
-    g = homotopy.constraint_value(robot, s.constraint, loop)
-    al = homotopy.constraint_alignment(robot, s.constraint, loop)
-    hits = np.flatnonzero((np.sign(g[:-1]) != np.sign(g[1:])) & (al[:-1] > 0) & (al[1:] > 0))
-    if hits.size == 0:
-        raise RuntimeError(f"sub-task {s.index}: self-motion misses both connection paths")
-    q_hit = loop[hits[0]]
-    first = 0 if homotopy.triangle_orientation(robot, s.constraint, q_hit) > 0 else 1
-    a_solution = first if parity_mid == 0 else 1 - first
-    parity = len(events) % 2
-    t_a = arrival if parity == 0 else 1 - arrival
-    return SubtaskLabels(a_solution, (t_a, 1 - t_a), events)
+def _label_subtasks(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
+                    nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams
+                    ) -> dict[int, SubtaskLabels]:
+    """Measure the A/B naming and the end permutation of every C sub-task.
+
+    A probe starts in the middle of start branch 0 (local S_a).  At mid-sub-task the
+    self-motion through the probe point is traced in the +n̂ direction: for C2 the connection
+    solution on that manifold is A (it lies on cylinder a); for C1 the first solution met
+    bounds the probe's strip on the + side, which is A when the probe has crossed an even
+    number of connection paths so far (it is still in strip a) and B otherwise.  The end
+    branch the probe reaches is T_a after an even number of crossings, T_b after an odd one.
+    """
+    labels = {s.index: SubtaskLabels() for s in subs}
+    cs = [s for s in subs if s.kind == "C"]
+    if not cs:
+        return labels
+    t, q = _probes(robot, task, [_branch_midpoint(nodes[(s.index, 0)]) for s in cs],
+                   [s.t0 for s in cs], [s.t1 for s in cs])
+    i_mid = PROBE_STEPS // 2
+    x_mid = task.path.x(t[:, i_mid])
+    q_mid = q[:, i_mid]
+    loops = trace_batch(robot, x_mid, q_mid, robot.null_vector(q_mid), step=params.step,
+                        close=True, tol=params.newton_tol)
+    for j, s in enumerate(cs):
+        events = homotopy.find_crossings(robot, s.constraint, t[j], q[j])
+        arrival = nearest_node(robot, [nodes[(s.index + 1, i)] for i in range(2)], q[j, -1])
+        loop = loops[j][1]
+        if s.w == 2:
+            sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[j][None], sg)[0]
+                    for sg in (1.0, -1.0)]
+            d = [torus_distance(robot, loop, sol).min() for sol in sols]
+            if min(d) > 2 * params.step or max(d) < 2 * params.step:
+                raise RuntimeError(f"sub-task {s.index}: connection paths do not separate the "
+                                   "two cylinders")
+            labels[s.index] = SubtaskLabels(int(np.argmin(d)), (arrival, 1 - arrival), events)
+            continue
+        parity_mid = sum(1 for e in events if e.t <= t[j, i_mid]) % 2
+        g = homotopy.constraint_value(robot, s.constraint, loop)
+        al = homotopy.constraint_alignment(robot, s.constraint, loop)
+        hits = np.flatnonzero((np.sign(g[:-1]) != np.sign(g[1:])) & (al[:-1] > 0) & (al[1:] > 0))
+        if hits.size == 0:
+            raise RuntimeError(f"sub-task {s.index}: self-motion misses both connection paths")
+        first = 0 if homotopy.triangle_orientation(robot, s.constraint, loop[hits[0]]) > 0 else 1
+        a_solution = first if parity_mid == 0 else 1 - first
+        t_a = arrival if len(events) % 2 == 0 else 1 - arrival
+        labels[s.index] = SubtaskLabels(a_solution, (t_a, 1 - t_a), events)
+    return labels

@@ -17,7 +17,7 @@ from .errors import InputError
 class RoadmapParams:
     """Step 1: structure, self-motion paths and connection paths."""
 
-    step: float = 0.01
+    step: float = 0.005
     """Arc-length step Δψ_d of the self-motion tracer (eq. 7), in W-norm radians."""
     newton_tol: float = 1e-12
     """Task error the Newton–Raphson correction drives each traced sample below."""

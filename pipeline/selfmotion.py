@@ -243,33 +243,35 @@ def singular_directions(robot: PlanarArm, q_s: np.ndarray) -> tuple[np.ndarray, 
 def trace_branches(
     robot: PlanarArm, x: np.ndarray, q_s: np.ndarray, *, step: float, first_step: float,
     tol: float = 1e-12,
-) -> list[SelfMotionPath]:
-    """The two bifurcation branches of a coregular self-motion through singular ``q_s``.
+) -> list[list[SelfMotionPath]]:
+    """The two bifurcation branches of the coregular self-motion through each singular q_s.
 
-    Branch 0 leaves along +d1, branch 1 along −d1 (opposite rays of one tangent line always
-    belong to different lobes of the figure eight); each is traced until it returns to the
-    singularity.  The singular point is the first and last sample of each branch.
+    ``x`` (M, 2) and ``q_s`` (M, 3) are M coregular task points and their singular
+    configurations, traced together.  Branch 0 leaves along +d1, branch 1 along −d1 (opposite
+    rays of one tangent line always belong to different lobes of the figure eight); each is
+    traced until it returns to the singularity, which is the first and last sample of both.
     """
-    d1, _ = singular_directions(robot, q_s)
-    starts = np.stack([q_s + first_step * d1, q_s - first_step * d1])
-    starts, _ = newton_project(robot, x, starts, tol=tol)
-    dirs = np.stack([d1, -d1])
-    traced = trace_batch(robot, np.stack([x, x]), starts, dirs, step=step,
-                         targets=np.stack([q_s, q_s]), tol=tol)
-    branches = []
-    for psi, q, tang, err in traced:
-        q = np.vstack([q_s, q])
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    q_s = np.atleast_2d(np.asarray(q_s, dtype=float))
+    M = len(q_s)
+    d1 = np.array([singular_directions(robot, q)[0] for q in q_s])
+    dirs = np.concatenate([d1, -d1])  # rows: all branch 0, then all branch 1
+    xs = np.concatenate([x, x])
+    qs = np.concatenate([q_s, q_s])
+    starts, _ = newton_project(robot, xs, qs + first_step * dirs, tol=tol)
+    traced = trace_batch(robot, xs, starts, dirs, step=step, targets=qs, tol=tol)
+    out: list[list[SelfMotionPath]] = [[None, None] for _ in range(M)]  # type: ignore[list-item]
+    for row, (psi, q, tang, err) in enumerate(traced):
+        m, which = row % M, row // M
+        q = np.vstack([qs[row], q])
         first = robot.w_norm(q[1] - q[0])
         psi = np.concatenate([[0.0], psi + first])
-        t0 = (q[1] - q[0]) / first
-        tang = np.vstack([t0, tang])
+        tang = np.vstack([(q[1] - q[0]) / first, tang])
         # The last sample is the singular point (an image of q_s): tangent from the chord.
         tang[-1] = (q[-1] - q[-2]) / robot.w_norm(q[-1] - q[-2])
-        shift = q[-1] - q_s
-        branches.append(SelfMotionPath(t=np.nan, x=np.asarray(x, float), psi=psi, q=q,
-                                       tangent=tang, kind="branch", shift=shift,
-                                       max_error=err))
-    return branches
+        out[m][which] = SelfMotionPath(t=np.nan, x=x[m].copy(), psi=psi, q=q, tangent=tang,
+                                       kind="branch", shift=q[-1] - qs[row], max_error=err)
+    return out
 
 
 def trace_manifolds(

@@ -13,8 +13,9 @@ with sides (r, l1, l2, l3).  Everything structural follows from that:
   adjacent sides of the quadrilateral (base, joint 2, joint 3, end effector) into one straight
   side, so the linkage becomes a rigid triangle with two mirror solutions.  The rule that works
   for any link lengths: the two sides must have the same relative orientation (parallel or
-  folded) in the singular configurations at both ends of the sub-task, and the triangle must be
-  non-degenerate for every radius inside the W-sheet.  For the paper arm this reproduces the
+  folded) in the singular configurations of every coregular circle bounding the W-sheet (so
+  the path reaches the singularity at both ends of any sub-task in the sheet), and the triangle
+  must be non-degenerate for every radius inside the sheet.  For the paper arm this reproduces the
   constraints of Section 7.2: q3 = π on (1/3, 7/15), q2 = π on (1/5, 1/3), and base, joint 2
   and end effector collinear outside 7/15 and inside 1/5.
 
@@ -193,26 +194,36 @@ def singular_configuration(c: CoregularValue, theta: float | np.ndarray) -> np.n
 
 
 def connection_constraint(
-    links: np.ndarray, start: CoregularValue, end: CoregularValue, sheet: Sheet
+    links: np.ndarray, sheet: Sheet, bounding: tuple[CoregularValue, ...]
 ) -> ConnectionConstraint:
-    """The reduced mechanism whose two solutions are the sub-task's connection paths.
+    """The reduced mechanism whose two solutions are the connection paths of a W-sheet.
 
+    ``bounding`` are the coregular values on the sheet's boundary (one or two): the two sides
+    must keep one relative orientation in the singular configurations of all of them, so the
+    same constraint serves every sub-task of the sheet, whichever circles it starts and ends on.
     Candidates are tried in the order base, joint 2, joint 3, end effector (the paper's choices
-    come out of this order); the first that is valid over the whole W-sheet wins.
+    come out of this order); the first valid over the whole sheet wins.
     """
     lengths = np.asarray(links, dtype=float)
     for vertex in range(4):
         a, b = _VERTEX_SIDES[vertex]
-        o_start = start.side_signs[a] * start.side_signs[b]
-        o_end = end.side_signs[a] * end.side_signs[b]
-        if o_start != o_end:
+        orientations = {c.side_signs[a] * c.side_signs[b] for c in bounding}
+        if len(orientations) != 1:
             continue
-        if _triangle_valid(lengths, vertex, o_start, sheet):
-            return ConnectionConstraint(vertex, int(o_start))
+        (orientation,) = orientations
+        if _triangle_valid(lengths, vertex, orientation, sheet):
+            return ConnectionConstraint(vertex, int(orientation))
     raise ValueError(
         f"no reduced mechanism gives connection paths on the W-sheet {sheet.r_lo:.4g} < r < "
         f"{sheet.r_hi:.4g} for links {lengths.tolist()}"
     )
+
+
+def bounding_values(sheet: Sheet, coregular: tuple[CoregularValue, ...], *,
+                    tol: float = 1e-12) -> tuple[CoregularValue, ...]:
+    """The coregular values on the boundary of a W-sheet (one or two)."""
+    return tuple(c for c in coregular
+                 if abs(c.radius - sheet.r_lo) < tol or abs(c.radius - sheet.r_hi) < tol)
 
 
 def _triangle_sides(lengths: np.ndarray, vertex: int, orientation: int, r: np.ndarray):
@@ -348,8 +359,7 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
             (c0 is not None, c1 is not None)]
         constraint = None
         if kind == "C":
-            constraint = connection_constraint(links, coreg[c0.coregular], coreg[c1.coregular],
-                                               sheet)
+            constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
         subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
                                 constraint))
     return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))

@@ -1,0 +1,1 @@
+"""The ``bb`` command line: a thin typer layer over :mod:`pipeline.stages`."""

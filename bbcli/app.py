@@ -1,0 +1,195 @@
+"""``bb``: parse arguments, call a stage, print or plot.  No algorithm here."""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable
+from contextlib import contextmanager
+from fractions import Fraction
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+
+from pipeline import __version__, stages
+from pipeline.errors import BBError
+
+app = typer.Typer(
+    name="bb",
+    help=(
+        "Globally optimal path planning for manipulators with one degree of redundancy "
+        "(the bifurcation branch algorithm).\n\n"
+        "Five cached stages, each reading and writing HDF5 artifacts in a run directory "
+        "(default runs/<task name>/): roadmap -> plan -> deform -> refine -> optimize.\n\n"
+        "Example:  bb roadmap tasks/general.yaml"
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err_console = Console(stderr=True)
+
+TargetArg = Annotated[str, typer.Argument(help="A task YAML file, or a run directory that holds "
+                                          "task.yaml.", metavar="TASK.yaml|RUN_DIR")]
+RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Where artifacts go "
+                                                "(default runs/<task name>/).")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
+                                        "fresh.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"bb {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Show the version and exit.")] = False,
+) -> None:
+    """Globally optimal path planning for one degree of redundancy."""
+
+
+def fail(exc: BBError) -> None:
+    err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+    raise typer.Exit(exc.exit_code)
+
+
+@contextmanager
+def handled():
+    try:
+        yield
+    except BBError as exc:
+        fail(exc)
+
+
+@contextmanager
+def progress_line(enabled: bool):
+    """A spinner with the stage's latest message on stderr (silent with --json or no TTY)."""
+    if not enabled or not err_console.is_terminal:
+        yield lambda _msg: None
+        return
+    with err_console.status("working…") as st:
+        yield lambda msg: st.update(msg)
+
+
+def fmt_radius(r: float) -> str:
+    f = Fraction(r).limit_denominator(60)
+    return f"{f} ({r:.4f})" if abs(float(f) - r) < 1e-9 else f"{r:.6f}"
+
+
+def print_json(obj: Any) -> None:
+    typer.echo(json.dumps(obj, indent=2, default=str, ensure_ascii=False))
+
+
+def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"roadmap  {path}  [{how}]")
+    cr = summary["crossings"]
+    typer.echo(f"  crossings        {len(cr)}")
+    for c in cr:
+        typer.echo(f"    t = {c['t']:.6f}   r = {fmt_radius(c['radius'])}")
+    typer.echo(f"  sheet manifolds  {' '.join(str(s) for s in summary['sheets'])}")
+    typer.echo(f"  sub-tasks        {' '.join(summary['subtasks'])}")
+    for k, text in summary.get("connection_constraints", {}).items():
+        typer.echo(f"    connection paths of sub-task {k}: {text}")
+    typer.echo(f"  bb-roadmap       {summary['bb_nodes']} nodes, {summary['bb_edges']} edges")
+    typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
+
+
+def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_json: bool):
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        with progress_line(not as_json) as say:
+            return fn(task, rd, force=force, progress=say)
+
+
+@app.command("roadmap")
+def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+                as_json: JsonOpt = False) -> None:
+    """Step 1: find the coregular crossings, trace every bb-node self-motion and connection
+    path, and build the bb-roadmap (-> roadmap.h5).
+
+    Example:  bb roadmap tasks/general.yaml --json
+    """
+    res = _run_stage(stages.run_roadmap, target, run_dir, force, as_json)
+    if as_json:
+        print_json(res.summary)
+    else:
+        _print_roadmap(res.summary, res.path, res.cached)
+
+
+@app.command("run")
+def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+            as_json: JsonOpt = False) -> None:
+    """Run every stale stage in order, skipping fresh ones, and print a summary.
+
+    Example:  bb run tasks/task2.yaml
+    """
+    results = {}
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        with progress_line(not as_json) as say:
+            for name, fn in stages.IMPLEMENTED.items():
+                results[name] = fn(task, rd, force=force, progress=say)
+    if as_json:
+        print_json({name: r.summary for name, r in results.items()})
+        return
+    for name, r in results.items():
+        if name == "roadmap":
+            _print_roadmap(r.summary, r.path, r.cached)
+
+
+@app.command("status")
+def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
+    """List every stage as fresh, stale (and why) or missing; exit 1 unless all are fresh.
+
+    Example:  bb status runs/general
+    """
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        rows = stages.status(task, rd)
+    if as_json:
+        print_json({"run_dir": str(rd), "stages": [{"stage": s, "state": st, "reason": r}
+                                                   for s, st, r in rows]})
+    else:
+        typer.echo(f"run directory {rd}")
+        for s, st, r in rows:
+            typer.echo(f"  {s:<9} {st:<8} {r}")
+    raise typer.Exit(0 if all(st == "fresh" for _, st, _ in rows) else 1)
+
+
+@app.command("inspect")
+def inspect_cmd(
+    file: Annotated[Path, typer.Argument(help="An artifact: roadmap.h5, network.h5, …")],
+    as_json: JsonOpt = False,
+) -> None:
+    """Summarise any bb artifact (refuses foreign or truncated files).
+
+    Example:  bb inspect runs/general/roadmap.h5 --json
+    """
+    with handled():
+        info = stages.inspect_summary(file)
+    if as_json:
+        print_json(info)
+        return
+    typer.echo(f"{info['file']}: {info['stage']} artifact (schema v{info['schema_version']}, "
+               f"bb {info['bb_version']}, created {info['created']}, {info['elapsed_s']:.2f} s)")
+    typer.echo(f"  input hash {info['input_hash'][:16]}…")
+    for k, v in info["params"].items():
+        typer.echo(f"  params.{k} = {v}")
+    for k, v in info["summary"].items():
+        text = json.dumps(v, default=str)
+        typer.echo(f"  {k}: {text if len(text) < 200 else text[:197] + '...'}")
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        sys.exit(130)

@@ -1,0 +1,251 @@
+"""The five steps as cached stages: (task, params, upstream artifacts) -> artifact.
+
+This is the only module that knows the order of the steps and where their files live.  Each
+``run_<stage>`` returns a :class:`StageResult`; when the stage's artifact is fresh (same task,
+parameters, upstream hash and schema version) it is reused and nothing is recomputed.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from . import artifacts, homotopy, roadmap
+from .characterize import SolutionSpace, SubtaskLabels, characterize
+from .errors import InputError
+from .params import params_dict
+from .selfmotion import SelfMotionPath
+from .structure import analyse
+from .task import Task, load_task
+
+STAGES = ("roadmap", "plan", "deform", "refine", "optimize")
+UPSTREAM = {"plan": "roadmap", "deform": "plan", "refine": "deform", "optimize": "refine"}
+Progress = Callable[[str], None]
+
+
+@dataclass
+class StageResult:
+    stage: str
+    path: Path
+    summary: dict[str, Any]
+    cached: bool
+    elapsed_s: float
+
+
+def default_run_dir(task: Task) -> Path:
+    return Path("runs") / task.name
+
+
+def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tuple[Task, Path]:
+    """A task file or a run directory (holding ``task.yaml``) -> (task, run directory).
+
+    A task file is copied into its run directory so later commands can be given the directory.
+    """
+    target = Path(target)
+    if target.is_dir():
+        task_file = target / "task.yaml"
+        if not task_file.is_file():
+            raise InputError(str(target), "is a directory without task.yaml: give a task file "
+                             "or a run directory made by a bb stage")
+        return load_task(task_file), Path(run_dir) if run_dir else target
+    task = load_task(target)
+    out = Path(run_dir) if run_dir else default_run_dir(task)
+    out.mkdir(parents=True, exist_ok=True)
+    dest = out / "task.yaml"
+    if not dest.exists() or dest.read_text() != target.read_text():
+        tmp = dest.with_suffix(".yaml.tmp")
+        shutil.copyfile(target, tmp)
+        tmp.replace(dest)
+    return task, out
+
+
+def stage_path(run_dir: Path, stage: str) -> Path:
+    return Path(run_dir) / artifacts.STAGE_FILES[stage]
+
+
+def stage_provenance(task: Task, run_dir: Path, stage: str) -> artifacts.Provenance:
+    """Provenance of ``stage`` given the task and the upstream artifact on disk (if any)."""
+    upstream = ""
+    if stage in UPSTREAM:
+        up = stage_path(run_dir, UPSTREAM[stage])
+        try:
+            upstream = artifacts.open_info(up, UPSTREAM[stage]).input_hash
+        except Exception:  # missing or broken upstream: stale by construction
+            upstream = "<missing>"
+    return artifacts.provenance(stage, task.hash(), task.stage_params(stage), upstream)
+
+
+def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
+    """(stage, state, reason) for every stage: state is fresh, stale or missing.
+
+    A stage downstream of a stale or missing one is stale too (it would be recomputed).
+    """
+    out = []
+    upstream_bad = None
+    for stage in STAGES:
+        path = stage_path(run_dir, stage)
+        if stage not in artifacts.SCHEMA_VERSIONS or stage not in IMPLEMENTED:
+            out.append((stage, "missing", "not implemented yet"))
+            continue
+        prov = stage_provenance(task, run_dir, stage)
+        reason = artifacts.staleness(path, prov)
+        if reason is None and upstream_bad:
+            reason = f"upstream {upstream_bad} is not fresh"
+        if reason is None:
+            out.append((stage, "fresh", ""))
+        elif reason == "missing":
+            out.append((stage, "missing", f"{path.name} does not exist"))
+            upstream_bad = upstream_bad or stage
+        else:
+            out.append((stage, "stale", reason))
+            upstream_bad = upstream_bad or stage
+    return out
+
+
+# -- Step 1 ------------------------------------------------------------------------------------
+
+
+def run_roadmap(task: Task, run_dir: Path, *, force: bool = False,
+                progress: Progress | None = None) -> StageResult:
+    """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
+    path = stage_path(run_dir, "roadmap")
+    prov = stage_provenance(task, run_dir, "roadmap")
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "roadmap")
+        return StageResult("roadmap", path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    space = characterize(task, task.params["roadmap"], progress)
+    elapsed = time.perf_counter() - start
+    summary = roadmap_summary(space, elapsed)
+    artifacts.write_artifact(path, prov, params=task.stage_params("roadmap"), summary=summary,
+                             data=_roadmap_data(space), elapsed_s=elapsed)
+    return StageResult("roadmap", path, {**summary, "cached": False}, False, elapsed)
+
+
+def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
+    st = space.structure
+    return {
+        "crossings": [{"t": c.t, "radius": c.radius} for c in st.crossings],
+        "sheets": [s.w for s in st.subtasks],
+        "sheet_indices": [s.sheet for s in st.subtasks],
+        "subtasks": [s.type_name for s in st.subtasks],
+        "connection_constraints": {str(s.index): s.constraint.describe()
+                                   for s in st.subtasks if s.constraint},
+        "bb_nodes": len(space.nodes),
+        "bb_edges": space.graph.number_of_edges(),
+        "homotopy_classes": int(space.homotopy_classes),
+        "max_selfmotion_error": max(float(p.max_error) for p in space.nodes.values()),
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _roadmap_data(space: SolutionSpace) -> dict[str, Any]:
+    st = space.structure
+    subs = st.subtasks
+    nodes = {}
+    for (layer, i), p in sorted(space.nodes.items()):
+        nodes[f"L{layer:02d}_{i}"] = {
+            "layer": layer, "index": i, "kind": p.kind, "t": float(p.t),
+            "x": np.asarray(p.x, float), "shift": np.asarray(p.shift, float),
+            "psi": p.psi, "q": p.q, "tangent": p.tangent, "length": p.length,
+            "max_error": float(p.max_error),
+            "units": "psi: W-norm arc length; q: joint angles [rad], covering space",
+        }
+    connections = {
+        f"subtask_{k:02d}": {f"solution_{c.solution}": {"t": c.t, "q": c.q} for c in conns}
+        for k, conns in space.connections.items()
+    }
+    G = space.graph
+    edges = sorted(G.edges(keys=True, data=True), key=lambda e: e[2])
+    return {
+        "structure": {
+            "coregular_radii": np.array([c.radius for c in st.coregular]),
+            "crossing_t": np.array([c.t for c in st.crossings]),
+            "crossing_radius": np.array([c.radius for c in st.crossings]),
+            "crossing_direction": np.array([c.direction for c in st.crossings], dtype=int),
+            "sheet_r_lo": np.array([s.r_lo for s in st.sheets]),
+            "sheet_r_hi": np.array([s.r_hi for s in st.sheets]),
+            "sheet_manifolds": np.array([s.manifolds for s in st.sheets], dtype=int),
+        },
+        "subtasks": {
+            "t0": np.array([s.t0 for s in subs]), "t1": np.array([s.t1 for s in subs]),
+            "type": [s.type_name for s in subs],
+            "sheet": np.array([s.sheet for s in subs], dtype=int),
+            "constraint": [s.constraint.describe() if s.constraint else "" for s in subs],
+            "a_solution": np.array([space.labels[s.index].a_solution for s in subs], dtype=int),
+            "end_perm": np.array([space.labels[s.index].end_perm for s in subs], dtype=int),
+        },
+        "nodes": nodes,
+        "connections": connections,
+        "bb_roadmap": {
+            "subtask": np.array([e[3]["subtask"] for e in edges], dtype=int),
+            "number": np.array([e[3]["number"] for e in edges], dtype=int),
+            "u": np.array([e[0] for e in edges], dtype=int),
+            "v": np.array([e[1] for e in edges], dtype=int),
+            "label": [e[3]["label"] for e in edges],
+            "h_A": np.array([e[3]["h_A"] for e in edges], dtype=int),
+            "h_B": np.array([e[3]["h_B"] for e in edges], dtype=int),
+            "homotopy_classes": str(space.homotopy_classes),
+        },
+    }
+
+
+def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
+    """Rebuild Step 1's result from ``roadmap.h5`` (the structure is recomputed: it is exact
+    and cheap, and checked against the stored crossings)."""
+    path = stage_path(run_dir, "roadmap")
+    _, data = artifacts.read_data(path, "roadmap")
+    p = task.params["roadmap"]
+    st = analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
+                 tangency_tol=p.tangency_tol)
+    stored_t = np.asarray(data["structure"]["crossing_t"])
+    if len(stored_t) != len(st.crossings) or not np.allclose(
+            stored_t, [c.t for c in st.crossings], atol=1e-12):
+        raise artifacts.ArtifactError(f"{path}: crossings differ from the task's; rerun roadmap")
+    nodes = {}
+    for rec in data["nodes"].values():
+        nodes[(int(rec["layer"]), int(rec["index"]))] = SelfMotionPath(
+            t=float(rec["t"]), x=np.asarray(rec["x"]), psi=np.asarray(rec["psi"]),
+            q=np.asarray(rec["q"]), tangent=np.asarray(rec["tangent"]), kind=str(rec["kind"]),
+            shift=np.asarray(rec["shift"]), max_error=float(rec["max_error"]))
+    connections = {}
+    for key, rec in data.get("connections", {}).items():
+        k = int(key.split("_")[1])
+        connections[k] = [homotopy.ConnectionPath(j, np.asarray(rec[f"solution_{j}"]["t"]),
+                                                  np.asarray(rec[f"solution_{j}"]["q"]))
+                          for j in (0, 1)]
+    subs = data["subtasks"]
+    labels = {i: SubtaskLabels(int(subs["a_solution"][i]), tuple(int(v) for v in
+                                                                 subs["end_perm"][i]))
+              for i in range(len(st.subtasks))}
+    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm)
+             for s in st.subtasks]
+    periodic = task.boundary.kind == "periodic"
+    G = roadmap.build_bb_roadmap(specs, periodic=periodic)
+    n = roadmap.count_routes(G, periodic=periodic)
+    layer_times = [st.subtasks[0].t0] + [s.t1 for s in st.subtasks]
+    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n)
+
+
+IMPLEMENTED = {"roadmap": run_roadmap}
+
+
+def inspect_summary(path: Path) -> dict[str, Any]:
+    """Metadata and summary of any artifact of this project (for ``bb inspect``)."""
+    info = artifacts.open_info(path)
+    return {
+        "file": str(path), "stage": info.stage, "schema_version": info.schema_version,
+        "bb_version": info.bb_version, "created": info.created, "elapsed_s": info.elapsed_s,
+        "input_hash": info.input_hash, "params": info.params, "summary": info.summary,
+    }
+
+
+def params_yaml(task: Task, stage: str) -> str:
+    return yaml.safe_dump(params_dict(task.params[stage]), sort_keys=True)
