@@ -236,8 +236,8 @@ def _label_subtasks(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
         arrival = nearest_node(robot, [nodes[(s.index + 1, i)] for i in range(2)], q[j, -1])
         loop = loops[j][1]
         if s.w == 2:
-            sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[j][None], sg)[0]
-                    for sg in (1.0, -1.0)]
+            sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[j][None], k)[0]
+                    for k in (0, 1)]
             d = [torus_distance(robot, loop, sol).min() for sol in sols]
             if min(d) > 2 * params.step or max(d) < 2 * params.step:
                 raise RuntimeError(f"sub-task {s.index}: connection paths do not separate the "

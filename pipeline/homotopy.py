@@ -77,8 +77,23 @@ def _apex(P: np.ndarray, Q: np.ndarray, a: float, b: np.ndarray, sigma: float) -
 
 
 def connection_configurations(robot: PlanarArm, c: ConnectionConstraint, x: np.ndarray,
-                              sigma: float) -> np.ndarray:
-    """Closed-form configurations (wrapped angles) of one mirror solution at task points x."""
+                              solution: int) -> np.ndarray:
+    """Closed-form configurations (wrapped angles) of one connection solution at task points x.
+
+    Solution 0 is the mirror image whose remaining triangle is positively oriented
+    (:func:`triangle_orientation` = +1), solution 1 the other.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    q_plus = _mirror_configurations(robot, c, x, 1.0)
+    q_minus = _mirror_configurations(robot, c, x, -1.0)
+    plus_is_0 = triangle_orientation(robot, c, q_plus) > 0
+    pick_plus = plus_is_0 if solution == 0 else ~plus_is_0
+    return np.where(pick_plus[:, None], q_plus, q_minus)
+
+
+def _mirror_configurations(robot: PlanarArm, c: ConnectionConstraint, x: np.ndarray,
+                           sigma: float) -> np.ndarray:
+    """Configurations with the triangle apex left (σ = +1) or right of its base line."""
     l1, l2, l3 = robot.links
     x = np.atleast_2d(np.asarray(x, dtype=float))
     r = np.linalg.norm(x, axis=-1, keepdims=True)
@@ -126,8 +141,8 @@ def connection_paths(robot: PlanarArm, c: ConnectionConstraint, x_of_t, t0: floa
     t = t0 + (t1 - t0) * s
     x = x_of_t(t)
     out = []
-    for k, sigma in enumerate((1.0, -1.0)):
-        q = connection_configurations(robot, c, x, sigma)
+    for k in (0, 1):
+        q = connection_configurations(robot, c, x, k)
         out.append(ConnectionPath(k, t, np.unwrap(q, axis=0)))
     # Make both solutions start at the same lift of the shared singular configuration.
     shift = 2 * np.pi * np.round((out[0].q[0] - out[1].q[0]) / (2 * np.pi))

@@ -150,36 +150,37 @@ def trace_batch(
         if act.size == 0:
             break
         qa, xa = q[act], x[act]
+        # Arrival: the goal (start of a loop, or singular end of a branch) is within reach of
+        # the current sample; it becomes the next sample, or replaces a current sample that
+        # sits almost on top of it, so no chord exceeds 1.5 steps or shrinks below 0.3.
+        arrive = np.zeros(act.size, dtype=bool)
+        if targets is not None or close:
+            goal = q0[act] if close else targets[act]
+            gap = torus_distance(robot, qa, goal)
+            arrive = (gap < 1.5 * step) & (psi[act] > 3 * step)
+            for j in np.flatnonzero(arrive):
+                i = act[j]
+                g = goal[j] + TWO_PI * np.round((qa[j] - goal[j]) / TWO_PI)
+                if gap[j] < 0.3 * step and len(out_q[i]) > 2:
+                    out_q[i].pop()
+                    out_psi[i].pop()
+                out_psi[i].append(out_psi[i][-1] + float(robot.w_norm(g - out_q[i][-1])))
+                out_q[i].append(g)
+                done[i] = True
+            keep = ~arrive
+            act, qa, xa = act[keep], qa[keep], xa[keep]
+            if act.size == 0:
+                continue
         h = np.minimum(step, max_length[act] - psi[act])
         n1 = _null_aligned(robot, qa, prev_dir[act])
         n2 = _null_aligned(robot, qa + 0.5 * h[:, None] * n1, n1)  # midpoint predictor
         q_new, err = newton_project(robot, xa, qa + h[:, None] * n2, tol=tol)
         dpsi = robot.w_norm(q_new - qa)
         psi_new = psi[act] + dpsi
-        arrive = np.zeros(act.size, dtype=bool)
-        end_point = q_new.copy()
-        if targets is not None or close:
-            goal = q0[act] if close else targets[act]
-            gap = torus_distance(robot, q_new, goal)
-            arrive = (gap < 1.25 * step) & (psi_new > 3 * step)
-            if np.any(arrive):
-                shift = TWO_PI * np.round((q_new - goal) / TWO_PI)
-                end_point[arrive] = (goal + shift)[arrive]
-        finished = arrive | (h >= max_length[act] - psi[act] - 1e-15)
+        finished = h >= max_length[act] - psi[act] - 1e-15
         for j, i in enumerate(act):
-            if arrive[j]:
-                # Arrived at the goal: replace the sample by the goal itself; drop a sample
-                # that would sit nearly on top of it.
-                last = out_q[i][-1]
-                if robot.w_norm(end_point[j] - last) < 0.3 * step and len(out_q[i]) > 2:
-                    out_q[i].pop()
-                    out_psi[i].pop()
-                last = out_q[i][-1]
-                out_psi[i].append(out_psi[i][-1] + float(robot.w_norm(end_point[j] - last)))
-                out_q[i].append(end_point[j])
-            else:
-                out_q[i].append(q_new[j])
-                out_psi[i].append(float(psi_new[j]))
+            out_q[i].append(q_new[j])
+            out_psi[i].append(float(psi_new[j]))
         err_max[act] = np.maximum(err_max[act], err)
         prev_dir[act] = (q_new - qa) / np.maximum(dpsi, 1e-300)[:, None]
         q[act] = q_new
@@ -322,3 +323,25 @@ def analytic_configurations(links: np.ndarray, x: np.ndarray, phi3: np.ndarray) 
         q = np.stack([q1, q2, q3], axis=-1)
         out[:, j] = np.where(ok[:, None], wrap(q), np.nan)
     return out
+
+
+def numeric_manifolds(robot: PlanarArm, x: np.ndarray, rng: np.random.Generator, *,
+                      samples: int = 64, step: float = 0.01) -> list[SelfMotionPath]:
+    """All self-motion manifolds at x found without any analytic knowledge (Section 3.1, way 3).
+
+    Sample the joint space uniformly, pull each sample onto f(q) = x with Newton's method,
+    trace a closed self-motion from an unclaimed solution, claim every solution it passes, and
+    repeat until all are claimed.
+    """
+    q = rng.uniform(-np.pi, np.pi, size=(samples, robot.dof))
+    q, err = newton_project(robot, x, q, tol=1e-12, max_iter=60)
+    sols = wrap(q[err < 1e-10])
+    found: list[SelfMotionPath] = []
+    unclaimed = np.ones(len(sols), dtype=bool)
+    while np.any(unclaimed):
+        seed = sols[np.flatnonzero(unclaimed)[0]]
+        m = trace_manifolds(robot, x, seed[None], step=step)[0]
+        found.append(m)
+        near = np.array([torus_distance(robot, m.q, s).min() < 2 * step for s in sols])
+        unclaimed &= ~near
+    return found

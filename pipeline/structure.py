@@ -309,14 +309,14 @@ def find_crossings(
         if on_end:
             _check_leaves(path, d, 1.0, tangency_tol)
             out.append(Crossing(1.0, k, d, 0))
-        f = path.radius
         for a, b in zip(t_ext[:-1], t_ext[1:], strict=True):
             lo = a + 1e-12 if (a == 0.0 and on_start) else a
             hi = b - 1e-12 if (b == 1.0 and on_end) else b
-            fa, fb = f(lo) - d, f(hi) - d
+            fa, fb = path.radius(lo) - d, path.radius(hi) - d
             if fa == 0.0 or fb == 0.0 or fa * fb > 0:
                 continue
-            t = brentq(lambda s: f(s) - d, lo, hi, xtol=1e-15, rtol=1e-15, maxiter=200)
+            t = brentq(lambda s, d=d: path.radius(s) - d, lo, hi, xtol=1e-15, rtol=1e-15,
+                       maxiter=200)
             out.append(Crossing(float(t), k, d, 1 if fb > 0 else -1))
     out.sort(key=lambda c: c.t)
     for a, b in zip(out[:-1], out[1:], strict=True):

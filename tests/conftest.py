@@ -1,0 +1,40 @@
+"""Shared fixtures: the paper arm, shipped tasks and their Step-1 results (computed once)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.characterize import characterize
+from pipeline.robots import paper_arm
+from pipeline.task import load_task
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ROOT / "tasks"
+
+
+@pytest.fixture(scope="session")
+def arm():
+    return paper_arm()
+
+
+@pytest.fixture(scope="session")
+def rng():
+    return np.random.default_rng(12345)
+
+
+def task_file(name: str) -> Path:
+    return TASKS / f"{name}.yaml"
+
+
+_SPACES: dict[str, object] = {}
+
+
+def solution_space(name: str):
+    """Step 1 of a shipped task, computed once per test session."""
+    if name not in _SPACES:
+        task = load_task(task_file(name))
+        _SPACES[name] = (task, characterize(task, task.params["roadmap"]))
+    return _SPACES[name]
