@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
+import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,11 +80,17 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
                    elapsed_s: float) -> None:
     """Write an artifact to a temporary file beside ``path``, then rename it into place."""
     path = Path(path)
+    for key, value in data.items():
+        if not isinstance(value, Mapping | np.ndarray | list | tuple):
+            # scalars would become root attributes, mixed with (and able to overwrite) metadata
+            raise TypeError(f"top-level data entry {key!r} must be a group (mapping) or an array, "
+                            f"got {type(value).__name__}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    # A fresh name beside the target, created by h5py itself (not mkstemp, whose 0600 mode
+    # would survive the rename): the artifact gets the usual umask permissions.
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w-") as f:
             a = f.attrs
             a["schema"] = f"bb.{prov.stage}"
             a["schema_version"] = SCHEMA_VERSIONS[prov.stage]
@@ -122,6 +128,13 @@ def read_tree(group: h5py.Group) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in group.attrs.items():
         out[key] = None if isinstance(value, str) and value == "null" else _plain(value)
+    out.update(_read_items(group))
+    return out
+
+
+def _read_items(group: h5py.Group) -> dict[str, Any]:
+    """The sub-groups and datasets of a group (not its attributes)."""
+    out: dict[str, Any] = {}
     for key, item in group.items():
         if isinstance(item, h5py.Group):
             out[key] = read_tree(item)
@@ -188,7 +201,7 @@ def read_data(path: Path, stage: str | None = None) -> tuple[ArtifactInfo, dict[
     """Metadata and the full data tree of an artifact."""
     info = open_info(path, stage)
     with h5py.File(path, "r") as f:
-        data = {k: (read_tree(v) if isinstance(v, h5py.Group) else v[()]) for k, v in f.items()}
+        data = _read_items(f)  # root attributes are the metadata, not data
     return info, data
 
 
@@ -202,7 +215,8 @@ def staleness(path: Path, prov: Provenance) -> str | None:
     except ArtifactError as exc:
         return str(exc).split(": ", 1)[-1]
     if info.schema_version != SCHEMA_VERSIONS[prov.stage]:
-        return f"schema version {info.schema_version} is not the current {SCHEMA_VERSIONS[prov.stage]}"
+        current = SCHEMA_VERSIONS[prov.stage]
+        return f"schema version {info.schema_version} is not the current {current}"
     reasons = []
     if info.task_hash != prov.task_hash:
         reasons.append("the task changed")

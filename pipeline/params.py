@@ -31,7 +31,34 @@ class RoadmapParams:
     """A local extremum of |x(t)| closer than this to a coregular radius is a tangency."""
 
 
-STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams}
+@dataclass(frozen=True)
+class PlanParams:
+    """Step 2: the bi-directional planner and the configuration roadmap."""
+
+    samples_per_node: int = 3
+    """Configurations sampled along every bb-node self-motion (at least 3)."""
+    bound_margin: float = 0.01
+    """Fraction of a bifurcation branch's length between its ends and the outer samples."""
+    steps: int = 200
+    """RK4 steps of each half of a bi-directional plan."""
+    meet_tol: float = 1e-4
+    """Largest raw meeting gap (W-norm) of the two halves; above it the plan fails."""
+    velocity_tol: float = 1e-4
+    """Largest velocity mismatch (W-norm) of the two halves at the meeting point."""
+    singular_threshold: float = 1e-5
+    """σ_min(J W^{-1/2}) below which a planned path is reported singular."""
+    crossing_offset: float = 0.05
+    """Arc length between a connection path and the intermediate points that steer across it."""
+    crossing_window: float = 0.04
+    """Time between the two intermediate points, as a fraction of the sub-task's duration."""
+    lifts: bool = True
+    """Also plan direct attempts to the end configuration shifted by ± one self-motion wrap."""
+    task_tol: float = 1e-9
+    """Task error allowed anywhere along a path (its Hermite interpolant); samples are added
+    where it would be exceeded."""
+
+
+STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams}
 
 
 def _coerce(stage: str, cls: type, values: Any) -> Any:
@@ -60,6 +87,8 @@ def _coerce(stage: str, cls: type, values: Any) -> Any:
             ok = isinstance(value, kind)
         if not ok:
             raise InputError(f"params.{stage}.{key}", f"must be {kind.__name__}, got {value!r}")
+        if key == "samples_per_node" and value < 3:
+            raise InputError(f"params.{stage}.{key}", f"must be at least 3, got {value!r}")
         if isinstance(value, int | float) and not isinstance(value, bool) and value <= 0:
             raise InputError(f"params.{stage}.{key}", f"must be positive, got {value!r}")
         out[key] = value

@@ -93,7 +93,10 @@ class PlanarArm:
         links = np.asarray(self.links, dtype=float).reshape(-1)
         if links.size < 2 or np.any(links <= 0):
             raise ValueError("links must be at least two positive lengths")
-        W = transmission_weights(links) if self.W is None else check_weight_matrix(self.W, links.size)
+        if self.W is None:
+            W = transmission_weights(links)
+        else:
+            W = check_weight_matrix(self.W, links.size)
         object.__setattr__(self, "links", links)
         object.__setattr__(self, "W", W)
         object.__setattr__(self, "_W_inv", np.linalg.inv(W))

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
+from scipy.optimize import minimize_scalar
 
 from .robots import PlanarArm
 
@@ -293,9 +294,20 @@ def trace_manifolds(
 
 
 def nearest_on(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray) -> tuple[float, float]:
-    """Arc length of the sample of ``path`` closest (mod 2π) to ``q``, and that distance."""
+    """Arc length ψ of the point of ``path`` closest to ``q`` (mod 2π) and that distance.
+
+    The nearest sample is refined on the spline between its neighbours, so points that lie on
+    the path are found at distance ~1e-10 rather than up to half a step.
+    """
+    q = np.asarray(q, dtype=float)
     d = torus_distance(robot, path.q, q)
     i = int(np.argmin(d))
+    lo = path.psi[max(i - 1, 0)]
+    hi = path.psi[min(i + 1, len(path.psi) - 1)]
+    res = minimize_scalar(lambda s: float(torus_distance(robot, path.at(s), q)),
+                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-12})
+    if res.fun < d[i]:
+        return float(res.x), float(res.fun)
     return float(path.psi[i]), float(d[i])
 
 

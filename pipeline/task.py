@@ -21,7 +21,7 @@ import yaml
 from scipy.interpolate import CubicSpline
 
 from .errors import InputError
-from .params import parse_params, params_dict
+from .params import params_dict, parse_params
 from .robots import BUILTIN_ROBOTS, PlanarArm, parse_number, transmission_weights
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
@@ -46,7 +46,8 @@ class TaskPath:
     def __init__(self, waypoints: np.ndarray, times: np.ndarray | None = None,
                  spline: str = "not-a-knot") -> None:
         self.waypoints = np.asarray(waypoints, dtype=float)
-        self.times = np.linspace(0.0, 1.0, len(self.waypoints)) if times is None else np.asarray(times, float)
+        n = len(self.waypoints)
+        self.times = np.linspace(0.0, 1.0, n) if times is None else np.asarray(times, float)
         self.spline_kind = spline
         self._spline = CubicSpline(self.times, self.waypoints, bc_type=spline, axis=0)
         self._d1 = self._spline.derivative(1)
@@ -86,7 +87,7 @@ class TaskPath:
 
 @dataclass(frozen=True)
 class Boundary:
-    """Boundary conditions: ``free`` (default), ``fixed`` (given end configurations), ``periodic``."""
+    """Boundary conditions: ``free`` (default), ``fixed`` (given configurations), ``periodic``."""
 
     kind: str = "free"
     start: tuple[float, ...] | None = None
@@ -245,7 +246,7 @@ def _parse_boundary(raw: Any) -> Boundary:
         raise InputError("boundary.type", f"must be free, fixed or periodic, got {kind!r}")
     if kind != "fixed":
         if "start" in raw or "end" in raw:
-            raise InputError("boundary", f"start/end configurations only go with type: fixed")
+            raise InputError("boundary", "start/end configurations only go with type: fixed")
         return Boundary(kind)
     for key in ("start", "end"):
         if key not in raw:

@@ -264,7 +264,8 @@ def test_best_first_matches_sorted_brute_force(G, periodic: bool) -> None:
     assert len(got) == len(brute) == count_routes(G, periodic=periodic)
     costs = {r: c for c, r in brute}
     assert all(costs.get(tuple(r)) == c for c, r in got)
-    assert min_route_cost(G, "cost", periodic=periodic) == got[0][0]
+    expected_min = got[0][0] if got else math.inf  # periodic roadmaps can have no route
+    assert min_route_cost(G, "cost", periodic=periodic) == expected_min
 
 
 def test_best_first_float_weights_and_callable() -> None:

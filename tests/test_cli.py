@@ -1,0 +1,337 @@
+"""End-to-end tests of the ``bb`` command line (bbcli/app.py) with typer's CliRunner.
+
+Everything runs in one temporary directory per module holding a copy of ``tasks/``; the
+task3 roadmap (about 1 s) is computed once and reused.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import typer
+import yaml
+from typer.testing import CliRunner
+
+from bbcli.app import app
+from pipeline import __version__
+from pipeline.stages import STAGES
+
+TASKS = Path(__file__).resolve().parent.parent / "tasks"
+MINIMAL_YAML = """\
+name: minimal
+robot: paper-3r
+path:
+  waypoints: [[0.55, 0.10], [0.30, 0.35], [-0.10, 0.25]]
+"""
+ROADMAP_KEYS = {"crossings", "sheets", "subtasks", "homotopy_classes", "elapsed_s", "cached"}
+
+
+def _runner() -> CliRunner:
+    try:
+        return CliRunner(mix_stderr=False)  # click < 8.2
+    except TypeError:
+        return CliRunner()  # stdout and stderr are separate already
+
+
+RUNNER = _runner()
+
+
+def bb(*args: str):
+    return RUNNER.invoke(app, list(args))
+
+
+def stderr_of(result) -> str:
+    try:
+        return result.stderr
+    except ValueError:  # mixed streams
+        return result.output
+
+
+def one_line_error(result, *words: str) -> str:
+    """The result failed with exit code 2 and exactly one line on stderr containing ``words``."""
+    assert result.exit_code == 2, result.output
+    err = stderr_of(result).strip()
+    assert err and "\n" not in err, repr(err)
+    assert err.startswith("error:"), err
+    assert "Traceback" not in result.output
+    for word in words:
+        assert word in err, err
+    return err
+
+
+def artifacts_in(run_dir: Path) -> list[str]:
+    """Files in a run directory other than the task copy (artifacts, temporaries)."""
+    if not run_dir.exists():
+        return []
+    return sorted(p.name for p in run_dir.iterdir() if p.name != "task.yaml")
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    shutil.copytree(TASKS, d / "tasks")
+    (d / "minimal.yaml").write_text(MINIMAL_YAML)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(d)
+        first = bb("roadmap", "tasks/task3.yaml", "--json")
+        second = bb("roadmap", "tasks/task3.yaml", "--json")
+        text = bb("roadmap", "tasks/task3.yaml")
+    return SimpleNamespace(dir=d, first=first, second=second, text=text,
+                           run_dir=d / "runs" / "task3")
+
+
+@pytest.fixture(autouse=True)
+def _in_work_dir(request, monkeypatch):
+    if "work" in request.fixturenames:
+        monkeypatch.chdir(request.getfixturevalue("work").dir)
+
+
+# -- version and help ------------------------------------------------------------------------
+
+
+def test_version():
+    res = bb("--version")
+    assert res.exit_code == 0
+    assert res.stdout.strip() == f"bb {__version__}"
+
+
+def test_no_arguments_shows_help():
+    res = bb()
+    assert "roadmap" in res.output and "Usage" in res.output
+
+
+def _commands() -> list[str]:
+    return sorted(typer.main.get_command(app).commands)
+
+
+def test_help_has_examples():
+    res = bb("--help")
+    assert res.exit_code == 0
+    assert "Example" in res.stdout
+    commands = _commands()
+    assert {"roadmap", "run", "status", "inspect"} <= set(commands)
+    for name in commands:
+        assert name in res.stdout
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_subcommand_help_has_example(command):
+    res = bb(command, "--help")
+    assert res.exit_code == 0, res.output
+    assert "Example" in res.stdout
+    assert f"bb {command}" in res.stdout
+
+
+# -- roadmap ---------------------------------------------------------------------------------
+
+
+def test_roadmap_json(work):
+    res = work.first
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)  # the whole output is one JSON object
+    assert isinstance(summary, dict)
+    assert ROADMAP_KEYS <= set(summary)
+    assert summary["cached"] is False
+    assert summary["homotopy_classes"] == 10
+    assert summary["subtasks"] == ["C1"]
+    assert summary["sheets"] == [1]
+    assert isinstance(summary["elapsed_s"], float) and summary["elapsed_s"] > 0
+    crossings = summary["crossings"]
+    assert isinstance(crossings, list) and len(crossings) == 2
+    for c in crossings:
+        assert set(c) == {"t", "radius"}
+        assert c["radius"] == pytest.approx(7 / 15, abs=1e-12)
+    assert [c["t"] for c in crossings] == [0.0, 1.0]
+    assert (work.run_dir / "roadmap.h5").is_file()
+    assert (work.run_dir / "task.yaml").read_text() == (TASKS / "task3.yaml").read_text()
+    assert artifacts_in(work.run_dir) == ["roadmap.h5"]  # no temporaries left
+
+
+def test_roadmap_is_cached(work):
+    res = work.second
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["cached"] is True
+    first = json.loads(work.first.stdout)
+    assert {k: v for k, v in summary.items() if k != "cached"} == \
+        {k: v for k, v in first.items() if k != "cached"}
+
+
+def test_roadmap_text_says_reused(work):
+    res = work.text
+    assert res.exit_code == 0, res.output
+    assert "reused" in res.stdout
+    assert "7/15" in res.stdout
+    assert "homotopy classes 10" in res.stdout
+
+
+def test_roadmap_of_run_directory(work):
+    res = bb("roadmap", "runs/task3", "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["cached"] is True
+
+
+# -- status ----------------------------------------------------------------------------------
+
+
+def test_status_lists_every_stage(work):
+    res = bb("status", "runs/task3")
+    assert res.exit_code == 1  # later stages are missing
+    lines = res.stdout.splitlines()
+    for stage in STAGES:
+        assert any(line.split()[:1] == [stage] for line in lines), res.stdout
+    roadmap_line = next(line for line in lines if line.split()[:1] == ["roadmap"])
+    assert roadmap_line.split()[1] == "fresh"
+
+    res = bb("status", "tasks/task3.yaml", "--json")
+    assert res.exit_code == 1
+    out = json.loads(res.stdout)
+    states = {row["stage"]: row["state"] for row in out["stages"]}
+    assert list(states) == list(STAGES)
+    assert states["roadmap"] == "fresh"
+    assert all(states[s] in ("stale", "missing") for s in STAGES[1:])
+
+
+def test_status_missing_roadmap(work):
+    res = bb("status", "tasks/task2.yaml", "--run-dir", "empty_run", "--json")
+    assert res.exit_code == 1
+    rows = json.loads(res.stdout)["stages"]
+    assert rows[0]["stage"] == "roadmap" and rows[0]["state"] == "missing"
+    assert "roadmap.h5" in rows[0]["reason"]
+    assert artifacts_in(work.dir / "empty_run") == []
+
+
+def test_status_of_directory_without_task(work):
+    (work.dir / "not_a_run").mkdir(exist_ok=True)
+    one_line_error(bb("status", "not_a_run"), "task.yaml")
+
+
+def test_changed_parameter_is_stale_then_recomputed(work):
+    run_dir = work.dir / "param_run"
+    shutil.copytree(work.run_dir, run_dir)
+    raw = yaml.safe_load((TASKS / "task3.yaml").read_text())
+    raw["params"] = {"roadmap": {"step": 0.006}}
+    changed = work.dir / "task3_step.yaml"
+    changed.write_text(yaml.safe_dump(raw))
+    # unchanged copy: fresh
+    res = bb("status", "param_run", "--json")
+    assert json.loads(res.stdout)["stages"][0]["state"] == "fresh"
+    # the run directory's task now has another step: stale, because of params
+    shutil.copyfile(changed, run_dir / "task.yaml")
+    res = bb("status", "param_run")
+    assert res.exit_code == 1
+    line = next(li for li in res.stdout.splitlines() if li.split()[:1] == ["roadmap"])
+    assert line.split()[1] == "stale"
+    assert "params" in line
+    res = bb("status", "param_run", "--json")
+    row = json.loads(res.stdout)["stages"][0]
+    assert row["state"] == "stale" and "params" in row["reason"]
+    # recomputed, then fresh again
+    res = bb("roadmap", "task3_step.yaml", "--run-dir", "param_run", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["cached"] is False
+    assert summary["homotopy_classes"] == 10
+    res = bb("status", "param_run", "--json")
+    assert json.loads(res.stdout)["stages"][0]["state"] == "fresh"
+    res = bb("inspect", "param_run/roadmap.h5", "--json")
+    assert json.loads(res.stdout)["params"]["step"] == 0.006
+    # the original run directory is untouched and still fresh
+    res = bb("status", "tasks/task3.yaml", "--json")
+    assert json.loads(res.stdout)["stages"][0]["state"] == "fresh"
+
+
+# -- inspect ---------------------------------------------------------------------------------
+
+
+def test_inspect_json(work):
+    res = bb("inspect", "runs/task3/roadmap.h5", "--json")
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout)
+    assert info["stage"] == "roadmap"
+    assert info["schema_version"] == 1
+    assert info["bb_version"] == __version__
+    assert len(info["input_hash"]) == 64
+    assert info["params"]["step"] == 0.005
+    assert info["summary"]["homotopy_classes"] == 10
+    assert info["summary"]["subtasks"] == ["C1"]
+
+
+def test_inspect_text(work):
+    res = bb("inspect", "runs/task3/roadmap.h5")
+    assert res.exit_code == 0, res.output
+    assert "roadmap artifact" in res.stdout
+    assert "homotopy_classes: 10" in res.stdout
+
+
+def test_inspect_non_artifact(work):
+    (work.dir / "notes.txt").write_text("hello\n")
+    res = bb("inspect", "notes.txt")
+    one_line_error(res, "notes.txt", "HDF5")
+    assert res.stdout == ""
+    one_line_error(bb("inspect", "tasks/task3.yaml", "--json"), "task3.yaml")
+    one_line_error(bb("inspect", "nothing.h5"), "nothing.h5", "no such file")
+
+
+# -- bad task files --------------------------------------------------------------------------
+
+
+def test_unknown_key_fails_cleanly(work):
+    (work.dir / "badkey.yaml").write_text(MINIMAL_YAML.replace("minimal", "badkey")
+                                          + "colour: red\n")
+    res = bb("roadmap", "badkey.yaml")
+    one_line_error(res, "colour", "unknown key")
+    assert res.stdout == ""
+    assert not (work.dir / "runs" / "badkey").exists()
+
+
+def test_out_of_reach_fails_cleanly(work):
+    (work.dir / "far.yaml").write_text(
+        "name: far\nrobot: paper-3r\npath:\n  waypoints: [[0.9, 0.0], [0.8, 0.7]]\n")
+    res = bb("roadmap", "far.yaml", "--run-dir", "far_run", "--json")
+    one_line_error(res, "path.waypoints", "workspace")
+    assert res.stdout == ""
+    assert artifacts_in(work.dir / "far_run") == []
+    res = bb("roadmap", "far.yaml")  # default run directory
+    one_line_error(res, "path.waypoints")
+    assert artifacts_in(work.dir / "runs" / "far") == []
+
+
+def test_error_text_is_not_eaten_as_markup(work):
+    """Messages with [brackets] (field indices, '[x, y]') are printed verbatim."""
+    (work.dir / "nowp.yaml").write_text("name: nowp\nrobot: paper-3r\npath: {spline: natural}\n")
+    one_line_error(bb("roadmap", "nowp.yaml"), "path.waypoints", "[x, y]")
+    (work.dir / "wp3.yaml").write_text(
+        "name: wp3\nrobot: paper-3r\npath:\n  waypoints: [[0.55, 0.1], [0.3, 0.35, 0.0]]\n")
+    one_line_error(bb("roadmap", "wp3.yaml"), "path.waypoints[1]", "2 entries")
+
+
+def test_missing_and_invalid_task_files(work):
+    one_line_error(bb("roadmap", "nope.yaml"), "nope.yaml", "no such task file")
+    (work.dir / "broken.yaml").write_text("name: x\npath: [unclosed\n")
+    one_line_error(bb("status", "broken.yaml"), "broken.yaml", "YAML")
+
+
+# -- the smallest task end to end ------------------------------------------------------------
+
+
+def test_minimal_task_end_to_end(work):
+    res = bb("roadmap", "minimal.yaml", "--json")
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["cached"] is False
+    assert summary["subtasks"] == ["S1", "C2", "T1"]
+    assert summary["sheets"] == [1, 2, 1]
+    assert [round(c["radius"], 12) for c in summary["crossings"]] == \
+        [round(7 / 15, 12), round(1 / 3, 12)]
+    assert all(0 < c["t"] < 1 for c in summary["crossings"])
+    assert summary["homotopy_classes"] == 6  # same structure as Fig. 6
+    run_dir = work.dir / "runs" / "minimal"
+    assert artifacts_in(run_dir) == ["roadmap.h5"]
+    res = bb("inspect", str(run_dir / "roadmap.h5"), "--json")
+    assert res.exit_code == 0
+    assert json.loads(res.stdout)["summary"]["homotopy_classes"] == 6
