@@ -39,6 +39,9 @@ RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Where artifac
 ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
                                         "fresh.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
+JobsOpt = Annotated[int | None, typer.Option("--jobs", "-j", min=1, help="Worker processes "
+                                             "(default: all cores; 1 runs serially). Results "
+                                             "are identical for any value.")]
 
 
 def _version(value: bool) -> None:
@@ -102,11 +105,29 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
 
 
-def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_json: bool):
+def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_json: bool,
+               jobs: int | None = None):
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            return fn(task, rd, force=force, progress=say)
+            return fn(task, rd, force=force, jobs=jobs, progress=say)
+
+
+def _print_plan(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"plan     {path}  [{how}]")
+    typer.echo(f"  coverage         {summary['covered_classes']}/{summary['total_classes']} "
+               f"sub-task classes ({100 * summary['coverage']:.1f} %)")
+    typer.echo(f"    per sub-task   {' '.join(summary['subtask_coverage'])}")
+    for u in summary["uncovered"]:
+        typer.echo(f"    missing: sub-task {u['subtask']} class {u['edge']} ({u['label']}): "
+                   f"{u['reason']}")
+    fails = ", ".join(f"{v} {k}" for k, v in sorted(summary["failures"].items())) or "none"
+    typer.echo(f"  paths            {summary['paths']} valid of {summary['attempts']} attempts "
+               f"(failed: {fails}); {summary['mismatched']} filed under another class than "
+               "planned")
+    typer.echo(f"  max task error   {summary['max_task_error']:.2e}   max meeting gap "
+               f"{summary['max_meeting_gap']:.2e}")
 
 
 @app.command("roadmap")
@@ -124,9 +145,29 @@ def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = 
         _print_roadmap(res.summary, res.path, res.cached)
 
 
+@app.command("plan")
+def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+             jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
+    """Step 2: sample every bb-node, join start and end samples of every sub-task class with
+    the bi-directional planner, measure each path's class (-> network.h5).
+
+    Needs roadmap.h5 (run `bb roadmap` first, or `bb run`).
+
+    Example:  bb plan runs/general --jobs 2
+    """
+    res = _run_stage(stages.run_plan, target, run_dir, force, as_json, jobs)
+    if as_json:
+        print_json(res.summary)
+    else:
+        _print_plan(res.summary, res.path, res.cached)
+
+
+PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan}
+
+
 @app.command("run")
 def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
-            as_json: JsonOpt = False) -> None:
+            jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
     """Run every stale stage in order, skipping fresh ones, and print a summary.
 
     Example:  bb run tasks/task2.yaml
@@ -136,13 +177,12 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
             for name, fn in stages.IMPLEMENTED.items():
-                results[name] = fn(task, rd, force=force, progress=say)
+                results[name] = fn(task, rd, force=force, jobs=jobs, progress=say)
     if as_json:
         print_json({name: r.summary for name, r in results.items()})
         return
     for name, r in results.items():
-        if name == "roadmap":
-            _print_roadmap(r.summary, r.path, r.cached)
+        PRINTERS[name](r.summary, r.path, r.cached)
 
 
 @app.command("status")

@@ -10,6 +10,8 @@ attributes), so ``h5ls -r`` and ``h5dump`` read them without ``bb``.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import os
 import time
@@ -40,17 +42,32 @@ class Provenance:
     task_hash: str
     params_hash: str
     upstream_hash: str  # the upstream artifact's input_hash ("" for Step 1)
+    code_hash: str = ""
 
     @property
     def input_hash(self) -> str:
         return sha256_of({"stage": self.stage, "schema": SCHEMA_VERSIONS[self.stage],
                           "task": self.task_hash, "params": self.params_hash,
-                          "upstream": self.upstream_hash})
+                          "upstream": self.upstream_hash, "code": self.code_hash})
+
+
+@functools.cache
+def code_hash() -> str:
+    """sha256 of the algorithm's source (every module of ``pipeline``).
+
+    A result computed by other code is not reused: a reference implementation under
+    development must never serve a cached answer its current code would not give.
+    """
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def provenance(stage: str, task_hash: str, params: Mapping[str, Any],
                upstream_hash: str = "") -> Provenance:
-    return Provenance(stage, task_hash, sha256_of(dict(params)), upstream_hash)
+    return Provenance(stage, task_hash, sha256_of(dict(params)), upstream_hash, code_hash())
 
 
 def _write_tree(group: h5py.Group, tree: Mapping[str, Any]) -> None:
@@ -100,6 +117,7 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             a["task_hash"] = prov.task_hash
             a["params_hash"] = prov.params_hash
             a["upstream_hash"] = prov.upstream_hash
+            a["code_hash"] = prov.code_hash
             a["params"] = yaml.safe_dump(dict(params), sort_keys=True)
             a["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             a["elapsed_s"] = float(elapsed_s)
@@ -162,6 +180,7 @@ class ArtifactInfo:
     task_hash: str
     params_hash: str
     upstream_hash: str
+    code_hash: str
     params: dict[str, Any]
     summary: dict[str, Any]
     created: str
@@ -191,6 +210,7 @@ def open_info(path: Path, stage: str | None = None) -> ArtifactInfo:
         path=path, stage=found, schema_version=int(a["schema_version"]),
         input_hash=str(a["input_hash"]), task_hash=str(a["task_hash"]),
         params_hash=str(a["params_hash"]), upstream_hash=str(a["upstream_hash"]),
+        code_hash=str(a.get("code_hash", "")),
         params=yaml.safe_load(str(a["params"])) or {}, summary=json.loads(str(a["summary"])),
         created=str(a["created"]), elapsed_s=float(a["elapsed_s"]),
         bb_version=str(a["bb_version"]),
@@ -224,6 +244,8 @@ def staleness(path: Path, prov: Provenance) -> str | None:
         reasons.append(f"params.{prov.stage} changed")
     if info.upstream_hash != prov.upstream_hash:
         reasons.append("its upstream artifact changed")
+    if info.code_hash != prov.code_hash:
+        reasons.append("bb's algorithm code changed since it was computed")
     if not reasons and info.input_hash != prov.input_hash:
         reasons.append("its inputs changed")
     return "; ".join(reasons) or None

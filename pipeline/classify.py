@@ -16,7 +16,7 @@ import numpy as np
 from . import homotopy
 from .characterize import SolutionSpace
 from .robots import PlanarArm
-from .selfmotion import nearest_on
+from .selfmotion import nearest_on_many
 
 
 @dataclass
@@ -42,9 +42,9 @@ def locate(robot: PlanarArm, space: SolutionSpace, layer: int, q: np.ndarray,
     """(node index, ψ on it, distance) of the bb-node of ``layer`` nearest to q, or index −1."""
     best = (-1, 0.0, np.inf)
     for i, node in enumerate(space.layer_nodes(layer)):
-        psi, d = nearest_on(robot, node, q)
-        if d < best[2]:
-            best = (i, psi, d)
+        psi, d = nearest_on_many(robot, node, np.asarray(q, dtype=float)[None])
+        if d[0] < best[2]:
+            best = (i, float(psi[0]), float(d[0]))
     return best if best[2] <= tol else (-1, best[1], best[2])
 
 

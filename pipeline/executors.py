@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
 
@@ -17,7 +17,8 @@ class Executor(Protocol):
     name: str
     workers: int
 
-    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]: ...
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any],
+            on_done: Callable[[int, int], None] | None = None) -> list[Any]: ...
 
     def close(self) -> None: ...
 
@@ -28,8 +29,14 @@ class SerialExecutor:
     name = "serial"
     workers = 1
 
-    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
-        return [fn(item) for item in items]
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any],
+            on_done: Callable[[int, int], None] | None = None) -> list[Any]:
+        out = []
+        for item in items:
+            out.append(fn(item))
+            if on_done:
+                on_done(len(out), len(items))
+        return out
 
     def close(self) -> None:
         pass
@@ -44,13 +51,20 @@ class ProcessExecutor:
         self.workers = workers or os.cpu_count() or 1
         self._pool: ProcessPoolExecutor | None = None
 
-    def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any],
+            on_done: Callable[[int, int], None] | None = None) -> list[Any]:
         items = list(items)
         if len(items) <= 1 or self.workers == 1:
-            return [fn(item) for item in items]
+            return SerialExecutor().map(fn, items, on_done)
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers)
-        return list(self._pool.map(fn, items))
+        futures = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
+        out: list[Any] = [None] * len(items)
+        for n, fut in enumerate(as_completed(futures), start=1):
+            out[futures[fut]] = fut.result()
+            if on_done:
+                on_done(n, len(items))
+        return out
 
     def close(self) -> None:
         if self._pool is not None:

@@ -3,17 +3,21 @@
 Every bb-node self-motion is sampled (``samples_per_node`` configurations, evenly spaced, the
 outer two of a bifurcation branch very close to its bounds).  For every sub-task, every pair
 of a start sample and an end sample of connected bb-nodes is joined by the bi-directional
-planner (Section 5) in several ways:
+planner (Section 5) in two ways:
 
-* *direct*: straight to the end configuration (nearest 2π image), and, with ``lifts``, to
-  the images one self-motion wrap further either way;
-* *via* a class whose label crosses connection paths (Section 5.3): through a pair of
-  intermediate configurations just before and just after the connection path, on its − and
-  + side for a + crossing, so the direction of the crossing is fixed.
+* *direct*: one bi-directional plan straight to the end configuration (nearest 2π image) —
+  the paper's planner as it stands;
+* *guided* (C sub-tasks, once per class): the path leaves the start sample and reaches the end
+  sample by instantaneous resolution (q̇_N = 0, the free-boundary motion) over the first and
+  last of ``guides`` + 1 intervals, and in between passes guide configurations placed at
+  linearly interpolated positions of the unrolled strip coordinate u (:mod:`pipeline.strips`),
+  whose integer part changes by the class's signed crossings.  Consecutive guides are close,
+  so every bi-directional piece is short and meets; this is the intermediate point of
+  Section 5.3, made systematic.
 
-Each planned path is then *measured* (:mod:`pipeline.classify`) and filed under the class it
-actually belongs to — whatever it was planned for; mismatches are counted, paths that belong
-to no class are dropped and counted.  No I/O here: :mod:`pipeline.stages` stores the result.
+Each path is then *measured* (:mod:`pipeline.classify`) and filed under the class it actually
+belongs to, whatever it was planned for; mismatches are counted, and paths that belong to no
+class are kept as ``unclassified`` (never as an edge).  No I/O here.
 """
 
 from __future__ import annotations
@@ -26,29 +30,37 @@ import numpy as np
 from . import jointpath
 from .characterize import SolutionSpace
 from .classify import SegmentClass, classify
-from .executors import Executor, SerialExecutor, chunks
-from .homotopy import connection_configurations
+from .executors import Executor, SerialExecutor
+from .homotopy import find_crossings
 from .params import PlanParams
-from .planner import bidirectional
+from .planner import bidirectional, qdot, resolve
 from .robots import PlanarArm
-from .selfmotion import newton_project, trace_batch, wrap
-from .task import Task, TaskPath
+from .selfmotion import newton_project, wrap
+from .strips import StripFrame, build_frames
+from .task import Task
 
 Progress = Callable[[str], None]
 
 
 @dataclass
 class Attempt:
-    """One planned joint path: the waypoints it must pass, and what it was planned for."""
+    """One planned joint path: its waypoints, and what it was planned for.
+
+    ``head``/``tail`` are (t, q, q̇) pieces from instantaneous resolution that open and close a
+    guided path; the waypoints between them are joined by bi-directional plans.
+    """
 
     subtask: int
     start_node: int
     start_sample: int
     end_node: int
     end_sample: int
-    kind: str  # "direct", "lift+1", "lift-1" or "via <label>"
+    kind: str  # "direct" or "guided <label>"
     planned_edge: int | None
     waypoints: list[tuple[float, np.ndarray]]
+    head: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    tail: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    failure: str = ""
 
 
 @dataclass
@@ -56,7 +68,7 @@ class InitialPath:
     """A planned path with its measurements."""
 
     attempt: Attempt
-    status: str  # ok | singular | no-meet | unclassified
+    status: str  # ok | singular | no-meet | unclassified | unplanned
     reason: str
     t: np.ndarray | None = None
     q: np.ndarray | None = None
@@ -92,7 +104,7 @@ class Network:
 
 def sample_nodes(space: SolutionSpace, n: int, margin: float
                  ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
-    """n configurations per bb-node: evenly spaced, near the bounds of a branch."""
+    """n configurations per bb-node: evenly spaced, the outer two near a branch's bounds."""
     out = {}
     for key, node in space.nodes.items():
         L = node.length
@@ -104,170 +116,243 @@ def sample_nodes(space: SolutionSpace, n: int, margin: float
     return out
 
 
-def _offset_points(robot: PlanarArm, x: np.ndarray, q: np.ndarray, side: np.ndarray,
-                   length: float) -> np.ndarray:
-    """Points at arc length ``length`` from q along the self-motion, towards side·n̂."""
-    q, _ = newton_project(robot, x, q)
-    dirs = robot.null_vector(q) * side[:, None]
-    traced = trace_batch(robot, x, q, dirs, step=min(0.01, length / 4), max_length=length)
-    return np.array([tr[1][-1] for tr in traced])
+def crossing_change(label: str) -> int:
+    """Net change of ⌊u⌋ along a class: the sum of the signs of its crossings."""
+    return sum(1 if part[1] == "+" else -1 for part in label.split(",")[1:-1])
 
 
-def _crossing_steps(label: str) -> list[tuple[str, int]]:
-    """('A', +1), ('B', −1), … from an edge label like 'S_a,A+,B+,T_a'."""
-    out = []
-    for part in label.split(",")[1:-1]:
-        out.append((part[0], 1 if part[1] == "+" else -1))
-    return out
+def _endpoint_samples(task: Task, space: SolutionSpace, samples, k: int, u: int, v: int):
+    q_start = samples[(k, u)][1]
+    q_end = samples[(k + 1, v)][1]
+    if task.boundary.kind == "fixed":
+        if k == 0:
+            q_start = np.array([task.boundary.start])
+        if k == len(space.structure.subtasks) - 1:
+            q_end = np.array([task.boundary.end])
+    return q_start, q_end
 
 
 def build_attempts(task: Task, space: SolutionSpace,
                    samples: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
                    params: PlanParams) -> list[Attempt]:
-    """Every attempt of Step 2, in a deterministic order."""
+    """Every attempt of Step 2, in a deterministic order (direct ones, then guided ones)."""
     robot, path = task.robot, task.path
+    subs = space.structure.subtasks
     attempts: list[Attempt] = []
-    via_requests = []  # (attempt index, crossing index, solution, sign, t_minus, t_plus)
-    for s in space.structure.subtasks:
+    guided: list[Attempt] = []
+    for s in subs:
         k = s.index
-        edges = sorted(space.graph.out_edges([n for n in space.graph if n[0] == k],
-                                             keys=True, data=True), key=lambda e: e[2])
-        pairs = sorted({(u[1], v[1]) for u, v, _, _ in edges})
-        for u, v in pairs:
-            q_start_all = samples[(k, u)][1]
-            q_end_all = samples[(k + 1, v)][1]
-            if k == 0 and task.boundary.kind == "fixed":
-                q_start_all = np.array([task.boundary.start])
-            if k == len(space.structure.subtasks) - 1 and task.boundary.kind == "fixed":
-                q_end_all = np.array([task.boundary.end])
-            shift = space.nodes[(k + 1, v)].shift
-            for i, qa in enumerate(q_start_all):
-                for j, qb in enumerate(q_end_all):
-                    qb0 = qa + wrap(qb - qa)
-                    lifts = [("direct", qb0)]
-                    if params.lifts and np.any(shift != 0):
-                        lifts += [("lift+1", qb0 + shift), ("lift-1", qb0 - shift)]
-                    for kind, target in lifts:
-                        attempts.append(Attempt(k, u, i, v, j, kind, None,
-                                                [(s.t0, qa), (s.t1, target)]))
-                    for _, ev, key, data in edges:
-                        if ev[1] != v or _ != (k, u) or not _crossing_steps(data["label"]):
-                            continue
-                        steps = _crossing_steps(data["label"])
-                        idx = len(attempts)
-                        attempts.append(Attempt(k, u, i, v, j, f"via {data['label']}", key[1],
-                                                [(s.t0, qa)]))
-                        for c, (name, sign) in enumerate(steps):
-                            frac = (c + 1) / (len(steps) + 1)
-                            tc = s.t0 + frac * (s.t1 - s.t0)
-                            half = 0.5 * params.crossing_window * (s.t1 - s.t0)
-                            a_sol = space.labels[k].a_solution
-                            sol = a_sol if name == "A" else 1 - a_sol
-                            via_requests.append((idx, sol, sign, tc - half, tc + half, qb))
-    # Intermediate configurations, computed in one batch: for a crossing of sign σ, the point
-    # before lies on the −σ side of the connection path, the point after on the +σ side.
-    if via_requests:
-        xs, qs, sides, ts = [], [], [], []
-        for idx, sol, sign, tm, tp, _ in via_requests:
-            k = attempts[idx].subtask
-            c = space.structure.subtasks[k].constraint
-            for tt, side in ((tm, -sign), (tp, sign)):
-                x = path.x(tt)
-                xs.append(x)
-                qs.append(connection_configurations(robot, c, x[None], sol)[0])
-                sides.append(side)
-                ts.append(tt)
-        pts = _offset_points(robot, np.array(xs), np.array(qs), np.array(sides, float),
-                             params.crossing_offset)
-        for r, (idx, _, _, tm, tp, _qb) in enumerate(via_requests):
-            wp = attempts[idx].waypoints
-            for tt, p in ((tm, pts[2 * r]), (tp, pts[2 * r + 1])):
-                prev = wp[-1][1]
-                wp.append((tt, prev + wrap(p - prev)))
-        for idx in sorted({r[0] for r in via_requests}):
-            a = attempts[idx]
-            s = space.structure.subtasks[a.subtask]
-            prev = a.waypoints[-1][1]
-            qb = [r[5] for r in via_requests if r[0] == idx][0]
-            a.waypoints.append((s.t1, prev + wrap(qb - prev)))
-    return attempts
+        edges = sorted(((u, v, key, d) for u, v, key, d in space.graph.edges(keys=True, data=True)
+                        if d["subtask"] == k), key=lambda e: e[2])
+        for u, v in sorted({(e[0][1], e[1][1]) for e in edges}):
+            q_start, q_end = _endpoint_samples(task, space, samples, k, u, v)
+            for i, qa in enumerate(q_start):
+                for j, qb in enumerate(q_end):
+                    attempts.append(Attempt(k, u, i, v, j, "direct", None,
+                                            [(s.t0, qa), (s.t1, qa + wrap(qb - qa))]))
+        if s.kind != "C":
+            continue
+        for eu, ev, key, d in edges:
+            q_start, q_end = _endpoint_samples(task, space, samples, k, eu[1], ev[1])
+            for i, qa in enumerate(q_start):
+                for j, qb in enumerate(q_end):
+                    guided.append(Attempt(k, eu[1], i, ev[1], j, f"guided {d['label']}",
+                                          key[1], [(s.t0, qa), (s.t1, qb)]))
+    if guided:
+        frames = build_frames(robot, path, list(subs),
+                              {k: lab.a_solution for k, lab in space.labels.items()},
+                              params.guides, params.guide_step)
+        _guide(task, space, frames, guided, params)
+    return attempts + guided
+
+
+def _net(robot: PlanarArm, c, piece: tuple[np.ndarray, np.ndarray, np.ndarray]) -> int:
+    """Net signed connection-path crossings of a (t, q, q̇) piece."""
+    return sum(e.sign for e in find_crossings(robot, c, piece[0], piece[1]))
+
+
+def _cylinder(space: SolutionSpace, k: int, layer_side: str, node: int) -> int:
+    """Which strip-frame loop a node's paths run on: C1 has one; on C2, local a is cylinder 0."""
+    s = space.structure.subtasks[k]
+    if s.w == 1:
+        return 0
+    if layer_side == "start":
+        return node  # local S_a is physical start node 0
+    return 0 if space.labels[k].end_perm[0] == node else 1
+
+
+def _guide(task: Task, space: SolutionSpace, frames: dict[int, StripFrame],
+           attempts: list[Attempt], params: PlanParams) -> None:
+    """Heads, tails and guide waypoints of guided attempts (in place)."""
+    robot, path = task.robot, task.path
+    # Heads and tails: instantaneous resolution from each sample to the first / last guide time.
+    heads: dict[tuple, tuple] = {}
+    tails: dict[tuple, tuple] = {}
+    for a in attempts:
+        fr = frames[a.subtask]
+        heads.setdefault((a.subtask, a.start_node, a.start_sample),
+                         (a.waypoints[0][1], a.waypoints[0][0], fr.times[0]))
+        tails.setdefault((a.subtask, a.end_node, a.end_sample),
+                         (a.waypoints[1][1], a.waypoints[1][0], fr.times[-1]))
+    pieces = {}
+    for table in (heads, tails):
+        keys = list(table)
+        q0 = np.array([table[key][0] for key in keys])
+        t0 = np.array([table[key][1] for key in keys])
+        t1 = np.array([table[key][2] for key in keys])
+        res = resolve(robot, path, q0, t0, t1, steps=params.steps, singular_threshold=0.0,
+                      grading=2.0)
+        for n, key in enumerate(keys):
+            t, q = res.t[n], res.q[n]
+            v = qdot(robot, path, q, t)
+            if t[0] > t[-1]:  # a tail: resolved backwards, stored in forward time
+                t, q, v = t[::-1], q[::-1], v[::-1]
+            pieces[(table is tails, key)] = (t, q, v)
+    for a in attempts:
+        k = a.subtask
+        fr = frames[k]
+        head = pieces[(False, (k, a.start_node, a.start_sample))]
+        tail = pieces[(True, (k, a.end_node, a.end_sample))]
+        c0 = _cylinder(space, k, "start", a.start_node)
+        c1 = _cylinder(space, k, "end", a.end_node)
+        if c0 != c1:
+            a.failure = "start and end lie on different cylinders"
+            continue
+        # u of the path's ends, counting any connection path the head or tail already crosses:
+        # the start lobe is strip 0 (local a) or 1 (local b, C1 only), by the labelling.
+        c = space.structure.subtasks[k].constraint
+        u0 = fr.to_u(robot, 0, c0, head[1][-1])
+        u1 = fr.to_u(robot, len(fr.times) - 1, c1, tail[1][0])
+        start_strip = a.start_node if fr.w == 1 else 0
+        end_strip = int(np.floor(u1)) + _net(robot, c, tail)
+        head_strip = start_strip + _net(robot, c, head)
+        u0 += head_strip - int(np.floor(u0))
+        need = start_strip + crossing_change(a.kind.split(" ", 1)[1])
+        if fr.w == 1 and (need - end_strip) % 2:
+            a.failure = (f"the end sample lies in strip {end_strip % 2}, the class ends in "
+                         f"strip {need % 2}: inconsistent sub-task labels")
+            continue
+        u_target = u1 + (need - end_strip)
+        wp = [(float(fr.times[0]), head[1][-1])]
+        for i in range(1, len(fr.times) - 1):
+            frac = (fr.times[i] - fr.times[0]) / (fr.times[-1] - fr.times[0])
+            q = fr.to_q(i, c0, u0 + frac * (u_target - u0))
+            wp.append((float(fr.times[i]), q))
+        wp.append((float(fr.times[-1]), tail[1][0]))
+        xs = path.x(np.array([w[0] for w in wp]))
+        qs, _ = newton_project(robot, xs, np.array([w[1] for w in wp]))
+        chained = [qs[0]]
+        for q in qs[1:]:
+            chained.append(chained[-1] + wrap(q - chained[-1]))
+        # The tail keeps its own shape; shift it onto the image the chain arrived at.
+        shift = chained[-1] - tail[1][0]
+        a.head = head
+        a.tail = (tail[0], tail[1] + shift, tail[2])
+        a.waypoints = [(w[0], q) for w, q in zip(wp, chained, strict=True)]
 
 
 @dataclass
-class _Pieces:
-    """Work item for a worker: independent bi-directional plans."""
+class _Work:
+    """Work item for a worker: whole attempts, planned and measured there."""
 
-    robot: PlanarArm
-    path: TaskPath
-    q_a: np.ndarray
-    t_a: np.ndarray
-    q_b: np.ndarray
-    t_b: np.ndarray
+    task: Task
+    space: SolutionSpace
     params: PlanParams
+    attempts: list[Attempt]
 
 
-def _plan_pieces(w: _Pieces):
-    p = w.params
-    plan = bidirectional(w.robot, w.path, w.q_a, w.t_a, w.q_b, w.t_b, steps=p.steps,
-                         meet_tol=p.meet_tol, velocity_tol=p.velocity_tol,
-                         singular_threshold=p.singular_threshold)
-    return plan
+def _piece_steps(robot: PlanarArm, a: Attempt, q0: np.ndarray, q1: np.ndarray,
+                 params: PlanParams) -> int:
+    """RK4 steps of one bi-directional piece: long self-motion excursions need finer steps to
+    meet accurately — up to 8× for the short guided pieces, 2× for direct attempts (which
+    mostly fail when their ends are far apart anyway)."""
+    base = params.steps if a.head is None else params.guide_steps
+    far = robot.w_norm(q1 - q0) / 0.4
+    cap = 3 if a.head is not None else 1
+    return base * int(2 ** np.clip(np.ceil(np.log2(max(far, 1.0))), 0, cap))
+
+
+def _plan_and_measure(w: _Work) -> list[InitialPath]:
+    """Plan every piece of the given attempts (batched by step count), then assemble them."""
+    robot, path, p = w.task.robot, w.task.path, w.params
+    rows = []  # (attempt, piece, t0, q0, t1, q1, steps)
+    for n, a in enumerate(w.attempts):
+        if a.failure:
+            continue
+        for m, ((t0, q0), (t1, q1)) in enumerate(zip(a.waypoints[:-1], a.waypoints[1:],
+                                                     strict=True)):
+            rows.append((n, m, t0, q0, t1, q1, _piece_steps(robot, a, q0, q1, p)))
+    planned: dict[tuple[int, int], tuple] = {}
+    for st in sorted({r[6] for r in rows}):
+        group = [r for r in rows if r[6] == st]
+        plan = bidirectional(robot, path, np.array([r[3] for r in group]),
+                             np.array([r[2] for r in group]), np.array([r[5] for r in group]),
+                             np.array([r[4] for r in group]), steps=st, meet_tol=p.meet_tol,
+                             velocity_tol=p.velocity_tol,
+                             singular_threshold=p.singular_threshold)
+        for j, r in enumerate(group):
+            planned[(r[0], r[1])] = (plan.t[j], plan.q[j], plan.qdot[j], plan.gap_q[j],
+                                     plan.gap_qdot[j], plan.status[j], plan.reason[j])
+    out = []
+    for n, a in enumerate(w.attempts):
+        pieces = [planned[(n, m)] for m in range(len(a.waypoints) - 1)] if not a.failure else []
+        out.append(_assemble(w.task, w.space, p, a, pieces))
+    return out
 
 
 def plan_network(task: Task, space: SolutionSpace, params: PlanParams, *,
                  executor: Executor | None = None, progress: Progress | None = None) -> Network:
-    """Run Step 2 on a characterised task."""
+    """Run Step 2 on a characterised task.
+
+    Attempts go to the executor in fixed-size batches, planned and measured there; the
+    result does not depend on the executor or the number of workers.
+    """
     say = progress or (lambda _m: None)
     executor = executor or SerialExecutor()
-    robot, path = task.robot, task.path
     samples = sample_nodes(space, params.samples_per_node, params.bound_margin)
+    say("placing guide configurations")
     attempts = build_attempts(task, space, samples, params)
-    # Every piece between consecutive waypoints is an independent plan: batch them all.
-    index = []
-    qa, ta, qb, tb = [], [], [], []
-    for n, a in enumerate(attempts):
-        for (t0, q0), (t1, q1) in zip(a.waypoints[:-1], a.waypoints[1:], strict=True):
-            index.append(n)
-            qa.append(q0)
-            ta.append(t0)
-            qb.append(q1)
-            tb.append(t1)
-    qa, ta, qb, tb = map(np.array, (qa, ta, qb, tb))
-    say(f"planning {len(attempts)} paths ({len(index)} bi-directional pieces)")
-    parts = chunks(range(len(index)), max(1, executor.workers) * 4)
-    items = [_Pieces(robot, path, qa[c], ta[c], qb[c], tb[c], params) for c in parts]
-    plans = executor.map(_plan_pieces, items)
-    flat = []
-    for plan in plans:
-        for r in range(len(plan.status)):
-            flat.append((plan.t[r], plan.q[r], plan.qdot[r], plan.gap_q[r], plan.gap_qdot[r],
-                         plan.status[r], plan.reason[r]))
-    say("measuring homotopy classes")
-    out: list[InitialPath] = []
-    cursor = 0
-    for n, a in enumerate(attempts):
-        pieces = []
-        while cursor < len(index) and index[cursor] == n:
-            pieces.append(flat[cursor])
-            cursor += 1
-        bad = [pc for pc in pieces if pc[5] != "ok"]
-        gap_q = max(pc[3] for pc in pieces)
-        gap_v = max(pc[4] for pc in pieces)
-        if bad:
-            out.append(InitialPath(a, bad[0][5], bad[0][6], gap_q=gap_q, gap_qdot=gap_v))
-            continue
-        t, q, v = jointpath.concatenate([(pc[0], pc[1], pc[2]) for pc in pieces])
-        t, q, v = jointpath.densify(robot, path, t, q, v, tol=0.1 * params.task_tol)
-        err = jointpath.task_error(robot, path, t, q, v)
-        measured = classify(robot, space, a.subtask, t, q)
-        status, reason = "ok", ""
-        if measured.edge is None:
-            status, reason = "unclassified", measured.label
-        out.append(InitialPath(a, status, reason, t, q, v, jointpath.cost(t, q, v, robot.W),
-                               err, gap_q, gap_v, measured))
+    # Fixed-size chunks whatever the executor: numpy's vectorised kernels may round the last
+    # bit differently with the batch layout, so the same batches everywhere keep every
+    # executor's results bit-for-bit identical.
+    size = params.batch
+    say(f"planning and measuring {len(attempts)} paths")
+    items = [_Work(task, space, params, attempts[i:i + size])
+             for i in range(0, len(attempts), size)]
+    def done(n: int, total: int) -> None:
+        say(f"planning and measuring {len(attempts)} paths: batch {n}/{total}")
+
+    out = [p for part in executor.map(_plan_and_measure, items, on_done=done) for p in part]
     net = Network(samples, out)
     _coverage(space, net)
     return net
+
+
+def _assemble(task: Task, space: SolutionSpace, params: PlanParams, a: Attempt,
+              pieces: list) -> InitialPath:
+    """Join an attempt's pieces, measure the path and decide its status."""
+    robot, path = task.robot, task.path
+    if a.failure:
+        return InitialPath(a, "unplanned", a.failure)
+    gap_q = max(pc[3] for pc in pieces)
+    gap_v = max(pc[4] for pc in pieces)
+    bad = [pc for pc in pieces if pc[5] != "ok"]
+    if bad:
+        return InitialPath(a, bad[0][5], bad[0][6], gap_q=gap_q, gap_qdot=gap_v)
+    parts = [(pc[0], pc[1], pc[2]) for pc in pieces]
+    if a.head is not None:
+        parts = [a.head, *parts, a.tail]
+    t, q, v = jointpath.concatenate(parts)
+    t, q, v = jointpath.densify(robot, path, t, q, v, tol=0.1 * params.task_tol)
+    err = jointpath.task_error(robot, path, t, q, v)
+    measured = classify(robot, space, a.subtask, t, q)
+    status, reason = "ok", ""
+    if measured.edge is None:
+        status, reason = "unclassified", measured.label
+    elif err > params.task_tol:
+        status, reason = "inaccurate", f"task error {err:.2e} above {params.task_tol:g}"
+    return InitialPath(a, status, reason, t, q, v, jointpath.cost(t, q, v, robot.W), err,
+                       gap_q, gap_v, measured)
 
 
 def _coverage(space: SolutionSpace, net: Network) -> None:

@@ -63,24 +63,27 @@ def densify(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot
     """
     from .selfmotion import newton_project
 
+    check = np.arange(len(t) - 1)  # intervals to check this round
     for _ in range(max_rounds):
         sp = hermite(t, q, qdot)
-        a, b = t[:-1], t[1:]
-        worst = np.zeros(len(a))
+        a, b = t[check], t[check + 1]
+        worst = np.zeros(len(check))
         for f in (0.25, 0.5, 0.75):
             tt = a + f * (b - a)
             worst = np.maximum(worst, np.linalg.norm(robot.fk(sp(tt)) - path.x(tt), axis=-1))
-        bad = np.flatnonzero(worst > tol)
+        bad = check[worst > tol]
         if bad.size == 0:
             break
-        tm = 0.5 * (a[bad] + b[bad])
+        tm = 0.5 * (t[bad] + t[bad + 1])
         qm, _ = newton_project(robot, path.x(tm), sp(tm))
-        Jp = robot.pinv(qm)
         J = robot.jacobian(qm)
-        P = np.eye(robot.dof) - Jp @ J
-        vm = (np.einsum("nij,nj->ni", Jp, path.xdot(tm))
-              + np.einsum("nij,nj->ni", P, sp.derivative()(tm)))
+        Jp = robot.pinv_of(J)
+        vm = sp.derivative()(tm)  # self-motion part from the interpolant, task part exact:
+        vm = vm + np.einsum("nij,nj->ni", Jp, path.xdot(tm) - np.einsum("nij,nj->ni", J, vm))
         t = np.insert(t, bad + 1, tm)
         q = np.insert(q, bad + 1, qm, axis=0)
         qdot = np.insert(qdot, bad + 1, vm, axis=0)
+        # the halves of each split interval are the ones to check next
+        new_left = bad + np.arange(len(bad))
+        check = np.sort(np.concatenate([new_left, new_left + 1]))
     return t, q, qdot

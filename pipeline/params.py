@@ -41,18 +41,21 @@ class PlanParams:
     """Fraction of a bifurcation branch's length between its ends and the outer samples."""
     steps: int = 200
     """RK4 steps of each half of a bi-directional plan."""
-    meet_tol: float = 1e-4
-    """Largest raw meeting gap (W-norm) of the two halves; above it the plan fails."""
-    velocity_tol: float = 1e-4
-    """Largest velocity mismatch (W-norm) of the two halves at the meeting point."""
+    meet_tol: float = 1e-3
+    """Largest raw meeting gap (W-norm) of the two halves; above it the plan fails (halves
+    that cannot meet end O(1) apart; met halves end O(h³) apart and are joined exactly)."""
+    velocity_tol: float = 1e-3
+    """Largest velocity mismatch of the halves at the meeting point, relative to the speed."""
     singular_threshold: float = 1e-5
     """σ_min(J W^{-1/2}) below which a planned path is reported singular."""
-    crossing_offset: float = 0.05
-    """Arc length between a connection path and the intermediate points that steer across it."""
-    crossing_window: float = 0.04
-    """Time between the two intermediate points, as a fraction of the sub-task's duration."""
-    lifts: bool = True
-    """Also plan direct attempts to the end configuration shifted by ± one self-motion wrap."""
+    guides: int = 12
+    """Guide times per C sub-task for steering paths into a class (Section 5.3, systematic)."""
+    guide_steps: int = 50
+    """RK4 steps of each half of a bi-directional piece between two guide configurations."""
+    guide_step: float = 0.02
+    """Arc-length step of the self-motion loops traced at the guide times."""
+    batch: int = 96
+    """Attempts planned together in one vectorised batch (one work item for the executor)."""
     task_tol: float = 1e-9
     """Task error allowed anywhere along a path (its Hermite interpolant); samples are added
     where it would be exceeded."""

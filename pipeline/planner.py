@@ -38,13 +38,14 @@ class Resolution:
 def qdot(robot: PlanarArm, path: TaskPath, q: np.ndarray, t: np.ndarray,
          preferred: np.ndarray | None = None, sign: np.ndarray | float = 1.0) -> np.ndarray:
     """Eq. (2) for rows of q at times t; ``sign`` = −1 integrates backwards in time."""
-    Jp = robot.pinv(q)
+    J = robot.jacobian(q)
+    Jp = robot.pinv_of(J)
     xd = np.asarray(sign)[..., None] * path.xdot(t)
     v = np.einsum("...ij,...j->...i", Jp, xd)
     if preferred is not None:
-        J = robot.jacobian(q)
-        P = np.eye(robot.dof) - Jp @ J
-        v = v + np.einsum("...ij,...j->...i", P, preferred)
+        # (I − J†J) q̇_N = q̇_N − J†(J q̇_N)
+        Jv = np.einsum("...ij,...j->...i", J, preferred)
+        v = v + preferred - np.einsum("...ij,...j->...i", Jp, Jv)
     return v
 
 
@@ -59,6 +60,7 @@ def resolve(
     preferred: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     singular_threshold: float = 1e-6,
     tol: float = 1e-12,
+    grading: float = 1.0,
 ) -> Resolution:
     """Integrate eq. (2) for N paths at once, row i from q0[i] at t0[i] to t1[i].
 
@@ -71,8 +73,7 @@ def resolve(
     N = q0.shape[0]
     t0 = np.broadcast_to(np.asarray(t0, dtype=float), (N,))
     t1 = np.broadcast_to(np.asarray(t1, dtype=float), (N,))
-    ts = t0[:, None] + (t1 - t0)[:, None] * np.linspace(0.0, 1.0, steps + 1)[None, :]
-    h = (t1 - t0) / steps
+    ts = t0[:, None] + (t1 - t0)[:, None] * _graded(steps, grading)[None, :]
     q = np.empty((N, steps + 1, robot.dof))
     q[:, 0], err = newton_project(robot, path.x(t0), q0, tol=tol)
     err_max = err.copy()
@@ -81,8 +82,9 @@ def resolve(
         pref = None if preferred is None else preferred(t, y)
         return qdot(robot, path, y, t, pref)
 
-    hh = h[:, None]
     for k in range(steps):
+        h = ts[:, k + 1] - ts[:, k]
+        hh = h[:, None]
         t, y = ts[:, k], q[:, k]
         k1 = f(t, y)
         k2 = f(t + h / 2, y + hh / 2 * k1)
@@ -96,6 +98,13 @@ def resolve(
             i = int(np.argmin(sigma))
             raise SingularityError(float(ts[i, k + 1]), float(sigma[i]))
     return Resolution(ts, q, err_max)
+
+
+def _on_task(robot: PlanarArm, q: np.ndarray, v: np.ndarray, xdot: np.ndarray) -> np.ndarray:
+    """v corrected by J†(ẋ − J v): the nearest velocity (W-norm) with J v = ẋ."""
+    J = robot.jacobian(q)
+    r = xdot - np.einsum("...ij,...j->...i", J, v)
+    return v + np.einsum("...ij,...j->...i", robot.pinv(q), r)
 
 
 def _graded(steps: int, power: float) -> np.ndarray:
@@ -149,8 +158,8 @@ def bidirectional(
     t_B: np.ndarray | float,
     *,
     steps: int = 200,
-    meet_tol: float = 1e-4,
-    velocity_tol: float = 1e-4,
+    meet_tol: float = 1e-3,
+    velocity_tol: float = 1e-3,
     singular_threshold: float = 1e-5,
     tol: float = 1e-12,
     grading: float = 2.0,
@@ -239,27 +248,32 @@ def bidirectional(
         va[rows, -1], vb[rows, -1] = a_end, b_end
     gap_q = robot.w_norm(qb[:, -1] - qa[:, -1])
     gap_v = robot.w_norm(va[:, -1] + vb[:, -1])  # backward half's forward-time velocity is −v_b
+    speed = np.maximum(1.0, 0.5 * (robot.w_norm(va[:, -1]) + robot.w_norm(vb[:, -1])))
     for i in np.flatnonzero(alive):
         if not gap_q[i] <= meet_tol:
             status[i] = "no-meet"
             reason[i] = (f"halves end {gap_q[i]:.2e} apart (tolerance {meet_tol:g}): no path "
                          "of this kind joins the two configurations")
-        elif not gap_v[i] <= velocity_tol:
+        elif not gap_v[i] <= velocity_tol * speed[i]:
             status[i] = "no-meet"
-            reason[i] = f"velocities differ by {gap_v[i]:.2e} at the meeting point"
+            reason[i] = (f"velocities differ by {gap_v[i]:.2e} at the meeting point "
+                         f"(tolerance {velocity_tol:g} × speed {speed[i]:.3g})")
     # Close the small residual gap of met halves exactly: shift each half by half the gap with
-    # the weight s(τ) (zero with zero slope at the ends, one at the meeting point) and project
-    # back onto the task.  The ends and the end velocities are untouched.
-    ok = np.array([st == "ok" for st in status])
-    if np.any(ok):
+    # the weight s(τ) (zero with zero slope at the ends, one at the meeting point), project
+    # back onto the task, and correct the velocities by the shift's rate, projected so that
+    # J q̇ = ẋ holds exactly.  The end configurations and end velocities are untouched.
+    ok = np.flatnonzero([st == "ok" for st in status])
+    if ok.size:
         g = 0.5 * (qb[ok, -1] - qa[ok, -1])
-        w = scaling(tau[ok] / half[ok, None])[..., None]
-        qa[ok] = qa[ok] + w * g[:, None, :]
-        qb[ok] = qb[ok] - w * g[:, None, :]
+        u = tau[ok] / half[ok, None]
+        w = scaling(u)[..., None]
+        dw = (6.0 * u * (1.0 - u) / half[ok, None])[..., None]  # ds/dτ
         ta = t_A[ok, None] + tau[ok]
         tb = t_B[ok, None] - tau[ok]
-        qa[ok], e1 = newton_project(robot, path.x(ta), qa[ok], tol=tol)
-        qb[ok], e2 = newton_project(robot, path.x(tb), qb[ok], tol=tol)
+        qa[ok], e1 = newton_project(robot, path.x(ta), qa[ok] + w * g[:, None, :], tol=tol)
+        qb[ok], e2 = newton_project(robot, path.x(tb), qb[ok] - w * g[:, None, :], tol=tol)
+        va[ok] = _on_task(robot, qa[ok], va[ok] + dw * g[:, None, :], path.xdot(ta))
+        vb[ok] = _on_task(robot, qb[ok], vb[ok] - dw * g[:, None, :], -path.xdot(tb))
         err[ok] = np.maximum(err[ok], np.maximum(e1.max(axis=1), e2.max(axis=1)))
     # Join (eq. 11): forward half, then the backward half reversed; one meeting sample.
     t_join = np.concatenate([t_A[:, None] + tau, (t_B[:, None] - tau)[:, ::-1][:, 1:]], axis=1)

@@ -132,9 +132,7 @@ class PlanarArm:
     def fk(self, q: np.ndarray) -> np.ndarray:
         """End-effector position f(q), shape ``(..., 2)``."""
         phi = self.absolute_angles(q)
-        return np.stack(
-            [(self.links * np.cos(phi)).sum(-1), (self.links * np.sin(phi)).sum(-1)], axis=-1
-        )
+        return np.stack([np.cos(phi) @ self.links, np.sin(phi) @ self.links], axis=-1)
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """J = ∂f/∂q, shape ``(..., 2, n)``; column i is the planar twist of joint i."""
@@ -148,9 +146,16 @@ class PlanarArm:
 
     def pinv(self, q: np.ndarray) -> np.ndarray:
         """Weighted pseudoinverse J† = W⁻¹Jᵀ(JW⁻¹Jᵀ)⁻¹ (eq. 3), shape ``(..., n, 2)``."""
-        J = self.jacobian(q)
+        return self.pinv_of(self.jacobian(q))
+
+    def pinv_of(self, J: np.ndarray) -> np.ndarray:
+        """Eq. (3) for given Jacobians (the 2×2 inverse in closed form)."""
         WiJt = self._W_inv @ J.swapaxes(-1, -2)
-        return WiJt @ np.linalg.inv(J @ WiJt)
+        M = J @ WiJt
+        a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+        det = a * d - b * c
+        inv = np.stack([np.stack([d, -b], axis=-1), np.stack([-c, a], axis=-1)], axis=-2)
+        return WiJt @ (inv / det[..., None, None])
 
     def null_vector(self, q: np.ndarray) -> np.ndarray:
         """W-unit null-space direction W^{-1/2} n̂ of eq. (7), shape ``(..., n)``.
@@ -171,9 +176,16 @@ class PlanarArm:
         return np.cross(J[..., 0, :], J[..., 1, :])
 
     def manipulability(self, q: np.ndarray) -> np.ndarray:
-        """Smallest singular value of J W^{-1/2}: the singularity measure of the planner."""
-        JW = self.jacobian(q) @ self._W_inv_sqrt
-        return np.linalg.svd(JW, compute_uv=False)[..., -1]
+        """Smallest singular value of J W^{-1/2}: the singularity measure of the planner.
+
+        σ_min² is the smaller eigenvalue of the 2×2 matrix J W⁻¹ Jᵀ (closed form).
+        """
+        J = self.jacobian(q)
+        M = J @ self._W_inv @ J.swapaxes(-1, -2)
+        a, b, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+        half_tr = 0.5 * (a + d)
+        disc = np.sqrt(np.maximum(half_tr**2 - (a * d - b * b), 0.0))
+        return np.sqrt(np.maximum(half_tr - disc, 0.0))
 
     def w_norm(self, dq: np.ndarray) -> np.ndarray:
         """‖dq‖_W = sqrt(dqᵀ W dq) over the last axis."""

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
-from scipy.optimize import minimize_scalar
 
 from .robots import PlanarArm
 
@@ -296,19 +295,32 @@ def trace_manifolds(
 def nearest_on(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray) -> tuple[float, float]:
     """Arc length ψ of the point of ``path`` closest to ``q`` (mod 2π) and that distance.
 
-    The nearest sample is refined on the spline between its neighbours, so points that lie on
-    the path are found at distance ~1e-10 rather than up to half a step.
+    The nearest sample is refined on the spline by Newton steps on the squared W-distance
+    (the path has unit W-speed, so the step is the tangential component of the offset), so a
+    point lying on the path is found at distance ~1e-10 rather than up to half a step.
     """
-    q = np.asarray(q, dtype=float)
-    d = torus_distance(robot, path.q, q)
-    i = int(np.argmin(d))
-    lo = path.psi[max(i - 1, 0)]
-    hi = path.psi[min(i + 1, len(path.psi) - 1)]
-    res = minimize_scalar(lambda s: float(torus_distance(robot, path.at(s), q)),
-                          bounds=(lo, hi), method="bounded", options={"xatol": 1e-12})
-    if res.fun < d[i]:
-        return float(res.x), float(res.fun)
-    return float(path.psi[i]), float(d[i])
+    psi, d = nearest_on_many(robot, path, np.asarray(q, dtype=float)[None])
+    return float(psi[0]), float(d[0])
+
+
+def nearest_on_many(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray,
+                    iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_on` for many configurations at once, shape (N, 3) -> (N,), (N,)."""
+    d = torus_distance(robot, path.q[None, :, :], q[:, None, :])  # (N, K)
+    i = np.argmin(d, axis=1)
+    psi = path.psi[i].copy()
+    lo = path.psi[np.maximum(i - 1, 0)]
+    hi = path.psi[np.minimum(i + 1, len(path.psi) - 1)]
+    for _ in range(iterations):
+        off = wrap(path.at(psi) - q)
+        tang = path.derivative(psi)
+        step = np.einsum("ni,ij,nj->n", off, robot.W, tang) / np.maximum(
+            np.einsum("ni,ij,nj->n", tang, robot.W, tang), 1e-300)
+        psi = np.clip(psi - step, lo, hi)
+    dist = torus_distance(robot, path.at(psi), q)
+    better = dist < d[np.arange(len(q)), i]
+    return (np.where(better, psi, path.psi[i]),
+            np.where(better, dist, d[np.arange(len(q)), i]))
 
 
 # -- analytic parametrisation of the planar 3R arm --------------------------------------------

@@ -20,6 +20,8 @@ import yaml
 from . import artifacts, homotopy, roadmap
 from .characterize import SolutionSpace, SubtaskLabels, characterize
 from .errors import InputError
+from .executors import make_executor
+from .initial_paths import plan_network
 from .params import params_dict
 from .selfmotion import SelfMotionPath
 from .structure import analyse
@@ -112,7 +114,7 @@ def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
 # -- Step 1 ------------------------------------------------------------------------------------
 
 
-def run_roadmap(task: Task, run_dir: Path, *, force: bool = False,
+def run_roadmap(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
                 progress: Progress | None = None) -> StageResult:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
     path = stage_path(run_dir, "roadmap")
@@ -234,7 +236,144 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n)
 
 
-IMPLEMENTED = {"roadmap": run_roadmap}
+# -- Step 2 ------------------------------------------------------------------------------------
+
+
+def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+             progress: Progress | None = None) -> StageResult:
+    """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
+    path = stage_path(run_dir, "plan")
+    _require(run_dir, "roadmap")
+    prov = stage_provenance(task, run_dir, "plan")
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "plan")
+        return StageResult("plan", path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    space = load_solution_space(task, run_dir)
+    executor = make_executor("processes" if jobs != 1 else "serial", jobs)
+    try:
+        net = plan_network(task, space, task.params["plan"], executor=executor,
+                           progress=progress)
+    finally:
+        executor.close()
+    elapsed = time.perf_counter() - start
+    summary = plan_summary(space, net, elapsed)
+    artifacts.write_artifact(path, prov, params=task.stage_params("plan"), summary=summary,
+                             data=_plan_data(net), elapsed_s=elapsed)
+    return StageResult("plan", path, {**summary, "cached": False}, False, elapsed)
+
+
+def _require(run_dir: Path, stage: str) -> None:
+    """An upstream artifact must exist (complete) before a downstream stage runs."""
+    path = stage_path(run_dir, stage)
+    if not path.exists():
+        raise InputError(str(path), f"missing: run `bb {stage}` first (or `bb run`)")
+    artifacts.open_info(path, stage)
+
+
+def plan_summary(space: SolutionSpace, net, elapsed: float) -> dict[str, Any]:
+    from collections import Counter
+
+    valid = [p for p in net.paths if p.valid]
+    covered = sum(c for c, _ in net.coverage.values())
+    total = sum(t for _, t in net.coverage.values())
+    planned = [p for p in valid if p.attempt.planned_edge is not None]
+    return {
+        "coverage": covered / total if total else 1.0,
+        "covered_classes": covered,
+        "total_classes": total,
+        "subtask_coverage": [f"{c}/{t}" for _, (c, t) in sorted(net.coverage.items())],
+        "uncovered": net.uncovered,
+        "paths": len(valid),
+        "attempts": len(net.paths),
+        "failed": len(net.paths) - len(valid),
+        "failures": dict(Counter(p.status for p in net.paths if not p.valid)),
+        "mismatched": sum(1 for p in planned if p.edge != p.attempt.planned_edge),
+        "max_task_error": max((p.task_error for p in valid), default=0.0),
+        "max_meeting_gap": max((p.gap_q for p in valid), default=0.0),
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _plan_data(net) -> dict[str, Any]:
+    samples = {f"L{layer:02d}_{i}": {"psi": psi, "q": q}
+               for (layer, i), (psi, q) in sorted(net.samples.items())}
+    ps = net.paths
+    offsets, ts, qs, vs = [], [], [], []
+    n = 0
+    for p in ps:
+        if p.t is None:
+            offsets.append(-1)
+            continue
+        offsets.append(n)
+        n += len(p.t)
+        ts.append(p.t)
+        qs.append(p.q)
+        vs.append(p.qdot)
+    lengths = [0 if p.t is None else len(p.t) for p in ps]
+    m = [p.measured for p in ps]
+    return {
+        "samples": samples,
+        "paths": {
+            "subtask": np.array([p.attempt.subtask for p in ps], dtype=int),
+            "start_node": np.array([p.attempt.start_node for p in ps], dtype=int),
+            "start_sample": np.array([p.attempt.start_sample for p in ps], dtype=int),
+            "end_node": np.array([p.attempt.end_node for p in ps], dtype=int),
+            "end_sample": np.array([p.attempt.end_sample for p in ps], dtype=int),
+            "kind": [p.attempt.kind for p in ps],
+            "planned_edge": np.array([-1 if p.attempt.planned_edge is None
+                                      else p.attempt.planned_edge for p in ps], dtype=int),
+            "edge": np.array([-1 if p.edge is None else p.edge for p in ps], dtype=int),
+            "label": [x.label if x else "" for x in m],
+            "h_A": np.array([x.h_A if x else 0 for x in m], dtype=int),
+            "h_B": np.array([x.h_B if x else 0 for x in m], dtype=int),
+            "status": [p.status for p in ps],
+            "reason": [p.reason or "-" for p in ps],
+            "cost": np.array([p.cost for p in ps]),
+            "task_error": np.array([p.task_error for p in ps]),
+            "gap_q": np.array([p.gap_q for p in ps]),
+            "gap_qdot": np.array([p.gap_qdot for p in ps]),
+            "offset": np.array(offsets, dtype=np.int64),
+            "length": np.array(lengths, dtype=np.int64),
+            "t": np.concatenate(ts) if ts else np.zeros(0),
+            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
+            "qdot": np.concatenate(vs) if vs else np.zeros((0, 3)),
+            "units": "t: normalised time; q [rad]; qdot [rad per unit t]; cost: G",
+        },
+    }
+
+
+@dataclass
+class StoredPath:
+    """A valid initial path as read back from ``network.h5``."""
+
+    subtask: int
+    edge: int
+    start_node: int
+    end_node: int
+    kind: str
+    cost: float
+    t: np.ndarray
+    q: np.ndarray
+    qdot: np.ndarray
+
+
+def load_network(run_dir: Path) -> list[StoredPath]:
+    """The valid initial paths of ``network.h5`` (input of Step 3)."""
+    _, data = artifacts.read_data(stage_path(run_dir, "plan"), "plan")
+    p = data["paths"]
+    out = []
+    for i, status in enumerate(p["status"]):
+        if status != "ok":
+            continue
+        a, n = int(p["offset"][i]), int(p["length"][i])
+        out.append(StoredPath(int(p["subtask"][i]), int(p["edge"][i]), int(p["start_node"][i]),
+                              int(p["end_node"][i]), p["kind"][i], float(p["cost"][i]),
+                              p["t"][a:a + n], p["q"][a:a + n], p["qdot"][a:a + n]))
+    return out
+
+
+IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan}
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:

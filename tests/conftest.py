@@ -38,3 +38,16 @@ def solution_space(name: str):
         task = load_task(task_file(name))
         _SPACES[name] = (task, characterize(task, task.params["roadmap"]))
     return _SPACES[name]
+
+
+_NETWORKS: dict[str, object] = {}
+
+
+def network(name: str):
+    """Step 2 of a shipped task (serial), computed once per test session."""
+    if name not in _NETWORKS:
+        from pipeline.initial_paths import plan_network
+
+        task, space = solution_space(name)
+        _NETWORKS[name] = plan_network(task, space, task.params["plan"])
+    return _NETWORKS[name]
