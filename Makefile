@@ -24,7 +24,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/run.py --out results
+	$(BIN)/python -m benchmarks.run --out results
 
 reproduce: $(STAMP)
 	@mkdir -p results

@@ -37,11 +37,17 @@ def calibration_seconds(repeats: int = 5) -> float:
     return statistics.median(times)
 
 
-def time_command(args: list[str], repeats: int) -> tuple[float, dict]:
-    """Median wall time of ``bb ARGS --json`` in fresh run directories, and its last summary."""
+def time_command(args: list[str], repeats: int, setup: list[list[str]] = ()) -> tuple[float, dict]:
+    """Median wall time of ``bb ARGS --json`` in fresh run directories, and its last summary.
+
+    ``setup`` commands (upstream stages) run first in the same directory, untimed.
+    """
     walls, summary = [], {}
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as tmp:
+            for pre in setup:
+                subprocess.run([sys.executable, "-m", "bbcli", *pre, "--run-dir", tmp],
+                               cwd=ROOT, capture_output=True, text=True, check=True)
             cmd = [sys.executable, "-m", "bbcli", *args, "--run-dir", tmp, "--json"]
             t0 = time.perf_counter()
             out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
@@ -51,6 +57,8 @@ def time_command(args: list[str], repeats: int) -> tuple[float, dict]:
 
 
 def main() -> None:
+    from benchmarks.integrators import compare
+
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="results", type=Path)
     ap.add_argument("--repeats", default=3, type=int)
@@ -62,21 +70,46 @@ def main() -> None:
                     "calibration_s": calib},
         "benchmarks": {},
     }
-    wall, summary = time_command(["roadmap", "tasks/general.yaml"], args.repeats)
-    results["benchmarks"]["roadmap_general"] = {
-        "command": "bb roadmap tasks/general.yaml",
-        "wall_s": wall, "stage_s": summary["elapsed_s"], "target_s": 5.0,
-        "ratio_to_calibration": wall / calib,
-        "homotopy_classes": summary["homotopy_classes"],
-    }
+    bench = results["benchmarks"]
+    general = "tasks/general.yaml"
+    wall, summary = time_command(["roadmap", general], args.repeats)
+    bench["roadmap_general"] = {"command": f"bb roadmap {general}", "wall_s": wall,
+                                "stage_s": summary["elapsed_s"], "target_s": 5.0,
+                                "homotopy_classes": summary["homotopy_classes"]}
+    for jobs in ("1", None):
+        extra = ["--jobs", jobs] if jobs else []
+        wall, summary = time_command(["plan", general, *extra], max(1, args.repeats - 1),
+                                     setup=[["roadmap", general]])
+        name = "plan_general_serial" if jobs else "plan_general"
+        bench[name] = {"command": f"bb plan {general}" + (" --jobs 1" if jobs else ""),
+                       "wall_s": wall, "stage_s": summary["elapsed_s"], "target_s": 30.0,
+                       "coverage": summary["coverage"], "paths": summary["paths"],
+                       "failed": summary["failed"]}
+    for b in bench.values():
+        b["ratio_to_calibration"] = b["wall_s"] / calib
+    results["integrators"] = compare(general)
+    speedup = bench["plan_general_serial"]["stage_s"] / bench["plan_general"]["stage_s"]
+    results["plan_parallel_speedup"] = speedup
     (args.out / "bench.json").write_text(json.dumps(results, indent=2))
     lines = ["# Benchmarks", "", f"Calibration workload: {calib:.3f} s "
              f"(Python {platform.python_version()}, {os.cpu_count()} CPUs)", "",
              "| benchmark | command | wall time [s] | stage time [s] | target [s] | "
              "wall / calibration |", "|---|---|---|---|---|---|"]
-    for name, b in results["benchmarks"].items():
+    for name, b in bench.items():
         lines.append(f"| {name} | `{b['command']}` | {b['wall_s']:.2f} | {b['stage_s']:.2f} | "
                      f"{b['target_s']:.0f} | {b['ratio_to_calibration']:.1f} |")
+    lines += ["", f"`bb plan` speed-up of all cores over `--jobs 1`: {speedup:.2f}×", "",
+              "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
+              "| integrator | wall time [s] | task error before projection | after |",
+              "|---|---|---|---|"]
+    ig = results["integrators"]
+    lines.append(f"| RK4 + projection, {ig['rk4_projection']['steps']} steps, batched | "
+                 f"{ig['rk4_projection']['wall_s']:.2f} | (projected every step) | "
+                 f"{ig['rk4_projection']['task_error_after_projection']:.1e} |")
+    s = ig["solve_ivp_dop853"]
+    lines.append(f"| solve_ivp DOP853 rtol {s['rtol']:g}, per path | {s['wall_s']:.2f} | "
+                 f"{s['task_error_before_projection']:.1e} | "
+                 f"{s['task_error_after_projection']:.1e} |")
     (args.out / "bench.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -243,7 +243,7 @@ def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None
              progress: Progress | None = None) -> StageResult:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
     path = stage_path(run_dir, "plan")
-    _require(run_dir, "roadmap")
+    _require(task, run_dir, "roadmap")
     prov = stage_provenance(task, run_dir, "plan")
     if not force and artifacts.staleness(path, prov) is None:
         info = artifacts.open_info(path, "plan")
@@ -263,12 +263,15 @@ def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None
     return StageResult("plan", path, {**summary, "cached": False}, False, elapsed)
 
 
-def _require(run_dir: Path, stage: str) -> None:
-    """An upstream artifact must exist (complete) before a downstream stage runs."""
+def _require(task: Task, run_dir: Path, stage: str) -> None:
+    """The upstream artifact must exist and be fresh before a downstream stage runs."""
     path = stage_path(run_dir, stage)
-    if not path.exists():
+    reason = artifacts.staleness(path, stage_provenance(task, run_dir, stage))
+    if reason == "missing":
         raise InputError(str(path), f"missing: run `bb {stage}` first (or `bb run`)")
-    artifacts.open_info(path, stage)
+    if reason is not None:
+        raise InputError(str(path), f"is stale ({reason}): run `bb {stage}` first "
+                         "(or `bb run`, which reruns every stale stage)")
 
 
 def plan_summary(space: SolutionSpace, net, elapsed: float) -> dict[str, Any]:
