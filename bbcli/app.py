@@ -162,7 +162,40 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
         _print_plan(res.summary, res.path, res.cached)
 
 
-PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan}
+def _print_deform(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"deform   {path}  [{how}]")
+    typer.echo(f"  segments         {summary['segments']} distinct locally optimal segments from "
+               f"{summary['deformed']} initial paths")
+    typer.echo(f"  classes          {summary['classes_covered']}/{summary['classes_total']} "
+               "sub-task classes have an optimum")
+    typer.echo("    per sub-task   " + " ".join(
+        f"{p['type']}:{p['segments']}" for p in summary["per_subtask"]))
+    typer.echo(f"  checks           {summary['jumped']} left their class, "
+               f"{summary['unconverged']} unconverged, {summary['on_class_boundary']} on a "
+               "class boundary (pressing towards a bifurcation point)")
+    typer.echo(f"  max eq. (14)     {summary['max_task_error']:.2e}   max |x − f(q)| "
+               f"{summary['max_point_error']:.2e}   max residual {summary['max_residual']:.1e}")
+
+
+PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan, "deform": _print_deform}
+
+
+@app.command("deform")
+def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+               jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
+    """Step 3: deform every initial sub-task path into a locally optimal segment with free
+    boundary conditions, merge duplicates, and record each class's best cost (-> segments.h5).
+
+    Needs network.h5 (run `bb plan` first, or `bb run`).
+
+    Example:  bb deform runs/task2 --json
+    """
+    res = _run_stage(stages.run_deform, target, run_dir, force, as_json, jobs)
+    if as_json:
+        print_json(res.summary)
+    else:
+        _print_deform(res.summary, res.path, res.cached)
 
 
 @app.command("run")

@@ -85,9 +85,18 @@ def main() -> None:
                        "wall_s": wall, "stage_s": summary["elapsed_s"], "target_s": 30.0,
                        "coverage": summary["coverage"], "paths": summary["paths"],
                        "failed": summary["failed"]}
+    wall, summary = time_command(["deform", general], 1,
+                                 setup=[["roadmap", general], ["plan", general]])
+    bench["deform_general"] = {"command": f"bb deform {general}", "wall_s": wall,
+                               "stage_s": summary["elapsed_s"], "target_s": float("nan"),
+                               "segments": summary["segments"],
+                               "classes_covered": summary["classes_covered"]}
     for b in bench.values():
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["integrators"] = compare(general)
+    from benchmarks.deform_bench import run as deform_one
+
+    results["deform_complete_path"] = deform_one(general)
     speedup = bench["plan_general_serial"]["stage_s"] / bench["plan_general"]["stage_s"]
     results["plan_parallel_speedup"] = speedup
     (args.out / "bench.json").write_text(json.dumps(results, indent=2))
@@ -96,8 +105,9 @@ def main() -> None:
              "| benchmark | command | wall time [s] | stage time [s] | target [s] | "
              "wall / calibration |", "|---|---|---|---|---|---|"]
     for name, b in bench.items():
+        target = "—" if b["target_s"] != b["target_s"] else f"{b['target_s']:.0f}"
         lines.append(f"| {name} | `{b['command']}` | {b['wall_s']:.2f} | {b['stage_s']:.2f} | "
-                     f"{b['target_s']:.0f} | {b['ratio_to_calibration']:.1f} |")
+                     f"{target} | {b['ratio_to_calibration']:.1f} |")
     lines += ["", f"`bb plan` speed-up of all cores over `--jobs 1`: {speedup:.2f}×", "",
               "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
               "| integrator | wall time [s] | task error before projection | after |",
@@ -110,6 +120,13 @@ def main() -> None:
     lines.append(f"| solve_ivp DOP853 rtol {s['rtol']:g}, per path | {s['wall_s']:.2f} | "
                  f"{s['task_error_before_projection']:.1e} | "
                  f"{s['task_error_after_projection']:.1e} |")
+    d = results["deform_complete_path"]
+    lines += ["", "## One deformation of a complete general.yaml path", "",
+              f"{d['nodes_initial']} initial nodes ({d['nodes_final']} after the node-doubling "
+              f"check), cost {d['initial_cost']:.2f} -> {d['deformed_cost']:.2f}: "
+              f"{d['deform_s']:.2f} s (target < 2 s); the instantaneous planner made the same "
+              f"path in {d['planner_s']:.2f} s: ratio {d['ratio_deform_to_planner']:.1f} "
+              "(the paper reports about 250)."]
     (args.out / "bench.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -14,6 +14,7 @@ import functools
 import hashlib
 import json
 import os
+import re
 import time
 import uuid
 from collections.abc import Mapping
@@ -51,23 +52,46 @@ class Provenance:
                           "upstream": self.upstream_hash, "code": self.code_hash})
 
 
+STAGE_ENTRY = {"roadmap": "characterize", "plan": "initial_paths", "deform": "segments",
+               "refine": "refine", "optimize": "optimize"}
+_IMPORT = re.compile(r"^\s*from \.(\w+) import|^\s*from \. import ([\w, ]+)", re.M)
+
+
+def _closure(module: str) -> list[str]:
+    """``module`` and every pipeline module it imports, transitively."""
+    here = Path(__file__).parent
+    seen, todo = set(), [module]
+    while todo:
+        m = todo.pop()
+        f = here / f"{m}.py"
+        if m in seen or not f.exists():
+            continue
+        seen.add(m)
+        for a, b in _IMPORT.findall(f.read_text()):
+            todo.extend([a] if a else [x.strip() for x in b.split(",")])
+    return sorted(seen)
+
+
 @functools.cache
-def code_hash() -> str:
-    """sha256 of the algorithm's source (every module of ``pipeline``).
+def code_hash(stage: str) -> str:
+    """sha256 of the source of the modules a stage's algorithm is made of.
 
     A result computed by other code is not reused: a reference implementation under
-    development must never serve a cached answer its current code would not give.
+    development must never serve a cached answer its current code would not give.  (Only the
+    stage's own import closure counts, so editing Step 3 leaves Step 1's cache valid.)
     """
     h = hashlib.sha256()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
+    here = Path(__file__).parent
+    for m in _closure(STAGE_ENTRY.get(stage, stage)):
+        h.update(m.encode())
+        h.update((here / f"{m}.py").read_bytes())
     return h.hexdigest()
 
 
 def provenance(stage: str, task_hash: str, params: Mapping[str, Any],
                upstream_hash: str = "") -> Provenance:
-    return Provenance(stage, task_hash, sha256_of(dict(params)), upstream_hash, code_hash())
+    return Provenance(stage, task_hash, sha256_of(dict(params)), upstream_hash,
+                      code_hash(stage))
 
 
 def _write_tree(group: h5py.Group, tree: Mapping[str, Any]) -> None:

@@ -61,7 +61,45 @@ class PlanParams:
     where it would be exceeded."""
 
 
-STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams}
+@dataclass(frozen=True)
+class DeformStageParams:
+    """Step 3: path deformation on self-motion parameters (Section 6)."""
+
+    nodes_per_unit_time: float = 60.0
+    """Initial node density of eq. (12); nodes are added where eq. (14) needs them."""
+    min_nodes: int = 12
+    """Fewest nodes of a sub-task segment."""
+    max_node_step: float = 0.2
+    """Largest W-arc length of the initial path between two initial nodes."""
+    span: float = 2.0
+    """Largest arc-length excursion of a node per round, each way (W-norm)."""
+    trace_step: float = 0.04
+    """Arc-length step of the self-motions traced through the nodes."""
+    task_tol: float = 1e-9
+    """Eq. (14): ∫ |x − f(q)|² dt allowed for a deformed path."""
+    mesh_factor: int = 20
+    """Density of the eq. (14) mesh relative to the nodes (at least 20)."""
+    max_rounds: int = 30
+    """Rebuilds (a node at its bound) plus refinements (eq. 14 exceeded) per deformation."""
+    gtol: float = 1e-9
+    """Projected-gradient tolerance of the NLP solver."""
+    branch_margin: float = 1e-3
+    """Closest approach of a node to a bifurcation point, as a fraction of its branch."""
+    cost_tol: float = 1e-6
+    """Each distinct optimum is re-optimised with doubled nodes until its cost changes by less
+    than this (relative): the result is insensitive to the discretisation."""
+    solver: str = "newton"
+    """NLP solver: newton (projected Newton with the exact Hessian) or lbfgsb (scipy)."""
+    same_cost: float = 1e-6
+    """Two optima of one class are one when their costs agree to this (relative) ..."""
+    same_path: float = 1e-3
+    """... and their joint paths stay this close (rad, max over the sub-task)."""
+    batch: int = 64
+    """Deformations run together (self-motions traced in one batch; one executor item)."""
+
+
+STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams,
+                                 "deform": DeformStageParams}
 
 
 def _coerce(stage: str, cls: type, values: Any) -> Any:
@@ -90,6 +128,10 @@ def _coerce(stage: str, cls: type, values: Any) -> Any:
             ok = isinstance(value, kind)
         if not ok:
             raise InputError(f"params.{stage}.{key}", f"must be {kind.__name__}, got {value!r}")
+        if key == "solver" and value not in ("newton", "lbfgsb"):
+            raise InputError(f"params.{stage}.{key}", f"must be newton or lbfgsb, got {value!r}")
+        if key == "mesh_factor" and value < 20:
+            raise InputError(f"params.{stage}.{key}", f"must be at least 20, got {value!r}")
         if key == "samples_per_node" and value < 3:
             raise InputError(f"params.{stage}.{key}", f"must be at least 3, got {value!r}")
         if isinstance(value, int | float) and not isinstance(value, bool) and value <= 0:

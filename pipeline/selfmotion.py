@@ -141,65 +141,102 @@ def trace_batch(
     prev_dir = np.atleast_2d(np.asarray(direction, dtype=float)).copy()
     q = q0.copy()
     psi = np.zeros(N)
-    out_q = [[q0[i].copy()] for i in range(N)]
-    out_psi = [[0.0] for _ in range(N)]
+    hist_q, hist_psi = [q0.copy()], [np.zeros(N)]  # one (N, n) array per step
+    count = np.ones(N, dtype=int)  # regular samples kept per row
+    final_q = np.full_like(q0, np.nan)  # goal reached (a 2π image of it), if any
     err_max = np.zeros(N)
     done = np.zeros(N, dtype=bool)
     for _ in range(max_steps):
         act = np.flatnonzero(~done)
         if act.size == 0:
             break
-        qa, xa = q[act], x[act]
         # Arrival: the goal (start of a loop, or singular end of a branch) is within reach of
         # the current sample; it becomes the next sample, or replaces a current sample that
         # sits almost on top of it, so no chord exceeds 1.5 steps or shrinks below 0.3.
-        arrive = np.zeros(act.size, dtype=bool)
         if targets is not None or close:
             goal = q0[act] if close else targets[act]
-            gap = torus_distance(robot, qa, goal)
+            gap = torus_distance(robot, q[act], goal)
             arrive = (gap < 1.5 * step) & (psi[act] > 3 * step)
-            for j in np.flatnonzero(arrive):
-                i = act[j]
-                g = goal[j] + TWO_PI * np.round((qa[j] - goal[j]) / TWO_PI)
-                if gap[j] < 0.3 * step and len(out_q[i]) > 2:
-                    out_q[i].pop()
-                    out_psi[i].pop()
-                out_psi[i].append(out_psi[i][-1] + float(robot.w_norm(g - out_q[i][-1])))
-                out_q[i].append(g)
-                done[i] = True
-            keep = ~arrive
-            act, qa, xa = act[keep], qa[keep], xa[keep]
-            if act.size == 0:
-                continue
+            if np.any(arrive):
+                rows = act[arrive]
+                final_q[rows] = goal[arrive] + TWO_PI * np.round(
+                    (q[rows] - goal[arrive]) / TWO_PI)
+                drop = (gap[arrive] < 0.3 * step) & (count[rows] > 2)
+                count[rows[drop]] -= 1
+                done[rows] = True
+                act = act[~arrive]
+                if act.size == 0:
+                    continue
+        qa, xa = q[act], x[act]
         h = np.minimum(step, max_length[act] - psi[act])
         n1 = _null_aligned(robot, qa, prev_dir[act])
         n2 = _null_aligned(robot, qa + 0.5 * h[:, None] * n1, n1)  # midpoint predictor
         q_new, err = newton_project(robot, xa, qa + h[:, None] * n2, tol=tol)
         dpsi = robot.w_norm(q_new - qa)
-        psi_new = psi[act] + dpsi
-        finished = h >= max_length[act] - psi[act] - 1e-15
-        for j, i in enumerate(act):
-            out_q[i].append(q_new[j])
-            out_psi[i].append(float(psi_new[j]))
         err_max[act] = np.maximum(err_max[act], err)
         prev_dir[act] = (q_new - qa) / np.maximum(dpsi, 1e-300)[:, None]
         q[act] = q_new
-        psi[act] = psi_new
-        done[act[finished]] = True
+        psi[act] += dpsi
+        count[act] += 1
+        hist_q.append(q.copy())
+        hist_psi.append(psi.copy())
+        done[act[h >= max_length[act] - (psi[act] - dpsi) - 1e-15]] = True
+    all_q = np.stack(hist_q, axis=1)  # (N, steps + 1, n)
+    all_psi = np.stack(hist_psi, axis=1)
+    # a row's samples are its first count[i] entries (a finished row stops being updated, and
+    # a dropped sample is the last one); then the goal, if it arrived at one
     results = []
     for i in range(N):
-        qs = np.array(out_q[i])
-        ps = np.array(out_psi[i])
+        qs = all_q[i, : count[i]]
+        ps = all_psi[i, : count[i]]
+        if not np.isnan(final_q[i, 0]):
+            ps = np.append(ps, ps[-1] + robot.w_norm(final_q[i] - qs[-1]))
+            qs = np.vstack([qs, final_q[i]])
         tang = robot.null_vector(qs) if robot.dof == 3 else np.zeros_like(qs)
         # Orient tangents along the direction of travel; at singular ends use the chord.
         chord = np.gradient(qs, axis=0)
-        s = np.sign(np.einsum("ni,ij,nj->n", tang, robot.W, chord))
-        bad = ~np.isfinite(tang).all(axis=1) | (s == 0)
-        tang = tang * np.where(s == 0, 1.0, s)[:, None]
+        sgn = np.sign(np.einsum("ni,ij,nj->n", tang, robot.W, chord))
+        bad = ~np.isfinite(tang).all(axis=1) | (sgn == 0)
+        tang = tang * np.where(sgn == 0, 1.0, sgn)[:, None]
         if np.any(bad):
             tang[bad] = chord[bad] / np.maximum(robot.w_norm(chord[bad]), 1e-300)[:, None]
         results.append((ps, qs, tang, float(err_max[i])))
     return results
+
+
+def trace_fixed(robot: PlanarArm, x: np.ndarray, q0: np.ndarray, direction: np.ndarray, *,
+                step: float, length: float, tol: float = 1e-12
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trace N self-motions for exactly ``length`` of arc length each, as rectangular arrays.
+
+    Every row takes the same number of steps (the last one shortened), so the result is
+    ψ (N, S), q (N, S, n) and unit tangents along the direction of travel (N, S, n): the
+    fast path for the many short self-motions of path deformation.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    q = np.atleast_2d(np.asarray(q0, dtype=float)).copy()
+    N = len(q)
+    n_steps = int(np.ceil(length / step - 1e-9))
+    hs = np.full(n_steps, step)
+    hs[-1] = length - step * (n_steps - 1)
+    prev = np.atleast_2d(np.asarray(direction, dtype=float)).copy()
+    qs = np.empty((N, n_steps + 1, q.shape[1]))
+    ps = np.zeros((N, n_steps + 1))
+    qs[:, 0] = q
+    for j, h in enumerate(hs):
+        n1 = _null_aligned(robot, q, prev)
+        n2 = _null_aligned(robot, q + 0.5 * h * n1, n1)
+        q_new, _ = newton_project(robot, x, q + h * n2, tol=tol)
+        d = robot.w_norm(q_new - q)
+        prev = (q_new - q) / np.maximum(d, 1e-300)[:, None]
+        q = q_new
+        qs[:, j + 1] = q
+        ps[:, j + 1] = ps[:, j] + d
+    tang = robot.null_vector(qs)
+    chord = np.gradient(qs, axis=1)
+    sgn = np.sign(np.einsum("nsi,ij,nsj->ns", tang, robot.W, chord))
+    tang *= np.where(sgn == 0, 1.0, sgn)[..., None]
+    return ps, qs, tang
 
 
 def singular_directions(robot: PlanarArm, q_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

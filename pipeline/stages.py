@@ -23,6 +23,7 @@ from .errors import InputError
 from .executors import make_executor
 from .initial_paths import plan_network
 from .params import params_dict
+from .segments import PathRecord, SegmentSet, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
 from .task import Task, load_task
@@ -376,7 +377,127 @@ def load_network(run_dir: Path) -> list[StoredPath]:
     return out
 
 
-IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan}
+def load_records(run_dir: Path) -> list[PathRecord]:
+    """Valid initial paths of ``network.h5`` as Step 3's input records."""
+    return [PathRecord(p.subtask, p.edge, p.start_node, p.end_node, p.cost, p.t, p.q, p.qdot)
+            for p in load_network(run_dir)]
+
+
+# -- Step 3 ------------------------------------------------------------------------------------
+
+
+def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+               progress: Progress | None = None) -> StageResult:
+    """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
+    path = stage_path(run_dir, "deform")
+    _require(task, run_dir, "plan")
+    prov = stage_provenance(task, run_dir, "deform")
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "deform")
+        return StageResult("deform", path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    space = load_solution_space(task, run_dir)
+    records = load_records(run_dir)
+    executor = make_executor("processes" if jobs != 1 else "serial", jobs)
+    try:
+        segs = deform_segments(task, space, records, task.params["deform"], executor=executor,
+                               progress=progress)
+    finally:
+        executor.close()
+    elapsed = time.perf_counter() - start
+    summary = deform_summary(space, segs, elapsed)
+    artifacts.write_artifact(path, prov, params=task.stage_params("deform"), summary=summary,
+                             data=_deform_data(space, segs), elapsed_s=elapsed)
+    return StageResult("deform", path, {**summary, "cached": False}, False, elapsed)
+
+
+def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> dict[str, Any]:
+    covered = sum(1 for v in segs.best.values() if np.isfinite(v))
+    per_subtask = []
+    for s in space.structure.subtasks:
+        keys = [k for k in segs.best if k[0] == s.index]
+        n = sum(1 for g in segs.segments if g.subtask == s.index)
+        per_subtask.append({"subtask": s.index, "type": s.type_name, "segments": n,
+                            "classes_covered": sum(np.isfinite(segs.best[k]) for k in keys),
+                            "classes": len(keys)})
+    res = [g.result for g in segs.segments]
+    return {
+        "segments": len(segs.segments),
+        "classes_covered": covered,
+        "classes_total": len(segs.best),
+        "deformed": segs.deformed,
+        "jumped": len(segs.jumped),
+        "unconverged": segs.unconverged,
+        "on_class_boundary": sum(1 for r in res if r.on_boundary),
+        "max_task_error": max((r.task_error for r in res), default=0.0),
+        "max_point_error": max((r.max_point_error for r in res), default=0.0),
+        "max_residual": max((r.residual for r in res), default=0.0),
+        "max_transversality": max((g.transversality for g in segs.segments), default=0.0),
+        "nodes": [min((len(r.t) for r in res), default=0), max((len(r.t) for r in res),
+                                                               default=0)],
+        "per_subtask": per_subtask,
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _deform_data(space: SolutionSpace, segs: SegmentSet) -> dict[str, Any]:
+    gs = segs.segments
+    offsets, ts, qs = [], [], []
+    n = 0
+    for g in gs:
+        offsets.append(n)
+        n += len(g.result.t)
+        ts.append(g.result.t)
+        qs.append(g.result.q)
+    keys = sorted(segs.best)
+    return {
+        "segments": {
+            "subtask": np.array([g.subtask for g in gs], dtype=int),
+            "edge": np.array([g.edge for g in gs], dtype=int),
+            "label": [g.label for g in gs] or ["-"],
+            "start_node": np.array([g.start_node for g in gs], dtype=int),
+            "end_node": np.array([g.end_node for g in gs], dtype=int),
+            "cost": np.array([g.cost for g in gs]),
+            "task_error": np.array([g.result.task_error for g in gs]),
+            "residual": np.array([g.result.residual for g in gs]),
+            "transversality": np.array([g.transversality for g in gs]),
+            "on_boundary": np.array([g.result.on_boundary for g in gs], dtype=bool),
+            "converged": np.array([g.result.converged for g in gs], dtype=bool),
+            "sources": np.array([len(g.sources) for g in gs], dtype=int),
+            "offset": np.array(offsets, dtype=np.int64),
+            "length": np.array([len(g.result.t) for g in gs], dtype=np.int64),
+            "t": np.concatenate(ts) if ts else np.zeros(0),
+            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
+            "units": "t: node times; q: node configurations [rad]; the joint path is the "
+                     "not-a-knot cubic spline through them; cost: G",
+        },
+        "classes": {
+            "subtask": np.array([k[0] for k in keys], dtype=int),
+            "edge": np.array([k[1] for k in keys], dtype=int),
+            "best_cost": np.array([segs.best[k] for k in keys]),
+            "units": "best_cost: sub-task homotopy optimal cost (inf: no segment)",
+        },
+    }
+
+
+def load_segments(run_dir: Path) -> tuple[list[dict], dict[tuple[int, int], float]]:
+    """Segments (dicts with subtask, edge, nodes, cost, …) and per-class best costs."""
+    _, data = artifacts.read_data(stage_path(run_dir, "deform"), "deform")
+    s = data["segments"]
+    out = []
+    for i in range(len(s["cost"])):
+        a, n = int(s["offset"][i]), int(s["length"][i])
+        out.append({"subtask": int(s["subtask"][i]), "edge": int(s["edge"][i]),
+                    "label": s["label"][i], "start_node": int(s["start_node"][i]),
+                    "end_node": int(s["end_node"][i]), "cost": float(s["cost"][i]),
+                    "t": s["t"][a:a + n], "q": s["q"][a:a + n]})
+    c = data["classes"]
+    best = {(int(k), int(e)): float(v) for k, e, v in zip(c["subtask"], c["edge"],
+                                                         c["best_cost"], strict=True)}
+    return out, best
+
+
+IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan, "deform": run_deform}
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:

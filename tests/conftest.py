@@ -51,3 +51,20 @@ def network(name: str):
         task, space = solution_space(name)
         _NETWORKS[name] = plan_network(task, space, task.params["plan"])
     return _NETWORKS[name]
+
+
+_SEGMENTS: dict[str, object] = {}
+
+
+def segments(name: str):
+    """Step 3 of a shipped task (serial), computed once per test session."""
+    if name not in _SEGMENTS:
+        from pipeline.segments import PathRecord, deform_segments
+
+        task, space = solution_space(name)
+        net = network(name)
+        recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node,
+                           p.measured.end_node, p.cost, p.t, p.q, p.qdot)
+                for p in net.valid_paths()]
+        _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params["deform"]))
+    return _SEGMENTS[name]

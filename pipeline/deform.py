@@ -1,0 +1,563 @@
+"""Path deformation on self-motion parameters (Section 6, eqs. 12–14).
+
+The joint path is a cubic spline through k node configurations at fixed times t_i (eq. 12).
+Node i may only move along the self-motion path through it, so its configuration is q_i(u_i)
+with u_i its arc-length offset on that path: the task holds exactly at every node, and the
+optimisation has one variable per node with simple bounds (eq. 13).
+
+* The spline is linear in the node values, Q ↦ q(t) = Σ_i B_i(t) Q_i, so the cost
+  G = ∫ ½ q̇ᵀ W q̇ dt = ½ Σ_ab M_ab Q_aᵀ W Q_b with M_ab = ∫ B_a' B_b' dt, computed once per
+  node set *exactly* (3-point Gauss–Legendre on every interval integrates the quartic
+  integrand exactly).  The gradient is ∂G/∂u_i = (M Q W)_i · dq_i/du_i.
+* Self-motion paths of regular nodes are traced both ways from the node (Section 4.4), up to
+  ``span`` of arc length; a node at a coregular instant moves on its bifurcation branch, at
+  most half way to the branch's end (the bifurcation point) per round, so the path can come
+  arbitrarily close to the singularity but never cross it: no jump to another class.
+* Bounded L-BFGS-B.  When the optimum touches a bound, the self-motion paths are rebuilt
+  around the new nodes and the optimisation continues; then the task error of eq. (14) is
+  checked on a mesh 20× denser than the nodes, and nodes are added where it is largest
+  until it is below the tolerance.
+
+No I/O; every function takes arrays and returns a small result object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.optimize import minimize
+
+from .robots import PlanarArm
+from .selfmotion import SelfMotionPath, nearest_on, newton_project, trace_fixed
+from .task import TaskPath
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
+
+
+@dataclass(frozen=True)
+class DeformParams:
+    """Numerical settings of one deformation (the stage's parameters map onto these)."""
+
+    span: float = 2.0  # largest arc-length excursion of a node per round, each way (W-norm)
+    trace_step: float = 0.04  # arc-length step of the node self-motion tracer
+    task_tol: float = 1e-9  # eq. (14): ∫ |x − f(q)|² dt allowed
+    mesh_factor: int = 20  # eq. (14) mesh density relative to the nodes
+    max_rounds: int = 30  # rebuilds (active bounds) plus refinements (task error)
+    max_nodes: int = 600  # refinement stops here (the result is then not converged)
+    stall_tol: float = 1e-8  # relative cost decrease per round below which a bound-limited
+    # optimisation has converged (to an optimum on the boundary of its class)
+    branch_margin: float = 1e-3  # closest approach to a bifurcation point, fraction of branch
+    cost_tol: float = 1e-6  # relative cost change allowed when the nodes are doubled
+    max_doublings: int = 2
+    gtol: float = 1e-9  # projected-gradient tolerance of the NLP solver
+    max_iter: int = 500
+    solver: str = "newton"  # "newton" (projected Newton, exact Hessian) or "lbfgsb"
+    bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
+
+
+@dataclass
+class DeformResult:
+    """A deformed (locally optimal) path and the evidence for it."""
+
+    t: np.ndarray  # node times (k,)
+    q: np.ndarray  # node configurations (k, n), on the task to Newton tolerance
+    cost: float  # G of the spline through the nodes (exact)
+    task_error: float  # eq. (14) on the dense mesh
+    max_point_error: float  # max |x − f(q)| on the same mesh
+    residual: float  # largest |∂G/∂u_i| over nodes strictly inside their bounds
+    rounds: int
+    iterations: int
+    cost_history: list[float] = field(default_factory=list)  # start cost, then per round
+    refinements: int = 0
+    converged: bool = True
+    message: str = ""
+    bc: str = "free"
+    on_boundary: bool = False  # converged with a node pressing on its bound (class boundary)
+    cost_change: float = np.nan  # relative change of G when the nodes were last doubled
+
+    def spline(self) -> CubicSpline:
+        return node_spline(self.t, self.q, self.bc)
+
+
+def node_spline(t: np.ndarray, q: np.ndarray, bc: str = "free") -> CubicSpline:
+    """The cubic spline through the nodes (not-a-knot ends; periodic for periodic BCs)."""
+    return CubicSpline(t, q, axis=0, bc_type=_bc_type(len(t), bc))
+
+
+def _bc_type(k: int, bc: str) -> str:
+    if bc == "periodic":
+        return "periodic"
+    return "not-a-knot" if k >= 4 else "natural"
+
+
+class SplineCost:
+    """Exact spline cost and its gradient for fixed node times (the matrix M of the docstring)."""
+
+    def __init__(self, t: np.ndarray, W: np.ndarray, bc: str = "free") -> None:
+        k = len(t)
+        self.t, self.W, self.bc = t, W, bc
+        basis = np.eye(k)
+        if bc == "periodic":
+            basis = np.vstack([np.eye(k - 1), np.eye(k - 1)[:1]])  # Q_last = Q_first
+        sp = CubicSpline(t, basis, axis=0, bc_type=_bc_type(k, bc))
+        a, b = t[:-1], t[1:]
+        mid, half = 0.5 * (a + b), 0.5 * (b - a)
+        gp = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
+        w = (half[:, None] * _GL_W[None, :]).ravel()
+        D = sp.derivative()(gp)  # (3(k−1), k or k−1)
+        self.M = D.T @ (w[:, None] * D)
+        self._basis = sp
+        # M over all k nodes (periodic: the duplicated last node carries no weight of its own)
+        self.M_full = self.M if bc != "periodic" else np.pad(self.M, ((0, 1), (0, 1)))
+
+    def free(self, Q: np.ndarray) -> np.ndarray:
+        """Node values the basis acts on (periodic: drop the duplicated last node)."""
+        return Q[:-1] if self.bc == "periodic" else Q
+
+    def value_and_grad(self, Q: np.ndarray) -> tuple[float, np.ndarray]:
+        """G and ∂G/∂Q (k, n) for node values Q."""
+        F = self.free(Q)
+        MF = self.M @ F @ self.W
+        G = 0.5 * float(np.sum(F * MF))
+        if self.bc == "periodic":
+            MF = np.vstack([MF, np.zeros((1, MF.shape[1]))])
+        return G, MF
+
+    def values(self, Q: np.ndarray, tt: np.ndarray) -> np.ndarray:
+        """The spline at times tt."""
+        return self._basis(tt) @ self.free(Q)
+
+
+@dataclass
+class _Frame:
+    """Self-motions of all nodes as Hermite data on per-node grids u (k, S), for vectorised
+    evaluation: u is the signed arc length from the node's current configuration."""
+
+    u: np.ndarray  # (k, S) increasing
+    q: np.ndarray  # (k, S, n)
+    d: np.ndarray  # (k, S, n) dq/du
+    lo: np.ndarray  # (k,) bounds on u
+    hi: np.ndarray
+
+    def eval(self, u: np.ndarray, curvature: bool = False):
+        """Node configurations q_i(u_i) and tangents dq_i/du_i (and d²q_i/du_i²)."""
+        k, S = self.u.shape
+        r = np.arange(k)
+        # grids are nearly uniform: guess the cell from the mean spacing, then fix it up
+        h_mean = (self.u[:, -1] - self.u[:, 0]) / (S - 1)
+        j = np.clip(((u - self.u[:, 0]) / h_mean).astype(int), 0, S - 2)
+        for _ in range(2):
+            j = np.where(self.u[r, j] > u, np.maximum(j - 1, 0), j)
+            j = np.where(self.u[r, j + 1] < u, np.minimum(j + 1, S - 2), j)
+        u0, u1 = self.u[r, j], self.u[r, j + 1]
+        h = (u1 - u0)[:, None]
+        s = ((u - u0) / (u1 - u0))[:, None]
+        p0, p1 = self.q[r, j], self.q[r, j + 1]
+        m0, m1 = h * self.d[r, j], h * self.d[r, j + 1]
+        s2, s3 = s * s, s * s * s
+        q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (
+            s3 - s2) * m1
+        dq = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1
+              + (3 * s2 - 2 * s) * m1) / h
+        if not curvature:
+            return q, dq
+        ddq = ((12 * s - 6) * p0 + (6 * s - 4) * m0 + (6 - 12 * s) * p1
+               + (6 * s - 2) * m1) / (h * h)
+        return q, dq, ddq
+
+
+def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gtol: float,
+                     max_iter: int = 200) -> tuple[np.ndarray, int, str]:
+    """Minimise a smooth function on a box by projected Newton steps (Bertsekas 1982).
+
+    ``fgh(x)`` returns value, gradient and Hessian.  Variables at a bound whose gradient
+    pushes outwards are held; the others take a Newton step (the Hessian shifted until
+    Cholesky succeeds where it is not positive definite), followed by an Armijo line search
+    along the projected path.  Stops when the projected gradient is below ``gtol``.
+    """
+    x = np.clip(x0, lo, hi)
+    f, g, H = fgh(x)
+    message = "iteration limit"
+    for it in range(1, max_iter + 1):
+        at_lo, at_hi = x <= lo + 1e-12, x >= hi - 1e-12
+        held = (at_lo & (g > 0)) | (at_hi & (g < 0))
+        free = ~held
+        if not np.any(free) or np.abs(g[free]).max() <= gtol:
+            return x, it - 1, "projected gradient below tolerance"
+        Hf = H[np.ix_(free, free)]
+        shift = 0.0
+        scale = max(float(np.abs(np.diag(Hf)).max()), 1e-12)
+        if not (np.all(np.isfinite(Hf)) and np.all(np.isfinite(g))):
+            return x, it - 1, "non-finite derivatives"
+        while True:
+            try:
+                L = np.linalg.cholesky(Hf + shift * np.eye(len(Hf)))
+                break
+            except np.linalg.LinAlgError:
+                shift = max(2 * shift, 1e-8 * scale)
+        d = np.zeros_like(x)
+        d[free] = -np.linalg.solve(L.T, np.linalg.solve(L, g[free]))
+        alpha = 1.0
+        while True:
+            xn = np.clip(x + alpha * d, lo, hi)
+            fn, gn, Hn = fgh(xn)
+            if fn <= f + 1e-4 * float(g @ (xn - x)) or alpha < 1e-12:
+                break
+            alpha *= 0.5
+        if alpha < 1e-12 or f - fn <= 1e-16 * max(abs(f), 1.0):
+            message = "no further decrease (at the precision of the cost)"
+            if fn <= f:
+                x, f, g, H = xn, fn, gn, Hn
+            return x, it, message
+        x, f, g, H = xn, fn, gn, Hn
+    return x, max_iter, message
+
+
+@dataclass
+class NodeBranch:
+    """A node constrained to a bifurcation branch (a coregular instant)."""
+
+    path: SelfMotionPath  # the branch, ψ ∈ [0, L]; both ends are the singularity
+
+
+@dataclass
+class Problem:
+    """One path to deform: nodes (t, q), branch constraints and boundary condition."""
+
+    t: np.ndarray
+    q: np.ndarray
+    branches: dict[int, NodeBranch] = field(default_factory=dict)
+    bc: str = "free"
+
+
+def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
+                  p: DeformParams) -> list[_Frame]:
+    """Self-motion of every node of every problem around its current configuration.
+
+    All regular nodes of all problems are traced both ways in one batch; nodes at coregular
+    instants use their bifurcation branch from Step 1.
+    """
+    def samples(span: float) -> int:
+        return 2 * int(np.ceil((span + 2 * p.trace_step) / p.trace_step - 1e-9)) + 1
+
+    frames, rows = [], []  # rows: (state index, node index)
+    for si, st in enumerate(states):
+        k, n = st.Q.shape
+        S = samples(st.span)
+        reach = st.span + 2 * p.trace_step
+        u = np.tile(np.linspace(-reach, reach, S), (k, 1))
+        frames.append(_Frame(u, np.repeat(st.Q[:, None, :], S, axis=1),
+                             np.zeros((k, S, n)), np.zeros(k), np.zeros(k)))
+        rows.extend((si, i) for i in range(k) if st.movable[i] and i not in st.branches)
+    # Rows are traced in groups of equal reach (a problem's span shrinks once its regular
+    # nodes stop moving far), each group in one batch of S samples per row.
+    for reach_key in sorted({states[si].span for si, _ in rows}):
+        group = [(si, i) for si, i in rows if states[si].span == reach_key]
+        reach = reach_key + 2 * p.trace_step
+        step = reach / ((samples(reach_key) - 1) // 2)
+        q0 = np.array([states[si].Q[i] for si, i in group])
+        x0 = np.array([states[si].x[i] for si, i in group])
+        n0 = robot.null_vector(q0)
+        m = len(group)
+        ps, qs, ts = trace_fixed(robot, np.concatenate([x0, x0]), np.concatenate([q0, q0]),
+                                 np.concatenate([n0, -n0]), step=step, length=reach)
+        for r, (si, i) in enumerate(group):
+            fr = frames[si]
+            fr.u[i] = np.concatenate([-ps[r + m, ::-1], ps[r, 1:]])
+            fr.q[i] = np.concatenate([qs[r + m, ::-1], qs[r, 1:]])
+            fr.d[i] = np.concatenate([-ts[r + m, ::-1], ts[r, 1:]])  # tangents along +u
+            fr.lo[i], fr.hi[i] = -reach_key, reach_key
+    for st, fr in zip(states, frames, strict=True):
+        for i, br in st.branches.items():
+            if not st.movable[i]:
+                continue
+            L = br.path.length
+            psi_c, _ = nearest_on(robot, br.path, st.Q[i])
+            # at most half way to either end of the branch (the bifurcation point) in a round,
+            # then 3/4, 7/8, … of the way while the node keeps pressing towards that end, and
+            # never closer to it than branch_margin of the branch's length
+            gap = p.branch_margin * L
+            f_lo = 1.0 - 0.5 ** (1 + st.press.get((i, -1), 0))
+            f_hi = 1.0 - 0.5 ** (1 + st.press.get((i, 1), 0))
+            fr.lo[i] = -min(st.span, max(0.0, f_lo * (psi_c - gap)))
+            fr.hi[i] = min(st.span, max(0.0, f_hi * (L - gap - psi_c)))
+            s = np.linspace(max(0.0, psi_c + fr.lo[i] - p.trace_step),
+                            min(L, psi_c + fr.hi[i] + p.trace_step), fr.u.shape[1])
+            shift = st.Q[i] - br.path.at(psi_c)  # keep the node's 2π image
+            fr.u[i] = s - psi_c
+            fr.q[i] = br.path.at(s) + shift
+            fr.d[i] = br.path.derivative(s)
+    return frames
+
+
+def task_error(robot: PlanarArm, path: TaskPath, cost: SplineCost, Q: np.ndarray,
+               factor: int) -> tuple[float, float, np.ndarray]:
+    """Eq. (14) on a mesh ``factor``× denser than the nodes; also the largest pointwise error
+    and each interval's share of the integral (to decide where nodes are missing)."""
+    t = cost.t
+    m = factor * (len(t) - 1)
+    tt = np.linspace(t[0], t[-1], m + 1)
+    e2 = np.sum((path.x(tt) - robot.fk(cost.values(Q, tt))) ** 2, axis=1)
+    w = np.full(m + 1, (t[-1] - t[0]) / m)
+    w[[0, -1]] *= 0.5
+    per_interval = np.bincount(np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2),
+                               weights=w * e2, minlength=len(t) - 1)
+    return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval
+
+
+@dataclass
+class _Res:
+    x: np.ndarray
+    nit: int
+    message: str
+
+
+@dataclass
+class _State:
+    """A problem while it is being deformed."""
+
+    t: np.ndarray
+    Q: np.ndarray
+    branches: dict[int, NodeBranch]
+    bc: str
+    history: list[float] = field(default_factory=list)
+    rounds: int = 0
+    iterations: int = 0
+    refinements: int = 0
+    residual: float = np.inf
+    message: str = ""
+    done: bool = False
+    converged: bool = False
+    node_limit: bool = False
+    limit: bool = False  # optimum on the class boundary (see _optimise)
+    last_gain: float = np.inf
+    press: dict = field(default_factory=dict)  # (branch node, side) -> rounds pressed in a row
+    doublings: int = 0
+    g_before_doubling: float | None = None
+    cost_change: float = np.nan  # relative cost change of the last doubling
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    def reset(self, path: TaskPath) -> None:
+        self._x = path.x(self.t)
+        self.cost = None
+
+    span: float = 2.0
+
+    @property
+    def movable(self) -> np.ndarray:
+        m = np.ones(len(self.t), dtype=bool)
+        if self.bc == "fixed":
+            m[[0, -1]] = False
+        if self.bc == "periodic":
+            m[-1] = False
+        return m
+
+
+def deform(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
+           branches: dict[int, NodeBranch] | None = None, bc: str = "free",
+           params: DeformParams | None = None) -> DeformResult:
+    """Deform the path through nodes (t, q) into a locally optimal one (Section 6).
+
+    ``branches`` maps node indices at coregular instants to the bifurcation branch the node
+    must stay on.  ``bc``: ``free`` (end nodes move on their self-motions), ``fixed`` (end
+    nodes stay), ``periodic`` (last node = first node, equal end slopes).
+    """
+    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc)], params)[0]
+
+
+def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
+                params: DeformParams | None = None) -> list[DeformResult]:
+    """:func:`deform` for many paths at once: their self-motions are traced in one batch per
+    round (the expensive part), each optimisation runs on its own."""
+    p = params or DeformParams()
+    states = []
+    for pr in problems:
+        t = np.asarray(pr.t, dtype=float)
+        Q, _ = newton_project(robot, path.x(t), np.asarray(pr.q, dtype=float))
+        st = _State(t, Q, dict(pr.branches), pr.bc)
+        st.span = p.span
+        st.reset(path)
+        # the initial spline must already hold the task to the tolerance
+        for _ in range(p.max_rounds):
+            cost = SplineCost(st.t, robot.W, st.bc)
+            err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
+            if err <= p.task_tol or st.node_limit:
+                break
+            _refine(robot, path, st, cost, per, p)
+        st.history = [SplineCost(st.t, robot.W, st.bc).value_and_grad(st.Q)[0]]
+        states.append(st)
+    while True:
+        active = [st for st in states if not st.done]
+        if not active:
+            break
+        frames = _build_frames(robot, path, active, p)
+        for st, fr in zip(active, frames, strict=True):
+            _optimise(robot, path, st, fr, p)
+    out = []
+    for st in states:
+        cost = SplineCost(st.t, robot.W, st.bc)
+        err, worst, _ = task_error(robot, path, cost, st.Q, p.mesh_factor)
+        out.append(DeformResult(st.t, st.Q, cost.value_and_grad(st.Q)[0], err, worst,
+                                st.residual, st.rounds, st.iterations, st.history,
+                                st.refinements, st.converged, st.message, st.bc, st.limit,
+                                st.cost_change))
+    return out
+
+
+def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+            per_interval: np.ndarray, p: DeformParams) -> None:
+    """Add a node in the middle of the intervals that carry most of eq. (14) (at least a
+    quarter of the worst interval's share), on the task (the spline there, projected)."""
+    worst = np.flatnonzero(per_interval >= 0.25 * per_interval.max())
+    room = p.max_nodes - len(st.t)
+    if room <= 0:
+        st.node_limit = True
+        return
+    worst = worst[np.argsort(-per_interval[worst])][:room]
+    worst.sort()
+    tm = 0.5 * (st.t[worst] + st.t[worst + 1])
+    qm, _ = newton_project(robot, path.x(tm), cost.values(st.Q, tm))
+    st.branches = {i + int(np.sum(worst < i)): b for i, b in st.branches.items()}
+    st.press = {(i + int(np.sum(worst < i)), side): n for (i, side), n in st.press.items()}
+    st.t = np.insert(st.t, worst + 1, tm)
+    st.Q = np.insert(st.Q, worst + 1, qm, axis=0)
+    st.reset(path)
+    st.refinements += 1
+    st.history.append(SplineCost(st.t, robot.W, st.bc).value_and_grad(st.Q)[0])
+
+
+def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
+              p: DeformParams) -> None:
+    """One round: L-BFGS-B on the current self-motions, then decide what comes next."""
+    cost = SplineCost(st.t, robot.W, st.bc)
+    var = np.flatnonzero(st.movable)
+    periodic = st.bc == "periodic"
+
+    def fun(uv: np.ndarray) -> tuple[float, np.ndarray]:
+        u = np.zeros(len(frame.lo))
+        u[var] = uv
+        Qu, T = frame.eval(u)
+        if periodic:
+            Qu[-1] = Qu[0]
+        G, dQ = cost.value_and_grad(Qu)
+        return G, np.einsum("ij,ij->i", dQ, T)[var]
+
+    def fgh(uv: np.ndarray):
+        """Value, gradient and exact Hessian in u:
+        ∂²G/∂u_a∂u_b = M_ab T_aᵀ W T_b + δ_ab (M Q W)_a · d²q_a/du_a²."""
+        u = np.zeros(len(frame.lo))
+        u[var] = uv
+        Qu, T, C = frame.eval(u, curvature=True)
+        if periodic:
+            Qu[-1], T[-1], C[-1] = Qu[0], 0.0, 0.0
+        G, dQ = cost.value_and_grad(Qu)
+        Mfull = cost.M_full
+        H = Mfull * (T @ robot.W @ T.T)
+        H[np.diag_indices_from(H)] += np.einsum("ij,ij->i", dQ, C)
+        g = np.einsum("ij,ij->i", dQ, T)
+        return G, g[var], H[np.ix_(var, var)]
+
+    if p.solver == "newton":
+        x_opt, nit, msg = projected_newton(fgh, np.zeros(len(var)), frame.lo[var],
+                                           frame.hi[var], gtol=p.gtol, max_iter=p.max_iter)
+        res = _Res(x_opt, nit, msg)
+    else:
+        res = minimize(fun, np.zeros(len(var)), jac=True, method="L-BFGS-B",
+                       bounds=list(zip(frame.lo[var], frame.hi[var], strict=True)),
+                       options={"maxiter": p.max_iter, "gtol": p.gtol, "ftol": 1e-16,
+                                "maxcor": 20})
+    st.iterations += int(res.nit)
+    st.rounds += 1
+    st.message = str(res.message)
+    u = np.zeros(len(st.t))
+    u[var] = res.x
+    Qn, _ = frame.eval(u)
+    if periodic:
+        Qn[-1] = Qn[0]
+    st.Q, _ = newton_project(robot, st.x, Qn)
+    st.history.append(cost.value_and_grad(st.Q)[0])
+    st.last_gain = st.history[-2] - st.history[-1]  # this round's decrease (same nodes)
+    low = res.x <= frame.lo[var] + p.bound_margin
+    high = res.x >= frame.hi[var] - p.bound_margin
+    at_bound = low | high
+    regular = np.array([i not in st.branches for i in var])
+    if np.any(at_bound):
+        st.span = p.span
+    elif np.any(regular):
+        # nodes moved little: the next round's self-motions need not reach as far
+        # (quantised to span / 2^j so that few trace batches of equal reach remain)
+        moved = float(np.abs(res.x[regular]).max())
+        level = np.clip(np.floor(np.log2(p.span / max(4 * moved, 1e-300))), 0, 3)
+        st.span = float(p.span / 2**level)
+    for j, i in enumerate(var):
+        if i in st.branches:
+            for side, hit in ((-1, low[j]), (1, high[j])):
+                st.press[(i, side)] = st.press.get((i, side), 0) + 1 if hit else 0
+    g = fun(res.x)[1]
+    st.residual = float(np.abs(g[~at_bound]).max()) if np.any(~at_bound) else 0.0
+    # First the discretisation: a spline that strays from the task lets the optimiser cut
+    # corners (and, across a hole of the solution surface, even change class), so nodes are
+    # added wherever eq. (14) is exceeded before anything else.
+    err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
+    if err > p.task_tol and st.rounds < p.max_rounds and not st.node_limit:
+        _refine(robot, path, st, cost, per, p)
+        if not st.node_limit:
+            return
+    stalled = st.last_gain <= p.stall_tol * abs(st.history[-1])
+    if np.any(at_bound) and st.rounds < p.max_rounds and not stalled:
+        return  # rebuild the self-motions around the new nodes and go on
+    if np.any(at_bound) and stalled:
+        # The optimum of this class lies on its boundary (typically a node pressing towards a
+        # bifurcation point, which it may approach but never reach): the cost has stopped
+        # moving, so this is the class's infimum to within stall_tol.
+        st.limit = True
+    st.converged = (not np.any(at_bound) or st.limit) and err <= p.task_tol
+    if st.node_limit and err > p.task_tol:
+        st.message = f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e}"
+    # Discretisation check: the optimum must not move when the nodes are doubled.  Insert a
+    # node in every interval and optimise again; accept once the cost changes by less than
+    # cost_tol (relative), else keep doubling (the last doubling's result is returned).
+    G = st.history[-1]
+    if (st.converged and p.cost_tol > 0 and st.doublings < p.max_doublings
+            and 2 * len(st.t) - 1 <= p.max_nodes and st.rounds < p.max_rounds
+            and (st.g_before_doubling is None
+                 or abs(G - st.g_before_doubling) > p.cost_tol * abs(G))):
+        st.g_before_doubling = G
+        st.doublings += 1
+        _refine(robot, path, st, cost, np.ones(len(st.t) - 1), p)
+        return
+    if st.g_before_doubling is not None:
+        st.cost_change = abs(G - st.g_before_doubling) / max(abs(G), 1e-300)
+    st.done = True
+
+
+def initial_nodes(t_path: np.ndarray, q_path: np.ndarray, qdot_path: np.ndarray,
+                  W: np.ndarray, t0: float, t1: float, *, density: float, min_nodes: int,
+                  max_step: float, max_nodes: int = 600) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (12): node times on [t0, t1] and the initial path's configurations there.
+
+    Nodes are equidistributed in the monitor s(t) = ∫ sqrt(1 + (‖q̇‖_W / v)²) dt, with v the
+    path's mean speed: evenly spaced in time where the path moves steadily, denser where it
+    moves fast (near bifurcation points initial paths can turn very quickly).  Their number
+    is the largest of ``min_nodes``, density × duration and W-arc length / ``max_step``.
+    """
+    from .jointpath import hermite
+
+    sp = hermite(t_path, q_path, qdot_path)
+    tt = np.linspace(t0, t1, 2001)
+    speed = np.sqrt(np.einsum("ni,ij,nj->n", sp.derivative()(tt), W, sp.derivative()(tt)))
+    dt = np.diff(tt)
+    arc = float(np.sum(0.5 * (speed[1:] + speed[:-1]) * dt))
+    v = max(arc / (t1 - t0), 1e-12)
+    mon = np.sqrt(1.0 + (speed / v) ** 2)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (mon[1:] + mon[:-1]) * dt)])
+    k = max(min_nodes, int(np.ceil(density * (t1 - t0))) + 1, int(np.ceil(arc / max_step)) + 1)
+    k = min(k, max_nodes)
+    ts = np.interp(np.linspace(0.0, s[-1], k), s, tt)
+    ts[0], ts[-1] = t0, t1
+    return ts, sp(ts)

@@ -1,0 +1,174 @@
+"""Path deformation (Section 6): exact cost, analytic derivatives, optimality, classes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.deform import (
+    DeformParams,
+    NodeBranch,
+    Problem,
+    SplineCost,
+    _build_frames,
+    _State,
+    deform,
+    deform_many,
+    node_spline,
+)
+from pipeline.segments import _measure, _problem
+
+from .conftest import segments, solution_space
+
+
+def test_spline_cost_is_exact_against_dense_quadrature(rng):
+    t = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 9)]))
+    Q = rng.normal(size=(len(t), 3))
+    W = np.array([[1.0, 0.2, 0.0], [0.2, 0.5, 0.1], [0.0, 0.1, 0.3]])  # full SPD weights
+    for bc in ("free", "periodic"):
+        Qb = Q.copy()
+        if bc == "periodic":
+            Qb[-1] = Qb[0]
+        G, _ = SplineCost(t, W, bc).value_and_grad(Qb)
+        v = node_spline(t, Qb, bc).derivative()
+        tt = np.linspace(0, 1, 400001)
+        dense = np.trapezoid(0.5 * np.einsum("ni,ij,nj->n", v(tt), W, v(tt)), tt)
+        assert G == pytest.approx(dense, rel=1e-8)
+
+
+def test_cost_gradient_in_node_values(rng):
+    t = np.linspace(0, 1, 12)
+    Q = rng.normal(size=(12, 3))
+    W = np.diag([1.0, 0.36, 0.0711])
+    c = SplineCost(t, W)
+    G, dQ = c.value_and_grad(Q)
+    h = 1e-6
+    for i, j in [(0, 0), (5, 1), (11, 2)]:
+        E = np.zeros_like(Q)
+        E[i, j] = h
+        fd = (c.value_and_grad(Q + E)[0] - c.value_and_grad(Q - E)[0]) / (2 * h)
+        assert dQ[i, j] == pytest.approx(fd, rel=1e-7, abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def c2_problem():
+    task, space = solution_space("task2")
+    recs, _ = segments("task2")
+    rec = next(r for r in recs if r.subtask == 1)
+    pr = _problem(space, rec, task.robot.W, 60, 12, 0.2)
+    return task, space, rec, pr
+
+
+def test_gradient_and_hessian_in_u_match_finite_differences(c2_problem):
+    task, _, _, pr = c2_problem
+    robot, path = task.robot, task.path
+    st = _State(pr.t, pr.q, pr.branches, "free")
+    st.span = 1.0
+    st.reset(path)
+    frame = _build_frames(robot, path, [st], DeformParams(span=1.0))[0]
+    cost = SplineCost(pr.t, robot.W)
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-0.2, 0.2, len(pr.t)) * np.minimum(frame.hi, -frame.lo) / 1.0
+
+    def parts(u):
+        Q, T, C = frame.eval(u, curvature=True)
+        G, dQ = cost.value_and_grad(Q)
+        g = np.einsum("ij,ij->i", dQ, T)
+        H = cost.M_full * (T @ robot.W @ T.T)
+        H[np.diag_indices_from(H)] += np.einsum("ij,ij->i", dQ, C)
+        return G, g, H
+
+    G, g, H = parts(u)
+    h = 1e-6
+    for i in (0, 3, len(u) // 2, len(u) - 1):
+        e = np.zeros_like(u)
+        e[i] = h
+        assert g[i] == pytest.approx((parts(u + e)[0] - parts(u - e)[0]) / (2 * h),
+                                     rel=1e-5, abs=1e-8)
+        col = (parts(u + e)[1] - parts(u - e)[1]) / (2 * h)
+        assert np.allclose(H[:, i], col, rtol=1e-4, atol=1e-5 * np.abs(H).max())
+
+
+def test_cost_never_increases_on_a_fixed_discretisation(c2_problem):
+    task, _, _, pr = c2_problem
+    p = DeformParams(task_tol=1.0, cost_tol=0.0)  # no refinement, no doubling
+    res = deform(task.robot, task.path, pr.t, pr.q, branches=pr.branches, params=p)
+    assert len(res.t) == len(pr.t)
+    assert np.all(np.diff(res.cost_history) <= 1e-12 * res.cost_history[0])
+    assert res.cost < res.cost_history[0]
+
+
+def test_doubling_the_nodes_changes_the_cost_by_less_than_1e6(c2_problem):
+    task, space, rec, _ = c2_problem
+    _, segs = segments("task2")
+    for seg in segs.segments[::3]:
+        r = seg.result
+        tm = 0.5 * (r.t[:-1] + r.t[1:])
+        t2 = np.sort(np.concatenate([r.t, tm]))
+        s = space.structure.subtasks[seg.subtask]
+        br = {}
+        if s.start is not None:
+            br[0] = NodeBranch(space.nodes[(s.index, seg.start_node)])
+        if s.end is not None:
+            br[len(t2) - 1] = NodeBranch(space.nodes[(s.index + 1, seg.end_node)])
+        q2 = r.spline()(t2)
+        again = deform_many(task.robot, task.path, [Problem(t2, q2, br)],
+                            DeformParams(cost_tol=0.0))[0]
+        assert abs(again.cost - r.cost) < 1e-6 * r.cost, (seg.label, again.cost, r.cost)
+
+
+@pytest.mark.parametrize("name", ["task2", "task3"])
+def test_segments_are_locally_optimal_and_stay_in_class(name):
+    task, space = solution_space(name)
+    recs, segs = segments(name)
+    assert segs.jumped == []  # including initial paths from samples next to bifurcations
+    assert all(np.isfinite(v) for v in segs.best.values())
+    for seg in segs.segments:
+        r = seg.result
+        assert r.converged
+        # projected first-order optimality at interior nodes: |∂G/∂u_i| ≤ 1e-5 max(1, G)
+        assert r.residual < 1e-5 * max(1.0, r.cost)
+        assert r.task_error < 1e-9  # eq. (14)
+        # free ends: q̇ W-orthogonal to the self-motion (|q̇ᵀWn̂|/‖q̇‖_W, to discretisation error)
+        assert seg.transversality < 0.1
+        assert _measure(task.robot, space, seg.subtask, r).edge == seg.edge
+        # the best segment of the class is below every initial path of the class
+        assert segs.best[(seg.subtask, seg.edge)] <= min(seg.initial_costs) + 1e-12
+
+
+def test_task2_segments_match_the_papers_structure():
+    """The C2 sub-task of Task 2: two locally optimal paths in some classes (Section 7.2.2)."""
+    _, segs = segments("task2")
+    c2 = [s for s in segs.segments if s.subtask == 1]
+    per_class = {}
+    for s in c2:
+        per_class.setdefault(s.edge, []).append(s.cost)
+    assert len(per_class) == 6
+    assert len(c2) >= 7 and max(len(v) for v in per_class.values()) >= 2
+
+
+def test_duplicates_are_merged():
+    _, segs = segments("task2")
+    assert any(len(s.sources) >= 2 for s in segs.segments)
+    for a in segs.segments:
+        for b in segs.segments:
+            if a is not b and (a.subtask, a.edge) == (b.subtask, b.edge):
+                from pipeline.segments import same_path
+                assert not (abs(a.cost - b.cost) <= 1e-6 * a.cost
+                            and same_path(a.result, b.result, 1e-3))
+
+
+def test_task2_discretisation_is_converged():
+    """Every Task 2 segment: doubling the nodes moved its cost by less than 1e-6."""
+    _, segs = segments("task2")
+    for seg in segs.segments:
+        assert seg.result.cost_change < 1e-6, seg.label
+
+
+@pytest.mark.xfail(strict=True, reason="Task 3 optima that end close to a bifurcation point "
+                   "converge slowly under node doubling (cost changes up to 1e-3 at 500 "
+                   "nodes); open in issue 4")
+def test_task3_discretisation_is_converged():
+    _, segs = segments("task3")
+    for seg in segs.segments:
+        assert seg.result.cost_change < 1e-6, seg.label
