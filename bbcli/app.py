@@ -113,6 +113,15 @@ def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_
             return fn(task, rd, force=force, jobs=jobs, progress=say)
 
 
+def _stage_command(fn: Callable, printer: Callable, target: str, run_dir: Path | None,
+                   force: bool, as_json: bool, jobs: int | None = None) -> None:
+    res = _run_stage(fn, target, run_dir, force, as_json, jobs)
+    if as_json:
+        print_json(res.summary)
+    else:
+        printer(res.summary, res.path, res.cached)
+
+
 def _print_plan(summary: dict, path: Path, cached: bool) -> None:
     how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
     typer.echo(f"plan     {path}  [{how}]")
@@ -138,11 +147,7 @@ def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = 
 
     Example:  bb roadmap tasks/general.yaml --json
     """
-    res = _run_stage(stages.run_roadmap, target, run_dir, force, as_json)
-    if as_json:
-        print_json(res.summary)
-    else:
-        _print_roadmap(res.summary, res.path, res.cached)
+    _stage_command(stages.run_roadmap, _print_roadmap, target, run_dir, force, as_json)
 
 
 @app.command("plan")
@@ -155,11 +160,7 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
 
     Example:  bb plan runs/general --jobs 2
     """
-    res = _run_stage(stages.run_plan, target, run_dir, force, as_json, jobs)
-    if as_json:
-        print_json(res.summary)
-    else:
-        _print_plan(res.summary, res.path, res.cached)
+    _stage_command(stages.run_plan, _print_plan, target, run_dir, force, as_json, jobs)
 
 
 def _print_deform(summary: dict, path: Path, cached: bool) -> None:
@@ -191,11 +192,7 @@ def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
     Example:  bb deform runs/task2 --json
     """
-    res = _run_stage(stages.run_deform, target, run_dir, force, as_json, jobs)
-    if as_json:
-        print_json(res.summary)
-    else:
-        _print_deform(res.summary, res.path, res.cached)
+    _stage_command(stages.run_deform, _print_deform, target, run_dir, force, as_json, jobs)
 
 
 @app.command("run")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -112,24 +113,49 @@ def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
     return out
 
 
+def _cached_or_run(task: Task, run_dir: Path, stage: str, force: bool,
+                   compute: Callable[[], tuple[Callable[[float], dict], dict]]) -> StageResult:
+    """Reuse a fresh artifact, or compute the stage and write its artifact atomically.
+
+    ``compute()`` returns a function elapsed -> summary and the data tree to store.
+    """
+    path = stage_path(run_dir, stage)
+    if stage in UPSTREAM:
+        _require(task, run_dir, UPSTREAM[stage])
+    prov = stage_provenance(task, run_dir, stage)
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, stage)
+        return StageResult(stage, path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    summarise, data = compute()
+    elapsed = time.perf_counter() - start
+    summary = summarise(elapsed)
+    artifacts.write_artifact(path, prov, params=task.stage_params(stage), summary=summary,
+                             data=data, elapsed_s=elapsed)
+    return StageResult(stage, path, {**summary, "cached": False}, False, elapsed)
+
+
+@contextmanager
+def _executor(jobs: int | None):
+    ex = make_executor("processes" if jobs != 1 else "serial", jobs)
+    try:
+        yield ex
+    finally:
+        ex.close()
+
+
 # -- Step 1 ------------------------------------------------------------------------------------
 
 
 def run_roadmap(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
                 progress: Progress | None = None) -> StageResult:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
-    path = stage_path(run_dir, "roadmap")
-    prov = stage_provenance(task, run_dir, "roadmap")
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "roadmap")
-        return StageResult("roadmap", path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    space = characterize(task, task.params["roadmap"], progress)
-    elapsed = time.perf_counter() - start
-    summary = roadmap_summary(space, elapsed)
-    artifacts.write_artifact(path, prov, params=task.stage_params("roadmap"), summary=summary,
-                             data=_roadmap_data(space), elapsed_s=elapsed)
-    return StageResult("roadmap", path, {**summary, "cached": False}, False, elapsed)
+
+    def compute():
+        space = characterize(task, task.params["roadmap"], progress)
+        return (lambda el: roadmap_summary(space, el)), _roadmap_data(space)
+
+    return _cached_or_run(task, run_dir, "roadmap", force, compute)
 
 
 def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
@@ -243,25 +269,15 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
 def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
              progress: Progress | None = None) -> StageResult:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
-    path = stage_path(run_dir, "plan")
-    _require(task, run_dir, "roadmap")
-    prov = stage_provenance(task, run_dir, "plan")
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "plan")
-        return StageResult("plan", path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    space = load_solution_space(task, run_dir)
-    executor = make_executor("processes" if jobs != 1 else "serial", jobs)
-    try:
-        net = plan_network(task, space, task.params["plan"], executor=executor,
-                           progress=progress)
-    finally:
-        executor.close()
-    elapsed = time.perf_counter() - start
-    summary = plan_summary(space, net, elapsed)
-    artifacts.write_artifact(path, prov, params=task.stage_params("plan"), summary=summary,
-                             data=_plan_data(net), elapsed_s=elapsed)
-    return StageResult("plan", path, {**summary, "cached": False}, False, elapsed)
+
+    def compute():
+        space = load_solution_space(task, run_dir)
+        with _executor(jobs) as ex:
+            net = plan_network(task, space, task.params["plan"], executor=ex,
+                               progress=progress)
+        return (lambda el: plan_summary(space, net, el)), _plan_data(net)
+
+    return _cached_or_run(task, run_dir, "plan", force, compute)
 
 
 def _require(task: Task, run_dir: Path, stage: str) -> None:
@@ -389,26 +405,16 @@ def load_records(run_dir: Path) -> list[PathRecord]:
 def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
                progress: Progress | None = None) -> StageResult:
     """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
-    path = stage_path(run_dir, "deform")
-    _require(task, run_dir, "plan")
-    prov = stage_provenance(task, run_dir, "deform")
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "deform")
-        return StageResult("deform", path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    space = load_solution_space(task, run_dir)
-    records = load_records(run_dir)
-    executor = make_executor("processes" if jobs != 1 else "serial", jobs)
-    try:
-        segs = deform_segments(task, space, records, task.params["deform"], executor=executor,
-                               progress=progress)
-    finally:
-        executor.close()
-    elapsed = time.perf_counter() - start
-    summary = deform_summary(space, segs, elapsed)
-    artifacts.write_artifact(path, prov, params=task.stage_params("deform"), summary=summary,
-                             data=_deform_data(space, segs), elapsed_s=elapsed)
-    return StageResult("deform", path, {**summary, "cached": False}, False, elapsed)
+
+    def compute():
+        space = load_solution_space(task, run_dir)
+        records = load_records(run_dir)
+        with _executor(jobs) as ex:
+            segs = deform_segments(task, space, records, task.params["deform"], executor=ex,
+                                   progress=progress)
+        return (lambda el: deform_summary(space, segs, el)), _deform_data(space, segs)
+
+    return _cached_or_run(task, run_dir, "deform", force, compute)
 
 
 def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> dict[str, Any]:
