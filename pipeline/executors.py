@@ -12,6 +12,8 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
+from threadpoolctl import threadpool_limits
+
 
 class Executor(Protocol):
     name: str
@@ -21,6 +23,15 @@ class Executor(Protocol):
             on_done: Callable[[int, int], None] | None = None) -> list[Any]: ...
 
     def close(self) -> None: ...
+
+
+def single_threaded_blas() -> None:
+    """Limit BLAS/LAPACK to one thread in this process.
+
+    The work is many small matrices; several processes each running a multi-threaded BLAS
+    oversubscribe the cores (measured: two processes were slower than one without this).
+    """
+    threadpool_limits(1)
 
 
 class SerialExecutor:
@@ -57,7 +68,8 @@ class ProcessExecutor:
         if len(items) <= 1 or self.workers == 1:
             return SerialExecutor().map(fn, items, on_done)
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                             initializer=single_threaded_blas)
         futures = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
         out: list[Any] = [None] * len(items)
         for n, fut in enumerate(as_completed(futures), start=1):

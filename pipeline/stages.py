@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from threadpoolctl import threadpool_limits
 
 from . import artifacts, homotopy, roadmap
 from .characterize import SolutionSpace, SubtaskLabels, characterize
@@ -137,9 +138,11 @@ def _cached_or_run(task: Task, run_dir: Path, stage: str, force: bool,
 
 @contextmanager
 def _executor(jobs: int | None):
+    """The executor for ``--jobs`` (this process single-threaded in BLAS, like the workers)."""
     ex = make_executor("processes" if jobs != 1 else "serial", jobs)
     try:
-        yield ex
+        with threadpool_limits(1):
+            yield ex
     finally:
         ex.close()
 
