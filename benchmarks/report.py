@@ -24,7 +24,32 @@ def main() -> None:
                      f"{s['homotopy_classes']:,} | {s['elapsed_s']:.2f} |")
     lines += ["", "The paper's general task (Section 7.3) has 4,556,250 homotopy classes; "
               "`general` reproduces that count with our own task path (the paper does not "
-              "publish its coordinates)."]
+              "publish its coordinates).", "",
+              "## Step 2: initial path network", "",
+              "| task | coverage | valid paths | attempts | failed | max task error | time [s] |",
+              "|---|---|---|---|---|---|---|"]
+    runs = sorted(p for p in args.runs.iterdir() if p.is_dir())
+    for run in runs:
+        if not (run / "network.h5").exists():
+            continue
+        s = artifacts.open_info(run / "network.h5", "plan").summary
+        lines.append(f"| {run.name} | {s['covered_classes']}/{s['total_classes']} | "
+                     f"{s['paths']} | {s['attempts']} | {s['failed']} | "
+                     f"{s['max_task_error']:.1e} | {s['elapsed_s']:.1f} |")
+    lines += ["", "## Step 3: locally optimal sub-task segments", "",
+              "| task | segments | classes with an optimum | per sub-task | max eq. (14) | "
+              "time [s] |", "|---|---|---|---|---|---|"]
+    for run in runs:
+        if not (run / "segments.h5").exists():
+            continue
+        s = artifacts.open_info(run / "segments.h5", "deform").summary
+        per = " ".join(f"{p['type']}:{p['segments']}" for p in s["per_subtask"])
+        lines.append(f"| {run.name} | {s['segments']} | {s['classes_covered']}/"
+                     f"{s['classes_total']} | {per} | {s['max_task_error']:.1e} | "
+                     f"{s['elapsed_s']:.1f} |")
+    lines += ["", "Task 2 (Section 7.2.2): the paper finds 8 locally optimal complete paths in 6 "
+              "classes; the table counts sub-task segments (its C2 sub-task: 8 in 6 classes). "
+              "Complete paths need Steps 4-5, not built yet."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
