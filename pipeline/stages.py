@@ -366,23 +366,8 @@ def _plan_data(net) -> dict[str, Any]:
     }
 
 
-@dataclass
-class StoredPath:
-    """A valid initial path as read back from ``network.h5``."""
-
-    subtask: int
-    edge: int
-    start_node: int
-    end_node: int
-    kind: str
-    cost: float
-    t: np.ndarray
-    q: np.ndarray
-    qdot: np.ndarray
-
-
-def load_network(run_dir: Path) -> list[StoredPath]:
-    """The valid initial paths of ``network.h5`` (input of Step 3)."""
+def load_network(run_dir: Path) -> list[PathRecord]:
+    """The valid initial paths of ``network.h5`` (Step 3's input)."""
     _, data = artifacts.read_data(stage_path(run_dir, "plan"), "plan")
     p = data["paths"]
     out = []
@@ -390,16 +375,10 @@ def load_network(run_dir: Path) -> list[StoredPath]:
         if status != "ok":
             continue
         a, n = int(p["offset"][i]), int(p["length"][i])
-        out.append(StoredPath(int(p["subtask"][i]), int(p["edge"][i]), int(p["start_node"][i]),
-                              int(p["end_node"][i]), p["kind"][i], float(p["cost"][i]),
-                              p["t"][a:a + n], p["q"][a:a + n], p["qdot"][a:a + n]))
+        out.append(PathRecord(int(p["subtask"][i]), int(p["edge"][i]), int(p["start_node"][i]),
+                              int(p["end_node"][i]), float(p["cost"][i]), p["t"][a:a + n],
+                              p["q"][a:a + n], p["qdot"][a:a + n]))
     return out
-
-
-def load_records(run_dir: Path) -> list[PathRecord]:
-    """Valid initial paths of ``network.h5`` as Step 3's input records."""
-    return [PathRecord(p.subtask, p.edge, p.start_node, p.end_node, p.cost, p.t, p.q, p.qdot)
-            for p in load_network(run_dir)]
 
 
 # -- Step 3 ------------------------------------------------------------------------------------
@@ -411,7 +390,7 @@ def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | No
 
     def compute():
         space = load_solution_space(task, run_dir)
-        records = load_records(run_dir)
+        records = load_network(run_dir)
         with _executor(jobs) as ex:
             segs = deform_segments(task, space, records, task.params["deform"], executor=ex,
                                    progress=progress)

@@ -335,3 +335,22 @@ def test_minimal_task_end_to_end(work):
     res = bb("inspect", str(run_dir / "roadmap.h5"), "--json")
     assert res.exit_code == 0
     assert json.loads(res.stdout)["summary"]["homotopy_classes"] == 6
+
+
+def test_run_all_stages_then_everything_is_cached(tmp_path):
+    """`bb run` on the smallest shipped task: Steps 1-3, then a second run reuses all."""
+    runner = CliRunner()
+    task = Path(__file__).resolve().parents[1] / "tasks" / "task1.yaml"
+    args = ["run", str(task), "--run-dir", str(tmp_path), "--json", "--jobs", "1"]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    out = json.loads(first.stdout)
+    assert set(out) >= {"roadmap", "plan", "deform"}
+    assert out["plan"]["coverage"] == 1.0
+    assert out["deform"]["classes_covered"] == out["deform"]["classes_total"] == 4
+    assert out["deform"]["jumped"] == 0
+    assert not any(s["cached"] for s in out.values())
+    second = json.loads(runner.invoke(app, args).stdout)
+    assert all(s["cached"] for s in second.values())
+    status = runner.invoke(app, ["status", str(tmp_path)])
+    assert "roadmap   fresh" in status.stdout and "deform    fresh" in status.stdout
