@@ -13,10 +13,11 @@ optimisation has one variable per node with simple bounds (eq. 13).
   ``span`` of arc length; a node at a coregular instant moves on its bifurcation branch, at
   most half way to the branch's end (the bifurcation point) per round, so the path can come
   arbitrarily close to the singularity but never cross it: no jump to another class.
-* Bounded L-BFGS-B.  When the optimum touches a bound, the self-motion paths are rebuilt
-  around the new nodes and the optimisation continues; then the task error of eq. (14) is
-  checked on a mesh 20× denser than the nodes, and nodes are added where it is largest
-  until it is below the tolerance.
+* Bounded projected Newton with the exact Hessian (scipy's L-BFGS-B as an option).  After
+  each round the task error of eq. (14) is checked on a mesh 20× denser than the nodes and
+  nodes are added where it is largest, before anything else; when the optimum touches a
+  bound, the self-motion paths are rebuilt around the new nodes and the optimisation goes
+  on; finally the nodes are doubled until the cost moves by less than ``cost_tol``.
 
 No I/O; every function takes arrays and returns a small result object.
 """
