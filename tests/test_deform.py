@@ -172,3 +172,28 @@ def test_task3_discretisation_is_converged():
     _, segs = segments("task3")
     for seg in segs.segments:
         assert seg.result.cost_change < 1e-6, seg.label
+
+
+def test_segments_do_not_depend_on_the_executor():
+    """Serial and two worker processes give the same segments, bit for bit."""
+    from dataclasses import replace as dc_replace
+
+    from pipeline.executors import make_executor
+    from pipeline.segments import PathRecord, deform_segments
+
+    from .conftest import network
+
+    task, space = solution_space("task1")
+    recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,
+                       p.cost, p.t, p.q, p.qdot) for p in network("task1").valid_paths()]
+    sp = dc_replace(task.params["deform"], batch=8)  # several work items
+    serial = deform_segments(task, space, recs, sp)
+    ex = make_executor("processes", 2)
+    try:
+        par = deform_segments(task, space, recs, sp, executor=ex)
+    finally:
+        ex.close()
+    assert [(s.subtask, s.edge) for s in serial.segments] == [
+        (s.subtask, s.edge) for s in par.segments]
+    for a, b in zip(serial.segments, par.segments, strict=True):
+        assert a.cost == b.cost and np.array_equal(a.result.q, b.result.q)
