@@ -43,6 +43,7 @@ class DeformParams:
 
     span: float = 2.0  # largest arc-length excursion of a node per round, each way (W-norm)
     trace_step: float = 0.04  # arc-length step of the node self-motion tracer
+    frame_tol: float = 1e-10  # Newton tolerance of those self-motions (final nodes: 1e-12)
     task_tol: float = 1e-9  # eq. (14): ∫ |x − f(q)|² dt allowed
     mesh_factor: int = 20  # eq. (14) mesh density relative to the nodes
     max_rounds: int = 30  # rebuilds (active bounds) plus refinements (task error)
@@ -263,7 +264,8 @@ def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
         n0 = robot.null_vector(q0)
         m = len(group)
         ps, qs, ts = trace_fixed(robot, np.concatenate([x0, x0]), np.concatenate([q0, q0]),
-                                 np.concatenate([n0, -n0]), step=step, length=reach)
+                                 np.concatenate([n0, -n0]), step=step, length=reach,
+                                 tol=p.frame_tol)
         for r, (si, i) in enumerate(group):
             fr = frames[si]
             fr.u[i] = np.concatenate([-ps[r + m, ::-1], ps[r, 1:]])
