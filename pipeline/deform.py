@@ -347,7 +347,6 @@ class _State:
 
     def reset(self, path: TaskPath) -> None:
         self._x = path.x(self.t)
-        self.cost = None
 
     span: float = 2.0
 

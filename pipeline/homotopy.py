@@ -23,9 +23,7 @@ from scipy.optimize import brentq
 
 from .robots import PlanarArm
 from .selfmotion import wrap
-from .structure import ConnectionConstraint
-
-_SIDES = {0: (3, 0), 1: (0, 1), 2: (1, 2), 3: (2, 3)}
+from .structure import VERTEX_SIDES, ConnectionConstraint
 
 
 def quadrilateral_sides(robot: PlanarArm, q: np.ndarray) -> np.ndarray:
@@ -39,22 +37,25 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def _constrained_sides(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray):
+    """The two sides the constraint keeps collinear, and the product of their lengths."""
+    s = quadrilateral_sides(robot, q)
+    a, b = VERTEX_SIDES[c.vertex]
+    va, vb = s[..., a, :], s[..., b, :]
+    return va, vb, np.linalg.norm(va, axis=-1) * np.linalg.norm(vb, axis=-1)
+
+
 def constraint_value(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """g(q): sine of the angle between the two constrained sides (zero on the constraint)."""
-    s = quadrilateral_sides(robot, q)
-    a, b = _SIDES[c.vertex]
-    va, vb = s[..., a, :], s[..., b, :]
-    return _cross(va, vb) / (np.linalg.norm(va, axis=-1) * np.linalg.norm(vb, axis=-1))
+    va, vb, norms = _constrained_sides(robot, c, q)
+    return _cross(va, vb) / norms
 
 
 def constraint_alignment(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """Cosine of the angle between the constrained sides times the wanted orientation (> 0 on
     the connection path; negative on the other collinear set, which is not a connection path)."""
-    s = quadrilateral_sides(robot, q)
-    a, b = _SIDES[c.vertex]
-    va, vb = s[..., a, :], s[..., b, :]
-    cos = (va * vb).sum(-1) / (np.linalg.norm(va, axis=-1) * np.linalg.norm(vb, axis=-1))
-    return c.orientation * cos
+    va, vb, norms = _constrained_sides(robot, c, q)
+    return c.orientation * (va * vb).sum(-1) / norms
 
 
 def triangle_orientation(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:

@@ -144,9 +144,6 @@ class Plan:
     status: list[str]
     reason: list[str]
 
-    @property
-    def ok(self) -> np.ndarray:
-        return np.array([s == "ok" for s in self.status])
 
 
 def bidirectional(

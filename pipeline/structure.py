@@ -37,7 +37,7 @@ from .task import TaskPath
 #   side 0 = link 1, side 1 = link 2, side 2 = link 3, side 3 = −x (end effector to base).
 VERTEX_NAMES = ("base", "joint 2", "joint 3", "end effector")
 # Merging vertex v makes its incoming side (v − 1) and outgoing side (v) collinear.
-_VERTEX_SIDES = {0: (3, 0), 1: (0, 1), 2: (1, 2), 3: (2, 3)}
+VERTEX_SIDES = {0: (3, 0), 1: (0, 1), 2: (1, 2), 3: (2, 3)}
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ def connection_constraint(
     """
     lengths = np.asarray(links, dtype=float)
     for vertex in range(4):
-        a, b = _VERTEX_SIDES[vertex]
+        a, b = VERTEX_SIDES[vertex]
         orientations = {c.side_signs[a] * c.side_signs[b] for c in bounding}
         if len(orientations) != 1:
             continue
@@ -229,7 +229,7 @@ def bounding_values(sheet: Sheet, coregular: tuple[CoregularValue, ...], *,
 def _triangle_sides(lengths: np.ndarray, vertex: int, orientation: int, r: np.ndarray):
     """Side lengths of the rigid triangle left after merging the sides at ``vertex``."""
     side = [lengths[0], lengths[1], lengths[2], r]
-    a, b = _VERTEX_SIDES[vertex]
+    a, b = VERTEX_SIDES[vertex]
     merged = np.abs(side[a] + orientation * side[b])
     rest = [side[i] for i in range(4) if i not in (a, b)]
     return merged, rest[0], rest[1]
