@@ -44,6 +44,14 @@ JobsOpt = Annotated[int | None, typer.Option("--jobs", "-j", min=1, help="Worker
                                              "are identical for any value.")]
 
 
+ExecutorOpt = Annotated[str, typer.Option(
+    "--executor", help="Where the work runs: processes (local pool, default), serial, or "
+    "dask (a Dask distributed cluster; see --scheduler). Results are identical for all.")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    "--scheduler", help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (with --executor "
+    "dask; without it a local cluster is started on 127.0.0.1).", metavar="tcp://HOST:PORT")]
+
+
 def _version(value: bool) -> None:
     if value:
         typer.echo(f"bb {__version__}")
@@ -105,17 +113,37 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
 
 
+def _check_executor(executor: str, scheduler: str | None) -> None:
+    from pipeline.errors import InputError
+    from pipeline.executors import EXECUTORS
+
+    if executor not in EXECUTORS:
+        fail(InputError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}"))
+    if scheduler is not None and executor != "dask":
+        fail(InputError("--scheduler", "only goes with --executor dask"))
+    if executor == "dask":
+        import importlib.util
+
+        if importlib.util.find_spec("distributed") is None:
+            fail(InputError("--executor", "dask needs dask[distributed]: pip install "
+                            "'bb[dask]' (make install does)"))
+
+
 def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_json: bool,
-               jobs: int | None = None):
+               jobs: int | None = None, executor: str = "processes",
+               scheduler: str | None = None):
+    _check_executor(executor, scheduler)
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            return fn(task, rd, force=force, jobs=jobs, progress=say)
+            return fn(task, rd, force=force, jobs=jobs, executor=executor, scheduler=scheduler,
+                      progress=say)
 
 
 def _stage_command(fn: Callable, printer: Callable, target: str, run_dir: Path | None,
-                   force: bool, as_json: bool, jobs: int | None = None) -> None:
-    res = _run_stage(fn, target, run_dir, force, as_json, jobs)
+                   force: bool, as_json: bool, jobs: int | None = None,
+                   executor: str = "processes", scheduler: str | None = None) -> None:
+    res = _run_stage(fn, target, run_dir, force, as_json, jobs, executor, scheduler)
     if as_json:
         print_json(res.summary)
     else:
@@ -152,7 +180,8 @@ def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = 
 
 @app.command("plan")
 def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
-             jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
+             jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
+             scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
     """Step 2: sample every bb-node, join start and end samples of every sub-task class with
     the bi-directional planner, measure each path's class (-> network.h5).
 
@@ -160,7 +189,8 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
 
     Example:  bb plan runs/general --jobs 2
     """
-    _stage_command(stages.run_plan, _print_plan, target, run_dir, force, as_json, jobs)
+    _stage_command(stages.run_plan, _print_plan, target, run_dir, force, as_json, jobs,
+                   executor, scheduler)
 
 
 def _print_deform(summary: dict, path: Path, cached: bool) -> None:
@@ -179,12 +209,10 @@ def _print_deform(summary: dict, path: Path, cached: bool) -> None:
                f"{summary['max_point_error']:.2e}   max residual {summary['max_residual']:.1e}")
 
 
-PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan, "deform": _print_deform}
-
-
 @app.command("deform")
 def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
-               jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
+               jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
+               scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
     """Step 3: deform every initial sub-task path into a locally optimal segment with free
     boundary conditions, merge duplicates, and record each class's best cost (-> segments.h5).
 
@@ -192,27 +220,135 @@ def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
     Example:  bb deform runs/task2 --json
     """
-    _stage_command(stages.run_deform, _print_deform, target, run_dir, force, as_json, jobs)
+    _stage_command(stages.run_deform, _print_deform, target, run_dir, force, as_json, jobs,
+                   executor, scheduler)
+
+
+def _print_refine(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"refine   {path}  [{how}]")
+    typer.echo(f"  kept sub-tasks   {summary['parity']}: {summary['kept_subtasks']} (best "
+               f"segment of each of {summary['kept_segments']} classes); joins needed: even "
+               f"{summary['joins_needed']['even']}, odd {summary['joins_needed']['odd']}")
+    typer.echo(f"  joins            {summary['joins_ok']}/{summary['joins']} planned "
+               f"({summary['planned_paths']} planned paths)")
+    for reason, n in summary["failures"].items():
+        typer.echo(f"    missing {n}: {reason}")
+    typer.echo(f"  complete classes {summary['joined_classes']:,} of "
+               f"{summary['homotopy_classes']:,} have a refined route")
+    typer.echo(f"  joints           position gap ≤ {summary['max_position_gap']:.1e} rad, "
+               f"velocity gap ≤ {summary['max_velocity_gap']:.3f} (relative; "
+               f"{summary['velocity_gaps_above_tol']} above {summary['velocity_tol']}), "
+               f"task error ≤ {summary['max_task_error']:.1e}")
+
+
+def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"optimize {path}  [{how}]")
+    typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
+    exact = "" if summary["promising_exact"] else "≥ "
+    typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "
+               f"first upper bound {summary['first_upper_bound']:.6g})")
+    typer.echo(f"  deformed         {summary['deformed_classes']:,} complete classes + "
+               f"{summary['block_deformations']:,} blocks for bounds (level "
+               f"{summary['block_level']}); sub-task bounds alone would need ≥ "
+               f"{summary['needed_with_subtask_bounds']:,}")
+    if summary["best_cost"] is None:
+        typer.echo("  best             none (no complete path could be built)")
+        return
+    typer.echo(f"  best cost        {summary['best_cost']:.8g}  (every other class is bounded "
+               f"below by ≥ {summary['stop_bound']:.6g} or deformed)")
+    typer.echo(f"  best class       {' '.join(summary['best_class'])}")
+    typer.echo(f"  max eq. (14)     {summary['max_task_error']:.2e}")
+    typer.echo("  ranking          " + ", ".join(
+        f"{r['rank']}: {r['cost']:.5f}" for r in summary["ranking"][:5]) + " …")
+
+
+PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan, "deform": _print_deform,
+            "refine": _print_refine, "optimize": _print_optimize}
+
+
+@app.command("refine")
+def refine_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+               jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
+               scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
+    """Step 4: keep the best segment of every class of every other sub-task and join them
+    with the bi-directional planner across the sub-tasks between (-> refined.h5).
+
+    Needs segments.h5 (run `bb deform` first, or `bb run`).
+
+    Example:  bb refine runs/general --json
+    """
+    _stage_command(stages.run_refine, _print_refine, target, run_dir, force, as_json, jobs,
+                   executor, scheduler)
+
+
+@app.command("optimize")
+def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
+                 jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
+                 scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
+    """Step 5: deform the cheapest refined route (first upper bound), tighten the lower bounds
+    with block optima, then deform classes in increasing lower bound until the next bound
+    exceeds the best cost (-> optimal.h5).  Checkpoints as it goes; an interrupted run
+    resumes where it stopped.
+
+    Needs refined.h5 (run `bb refine` first, or `bb run`).
+
+    Example:  bb optimize runs/general --executor dask
+    """
+    _stage_command(stages.run_optimize, _print_optimize, target, run_dir, force, as_json, jobs,
+                   executor, scheduler)
 
 
 @app.command("run")
 def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
-            jobs: JobsOpt = None, as_json: JsonOpt = False) -> None:
-    """Run every stale stage in order, skipping fresh ones, and print a summary.
+            jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
+            scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
+    """Run all five stages in order, skipping fresh ones, and print a summary.
+
+    --json prints the optimize summary's headline figures (homotopy_classes,
+    promising_classes, deformed_classes, best_cost, best_class, max_task_error, stage_times,
+    elapsed_s) and every stage's own summary under "stages".
 
     Example:  bb run tasks/task2.yaml
     """
+    import time
+
+    _check_executor(executor, scheduler)
     results = {}
+    start = time.perf_counter()
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            for name, fn in stages.IMPLEMENTED.items():
-                results[name] = fn(task, rd, force=force, jobs=jobs, progress=say)
+            for n, (name, fn) in enumerate(stages.IMPLEMENTED.items(), start=1):
+                def tagged(msg: str, n: int = n, name: str = name) -> None:
+                    say(f"[{n}/5 {name}] {msg}")
+
+                tagged("starting")
+                results[name] = fn(task, rd, force=force, jobs=jobs, executor=executor,
+                                   scheduler=scheduler, progress=tagged)
+    elapsed = time.perf_counter() - start
+    opt = results["optimize"].summary
+    times = {name: (0.0 if r.cached else round(r.elapsed_s, 3)) for name, r in results.items()}
+    head = {key: opt.get(key) for key in ("homotopy_classes", "promising_classes",
+                                          "deformed_classes", "block_deformations",
+                                          "best_cost", "best_class", "max_task_error")}
+    head.update(stage_times=times, cached=[n for n, r in results.items() if r.cached],
+                elapsed_s=round(elapsed, 3))
     if as_json:
-        print_json({name: r.summary for name, r in results.items()})
+        print_json({**head, "stages": {name: r.summary for name, r in results.items()}})
         return
     for name, r in results.items():
         PRINTERS[name](r.summary, r.path, r.cached)
+    typer.echo("")
+    typer.echo(f"summary  {rd}")
+    typer.echo(f"  classes {opt['homotopy_classes']:,}   promising {opt['promising_classes']:,}"
+               f"   deformed {opt['deformed_classes']:,} (+{opt['block_deformations']} blocks)")
+    if opt["best_cost"] is not None:
+        typer.echo(f"  best cost {opt['best_cost']:.8g}   class {' '.join(opt['best_class'])}")
+    typer.echo("  time    " + "   ".join(
+        f"{n} {'cached' if results[n].cached else f'{t:.1f} s'}" for n, t in times.items())
+        + f"   total {elapsed:.1f} s")
 
 
 @app.command("status")

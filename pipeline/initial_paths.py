@@ -22,7 +22,7 @@ class are kept as ``unclassified`` (never as an edge).  No I/O here.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -134,14 +134,22 @@ def _endpoint_samples(task: Task, space: SolutionSpace, samples, k: int, u: int,
 
 def build_attempts(task: Task, space: SolutionSpace,
                    samples: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
-                   params: PlanParams) -> list[Attempt]:
-    """Every attempt of Step 2, in a deterministic order (direct ones, then guided ones)."""
+                   params: PlanParams, subtasks: Collection[int] | None = None
+                   ) -> list[Attempt]:
+    """Every attempt of Step 2, in a deterministic order (direct ones, then guided ones).
+
+    ``samples`` maps each bb-node (layer, index) to the configurations paths start or end at;
+    ``subtasks`` restricts the planning to some sub-tasks (Step 4 plans every other one,
+    between the ends of locally optimal segments).
+    """
     robot, path = task.robot, task.path
     subs = space.structure.subtasks
     attempts: list[Attempt] = []
     guided: list[Attempt] = []
     for s in subs:
         k = s.index
+        if subtasks is not None and k not in subtasks:
+            continue
         edges = sorted(((u, v, key, d) for u, v, key, d in space.graph.edges(keys=True, data=True)
                         if d["subtask"] == k), key=lambda e: e[2])
         for u, v in sorted({(e[0][1], e[1][1]) for e in edges}):
@@ -159,7 +167,8 @@ def build_attempts(task: Task, space: SolutionSpace,
                     guided.append(Attempt(k, eu[1], i, ev[1], j, f"guided {d['label']}",
                                           key[1], [(s.t0, qa), (s.t1, qb)]))
     if guided:
-        frames = build_frames(robot, path, list(subs),
+        frames = build_frames(robot, path, [s for s in subs if s.kind == "C" and (
+                                  subtasks is None or s.index in subtasks)],
                               {k: lab.a_solution for k, lab in space.labels.items()},
                               params.guides, params.guide_step)
         _guide(task, space, frames, guided, params)

@@ -98,8 +98,55 @@ class DeformStageParams:
     """Deformations run together (self-motions traced in one batch; one executor item)."""
 
 
+@dataclass(frozen=True)
+class RefineParams:
+    """Step 4: joining the segments of every other sub-task into complete paths."""
+
+    parity: str = "auto"
+    """Which sub-tasks keep their Step 3 segments: even, odd, or auto (the parity whose
+    joins need fewer planned paths)."""
+    direct: bool = True
+    """Also try the paper's direct bi-directional plan between two segments (besides the
+    class-guided plans), and keep whichever is cheaper."""
+    velocity_tol: float = 0.1
+    """Largest velocity gap at a joint, relative to the speed there, before it is reported
+    (segments whose free end presses on a bifurcation point's margin are not exactly
+    transversal, so their end velocity differs from the planner's q̇_N = 0)."""
+
+
+@dataclass(frozen=True)
+class OptimizeParams:
+    """Step 5: bounds, ordered search and complete-path deformation."""
+
+    batch: int = 16
+    """Classes deformed per round of the ordered search; the upper bound is updated between
+    rounds.  Fixed (not tied to the number of workers) so results never depend on them."""
+    item_size: int = 4
+    """Deformations per work item (traced together in one batch; one executor task)."""
+    block_levels: int = 3
+    """Tighter lower bounds: free-boundary optima of blocks of 2, 4, … (2^levels) consecutive
+    sub-tasks, each block computed only where it can still matter; 0 = the paper's sub-task
+    bounds alone."""
+    ranking: int = 20
+    """Locally optimal complete paths listed in the ranking."""
+    polish: int = 3
+    """The best this-many complete optima are re-deformed with doubled nodes (the search uses
+    the undoubled optimum, whose cost is already a valid upper bound: it is a real path)."""
+    count_limit: int = 2_000_000
+    """Enumerate at most this many classes when counting the promising ones."""
+    nodes_per_unit_time: float = 60.0
+    """Node density of a complete path's initial discretisation (eq. 12)."""
+    min_nodes: int = 8
+    """Fewest nodes per sub-task of a complete path."""
+    max_node_step: float = 0.2
+    """Largest W-arc length between two initial nodes of a complete path."""
+    samples: int = 2001
+    """Dense samples of the best path stored in optimal.h5 (t, q, q̇, x, cost rate)."""
+
+
 STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams,
-                                 "deform": DeformStageParams}
+                                 "deform": DeformStageParams, "refine": RefineParams,
+                                 "optimize": OptimizeParams}
 
 
 def _coerce(stage: str, cls: type, values: Any) -> Any:
@@ -130,11 +177,14 @@ def _coerce(stage: str, cls: type, values: Any) -> Any:
             raise InputError(f"params.{stage}.{key}", f"must be {kind.__name__}, got {value!r}")
         if key == "solver" and value not in ("newton", "lbfgsb"):
             raise InputError(f"params.{stage}.{key}", f"must be newton or lbfgsb, got {value!r}")
+        if key == "parity" and value not in ("auto", "even", "odd"):
+            raise InputError(f"params.{stage}.{key}", f"must be auto, even or odd, got {value!r}")
         if key == "mesh_factor" and value < 20:
             raise InputError(f"params.{stage}.{key}", f"must be at least 20, got {value!r}")
         if key == "samples_per_node" and value < 3:
             raise InputError(f"params.{stage}.{key}", f"must be at least 3, got {value!r}")
-        if isinstance(value, int | float) and not isinstance(value, bool) and value <= 0:
+        if isinstance(value, int | float) and not isinstance(value, bool) and value <= 0 and (
+                key != "block_levels" or value < 0):
             raise InputError(f"params.{stage}.{key}", f"must be positive, got {value!r}")
         out[key] = value
     return cls(**out)

@@ -7,6 +7,8 @@ parameters, upstream hash and schema version) it is reused and nothing is recomp
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -24,8 +26,10 @@ from .characterize import SolutionSpace, SubtaskLabels, characterize
 from .errors import InputError
 from .executors import make_executor
 from .initial_paths import plan_network
+from .optimize import Deformed, OptimizeResult, optimize
 from .params import params_dict
-from .segments import PathRecord, SegmentSet, deform_segments
+from .refine import Join, KeptSegment, RefinedNetwork, joined_classes, refine_network
+from .segments import PathRecord, SegmentSet, deform_params, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
 from .task import Task, load_task
@@ -137,9 +141,10 @@ def _cached_or_run(task: Task, run_dir: Path, stage: str, force: bool,
 
 
 @contextmanager
-def _executor(jobs: int | None):
-    """The executor for ``--jobs`` (this process single-threaded in BLAS, like the workers)."""
-    ex = make_executor("processes" if jobs != 1 else "serial", jobs)
+def _executor(jobs: int | None, kind: str = "processes", scheduler: str | None = None):
+    """The executor for ``--executor``/``--jobs`` (this process single-threaded in BLAS, like
+    the workers)."""
+    ex = make_executor(kind, jobs, scheduler=scheduler)
     try:
         with threadpool_limits(1):
             yield ex
@@ -151,6 +156,7 @@ def _executor(jobs: int | None):
 
 
 def run_roadmap(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+                executor: str = "processes", scheduler: str | None = None,
                 progress: Progress | None = None) -> StageResult:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
 
@@ -270,12 +276,13 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
 
 
 def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+             executor: str = "processes", scheduler: str | None = None,
              progress: Progress | None = None) -> StageResult:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
 
     def compute():
         space = load_solution_space(task, run_dir)
-        with _executor(jobs) as ex:
+        with _executor(jobs, executor, scheduler) as ex:
             net = plan_network(task, space, task.params["plan"], executor=ex,
                                progress=progress)
         return (lambda el: plan_summary(space, net, el)), _plan_data(net)
@@ -385,13 +392,14 @@ def load_network(run_dir: Path) -> list[PathRecord]:
 
 
 def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+               executor: str = "processes", scheduler: str | None = None,
                progress: Progress | None = None) -> StageResult:
     """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
 
     def compute():
         space = load_solution_space(task, run_dir)
         records = load_network(run_dir)
-        with _executor(jobs) as ex:
+        with _executor(jobs, executor, scheduler) as ex:
             segs = deform_segments(task, space, records, task.params["deform"], executor=ex,
                                    progress=progress)
         return (lambda el: deform_summary(space, segs, el)), _deform_data(space, segs)
@@ -406,7 +414,7 @@ def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> di
         keys = [k for k in segs.best if k[0] == s.index]
         n = sum(1 for g in segs.segments if g.subtask == s.index)
         per_subtask.append({"subtask": s.index, "type": s.type_name, "segments": n,
-                            "classes_covered": sum(np.isfinite(segs.best[k]) for k in keys),
+                            "classes_covered": int(sum(np.isfinite(segs.best[k]) for k in keys)),
                             "classes": len(keys)})
     res = [g.result for g in segs.segments]
     return {
@@ -485,7 +493,360 @@ def load_segments(run_dir: Path) -> tuple[list[dict], dict[tuple[int, int], floa
     return out, best
 
 
-IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan, "deform": run_deform}
+def load_step2_samples(run_dir: Path) -> dict[tuple[int, int], np.ndarray]:
+    """The node samples of ``network.h5`` ((layer, node) -> configurations)."""
+    _, data = artifacts.read_data(stage_path(run_dir, "plan"), "plan")
+    out = {}
+    for name, rec in data["samples"].items():
+        layer, i = name[1:].split("_")
+        out[(int(layer), int(i))] = np.asarray(rec["q"])
+    return out
+
+
+# -- Step 4 ------------------------------------------------------------------------------------
+
+
+def run_refine(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+               executor: str = "processes", scheduler: str | None = None,
+               progress: Progress | None = None) -> StageResult:
+    """Step 4: the refined path network -> ``refined.h5``."""
+
+    def compute():
+        space = load_solution_space(task, run_dir)
+        segments, best = load_segments(run_dir)
+        samples = load_step2_samples(run_dir)
+        with _executor(jobs, executor, scheduler) as ex:
+            net = refine_network(task, space, segments, best, samples, task.params["plan"],
+                                 task.params["refine"], executor=ex, progress=progress)
+        return (lambda el: refine_summary(space, net, el)), _refine_data(space, net)
+
+    return _cached_or_run(task, run_dir, "refine", force, compute)
+
+
+def refine_summary(space: SolutionSpace, net: RefinedNetwork, elapsed: float) -> dict[str, Any]:
+    from collections import Counter
+
+    joins = list(net.joins.values())
+    ok = [j for j in joins if j.ok]
+    K = len(space.structure.subtasks)
+    return {
+        "parity": "even" if net.parity == 0 else "odd",
+        "kept_subtasks": [k for k in range(K) if net.is_kept(k)],
+        "joined_subtasks": [k for k in range(K) if not net.is_kept(k)],
+        "joins_needed": {"even": net.triples[0], "odd": net.triples[1]},
+        "planned_paths": net.attempts,
+        "joins": len(joins),
+        "joins_ok": len(ok),
+        "joins_failed": len(joins) - len(ok),
+        "failures": dict(Counter(j.reason for j in joins if not j.ok)),
+        "kept_segments": len(net.kept),
+        "homotopy_classes": int(space.homotopy_classes),
+        "joined_classes": joined_classes(space, net),
+        "max_position_gap": max((j.gap_q for j in ok), default=0.0),
+        "max_velocity_gap": max((j.gap_qdot for j in ok), default=0.0),
+        "velocity_tol": net.velocity_tol,
+        "velocity_gaps_above_tol": sum(1 for j in ok if j.gap_qdot > net.velocity_tol),
+        "max_task_error": max((j.task_error for j in ok), default=0.0),
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _refine_data(space: SolutionSpace, net: RefinedNetwork) -> dict[str, Any]:
+    kept = [net.kept[k] for k in sorted(net.kept)]
+    joins = [net.joins[k] for k in sorted(net.joins)]
+    offsets, ts, qs, vs, n = [], [], [], [], 0
+    for j in joins:
+        if not j.ok:
+            offsets.append(-1)
+            continue
+        offsets.append(n)
+        n += len(j.t)
+        ts.append(j.t)
+        qs.append(j.q)
+        vs.append(j.qdot)
+    return {
+        "kept": {
+            "subtask": np.array([g.subtask for g in kept], dtype=int),
+            "edge": np.array([g.edge for g in kept], dtype=int),
+            "cost": np.array([g.cost for g in kept]),
+            "units": "the best segment of each kept class, stored in segments.h5",
+        },
+        "joins": {
+            "subtask": np.array([j.subtask for j in joins], dtype=int),
+            "prev_edge": np.array([j.prev_edge for j in joins], dtype=int),
+            "edge": np.array([j.edge for j in joins], dtype=int),
+            "next_edge": np.array([j.next_edge for j in joins], dtype=int),
+            "status": [j.status for j in joins] or ["-"],
+            "reason": [j.reason or "-" for j in joins] or ["-"],
+            "kind": [j.kind or "-" for j in joins] or ["-"],
+            "cost": np.array([j.cost for j in joins]),
+            "task_error": np.array([j.task_error for j in joins]),
+            "gap_q": np.array([j.gap_q for j in joins]),
+            "gap_qdot": np.array([j.gap_qdot for j in joins]),
+            "offset": np.array(offsets, dtype=np.int64),
+            "length": np.array([0 if j.t is None else len(j.t) for j in joins], dtype=np.int64),
+            "t": np.concatenate(ts) if ts else np.zeros(0),
+            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
+            "qdot": np.concatenate(vs) if vs else np.zeros((0, 3)),
+            "units": "a join of sub-task j runs from the end of the best segment of class "
+                     "prev_edge (sub-task j-1) to the start of the best segment of next_edge "
+                     "(sub-task j+1); -1: a free task endpoint; t, q [rad], qdot",
+        },
+        "mapping": {
+            "parity": net.parity,
+            "rule": "complete class (e_0..e_K-1) -> refined route: kept k (k % 2 == parity): "
+                    "best segment of (k, e_k); joined j: the join (j, e_j-1, e_j, e_j+1)",
+        },
+    }
+
+
+def load_refined(task: Task, space: SolutionSpace, run_dir: Path) -> RefinedNetwork:
+    """Rebuild Step 4's refined network from ``refined.h5`` and ``segments.h5``."""
+    info, data = artifacts.read_data(stage_path(run_dir, "refine"), "refine")
+    segments, best = load_segments(run_dir)
+    parity = int(data["mapping"]["parity"])
+    kept = {}
+    for g in segments:
+        key = (g["subtask"], g["edge"])
+        if g["subtask"] % 2 == parity and g["cost"] == best.get(key) and key not in kept:
+            kept[key] = KeptSegment(g["subtask"], g["edge"], g["start_node"], g["end_node"],
+                                    g["cost"], np.asarray(g["t"]), np.asarray(g["q"]))
+    J = data["joins"]
+    joins = {}
+    for i in range(len(J["cost"])):
+        a, n = int(J["offset"][i]), int(J["length"][i])
+        ok = J["status"][i] == "ok"
+        j = Join(int(J["subtask"][i]), int(J["prev_edge"][i]), int(J["edge"][i]),
+                 int(J["next_edge"][i]), J["status"][i],
+                 "" if J["reason"][i] == "-" else J["reason"][i], J["kind"][i],
+                 J["t"][a:a + n] if ok else None, J["q"][a:a + n] if ok else None,
+                 J["qdot"][a:a + n] if ok else None, float(J["cost"][i]),
+                 float(J["task_error"][i]), float(J["gap_q"][i]), float(J["gap_qdot"][i]))
+        joins[j.key] = j
+    s = info.summary
+    return RefinedNetwork(parity, kept, joins, {0: s["joins_needed"]["even"],
+                                                1: s["joins_needed"]["odd"]},
+                          s["planned_paths"], s["velocity_tol"])
+
+
+# -- Step 5 ------------------------------------------------------------------------------------
+
+
+def checkpoint_path(run_dir: Path) -> Path:
+    return Path(run_dir) / "optimal.checkpoint.h5"
+
+
+def _deformed_data(items: list[Deformed]) -> dict[str, Any]:
+    """Deformed paths as flat arrays (nodes concatenated, offsets per path)."""
+    offsets, ts, qs, n = [], [], [], 0
+    for d in items:
+        offsets.append(n)
+        n += len(d.t)
+        ts.append(d.t)
+        qs.append(d.q)
+    return {
+        "key": [json.dumps(list(d.key)) for d in items] or ["-"],
+        "cost": np.array([d.cost for d in items]),
+        "initial_cost": np.array([d.initial_cost for d in items]),
+        "task_error": np.array([d.task_error for d in items]),
+        "residual": np.array([d.residual for d in items]),
+        "converged": np.array([d.converged for d in items], dtype=bool),
+        "measured": [json.dumps(list(d.measured)) for d in items] or ["-"],
+        "bc": [d.bc for d in items] or ["-"],
+        "offset": np.array(offsets, dtype=np.int64),
+        "length": np.array([len(d.t) for d in items], dtype=np.int64),
+        "t": np.concatenate(ts) if ts else np.zeros(0),
+        "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
+        "units": "key: [\"class\", e_0..] complete class, [\"block\", k, e_k..] block class, "
+                 "[\"polish\", ..] node-doubled re-deformation; t, q: spline nodes [rad]",
+    }
+
+
+def _read_deformed(g: dict[str, Any]) -> dict[tuple, Deformed]:
+    out = {}
+    for i in range(len(g["cost"])):
+        a, n = int(g["offset"][i]), int(g["length"][i])
+        key = tuple(json.loads(g["key"][i]))
+        out[key] = Deformed(key, np.asarray(g["t"][a:a + n]), np.asarray(g["q"][a:a + n]),
+                            float(g["cost"][i]), float(g["initial_cost"][i]),
+                            float(g["task_error"][i]), float(g["residual"][i]),
+                            bool(g["converged"][i]), tuple(json.loads(g["measured"][i])),
+                            str(g["bc"][i]))
+    return out
+
+
+def load_checkpoint(run_dir: Path, prov: artifacts.Provenance) -> dict[tuple, Deformed]:
+    """Deformations finished by an interrupted ``bb optimize`` with the same inputs."""
+    path = checkpoint_path(run_dir)
+    try:
+        info, data = artifacts.read_data(path, "optimize")
+    except Exception:
+        return {}
+    if info.input_hash != prov.input_hash:
+        return {}
+    return _read_deformed(data["deformed"])
+
+
+def run_optimize(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
+                 executor: str = "processes", scheduler: str | None = None,
+                 progress: Progress | None = None) -> StageResult:
+    """Step 5: bounds, ordered search and the globally optimal path -> ``optimal.h5``.
+
+    Finished deformations are checkpointed to ``optimal.checkpoint.h5`` (atomically, at most
+    every ``BB_CHECKPOINT_EVERY_S`` seconds, default 2); a rerun with the same inputs resumes
+    from it.  ``BB_EXIT_AFTER_CHECKPOINTS=N`` ends the process abruptly after the N-th
+    checkpoint (no clean-up, like a kill): the resume test uses it."""
+    say = progress or (lambda _m: None)
+    checkpoint_every_s = float(os.environ.get("BB_CHECKPOINT_EVERY_S", "2"))
+    exit_after = int(os.environ.get("BB_EXIT_AFTER_CHECKPOINTS", "0"))
+    written = [0]
+
+    def compute():
+        space = load_solution_space(task, run_dir)
+        net = load_refined(task, space, run_dir)
+        _, best = load_segments(run_dir)
+        prov = stage_provenance(task, run_dir, "optimize")
+        done = {} if force else load_checkpoint(run_dir, prov)
+        if done:
+            say(f"resuming: {len(done)} deformations from {checkpoint_path(run_dir).name}")
+        last = [time.perf_counter()]
+
+        def save(items: dict, final: bool = False) -> None:
+            if not final and time.perf_counter() - last[0] < checkpoint_every_s:
+                return
+            artifacts.write_artifact(checkpoint_path(run_dir), prov,
+                                     params=task.stage_params("optimize"),
+                                     summary={"checkpoint": True, "deformations": len(items)},
+                                     data={"deformed": _deformed_data(list(items.values()))},
+                                     elapsed_s=0.0)
+            last[0] = time.perf_counter()
+            written[0] += 1
+            if exit_after and written[0] >= exit_after:
+                os._exit(137)
+
+        with _executor(jobs, executor, scheduler) as ex:
+            res = optimize(task, space, net, best, deform_params(task.params["deform"]),
+                           task.params["optimize"], executor=ex, done=done, checkpoint=save,
+                           progress=progress)
+        summary = lambda el: optimize_summary(task, space, res, run_dir, el)  # noqa: E731
+        return summary, _optimize_data(task, space, res)
+
+    out = _cached_or_run(task, run_dir, "optimize", force, compute)
+    if not out.cached:
+        checkpoint_path(run_dir).unlink(missing_ok=True)
+    return out
+
+
+def _labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
+    lab = {key: d["label"] for _, _, key, d in space.graph.edges(keys=True, data=True)}
+    return [lab[(k, e)] for k, e in enumerate(route)]
+
+
+def stage_times(run_dir: Path) -> dict[str, float]:
+    """Compute time of every stage whose artifact exists (from its metadata)."""
+    out = {}
+    for stage in STAGES:
+        try:
+            out[stage] = round(artifacts.open_info(stage_path(run_dir, stage), stage).elapsed_s,
+                               3)
+        except Exception:
+            continue
+    return out
+
+
+def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_dir: Path,
+                     elapsed: float) -> dict[str, Any]:
+    complete = res.complete()
+    blocks = sum(1 for k in res.deformed if k[0] == "block")
+    deformed = sum(1 for k in res.deformed if k[0] == "class")
+    best = res.best
+    ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
+                "certain": bool(d.cost <= res.stop_bound)}
+               for i, d in enumerate(complete[:task.params["optimize"].ranking])]
+    times = stage_times(run_dir)
+    times["optimize"] = round(elapsed, 3)
+    return {
+        "homotopy_classes": res.homotopy_classes,
+        "first_upper_bound": res.first_upper_bound,
+        "promising_classes": res.promising,
+        "promising_exact": res.promising_exact,
+        "deformed_classes": deformed,
+        "block_deformations": blocks,
+        "block_level": res.block_level,
+        "needed_with_subtask_bounds": res.needed_with_subtask_bounds,
+        "deformations_saved": res.needed_with_subtask_bounds - deformed - blocks,
+        "search_rounds": max(len(res.upper_bounds) - 1, 0),
+        "stop_bound": res.stop_bound,
+        "best_cost": best.cost if best else None,
+        "best_class": _labels(space, best.key[1:]) if best else None,
+        "best_class_numbers": list(best.key[1:]) if best else None,
+        "best_nodes": len(best.t) if best else 0,
+        "left_class": sum(1 for d in complete if not d.in_class) + sum(
+            1 for k, d in res.deformed.items() if k[0] == "class" and not d.in_class),
+        "unbuildable_promising": len(res.unbuildable),
+        "max_task_error": max((d.task_error for d in complete), default=0.0),
+        "bound_checks": res.bound_checks,
+        "resumed_deformations": res.resumed,
+        "ranking": ranking,
+        "stage_times": times,
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
+    robot, p = task.robot, task.params["optimize"]
+    out: dict[str, Any] = {}
+    complete = res.complete()
+    if res.best is not None:
+        b = res.best
+        sp = b.spline()
+        tt = np.linspace(b.t[0], b.t[-1], p.samples)
+        q, v = sp(tt), sp.derivative()(tt)
+        out["best"] = {
+            "class": np.array(b.key[1:], dtype=int), "labels": _labels(space, b.key[1:]),
+            "cost": b.cost, "task_error": b.task_error,
+            "nodes_t": b.t, "nodes_q": b.q, "spline_x": sp.x, "spline_c": sp.c,
+            "t": tt, "q": q, "qdot": v, "x": robot.fk(q),
+            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, robot.W, v),
+            "units": "t normalised; q [rad] (covering space); qdot [rad per unit t]; x [m]; "
+                     "cost_rate = ½ q̇ᵀ W q̇; spline_c: scipy PPoly coefficients (4, k-1, 3) "
+                     "on breakpoints spline_x",
+        }
+    ranked = complete[:p.ranking]
+    out["ranking"] = {
+        "cost": np.array([d.cost for d in ranked]),
+        "class": np.array([d.key[1:] for d in ranked], dtype=int).reshape(len(ranked), -1),
+        "labels": [" ".join(_labels(space, d.key[1:])) for d in ranked] or ["-"],
+        "initial_cost": np.array([d.initial_cost for d in ranked]),
+        "certain": np.array([d.cost <= res.stop_bound for d in ranked], dtype=bool),
+        "units": "certain: no undeformed class can rank above this one",
+    }
+    out["search"] = {
+        "lower_bound": np.array([o[0] for o in res.order]),
+        "subtask_lower_bound": np.array([o[1] for o in res.order]),
+        "class": np.array([o[2] for o in res.order], dtype=int).reshape(len(res.order), -1),
+        "upper_bounds": np.array(res.upper_bounds),
+        "stop_bound": res.stop_bound, "first_upper_bound": res.first_upper_bound,
+        "units": "classes in the order the search took them (bound of the search, sub-task "
+                 "bound); upper_bounds after each round",
+    }
+    keys = sorted(res.block_bounds)
+    out["block_bounds"] = {
+        "key": [json.dumps(list(k)) for k in keys] or ["-"],
+        "cost": np.array([res.block_bounds[k] for k in keys]),
+        "units": "key: [first sub-task, edge numbers…]; cost: free-boundary block optimum",
+    }
+    out["deformed"] = _deformed_data([d for k, d in sorted(res.deformed.items(),
+                                                            key=lambda e: str(e[0]))])
+    return out
+
+
+def load_optimal(run_dir: Path) -> tuple[artifacts.ArtifactInfo, dict[str, Any]]:
+    return artifacts.read_data(stage_path(run_dir, "optimize"), "optimize")
+
+
+IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan, "deform": run_deform,
+               "refine": run_refine, "optimize": run_optimize}
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:

@@ -91,9 +91,10 @@ def build_frames(robot: PlanarArm, path: TaskPath, subtasks: list[Subtask],
     q0, _ = newton_project(robot, xs, np.array([r[4] for r in rows]))
     traced = trace_batch(robot, xs, q0, robot.null_vector(q0), step=step, close=True)
     frames: dict[int, StripFrame] = {}
+    by_index = {s.index: s for s in subtasks}
     for (k, c, i, x, _, other), q_seed, (psi, q, tang, err) in zip(rows, q0, traced,
                                                                   strict=True):
-        s = subtasks[k]
+        s = by_index[k]
         fr = frames.get(k)
         if fr is None:
             a = a_solution[k]

@@ -68,3 +68,40 @@ def segments(name: str):
                 for p in net.valid_paths()]
         _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params["deform"]))
     return _SEGMENTS[name]
+
+
+_REFINED: dict[str, object] = {}
+
+
+def refined(name: str):
+    """Step 4 of a shipped task (serial): (segment dicts, best costs, RefinedNetwork)."""
+    if name not in _REFINED:
+        from pipeline.refine import refine_network
+
+        task, space = solution_space(name)
+        _, segs = segments(name)
+        seg_dicts = [{"subtask": g.subtask, "edge": g.edge, "start_node": g.start_node,
+                      "end_node": g.end_node, "cost": g.cost, "t": g.result.t,
+                      "q": g.result.q} for g in segs.segments]
+        samples = {key: q for key, (_, q) in network(name).samples.items()}
+        net = refine_network(task, space, seg_dicts, segs.best, samples, task.params["plan"],
+                             task.params["refine"])
+        _REFINED[name] = (seg_dicts, segs.best, net)
+    return _REFINED[name]
+
+
+_OPTIMIZED: dict[str, object] = {}
+
+
+def optimized(name: str):
+    """Step 5 of a shipped task (serial)."""
+    if name not in _OPTIMIZED:
+        from pipeline.optimize import optimize
+        from pipeline.segments import deform_params
+
+        task, space = solution_space(name)
+        _, best, net = refined(name)
+        _OPTIMIZED[name] = optimize(task, space, net, best,
+                                    deform_params(task.params["deform"]),
+                                    task.params["optimize"])
+    return _OPTIMIZED[name]

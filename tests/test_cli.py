@@ -338,19 +338,42 @@ def test_minimal_task_end_to_end(work):
 
 
 def test_run_all_stages_then_everything_is_cached(tmp_path):
-    """`bb run` on the smallest shipped task: Steps 1-3, then a second run reuses all."""
+    """`bb run` on the smallest shipped task: all five steps, then a second run reuses all."""
     runner = CliRunner()
     task = Path(__file__).resolve().parents[1] / "tasks" / "task1.yaml"
     args = ["run", str(task), "--run-dir", str(tmp_path), "--json", "--jobs", "1"]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     out = json.loads(first.stdout)
-    assert set(out) >= {"roadmap", "plan", "deform"}
-    assert out["plan"]["coverage"] == 1.0
-    assert out["deform"]["classes_covered"] == out["deform"]["classes_total"] == 4
-    assert out["deform"]["jumped"] == 0
-    assert not any(s["cached"] for s in out.values())
+    for key in ("homotopy_classes", "promising_classes", "deformed_classes", "best_cost",
+                "best_class", "max_task_error", "stage_times", "elapsed_s"):
+        assert key in out, key
+    stages_ = out["stages"]
+    assert set(stages_) == {"roadmap", "plan", "deform", "refine", "optimize"}
+    assert stages_["plan"]["coverage"] == 1.0
+    assert stages_["deform"]["classes_covered"] == stages_["deform"]["classes_total"] == 4
+    assert stages_["deform"]["jumped"] == 0
+    assert out["homotopy_classes"] == 2 and out["best_cost"] > 0
+    assert out["best_class"] == stages_["optimize"]["best_class"]
+    assert len(out["best_class"]) == 2  # one edge label per sub-task
+    assert out["max_task_error"] <= 1e-9
+    assert not any(s["cached"] for s in stages_.values())
+    assert set(out["stage_times"]) == set(stages_)
     second = json.loads(runner.invoke(app, args).stdout)
-    assert all(s["cached"] for s in second.values())
+    assert all(s["cached"] for s in second["stages"].values())
+    assert second["best_cost"] == out["best_cost"]
     status = runner.invoke(app, ["status", str(tmp_path)])
-    assert "roadmap   fresh" in status.stdout and "deform    fresh" in status.stdout
+    assert status.exit_code == 0, status.stdout
+    assert "roadmap   fresh" in status.stdout and "optimize  fresh" in status.stdout
+
+
+def test_bad_executor_is_one_line_error(tmp_path):
+    task = Path(__file__).resolve().parents[1] / "tasks" / "task1.yaml"
+    res = CliRunner().invoke(app, ["plan", str(task), "--run-dir", str(tmp_path),
+                                   "--executor", "gpu"])
+    assert res.exit_code == 2
+    assert "--executor" in res.output and "serial, processes, dask" in res.output
+    res = CliRunner().invoke(app, ["plan", str(task), "--run-dir", str(tmp_path),
+                                   "--scheduler", "tcp://127.0.0.1:1"])
+    assert res.exit_code == 2 and "--executor dask" in res.output
+    assert not (tmp_path / "network.h5").exists()

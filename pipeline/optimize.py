@@ -1,0 +1,427 @@
+"""Step 5 (Section 3.5): bounds, pruning and complete-path deformation.
+
+1. The cheapest refined route of Step 4 is deformed into a locally optimal complete path; its
+   cost is the first upper bound UB.  Classes whose sub-task bound (sum of the sub-task
+   homotopy optimal costs, Step 3) is at most UB are the paper's *promising* classes.
+2. Tighter bounds (:mod:`pipeline.bounds`): every pair class (e_k, e_{k+1}) of a partition of
+   the sub-tasks into pairs that lies on some promising route is deformed with free ends;
+   its cost replaces the two sub-task bounds where it is higher.
+3. Classes are enumerated lazily in increasing bound and deformed in fixed-size batches; UB
+   drops as better paths appear, and the search stops when the next bound exceeds UB.  No
+   class whose bound is below the best cost found is left undeformed, so the best path is the
+   global optimum whenever every class's optimum is its best local optimum (the paper's
+   premise for its bounds).
+4. The best few optima are deformed again with doubled nodes (the search's costs are those of
+   real paths, hence valid upper bounds, and within the node-doubling tolerance of these).
+
+Work goes to an executor in fixed batches whose composition never depends on it, and every
+finished deformation is handed to a checkpoint callback, so a run that is interrupted
+resumes without redoing work and ends with the same result.  No I/O here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from . import bounds
+from .characterize import SolutionSpace
+from .classify import classify
+from .deform import DeformParams, NodeBranch, Problem, deform_many, initial_nodes, node_spline
+from .executors import Executor, SerialExecutor
+from .params import OptimizeParams
+from .refine import RefinedNetwork, piece_cost, route_dp, subtask_edges
+from .task import Task
+
+Progress = Callable[[str], None]
+Key = tuple  # ("class", e_0, …, e_{K−1}) or ("pair", k, e_k, e_{k+1})
+
+
+@dataclass
+class Deformed:
+    """One deformed path (a complete class or a pair class) and what was measured on it."""
+
+    key: Key
+    t: np.ndarray
+    q: np.ndarray
+    cost: float
+    initial_cost: float
+    task_error: float
+    residual: float
+    converged: bool
+    measured: tuple[int, ...]  # measured edge numbers per sub-task (−1: no class)
+    bc: str = "free"
+
+    @property
+    def in_class(self) -> bool:
+        return tuple(self.measured) == tuple(self.key[-len(self.measured):])
+
+    def spline(self):
+        return node_spline(self.t, self.q, self.bc)
+
+
+@dataclass
+class OptimizeResult:
+    """Step 5's output."""
+
+    homotopy_classes: int
+    first_upper_bound: float
+    promising: int  # classes with sub-task bound ≤ first UB
+    promising_exact: bool  # False when counting stopped at count_limit
+    deformed: dict[Key, Deformed]  # every deformation, pair and complete
+    order: list[tuple[float, float, tuple[int, ...]]]  # (pair-tightened lb, sub-task lb, class)
+    best: Deformed | None
+    polished: dict[Key, Deformed]
+    needed_with_subtask_bounds: int  # classes with sub-task bound ≤ best cost
+    needed_with_subtask_bounds_exact: bool
+    unbuildable: list[tuple[float, tuple[int, ...]]]  # promising classes with no refined route
+    block_bounds: dict[tuple[int, ...], float]  # (first sub-task, *edges) -> block optimum
+    stop_bound: float  # the first bound the search did not deform (> UB)
+    upper_bounds: list[float] = field(default_factory=list)  # UB after each round
+    block_level: int = 0  # blocks of 2^level sub-tasks bound the search
+    search_graph: object = None  # the block graph the search enumerated (edge attr "lb")
+    bound_checks: dict = field(default_factory=dict)  # see check_bounds
+    resumed: int = 0  # deformations taken from an interrupted run's checkpoint
+
+    def complete(self) -> list[Deformed]:
+        """Deformed complete paths (polished where polished), cheapest first."""
+        out = [self.polished.get(k, d) for k, d in self.deformed.items() if k[0] == "class"]
+        return sorted(out, key=lambda d: (d.cost, d.key))
+
+
+# -- building the paths to deform ----------------------------------------------------------
+
+
+def _nodes_of(space: SolutionSpace) -> list[dict[int, tuple[int, int]]]:
+    return [{e: (u, v) for u, v, e in subtask_edges(space, k)}
+            for k in range(len(space.structure.subtasks))]
+
+
+def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], route: list[int],
+             p: OptimizeParams, bc: str) -> Problem:
+    """Nodes (eq. 12) over the given sub-task pieces, with bifurcation-branch constraints at
+    every interior coregular instant (the bb-node the class passes there)."""
+    subs = space.structure.subtasks
+    nodes = _nodes_of(space)
+    W = task.robot.W
+    ts, qs, branches = [], [], {}
+    n = 0
+    for i, (k, (t, q, v)) in enumerate(zip(ks, pieces, strict=True)):
+        s = subs[k]
+        tk, qk = initial_nodes(t, q, v, W, s.t0, s.t1, density=p.nodes_per_unit_time,
+                               min_nodes=p.min_nodes, max_step=p.max_node_step)
+        if i > 0:
+            tk, qk = tk[1:], qk[1:]
+        if k > 0:  # the coregular instant at the start of sub-task k
+            branches[n - 1 if i > 0 else 0] = NodeBranch(
+                space.nodes[(k, nodes[k][route[i]][0])])
+        ts.append(tk)
+        qs.append(qk)
+        n += len(tk)
+    last = ks[-1]
+    if last + 1 < len(subs):
+        branches[n - 1] = NodeBranch(space.nodes[(last + 1, nodes[last][route[-1]][1])])
+    return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc)
+
+
+def class_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, route: tuple[int, ...],
+                  p: OptimizeParams) -> tuple[Problem, float] | None:
+    """The refined route of a complete class as a deformation problem, with its cost."""
+    pieces = net.pieces(list(route))
+    if pieces is None:
+        return None
+    cost = piece_cost(net)
+    K = len(route)
+    c0 = sum(cost(k, route[k - 1] if k else -1, route[k], route[k + 1] if k + 1 < K else -1)
+             for k in range(K))
+    bc = task.boundary.kind
+    return _problem(task, space, pieces, list(range(K)), list(route), p, bc), c0
+
+
+def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: tuple[int, ...],
+                  numbers: tuple[int, ...], p: OptimizeParams) -> tuple[Problem, float] | None:
+    """A path of the block class ``numbers`` (edge numbers of sub-tasks ``block``) from the
+    refined network, free at both ends.
+
+    A joined sub-task's path depends on its neighbours' classes; outside the block the
+    cheapest available neighbours are taken (any path of the block class is a valid start).
+    """
+    K = len(space.structure.subtasks)
+    cost = piece_cost(net)
+    nodes = _nodes_of(space)
+    k0, k1 = block[0], block[-1]
+    before = [-1] if k0 == 0 else [e for e, (_, v) in nodes[k0 - 1].items()
+                                   if v == nodes[k0][numbers[0]][0]]
+    after = [-1] if k1 + 1 >= K else [e for e, (u, _) in nodes[k1 + 1].items()
+                                      if u == nodes[k1][numbers[-1]][1]]
+
+    def total(a: int, b: int) -> float:
+        full = [a, *numbers, b]
+        return sum(cost(k, full[i], full[i + 1], full[i + 2]) for i, k in enumerate(block))
+
+    options = [(total(a, b), a, b) for a in before for b in after]
+    options = [o for o in options if np.isfinite(o[0])]
+    if not options:
+        return None
+    c, a, b = min(options)
+    full = [a, *numbers, b]
+    pieces = []
+    for i, k in enumerate(block):
+        if net.is_kept(k):
+            piece = net.kept[(k, full[i + 1])].hermite_data()
+        else:
+            j = net.joins[(k, full[i], full[i + 1], full[i + 2])]
+            piece = (j.t, j.q, j.qdot)
+        if pieces:
+            shift = 2 * np.pi * np.round((pieces[-1][1][-1] - piece[1][0]) / (2 * np.pi))
+            piece = (piece[0], piece[1] + shift, piece[2])
+        pieces.append(piece)
+    return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
+
+
+# -- deforming in batches ------------------------------------------------------------------
+
+
+@dataclass
+class _Work:
+    task: Task
+    space: SolutionSpace
+    params: DeformParams
+    items: list[tuple[Key, Problem, float, list[int]]]  # key, problem, initial cost, sub-tasks
+
+
+def _deform_work(w: _Work) -> list[Deformed]:
+    """Deform a batch of paths and measure the class of every sub-task piece."""
+    robot, path = w.task.robot, w.task.path
+    results = deform_many(robot, path, [it[1] for it in w.items], w.params)
+    layer_t = w.space.layer_times
+    out = []
+    for (key, _, c0, ks), res in zip(w.items, results, strict=True):
+        sp = res.spline()
+        measured = []
+        for k in ks:
+            tt = np.linspace(layer_t[k], layer_t[k + 1], max(200, 20 * len(res.t) // len(ks)))
+            m = classify(robot, w.space, k, tt, sp(tt), node_tol=1e-5)
+            measured.append(-1 if m.edge is None else m.edge)
+        out.append(Deformed(key, res.t, res.q, res.cost, c0, res.task_error, res.residual,
+                            bool(res.converged), tuple(measured), res.bc))
+    return out
+
+
+def _run(executor: Executor, task: Task, space: SolutionSpace, params: DeformParams,
+         items: list, item_size: int, done: dict[Key, Deformed],
+         checkpoint: Callable[[dict[Key, Deformed]], None] | None,
+         say: Progress, what: str) -> None:
+    """Deform the items not yet in ``done`` (work items of ``item_size``), checkpointing
+    after each work item."""
+    todo = [it for it in items if it[0] not in done]
+    if not todo:
+        return
+    works = [_Work(task, space, params, todo[i:i + item_size])
+             for i in range(0, len(todo), item_size)]
+    say(f"{what}: 0/{len(todo)}")
+    finished = [0]
+
+    def collect(part: list[Deformed]) -> None:
+        for d in part:
+            done[d.key] = d
+        finished[0] += len(part)
+        say(f"{what}: {finished[0]}/{len(todo)}")
+        if checkpoint:
+            checkpoint(done)
+
+    executor.map(_deform_work, works, on_result=lambda _i, part: collect(part))
+
+
+# -- Step 5 --------------------------------------------------------------------------------
+
+
+def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
+             best: dict[tuple[int, int], float], deform: DeformParams, p: OptimizeParams, *,
+             executor: Executor | None = None, done: dict[Key, Deformed] | None = None,
+             checkpoint: Callable[[dict[Key, Deformed]], None] | None = None,
+             progress: Progress | None = None) -> OptimizeResult:
+    """Run Step 5 on the refined network (``best``: Step 3's sub-task optimal costs).
+
+    ``done`` holds deformations finished by an earlier, interrupted run (from its checkpoint);
+    they are reused, never recomputed.  ``checkpoint(done)`` is called as work finishes.
+    """
+    say = progress or (lambda _m: None)
+    executor = executor or SerialExecutor()
+    done = {} if done is None else dict(done)
+    resumed = len(done)
+    K = len(space.structure.subtasks)
+    G = space.graph
+    coarse = replace(deform, cost_tol=0.0, max_nodes=max(deform.max_nodes, 200 * K))
+
+    def ok_cost(d: Deformed) -> float:
+        return d.cost if d.task_error <= deform.task_tol else np.inf
+
+    def run(items: list, what: str) -> None:
+        _run(executor, task, space, coarse, items, p.item_size, done, checkpoint, say, what)
+
+    # Block bounds: level 0 is the sub-task bound; a block of level L (2^L sub-tasks) is
+    # bounded by the larger of its deformed optimum and the sum of its level L−1 halves.
+    block_opt: dict[tuple[int, ...], float] = {}  # (first sub-task, *edge numbers) -> cost
+
+    def bound(level: int, block: tuple[int, ...], numbers: tuple[int, ...]) -> float:
+        if level == 0 or len(block) == 1:
+            return sum(best[(k, e)] for k, e in zip(block, numbers, strict=True))
+        half = 2 ** (level - 1)
+        parts = sum(bound(level - 1, block[i:i + half], numbers[i:i + half])
+                    for i in range(0, len(block), half))
+        return max(parts, block_opt.get((block[0], *numbers), parts))
+
+    D_sub = bounds.block_graph(G, bounds.block_partition(K, 1), lambda b, n: bound(0, b, n))
+
+    # 1. first upper bound: the cheapest refined route, deformed
+    c0, r0 = route_dp(space, piece_cost(net))
+    ub = np.inf
+    upper: list[float] = []
+    if r0 is not None:
+        built = class_problem(task, space, net, tuple(r0), p)
+        assert built is not None
+        key = ("class", *r0)
+        run([(key, built[0], built[1], list(range(K)))], "deforming the cheapest refined route")
+        ub = ok_cost(done[key])
+        upper.append(ub)
+    first_ub = ub
+    say("counting promising classes")
+    promising, exact = bounds.count_below(D_sub, first_ub, p.count_limit)
+
+    # 2. block bounds, level by level, only for block classes on a route that can still beat UB
+    level = 0
+    for level in range(1, p.block_levels + 1):
+        size = 2 ** level
+        if size >= K:
+            level -= 1
+            break
+        blocks = bounds.block_partition(K, size)
+        D_prev = bounds.block_graph(G, blocks, lambda b, n, L=level: bound(L - 1, b, n))
+        through = bounds.through_bound(D_prev)
+        items = []
+        for (u, v, bkey), lb in sorted(through.items(), key=lambda e: e[0][2]):
+            block = blocks[bkey[0]]
+            if len(block) <= size // 2 or lb > ub:
+                continue
+            numbers = D_prev.edges[u, v, bkey]["numbers"]
+            built = block_problem(task, space, net, block, numbers, p)
+            if built is not None:
+                items.append((("block", block[0], *numbers), built[0], built[1], list(block)))
+        run(items, f"bounds of level {level} ({size} sub-tasks): deforming {len(items)} "
+                   "block classes")
+        for key, d in done.items():
+            if key[0] == "block" and d.in_class and d.task_error <= deform.task_tol:
+                block_opt[key[1:]] = d.cost
+    top = max(level, 0)
+    D = bounds.block_graph(G, bounds.block_partition(K, 2 ** top), lambda b, n: bound(top, b, n))
+
+    # 3. ordered search in rounds (UB updated between rounds)
+    order: list[tuple[float, float, tuple[int, ...]]] = []
+    unbuildable: list[tuple[float, tuple[int, ...]]] = []
+    stop = np.inf
+    gen = bounds.ordered_classes(D)
+    pending = next(gen, None)
+    rounds = 0
+    while pending is not None and pending[0] <= ub:
+        # rounds of 1, 2, 4, … up to p.batch classes: UB drops early when it can, and the
+        # schedule is fixed, so the classes deformed never depend on the executor
+        size = min(p.batch, 2 ** rounds)
+        batch = []
+        while pending is not None and pending[0] <= ub and len(batch) < size:
+            lb, route = pending
+            order.append((lb, bound(0, tuple(range(K)), route), route))
+            key = ("class", *route)
+            # classes finished earlier (the first UB, a resumed run) are not deformed again
+            # but still take part in the round, so UB evolves exactly as in one go
+            built = class_problem(task, space, net, route, p)
+            if built is None:
+                unbuildable.append((lb, route))
+            else:
+                batch.append((key, built[0], built[1], list(range(K))))
+            pending = next(gen, None)
+        rounds += 1
+        run(batch, f"search round {rounds}: deforming {len(batch)} classes (UB {ub:.6g})")
+        for it in batch:
+            ub = min(ub, ok_cost(done[it[0]]))
+        upper.append(ub)
+    if pending is not None:
+        stop = pending[0]
+
+    # 4. polish the best few
+    complete = sorted((d for k, d in done.items() if k[0] == "class" and d.in_class
+                       and np.isfinite(ok_cost(d))), key=lambda d: (d.cost, d.key))
+    nodes = _nodes_of(space)
+    items = []
+    for d in complete[:p.polish]:
+        route = d.key[1:]
+        branches = {}
+        for layer in range(1, K):
+            i = int(np.argmin(np.abs(d.t - space.layer_times[layer])))
+            branches[i] = NodeBranch(space.nodes[(layer, nodes[layer][route[layer]][0])])
+        items.append((("polish", *route), Problem(d.t, d.q, branches, d.bc), d.cost,
+                      list(range(K))))
+    fine = replace(deform, max_nodes=max(deform.max_nodes, 400 * K))
+    _run(executor, task, space, fine, items, 1, done, checkpoint, say,
+         f"polishing the best {len(items)} paths (node doubling)")
+    polished = {}
+    for k, d in done.items():
+        if k[0] == "polish":
+            polished[("class", *k[1:])] = replace(d, key=("class", *k[1:]))
+    cands = [polished.get(d.key, d) for d in complete]
+    cands = [d for d in cands if d.in_class and np.isfinite(ok_cost(d))]
+    best_path = min(cands, key=lambda d: (d.cost, d.key)) if cands else None
+    best_cost = best_path.cost if best_path else np.inf
+    needed, needed_exact = bounds.count_below(D_sub, best_cost, p.count_limit)
+    lbs = {o[2]: o[0] for o in order}
+    checks = check_bounds(task, space, [polished.get(d.key, d) for d in complete], best,
+                          block_opt, lbs)
+    return OptimizeResult(int(space.homotopy_classes), float(first_ub), promising, exact,
+                          {k: d for k, d in done.items() if k[0] != "polish"}, order,
+                          best_path, polished, needed, needed_exact, unbuildable, block_opt,
+                          float(stop), upper, top, D, checks, resumed)
+
+
+def restricted_cost(d: Deformed, t0: float, t1: float, W: np.ndarray) -> float:
+    """Exact cost of a deformed path's spline over [t0, t1] (both node times)."""
+    sp = d.spline().derivative()
+    x, w = np.polynomial.legendre.leggauss(3)
+    i0, i1 = int(np.argmin(np.abs(d.t - t0))), int(np.argmin(np.abs(d.t - t1)))
+    a, b = d.t[i0:i1], d.t[i0 + 1:i1 + 1]
+    mid, half = 0.5 * (a + b), 0.5 * (b - a)
+    total = 0.0
+    for xi, wi in zip(x, w, strict=True):
+        v = sp(mid + half * xi)
+        total += float(np.sum(wi * half * 0.5 * np.einsum("ni,ij,nj->n", v, W, v)))
+    return total
+
+
+def check_bounds(task: Task, space: SolutionSpace, complete: list[Deformed],
+                 best: dict[tuple[int, int], float], block_opt: dict[tuple[int, ...], float],
+                 search_lb: dict[tuple[int, ...], float], rel_tol: float = 1e-6) -> dict:
+    """Test the premise of every bound on every deformed complete path of its class.
+
+    The restriction of the path to sub-task k must cost at least the sub-task optimum of its
+    class, its restriction to a block at least the block optimum, and the whole path at least
+    its search bound.  A violation means a class optimum was not the best local optimum."""
+    W = task.robot.W
+    lt = space.layer_times
+    n = bad = 0
+    worst = 0.0
+    for d in complete:
+        route = d.key[1:]
+        pairs = [(restricted_cost(d, lt[k], lt[k + 1], W), best[(k, e)])
+                 for k, e in enumerate(route)]
+        for (k0, *nums), c in block_opt.items():
+            if tuple(route[k0:k0 + len(nums)]) == tuple(nums):
+                pairs.append((restricted_cost(d, lt[k0], lt[k0 + len(nums)], W), c))
+        if route in search_lb:
+            pairs.append((d.cost, search_lb[route]))
+        for cost, bound in pairs:
+            n += 1
+            excess = (bound - cost) / max(abs(cost), 1e-300)
+            worst = max(worst, excess)
+            bad += excess > rel_tol
+    return {"checked": n, "violations": int(bad), "worst_excess": worst, "rel_tol": rel_tol}

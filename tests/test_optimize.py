@@ -1,0 +1,124 @@
+"""Step 5: bounds stay below the paths they bound, the search is complete, results do not
+depend on the executor, and an interrupted run resumes to the same result."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from threadpoolctl import threadpool_limits
+
+from pipeline import artifacts, roadmap, stages
+from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
+from pipeline.optimize import optimize, restricted_cost
+from pipeline.segments import deform_params
+from pipeline.task import load_task
+
+from .conftest import ROOT, optimized, refined, solution_space
+
+
+@pytest.mark.parametrize("name", ["task1", "task2"])
+def test_every_bound_is_below_every_deformed_path_it_bounds(name):
+    task, space = solution_space(name)
+    _, best, _ = refined(name)
+    res = optimized(name)
+    complete = res.complete()
+    assert complete
+    lt, W = space.layer_times, task.robot.W
+    lbs = {o[2]: o for o in res.order}
+    for d in complete:
+        route = d.key[1:]
+        assert d.in_class and d.task_error <= task.params["deform"].task_tol
+        # the sub-task bound: each restriction costs at least its class optimum
+        for k, e in enumerate(route):
+            assert restricted_cost(d, lt[k], lt[k + 1], W) >= best[(k, e)] * (1 - 1e-6)
+        # block bounds: each block restriction costs at least the block optimum
+        for (k0, *nums), c in res.block_bounds.items():
+            if tuple(route[k0:k0 + len(nums)]) == tuple(nums):
+                assert restricted_cost(d, lt[k0], lt[k0 + len(nums)], W) >= c * (1 - 1e-6)
+        if route in lbs:
+            assert lbs[route][0] <= d.cost * (1 + 1e-9)  # the search bound
+            assert lbs[route][1] <= lbs[route][0] * (1 + 1e-12)  # tighter, never looser
+    assert res.bound_checks["violations"] == 0 and res.bound_checks["checked"] > 0
+
+
+@pytest.mark.parametrize("name", ["task1", "task2"])
+def test_search_deforms_every_class_its_bound_cannot_exclude(name):
+    _, space = solution_space(name)
+    res = optimized(name)
+    best = res.best
+    assert best is not None and best.in_class and best.converged
+    deformed = {k[1:] for k in res.deformed if k[0] == "class"}
+    for r in roadmap.enumerate_routes(res.search_graph):
+        lb = sum(res.search_graph.edges[e]["lb"] for e in r)
+        nums = sum((res.search_graph.edges[e]["numbers"] for e in r), ())
+        if lb < best.cost:
+            assert nums in deformed
+    costs = [d.cost for d in res.complete()]
+    assert costs == sorted(costs) and best.cost == costs[0]
+    assert res.first_upper_bound >= best.cost
+    assert res.promising <= space.homotopy_classes
+
+
+def _run(executor):
+    task, space = solution_space("task2")
+    _, best, net = refined("task2")
+    try:
+        with threadpool_limits(1):  # as the stages run (a multi-threaded BLAS rounds apart)
+            return optimize(task, space, net, best, deform_params(task.params["deform"]),
+                            task.params["optimize"], executor=executor)
+    finally:
+        executor.close()
+
+
+def test_serial_processes_and_dask_give_identical_results():
+    pytest.importorskip("distributed")
+    results = [_run(SerialExecutor()), _run(ProcessExecutor(2)), _run(DaskExecutor(None, 2))]
+    ref = results[0]
+    for other in results[1:]:
+        assert sorted(other.deformed) == sorted(ref.deformed)
+        assert other.best.key == ref.best.key and other.best.cost == ref.best.cost
+        assert np.array_equal(other.best.q, ref.best.q)
+        assert other.upper_bounds == ref.upper_bounds
+
+
+def _prepared_run_dir(tmp: Path) -> Path:
+    """task2 through Step 4 in a fresh run directory."""
+    task = load_task(ROOT / "tasks" / "task2.yaml")
+    _, rd = stages.resolve_target(ROOT / "tasks" / "task2.yaml", tmp)
+    for stage in ("roadmap", "plan", "deform", "refine"):
+        stages.IMPLEMENTED[stage](task, rd, jobs=1)
+    return rd
+
+
+def _optimize(rd: Path, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "bbcli", "optimize", str(rd), "--jobs", "1",
+                           "--json"], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), **env}, timeout=600)
+
+
+def test_killed_optimize_resumes_to_the_uninterrupted_result(tmp_path):
+    a = _prepared_run_dir(tmp_path / "a")
+    b = tmp_path / "b"
+    shutil.copytree(a, b)
+    whole = _optimize(a)
+    assert whole.returncode == 0, whole.stderr
+    killed = _optimize(b, BB_CHECKPOINT_EVERY_S="0", BB_EXIT_AFTER_CHECKPOINTS="3")
+    assert killed.returncode == 137  # ended abruptly after its third checkpoint
+    assert not (b / "optimal.h5").exists()
+    assert stages.checkpoint_path(b).exists()
+    resumed = _optimize(b)
+    assert resumed.returncode == 0, resumed.stderr
+    assert not stages.checkpoint_path(b).exists()
+    _, da = artifacts.read_data(a / "optimal.h5", "optimize")
+    info, db = artifacts.read_data(b / "optimal.h5", "optimize")
+    assert info.summary["resumed_deformations"] >= 3
+    for key in ("nodes_t", "nodes_q", "q", "cost_rate"):
+        assert np.array_equal(da["best"][key], db["best"][key])
+    assert np.array_equal(da["ranking"]["cost"], db["ranking"]["cost"])
+    assert list(da["deformed"]["key"]) == list(db["deformed"]["key"])
