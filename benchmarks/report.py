@@ -47,9 +47,37 @@ def main() -> None:
         lines.append(f"| {run.name} | {s['segments']} | {s['classes_covered']}/"
                      f"{s['classes_total']} | {per} | {s['max_task_error']:.1e} | "
                      f"{s['elapsed_s']:.1f} |")
-    lines += ["", "Task 2 (Section 7.2.2): the paper finds 8 locally optimal complete paths in 6 "
-              "classes; the table counts sub-task segments (its C2 sub-task: 8 in 6 classes). "
-              "Complete paths need Steps 4-5, not built yet."]
+    lines += ["", "Task 2 (Section 7.2.2): the paper finds 8 locally optimal paths in 6 classes; "
+              "its C2 sub-task has 8 segments in 6 classes here too.", "",
+              "## Step 4: refined path network", "",
+              "| task | kept sub-tasks | joins planned | complete classes with a route | "
+              "max velocity gap | time [s] |", "|---|---|---|---|---|---|"]
+    for run in runs:
+        if not (run / "refined.h5").exists():
+            continue
+        s = artifacts.open_info(run / "refined.h5", "refine").summary
+        lines.append(f"| {run.name} | {s['parity']} {s['kept_subtasks']} | {s['joins_ok']}/"
+                     f"{s['joins']} | {s['joined_classes']:,}/{s['homotopy_classes']:,} | "
+                     f"{s['max_velocity_gap']:.3f} | {s['elapsed_s']:.1f} |")
+    lines += ["", "## Step 5: bounds, pruning and the best path", "",
+              "| task | classes | promising | deformed (+ blocks) | sub-task bounds alone | "
+              "best cost | bound violations | time [s] |", "|---|---|---|---|---|---|---|---|"]
+    for run in runs:
+        if not (run / "optimal.h5").exists():
+            continue
+        s = artifacts.open_info(run / "optimal.h5", "optimize").summary
+        best = "—" if s["best_cost"] is None else f"{s['best_cost']:.6f}"
+        lines.append(f"| {run.name} | {s['homotopy_classes']:,} | {s['promising_classes']:,} | "
+                     f"{s['deformed_classes']} (+{s['block_deformations']}) | ≥ "
+                     f"{s['needed_with_subtask_bounds']:,} | {best} | "
+                     f"{s['bound_checks']['violations']}/{s['bound_checks']['checked']} | "
+                     f"{s['elapsed_s']:.1f} |")
+    lines += ["", "The paper keeps 5,626 of 4,556,250 classes as promising (sub-task bound ≤ "
+              "first upper bound) and deforms all of them; `promising` is the same count for "
+              "our task path.  Tighter block bounds let the ordered search deform far fewer; "
+              "'sub-task bounds alone' is the least number of deformations a search with the "
+              "paper's bounds would need (classes whose sub-task bound is below the best "
+              "cost)."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")

@@ -91,6 +91,34 @@ def main() -> None:
                                "stage_s": summary["elapsed_s"], "target_s": float("nan"),
                                "segments": summary["segments"],
                                "classes_covered": summary["classes_covered"]}
+    # Steps 1-5 end to end from nothing, then Step 5 again serially and on all cores (same
+    # run directory, --force), for the speed-up of --executor processes over serial.
+    with tempfile.TemporaryDirectory() as tmp:
+        def bb(*cmd: str) -> tuple[float, dict]:
+            t0 = time.perf_counter()
+            out = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", tmp,
+                                  "--json"], cwd=ROOT, capture_output=True, text=True,
+                                 check=True)
+            return time.perf_counter() - t0, json.loads(out.stdout)
+
+        wall, summary = bb("run", general)
+        bench["run_general"] = {"command": f"bb run {general}", "wall_s": wall,
+                                "stage_s": summary["elapsed_s"], "target_s": 120.0,
+                                "stage_times": summary["stage_times"],
+                                "homotopy_classes": summary["homotopy_classes"],
+                                "promising_classes": summary["promising_classes"],
+                                "deformed_classes": summary["deformed_classes"],
+                                "block_deformations": summary["block_deformations"],
+                                "needed_with_subtask_bounds":
+                                    summary["stages"]["optimize"]["needed_with_subtask_bounds"],
+                                "bound_checks": summary["stages"]["optimize"]["bound_checks"],
+                                "best_cost": summary["best_cost"]}
+        for name, extra in (("optimize_general_serial", ["--executor", "serial"]),
+                            ("optimize_general", [])):
+            wall, summary = bb("optimize", general, "--force", *extra)
+            bench[name] = {"command": f"bb optimize {general} --force " + " ".join(extra),
+                           "wall_s": wall, "stage_s": summary["elapsed_s"],
+                           "target_s": float("nan"), "best_cost": summary["best_cost"]}
     for b in bench.values():
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["integrators"] = compare(general)
@@ -99,6 +127,8 @@ def main() -> None:
     results["deform_complete_path"] = deform_one(general)
     speedup = bench["plan_general_serial"]["stage_s"] / bench["plan_general"]["stage_s"]
     results["plan_parallel_speedup"] = speedup
+    opt_speedup = bench["optimize_general_serial"]["stage_s"] / bench["optimize_general"]["stage_s"]
+    results["optimize_parallel_speedup"] = opt_speedup
     (args.out / "bench.json").write_text(json.dumps(results, indent=2))
     lines = ["# Benchmarks", "", f"Calibration workload: {calib:.3f} s "
              f"(Python {platform.python_version()}, {os.cpu_count()} CPUs)", "",
@@ -108,7 +138,22 @@ def main() -> None:
         target = "—" if b["target_s"] != b["target_s"] else f"{b['target_s']:.0f}"
         lines.append(f"| {name} | `{b['command']}` | {b['wall_s']:.2f} | {b['stage_s']:.2f} | "
                      f"{target} | {b['ratio_to_calibration']:.1f} |")
-    lines += ["", f"`bb plan` speed-up of all cores over `--jobs 1`: {speedup:.2f}×", "",
+    r = bench["run_general"]
+    same = bench["optimize_general"]["best_cost"] == bench["optimize_general_serial"]["best_cost"]
+    lines += ["", f"`bb plan` speed-up of all cores over `--jobs 1`: {speedup:.2f}×; "
+              f"`bb optimize` speed-up of `--executor processes` over `serial`: "
+              f"{opt_speedup:.2f}× (identical best cost: {same})",
+              "", f"## `bb run {general}` from nothing", "",
+              "| stage | " + " | ".join(r["stage_times"]) + " | total (wall) |",
+              "|---|" + "---|" * (len(r["stage_times"]) + 1),
+              "| time [s] | " + " | ".join(f"{v:.1f}" for v in r["stage_times"].values())
+              + f" | {r['wall_s']:.1f} |", "",
+              f"{r['homotopy_classes']:,} classes, {r['promising_classes']:,} promising (sub-task "
+              f"bound ≤ first upper bound), {r['deformed_classes']} complete classes deformed "
+              f"+ {r['block_deformations']} block deformations for tighter bounds (sub-task "
+              f"bounds alone: ≥ {r['needed_with_subtask_bounds']:,}); best cost "
+              f"{r['best_cost']:.6f}; bound checks: {r['bound_checks']['violations']} "
+              f"violations in {r['bound_checks']['checked']}.", "",
               "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
               "| integrator | wall time [s] | task error before projection | after |",
               "|---|---|---|---|"]
