@@ -351,6 +351,84 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
         + f"   total {elapsed:.1f} s")
 
 
+def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
+    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
+    typer.echo(f"multistart {path}  [{how}]")
+    lo, hi = summary["cost_range_before"]
+    typer.echo(f"  starts           {summary['starts']} ({summary['deformed']} deformed; "
+               f"{summary['failed']['not-on-a-bb-node']} crossed a layer off its bb-nodes)")
+    typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation"
+               + ("" if not summary["cost_range_after"] else
+                  f", {summary['cost_range_after'][0]:.4g}–{summary['cost_range_after'][1]:.4g}"
+                  " after"))
+    typer.echo(f"  distinct optima  {summary['distinct_optima']} ({summary['left_initial_class']}"
+               " deformations ended in another class than their initial path)")
+    for i, o in enumerate(summary["optima"][:10], start=1):
+        typer.echo(f"    {i:2d}. {o['cost']:.6f}  from {o['starts']} starts")
+    if summary["best_class"]:
+        typer.echo(f"  best             {summary['best_cost']:.8g}  class "
+                   f"{' '.join(summary['best_class'])}")
+
+
+@app.command("multistart")
+def multistart_cmd(target: TargetArg,
+                   starts: Annotated[int, typer.Option("--starts", "-n", min=1,
+                                                       help="Start configurations.")] = 100,
+                   run_dir: RunDirOpt = None, force: ForceOpt = False, jobs: JobsOpt = None,
+                   executor: ExecutorOpt = "processes", scheduler: SchedulerOpt = None,
+                   as_json: JsonOpt = False) -> None:
+    """Baseline: the multi-start method of Section 7.3 — N starts equally spaced on the start
+    self-motion manifold(s), instantaneous resolution with zero self-motion, each path deformed
+    to a local optimum, duplicates merged (-> multistart-N.h5).
+
+    Needs roadmap.h5 (for the bifurcation branches the deformation holds nodes on).
+
+    Example:  bb multistart runs/general --starts 1000 --json
+    """
+    _check_executor(executor, scheduler)
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        with progress_line(not as_json) as say:
+            res = stages.run_multistart(task, rd, starts, force=force, jobs=jobs,
+                                        executor=executor, scheduler=scheduler, progress=say)
+    if as_json:
+        print_json(res.summary)
+    else:
+        _print_multistart(res.summary, res.path, res.cached)
+
+
+@app.command("export")
+def export_cmd(target: TargetArg,
+               fmt: Annotated[str, typer.Option("--format", "-f",
+                                                help="csv, json or npz.")] = "csv",
+               samples: Annotated[int, typer.Option("--samples", min=2, help="Samples in t "
+                                                    "(evenly spaced over [0, 1]).")] = 1001,
+               rank: Annotated[int, typer.Option("--rank", min=1, help="1 = the best path, "
+                                                 "K = the K-th of the ranking.")] = 1,
+               out: Annotated[Path | None, typer.Option("--out", "-o", help="Output file "
+                                                        "(default RUN_DIR/path-rank<K>.<fmt>)."
+                                                        )] = None,
+               run_dir: RunDirOpt = None) -> None:
+    """Write the best (or K-th best) joint path of optimal.h5 as samples of t, q, q̇, x and the
+    cost rate ½ q̇ᵀWq̇, for a controller or another tool.
+
+    Example:  bb export runs/general --format csv --samples 5000
+    """
+    from pipeline.errors import InputError
+
+    if fmt not in ("csv", "json", "npz"):
+        fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        if not stages.stage_path(rd, "optimize").exists():
+            raise InputError(str(stages.stage_path(rd, "optimize")),
+                             "missing: run `bb optimize` first (or `bb run`)")
+        data = stages.ranked_path(task, rd, rank, samples)
+        dest = out or rd / f"path-rank{rank}.{fmt}"
+        stages.write_export(data, dest, fmt)
+    typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
+
+
 @app.command("status")
 def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
     """List every stage as fresh, stale (and why) or missing; exit 1 unless all are fresh.

@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import typer
 import yaml
@@ -365,6 +366,30 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     status = runner.invoke(app, ["status", str(tmp_path)])
     assert status.exit_code == 0, status.stdout
     assert "roadmap   fresh" in status.stdout and "optimize  fresh" in status.stdout
+    # export: the sampled best path integrates to the best cost and lies on the task
+    from pipeline.task import load_task
+
+    for fmt in ("csv", "json", "npz"):
+        res = runner.invoke(app, ["export", str(tmp_path), "--format", fmt, "--samples", "4001"])
+        assert res.exit_code == 0, res.output
+    data = np.load(tmp_path / "path-rank1.npz")
+    csv = np.loadtxt(tmp_path / "path-rank1.csv", delimiter=",")
+    js = json.loads((tmp_path / "path-rank1.json").read_text())
+    assert csv.shape == (4001, 10) and np.allclose(csv[:, 1:4], data["q"], rtol=0, atol=1e-15)
+    assert js["cost"] == out["best_cost"] == float(data["cost"])
+    assert np.trapezoid(data["cost_rate"], data["t"]) == pytest.approx(out["best_cost"],
+                                                                       rel=1e-5)
+    path = load_task(task).path
+    assert np.abs(data["x"] - path.x(data["t"])).max() < 1e-4  # spline between nodes
+    bad = runner.invoke(app, ["export", str(tmp_path), "--rank", "99"])
+    assert bad.exit_code == 2 and "--rank" in bad.output
+    ms = runner.invoke(app, ["multistart", str(tmp_path), "--starts", "4", "--json",
+                             "--jobs", "1"])
+    assert ms.exit_code == 0, ms.output
+    m = json.loads(ms.stdout)
+    assert m["starts"] == 4 and m["distinct_optima"] >= 1
+    assert m["best_cost"] >= out["best_cost"] * (1 - 1e-6)
+    assert (tmp_path / "multistart-4.h5").exists()
 
 
 def test_bad_executor_is_one_line_error(tmp_path):

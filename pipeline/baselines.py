@@ -1,0 +1,193 @@
+"""Reference solvers to compare bb with: the multi-start method of Section 7.3.
+
+Multi-start: N configurations equally spaced (in arc length) along the start self-motion
+manifold(s); from each, instantaneous resolution with q̇_N = 0 over the whole task (eq. 2);
+each path deformed into a locally optimal one (free ends, nodes at the coregular instants held
+on the bifurcation branch the path crosses there, exactly as in Step 5); duplicates merged.
+It finds the optima whose basins the instantaneous paths happen to start in — the paper's
+point is that the global one is often not among them.  No I/O here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from . import jointpath
+from .characterize import SolutionSpace
+from .classify import classify, locate
+from .deform import DeformParams, NodeBranch, Problem, initial_nodes
+from .executors import Executor, SerialExecutor
+from .optimize import Deformed, _deform_work, _Work
+from .params import OptimizeParams
+from .planner import qdot, resolve
+from .segments import same_path
+from .selfmotion import newton_project
+from .task import Task
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Start:
+    """One start of the multi-start method and what became of it."""
+
+    index: int
+    q0: np.ndarray
+    initial_cost: float = np.nan
+    initial_class: tuple[int, ...] = ()
+    status: str = "ok"  # ok | not-on-a-bb-node (the path crossed a layer away from its nodes)
+    reason: str = ""
+    result: Deformed | None = None
+
+
+@dataclass
+class Optimum:
+    """A distinct local optimum and the starts that reached it."""
+
+    result: Deformed
+    starts: list[int] = field(default_factory=list)
+
+    @property
+    def cost(self) -> float:
+        return self.result.cost
+
+    @property
+    def route(self) -> tuple[int, ...]:
+        return tuple(self.result.measured)
+
+
+@dataclass
+class MultiStartResult:
+    starts: list[Start]
+    optima: list[Optimum]  # cheapest first
+
+    @property
+    def best(self) -> Optimum | None:
+        return self.optima[0] if self.optima else None
+
+
+def start_configurations(space: SolutionSpace, n: int) -> np.ndarray:
+    """n configurations equally spaced in arc length over the start self-motion manifolds
+    (at (j + ½)·L/n of their total length L: never on the end of a bifurcation branch)."""
+    manifolds = space.layer_nodes(0)
+    lengths = np.array([m.length for m in manifolds])
+    edges = np.concatenate([[0.0], np.cumsum(lengths)])
+    s = (np.arange(n) + 0.5) * edges[-1] / n
+    which = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, len(manifolds) - 1)
+    out = np.empty((n, 3))
+    for m, node in enumerate(manifolds):
+        rows = which == m
+        if np.any(rows):
+            out[rows] = node.at(s[rows] - edges[m])
+    return out
+
+
+@dataclass
+class _StartWork:
+    task: Task
+    space: SolutionSpace
+    deform: DeformParams
+    params: OptimizeParams
+    starts: list[tuple[int, np.ndarray]]
+    steps: int
+
+
+def _run_starts(w: _StartWork) -> list[Start]:
+    """Resolve, discretise, deform and measure a chunk of starts."""
+    task, space, robot = w.task, w.space, w.task.robot
+    subs = space.structure.subtasks
+    K = len(subs)
+    q0 = np.array([q for _, q in w.starts])
+    res = resolve(robot, task.path, q0, 0.0, 1.0, steps=w.steps, singular_threshold=0.0,
+                  grading=2.0)
+    out, items = [], []
+    for n, (i, q_start) in enumerate(w.starts):
+        t, q = res.t[n], res.q[n]
+        v = qdot(robot, task.path, q, t)
+        st = Start(i, q_start, jointpath.cost(t, q, v, robot.W))
+        sp = jointpath.hermite(t, q, v)
+        classes = []
+        for k in range(K):  # samples of the sub-task, its exact end instants included
+            a, b = space.layer_times[k], space.layer_times[k + 1]
+            tk = np.concatenate([[a], t[(t > a) & (t < b)], [b]])
+            qk, _ = newton_project(robot, task.path.x(tk), sp(tk))  # fast near bifurcations
+            c = classify(robot, space, k, tk, qk, node_tol=1e-5)
+            classes.append(-1 if c.edge is None else c.edge)
+        st.initial_class = tuple(classes)
+        ts, qs, branches = [], [], {}
+        count = 0
+        for k, s in enumerate(subs):
+            tk, qk = initial_nodes(t, q, v, robot.W, s.t0, s.t1,
+                                   density=w.params.nodes_per_unit_time,
+                                   min_nodes=w.params.min_nodes, max_step=w.params.max_node_step)
+            if k > 0:
+                tk, qk = tk[1:], qk[1:]
+            ts.append(tk)
+            qs.append(qk)
+            count += len(tk)
+            qk[[0, -1]], _ = newton_project(robot, task.path.x(tk[[0, -1]]), qk[[0, -1]])
+            if k + 1 < K:
+                node, _, dist = locate(robot, space, k + 1, qk[-1], 1e-5)
+                if node < 0:
+                    st.reason = f"{dist:.1e} from the nearest bb-node of layer {k + 1}"
+                    st.status = "not-on-a-bb-node"
+                    break
+                branches[count - 1] = NodeBranch(space.nodes[(k + 1, node)])
+        out.append(st)
+        if st.status == "ok":
+            items.append((("start", i), Problem(np.concatenate(ts), np.concatenate(qs),
+                                                branches, task.boundary.kind),
+                          st.initial_cost, list(range(K))))
+    deformed = _deform_work(_Work(task, space, w.deform, items)) if items else []
+    by_key = {d.key: d for d in deformed}
+    for st in out:
+        st.result = by_key.get(("start", st.index))
+    return out
+
+
+def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
+               params: OptimizeParams, *, steps: int = 2000, chunk: int = 8,
+               same_cost: float = 1e-3, same_path_tol: float = 1e-2,
+               executor: Executor | None = None,
+               progress: Progress | None = None) -> MultiStartResult:
+    """Section 7.3's multi-start method with ``n`` starts (work in fixed chunks, so the result
+    does not depend on the executor).
+
+    Optima are compared as deformed (without the node-doubling polish, which would cost as
+    much again): results of one class within ``same_cost`` (relative) and ``same_path_tol``
+    (rad) of each other are one optimum — the tolerances of Step 3's first merge.
+    """
+    if task.boundary.kind != "free":
+        raise ValueError("the multi-start method needs a free start (boundary: free)")
+    say = progress or (lambda _m: None)
+    executor = executor or SerialExecutor()
+    q0 = start_configurations(space, n)
+    coarse = replace(deform, cost_tol=0.0,
+                     max_nodes=max(deform.max_nodes, 200 * len(space.structure.subtasks)))
+    works = [_StartWork(task, space, coarse, params, [(i, q0[i]) for i in range(a, min(a + chunk,
+                                                                                  len(q0)))],
+                        steps) for a in range(0, len(q0), chunk)]
+
+    def done(k: int, total: int) -> None:
+        say(f"multi-start: {min(k * chunk, len(q0))}/{len(q0)} starts resolved and deformed")
+
+    starts = [s for part in executor.map(_run_starts, works, on_done=done) for s in part]
+    optima: list[Optimum] = []
+    for st in sorted(starts, key=lambda s: (np.inf if s.result is None else s.result.cost,
+                                             s.index)):
+        d = st.result
+        if d is None or d.task_error > deform.task_tol or -1 in d.measured:
+            continue
+        for o in optima:
+            if (o.route == tuple(d.measured)
+                    and abs(o.cost - d.cost) <= same_cost * max(abs(o.cost), 1e-300)
+                    and same_path(o.result, d, same_path_tol)):
+                o.starts.append(st.index)
+                break
+        else:
+            optima.append(Optimum(d, [st.index]))
+    optima.sort(key=lambda o: (o.cost, o.route))
+    return MultiStartResult(starts, optima)
