@@ -397,6 +397,36 @@ def multistart_cmd(target: TargetArg,
         _print_multistart(res.summary, res.path, res.cached)
 
 
+@app.command("dp")
+def dp_cmd(target: TargetArg,
+           steps: Annotated[int, typer.Option("--steps", "-T", min=2,
+                                              help="Time steps T over t ∈ [0, 1].")] = 200,
+           phi: Annotated[int, typer.Option("--phi", "-N", min=2, help="Samples N of the "
+                                            "absolute link-3 angle per elbow branch.")] = 720,
+           run_dir: RunDirOpt = None, force: ForceOpt = False,
+           as_json: JsonOpt = False) -> None:
+    """Baseline: dynamic programming over a time × self-motion grid (Ferrentino and
+    Chiacchio's approach), free start and end -> dp-TxN.h5.  Shares only the kinematics with
+    the bb stages.  On a fixed grid a path moves in whole grid steps, so the cost depends on
+    T/N (staircasing): compare several grids.
+
+    Example:  bb dp tasks/general.yaml --steps 200 --phi 720 --json
+    """
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        with progress_line(not as_json) as say:
+            res = stages.run_dp(task, rd, steps, phi, force=force, progress=say)
+    s = res.summary
+    if as_json:
+        print_json(s)
+        return
+    how = "reused (fresh)" if res.cached else f"computed in {s['elapsed_s']:.2f} s"
+    typer.echo(f"dp       {res.path}  [{how}]")
+    typer.echo(f"  grid             {s['steps']} steps × {s['states_per_step']} states "
+               f"(φ3 step {s['grid_step_phi']:.4f} rad)")
+    typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt)")
+
+
 @app.command("export")
 def export_cmd(target: TargetArg,
                fmt: Annotated[str, typer.Option("--format", "-f",

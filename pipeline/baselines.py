@@ -191,3 +191,64 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
             optima.append(Optimum(d, [st.index]))
     optima.sort(key=lambda o: (o.cost, o.route))
     return MultiStartResult(starts, optima)
+
+
+@dataclass
+class GridDP:
+    """Dynamic programming over a (time × self-motion) grid: an independent reference."""
+
+    cost: float  # Σ ½ Δqᵀ W Δq / Δt of the best grid path (its discrete cost)
+    t: np.ndarray  # (T+1,)
+    q: np.ndarray  # (T+1, 3) the best grid path, unwrapped into the covering space
+    states: int  # grid states per time step (2 elbow branches × φ3 samples)
+    feasible: np.ndarray  # (T+1,) feasible states per time
+
+
+def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256) -> GridDP:
+    """Ferrentino–Chiacchio style DP: at each of ``steps`` + 1 times, the self-motion set
+    sampled by the absolute angle φ3 of link 3 (``phi_samples`` values) and the elbow branch of
+    links 1–2 (analytic inverse kinematics of the planar 3R arm); transition cost
+    ½ Δqᵀ W Δq / Δt with joint differences to the nearest 2π image; free start and end.
+
+    It shares nothing with Steps 2–5 beyond the kinematics.  On a fixed grid a path moves in
+    whole grid steps, so its cost depends on the ratio of time to angle resolution.
+    """
+    from .selfmotion import analytic_configurations, wrap
+
+    t = np.linspace(0.0, 1.0, steps + 1)
+    phi = 2 * np.pi * np.arange(phi_samples) / phi_samples
+    Q = np.stack([analytic_configurations(robot.links, path.x(tk), phi).reshape(-1, 3)
+                  for tk in t])  # (T+1, S, 3), NaN where infeasible
+    S = Q.shape[1]
+    ok = ~np.isnan(Q[..., 0])
+    V = np.where(ok[0], 0.0, np.inf)
+    back = np.zeros((steps, S), dtype=np.int32)
+    W = robot.W
+    diagonal = bool(np.all(W == np.diag(np.diag(W))))
+    for k in range(steps):
+        dt = t[k + 1] - t[k]
+        new = np.full(S, np.inf)
+        arg = np.zeros(S, dtype=np.int32)
+        qa = np.nan_to_num(Q[k])
+        for j0 in range(0, S, chunk):
+            qb = np.nan_to_num(Q[k + 1, j0:j0 + chunk])
+            d = qb[None, :, :] - qa[:, None, :]  # (S, chunk, 3), to the nearest 2π image:
+            d -= 2 * np.pi * np.round(d / (2 * np.pi))
+            if diagonal:
+                c = (d * d) @ (0.5 * np.diag(W) / dt) + V[:, None]
+            else:
+                c = 0.5 * np.einsum("ijk,kl,ijl->ij", d, W, d) / dt + V[:, None]
+            i = np.argmin(c, axis=0)
+            new[j0:j0 + chunk] = c[i, np.arange(c.shape[1])]
+            arg[j0:j0 + chunk] = i
+        V = np.where(ok[k + 1], new, np.inf)
+        back[k] = arg
+    j = int(np.argmin(V))
+    cost = float(V[j])
+    idx = [j]
+    for k in range(steps - 1, -1, -1):
+        idx.append(int(back[k, idx[-1]]))
+    idx = idx[::-1]
+    q = Q[np.arange(steps + 1), idx]
+    q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
+    return GridDP(cost, t, q, S, ok.sum(axis=1))

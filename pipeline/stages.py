@@ -22,7 +22,7 @@ import yaml
 from threadpoolctl import threadpool_limits
 
 from . import artifacts, homotopy, roadmap
-from .baselines import MultiStartResult, multistart
+from .baselines import MultiStartResult, grid_dp, multistart
 from .characterize import SolutionSpace, SubtaskLabels, characterize
 from .errors import InputError
 from .executors import make_executor
@@ -967,6 +967,36 @@ def _multistart_data(space: SolutionSpace, res: MultiStartResult) -> dict[str, A
             **_deformed_data([o.result for o in res.optima]),
         },
     }
+
+
+def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = False,
+           progress: Progress | None = None) -> StageResult:
+    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (cached; needs only the task)."""
+    for name, v in (("--steps", steps), ("--phi", phi)):
+        if v < 2:
+            raise InputError(name, f"must be at least 2, got {v}")
+    if task.robot.dof != 3 or len(task.robot.links) != 3:
+        raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
+    path = Path(run_dir) / artifacts.STAGE_FILES["dp"].format(steps=steps, phi=phi)
+    params = {"steps": steps, "phi": phi}
+    prov = artifacts.provenance("dp", task.hash(), params, "")
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "dp")
+        return StageResult("dp", path, {**info.summary, "cached": True}, True, 0.0)
+    if progress:
+        progress(f"dynamic programming over {steps} steps × {2 * phi} states")
+    start = time.perf_counter()
+    res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi)
+    elapsed = time.perf_counter() - start
+    summary = {"best_cost": res.cost, "steps": steps, "phi_samples": phi,
+               "states_per_step": res.states,
+               "min_feasible_states": int(res.feasible.min()),
+               "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(elapsed, 4)}
+    artifacts.write_artifact(path, prov, params=params, summary=summary,
+                             data={"path": {"t": res.t, "q": res.q,
+                                            "units": "the best grid path; q [rad]"}},
+                             elapsed_s=elapsed)
+    return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
 
 
 def load_optimal(run_dir: Path) -> tuple[artifacts.ArtifactInfo, dict[str, Any]]:

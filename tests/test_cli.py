@@ -402,3 +402,17 @@ def test_bad_executor_is_one_line_error(tmp_path):
                                    "--scheduler", "tcp://127.0.0.1:1"])
     assert res.exit_code == 2 and "--executor dask" in res.output
     assert not (tmp_path / "network.h5").exists()
+
+
+def test_dp_command_is_cached_and_reports_its_grid(tmp_path):
+    task = Path(__file__).resolve().parents[1] / "tasks" / "task1.yaml"
+    args = ["dp", str(task), "--run-dir", str(tmp_path), "--steps", "10", "--phi", "36",
+            "--json"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    s = json.loads(first.stdout)
+    assert s["steps"] == 10 and s["phi_samples"] == 36 and s["states_per_step"] == 72
+    assert s["best_cost"] > 0 and s["cached"] is False
+    assert (tmp_path / "dp-10x36.h5").exists()
+    again = json.loads(CliRunner().invoke(app, args).stdout)
+    assert again["cached"] is True and again["best_cost"] == s["best_cost"]
