@@ -28,7 +28,10 @@ bench: $(STAMP)
 
 reproduce: $(STAMP)
 	@mkdir -p results
-	@for t in $(TASKS); do echo "== $$t"; $(BIN)/bb run $$t || exit 1; done
+	@for t in $(TASKS); do echo "== $$t"; n=$$(basename $$t .yaml); \
+	  $(BIN)/bb run $$t && $(BIN)/bb multistart runs/$$n --starts 100 && \
+	  $(BIN)/bb dp runs/$$n --steps 50 --phi 1440 && $(BIN)/bb plot runs/$$n && \
+	  $(BIN)/bb compare runs/$$n || exit 1; done
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 clean:

@@ -427,6 +427,59 @@ def dp_cmd(target: TargetArg,
     typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt)")
 
 
+@app.command("plot")
+def plot_cmd(target: TargetArg,
+             figure: Annotated[list[str] | None, typer.Option(
+                 "--figure", help="cost-rate (Fig. 15), arm (Fig. 14, stroboscopic), pruning "
+                 "(bounds of the search), solution-space (Figs. 11-13, top view), roadmap "
+                 "(Figs. 5/8) or all (default); repeat for several.")] = None,
+             out: Annotated[Path | None, typer.Option("--out", help="Directory (default "
+                                                      "RUN_DIR/figures).")] = None,
+             run_dir: RunDirOpt = None) -> None:
+    """Draw figures of a run directory as PNG and PDF.  The best multi-start path is drawn
+    beside bb's when a multistart-N.h5 exists (run `bb multistart` first).
+
+    Example:  bb plot runs/general --figure cost-rate --figure arm
+    """
+    from bbcli.plots import FIGURES, plot
+
+    names = list(FIGURES) if not figure or "all" in figure else figure
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        for name in names:
+            for p in plot(task, rd, name, out):
+                typer.echo(f"wrote {p}")
+
+
+@app.command("compare")
+def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
+    """One table: bb against the baselines computed in the run directory (bb multistart,
+    bb dp): best cost, its class, time, and the rank of the multi-start best among bb's
+    locally optimal complete paths.
+
+    Example:  bb compare runs/general
+    """
+    from pipeline.errors import InputError
+
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        if not stages.stage_path(rd, "optimize").exists():
+            raise InputError(str(stages.stage_path(rd, "optimize")),
+                             "missing: run `bb run` first")
+        table = stages.compare(task, rd)
+    if as_json:
+        print_json(table)
+        return
+    typer.echo(f"{'method':<18} {'best cost':>12} {'vs bb':>8} {'time [s]':>9}  "
+               f"{'rank among bb':>13}  detail")
+    for r in table["rows"]:
+        rank = "" if "rank_among_bb" not in r else (
+            f"{r['rank_among_bb']}" if r["rank_exact"] else f"≥ {r['rank_among_bb']}")
+        vs = "" if r["vs_bb"] is None else f"{100 * r['vs_bb']:+.1f} %"
+        typer.echo(f"{r['method']:<18} {r['best_cost']:>12.6f} {vs:>8} {r['time_s']:>9.1f}  "
+                   f"{rank:>13}  {r['detail']}")
+
+
 @app.command("export")
 def export_cmd(target: TargetArg,
                fmt: Annotated[str, typer.Option("--format", "-f",

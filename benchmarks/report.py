@@ -70,7 +70,8 @@ def main() -> None:
         lines.append(f"| {run.name} | {s['homotopy_classes']:,} | {s['promising_classes']:,} | "
                      f"{s['deformed_classes']} (+{s['block_deformations']}) | ≥ "
                      f"{s['needed_with_subtask_bounds']:,} | {best} | "
-                     f"{s['bound_checks']['violations']}/{s['bound_checks']['checked']} | "
+                     f"{s.get('bound_checks', {}).get('violations', '?')}/"
+                     f"{s.get('bound_checks', {}).get('checked', '?')} | "
                      f"{s['elapsed_s']:.1f} |")
     lines += ["", "The paper keeps 5,626 of 4,556,250 classes as promising (sub-task bound ≤ "
               "first upper bound) and deforms all of them; `promising` is the same count for "
@@ -78,6 +79,48 @@ def main() -> None:
               "'sub-task bounds alone' is the least number of deformations a search with the "
               "paper's bounds would need (classes whose sub-task bound is below the best "
               "cost)."]
+    lines += ["", "## bb against the baselines", "",
+              "Multi-start: Section 7.3's method (`bb multistart --starts 100`); DP: grid dynamic "
+              "programming over 50 time steps × 2·1440 self-motion states (`bb dp`).  The DP's "
+              "cost is discrete, Σ ½ Δqᵀ W Δq / Δt: coarse time steps make it lower than the "
+              "continuous cost of the same path (Cauchy–Schwarz), coarse angle steps higher "
+              "(staircasing: a path moves in whole grid steps).  So it is compared with bb's "
+              "best path sampled at the same times (in the detail column); a DP below that "
+              "value would mean a better basin than bb's.", "",
+              "| task | method | best cost | vs bb | time [s] | rank among bb's optima | "
+              "detail |", "|---|---|---|---|---|---|---|"]
+    from pipeline import stages
+    from pipeline.task import load_task
+
+    for run in runs:
+        if not (run / "optimal.h5").exists():
+            continue
+        table = stages.compare(load_task(run / "task.yaml"), run)
+        for r in table["rows"]:
+            rank = "" if "rank_among_bb" not in r else (
+                f"{r['rank_among_bb']}" if r["rank_exact"] else f"≥ {r['rank_among_bb']}")
+            vs = "" if r["vs_bb"] is None else f"{100 * r['vs_bb']:+.1f} %"
+            lines.append(f"| {run.name} | {r['method']} | {r['best_cost']:.6f} | {vs} | "
+                         f"{r['time_s']:.1f} | {rank} | {r['detail']} |")
+    lines += ["", "The paper's general task: bb 10 % cheaper than the 1000-start multi-start, "
+              "whose best was 11th among bb's optima.  Our task paths are our own (the paper "
+              "publishes no coordinates), so the numbers differ; the pattern is the same.", "",
+              "## Figures", ""]
+    for run in runs:
+        figs = run / "figures"
+        if not figs.is_dir():
+            continue
+        lines.append(f"### {run.name}")
+        lines.append("")
+        for name in ("roadmap", "solution-space", "arm", "cost-rate", "pruning"):
+            png = figs / f"{name}.png"
+            if png.exists():
+                rel = Path("..") / png
+                lines.append(f"![{run.name} {name}]({rel})")
+        lines.append("")
+    lines += ["Paper counterparts: roadmap — Figs. 5 and 8; solution-space — Figs. 11–13 (top "
+              "view only; the paper also shows 3-D views); arm — Fig. 14; cost-rate — "
+              "Fig. 15; pruning has no counterpart (the paper reports only the count)."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")

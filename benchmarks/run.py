@@ -113,6 +113,13 @@ def main() -> None:
                                     summary["stages"]["optimize"]["needed_with_subtask_bounds"],
                                 "bound_checks": summary["stages"]["optimize"]["bound_checks"],
                                 "best_cost": summary["best_cost"]}
+        ms_wall, ms = bb("multistart", general, "--starts", "1000")
+        dp_wall, dp = bb("dp", general, "--steps", "50", "--phi", "1440")
+        results["tasks"] = {"general": {
+            "bb_s": bench["run_general"]["wall_s"], "bb_cost": summary["best_cost"],
+            "multistart1000_s": ms_wall, "multistart1000_cost": ms["best_cost"],
+            "multistart1000_distinct_optima": ms["distinct_optima"],
+            "dp_s": dp_wall, "dp_cost": dp["best_cost"], "dp_grid": "50 x 2*1440"}}
         for name, extra in (("optimize_general_serial", ["--executor", "serial"]),
                             ("optimize_general", [])):
             wall, summary = bb("optimize", general, "--force", *extra)
@@ -143,6 +150,14 @@ def main() -> None:
     lines += ["", f"`bb plan` speed-up of all cores over `--jobs 1`: {speedup:.2f}×; "
               f"`bb optimize` speed-up of `--executor processes` over `serial`: "
               f"{opt_speedup:.2f}× (identical best cost: {same})",
+              "", "## bb against the baselines (general.yaml, same run)", "",
+              "| method | wall time [s] | best cost |", "|---|---|---|",
+              f"| bb run (all five stages) | {results['tasks']['general']['bb_s']:.1f} | "
+              f"{results['tasks']['general']['bb_cost']:.6f} |",
+              f"| multi-start, 1000 starts | {results['tasks']['general']['multistart1000_s']:.1f}"
+              f" | {results['tasks']['general']['multistart1000_cost']:.6f} |",
+              f"| DP, 50 steps × 2·1440 states | {results['tasks']['general']['dp_s']:.1f} | "
+              f"{results['tasks']['general']['dp_cost']:.6f} |",
               "", f"## `bb run {general}` from nothing", "",
               "| stage | " + " | ".join(r["stage_times"]) + " | total (wall) |",
               "|---|" + "---|" * (len(r["stage_times"]) + 1),

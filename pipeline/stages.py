@@ -856,7 +856,8 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
         raise InputError("--rank", f"must be between 1 and {len(ranking['cost'])} (the "
                          f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
     cls = [int(e) for e in ranking["class"][rank - 1]]
-    paths = {**_read_deformed(data["deformed"]), **_read_deformed(data["polished"])}
+    paths = {**_read_deformed(data["deformed"]),
+             **(_read_deformed(data["polished"]) if "polished" in data else {})}
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
@@ -997,6 +998,46 @@ def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = Fal
                                             "units": "the best grid path; q [rad]"}},
                              elapsed_s=elapsed)
     return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
+
+
+def compare(task: Task, run_dir: Path) -> dict[str, Any]:
+    """bb against the baselines found in the run directory: best cost, class, time, and the
+    rank of each multi-start best among bb's locally optimal complete paths."""
+    info, data = load_optimal(run_dir)
+    s = info.summary
+    times = stage_times(run_dir)
+    d = data["deformed"]
+    bb_costs = sorted(float(c) for k, c in zip(d["key"], d["cost"], strict=True)
+                      if k.startswith('["class"'))
+    rows = [{"method": "bb", "best_cost": s["best_cost"], "best_class": s["best_class"],
+             "time_s": round(sum(times.values()), 3), "detail":
+             f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"}]
+    for f in sorted(Path(run_dir).glob("multistart-*.h5"),
+                    key=lambda p: int(p.stem.split("-")[1])):
+        m = artifacts.open_info(f, "multistart").summary
+        cheaper = sum(1 for c in bb_costs if c < m["best_cost"] * (1 - 1e-9))
+        certain = m["best_cost"] <= s["stop_bound"]
+        rows.append({"method": f"multi-start {m['starts']}", "best_cost": m["best_cost"],
+                     "best_class": m["best_class"], "time_s": m["elapsed_s"],
+                     "rank_among_bb": cheaper + 1, "rank_exact": certain,
+                     "detail": f"{m['distinct_optima']} distinct optima"})
+    for f in sorted(Path(run_dir).glob("dp-*.h5")):
+        g = artifacts.open_info(f, "dp").summary
+        # the DP's cost is discrete (Σ ½ Δqᵀ W Δq / Δt): compare it with bb's best path
+        # sampled at the same times, which no grid path through on-task points can beat by
+        # more than the angle grid's error
+        bb_path = ranked_path(task, run_dir, 1, g["steps"] + 1)
+        dq = np.diff(bb_path["q"], axis=0)
+        bb_discrete = float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, task.robot.W, dq))
+                            * g["steps"])
+        rows.append({"method": f"DP {g['steps']}×{g['phi_samples']}", "best_cost":
+                     g["best_cost"], "best_class": None, "time_s": g["elapsed_s"],
+                     "bb_discrete": bb_discrete,
+                     "detail": f"discrete cost on the grid; bb's path at the same "
+                               f"{g['steps']} steps: {bb_discrete:.6f}"})
+    for r in rows:
+        r["vs_bb"] = (r["best_cost"] / s["best_cost"] - 1) if s["best_cost"] else None
+    return {"task": task.name, "rows": rows}
 
 
 def load_optimal(run_dir: Path) -> tuple[artifacts.ArtifactInfo, dict[str, Any]]:

@@ -390,6 +390,13 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     assert m["starts"] == 4 and m["distinct_optima"] >= 1
     assert m["best_cost"] >= out["best_cost"] * (1 - 1e-6)
     assert (tmp_path / "multistart-4.h5").exists()
+    figs = runner.invoke(app, ["plot", str(tmp_path)])
+    assert figs.exit_code == 0, figs.output
+    for name in ("cost-rate", "arm", "pruning", "solution-space", "roadmap"):
+        for ext in ("png", "pdf"):
+            assert (tmp_path / "figures" / f"{name}.{ext}").stat().st_size > 1000
+    bad = runner.invoke(app, ["plot", str(tmp_path), "--figure", "nope"])
+    assert bad.exit_code == 2 and "--figure" in bad.output
 
 
 def test_bad_executor_is_one_line_error(tmp_path):

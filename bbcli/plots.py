@@ -1,0 +1,224 @@
+"""Figures of a run directory (matplotlib, Agg): each function writes PNG and PDF."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pipeline import artifacts, stages  # noqa: E402
+from pipeline.errors import InputError  # noqa: E402
+from pipeline.selfmotion import analytic_configurations  # noqa: E402
+from pipeline.task import Task  # noqa: E402
+
+FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "roadmap")
+
+
+def _save(fig, out: Path) -> list[Path]:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
+    for p in paths:
+        fig.savefig(p, dpi=150, bbox_inches="tight")
+    plt.close(fig)
+    return paths
+
+
+def _multistart_best(task: Task, rd: Path):
+    """The best multi-start path of the largest multistart-N.h5 in the run directory."""
+    files = sorted(rd.glob("multistart-*.h5"), key=lambda p: int(p.stem.split("-")[1]))
+    if not files:
+        return None
+    info, data = artifacts.read_data(files[-1], "multistart")
+    opt = data["optima"]
+    if not len(opt["cost"]):
+        return None
+    n = int(opt["length"][0])
+    from pipeline.deform import node_spline
+
+    sp = node_spline(opt["t"][:n], opt["q"][:n], str(opt["bc"][0]))
+    t = np.linspace(0, 1, 2001)
+    q, v = sp(t), sp.derivative()(t)
+    return {"label": f"multi-start best ({info.summary['starts']} starts)", "t": t, "q": q,
+            "qdot": v, "cost": float(opt["cost"][0]),
+            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
+
+
+def _bb_best(task: Task, rd: Path):
+    d = stages.ranked_path(task, rd, 1, 2001)
+    return {"label": "bb best", **d}
+
+
+def cost_rate(task: Task, rd: Path, out: Path) -> list[Path]:
+    """Fig. 15: the cost rate ½ q̇ᵀWq̇ of the best bb path (and the best multi-start path)."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for path, style in ((_bb_best(task, rd), "-"), (_multistart_best(task, rd), "--")):
+        if path is None:
+            continue
+        ax.plot(path["t"], path["cost_rate"], style,
+                label=f"{path['label']}: G = {path['cost']:.4f}")
+    space_t = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")[1]
+    for tc in space_t["structure"]["crossing_t"]:
+        ax.axvline(tc, color="0.8", lw=0.8, zorder=0)
+    ax.set_xlabel("normalised time t")
+    ax.set_ylabel("cost rate ½ q̇ᵀ W q̇  [1 / unit t²]")
+    ax.set_title(f"{task.name}: cost rate along the path (grey: coregular crossings)")
+    ax.legend()
+    return _save(fig, out)
+
+
+def arm(task: Task, rd: Path, out: Path, frames: int = 13) -> list[Path]:
+    """Fig. 14: stroboscopic pictures of the arm on the best bb and multi-start paths."""
+    paths = [p for p in (_bb_best(task, rd), _multistart_best(task, rd)) if p is not None]
+    fig, axes = plt.subplots(1, len(paths), figsize=(5.5 * len(paths), 5), squeeze=False)
+    links = np.asarray(task.robot.links)
+    xs = task.path.x(np.linspace(0, 1, 400))
+    for ax, p in zip(axes[0], paths, strict=True):
+        idx = np.linspace(0, len(p["t"]) - 1, frames).astype(int)
+        cmap = plt.get_cmap("viridis")
+        for n, i in enumerate(idx):
+            ang = np.cumsum(p["q"][i])
+            seg = links[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (3, 2)
+            pts = np.vstack([[0.0, 0.0], np.cumsum(seg, axis=0)])
+            ax.plot(pts[:, 0], pts[:, 1], "-o", color=cmap(n / max(frames - 1, 1)), ms=2.5,
+                    lw=1.2, alpha=0.85)
+        ax.plot(xs[:, 0], xs[:, 1], "k--", lw=1, label="task path")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{p['label']}\nG = {p['cost']:.4f} (colour: t from 0 to 1)")
+        ax.legend(loc="lower left")
+    return _save(fig, out)
+
+
+def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
+    """The search: lower bounds of the classes it took, in order, against the upper bound."""
+    _, data = stages.load_optimal(rd)
+    s = data["search"]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    n = np.arange(1, len(s["lower_bound"]) + 1)
+    ax.plot(n, s["subtask_lower_bound"], ".", ms=3, color="0.6",
+            label="sub-task bound (the paper's)")
+    ax.plot(n, s["lower_bound"], ".", ms=4, label="block-tightened bound (used)")
+    d = data["deformed"]
+    done = {tuple(json.loads(k)[1:]): c for k, c in zip(d["key"], d["cost"], strict=True)
+            if k.startswith('["class"')}
+    got = [(i + 1, done[tuple(int(e) for e in c)]) for i, c in enumerate(s["class"])
+           if tuple(int(e) for e in c) in done]
+    if got:
+        ax.plot(*zip(*got, strict=True), "x", ms=4, color="C4",
+                label="cost of the deformed class")
+    costs = {tuple(int(e) for e in c): v for c, v in zip(data["ranking"]["class"],
+                                                        data["ranking"]["cost"], strict=True)}
+    ax.axhline(float(s["first_upper_bound"]), color="C3", ls=":",
+               label=f"first upper bound {float(s['first_upper_bound']):.4f}")
+    best = float(data["best"]["cost"])
+    ax.axhline(best, color="C2", label=f"best cost {best:.4f}")
+    ax.axhline(float(s["stop_bound"]), color="C1", ls="--",
+               label=f"next bound (search stops) {float(s['stop_bound']):.4f}")
+    ax.set_xlabel("classes in the order of the search")
+    ax.set_ylabel("cost G")
+    ax.set_title(f"{task.name}: ordered search ({len(n)} classes taken, "
+                 f"{len(costs)} ranked)")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, out)
+
+
+def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Path]:
+    """Figs. 11–13 (top view): the self-motion set over t, as the absolute angle φ3 of link 3
+    of every solution (both elbow branches), with the best path drawn in."""
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    ts = np.linspace(0, 1, times)
+    phi = np.linspace(-np.pi, np.pi, 721)
+    feasible = np.array([~np.isnan(analytic_configurations(task.robot.links, task.path.x(t),
+                                                           phi)[:, 0, 0]) for t in ts])
+    ax.imshow(feasible.T, origin="lower", aspect="auto", extent=(0, 1, -np.pi, np.pi),
+              cmap="Greys", vmin=0, vmax=3, interpolation="nearest")
+    best = _bb_best(task, rd)
+    ph = np.angle(np.exp(1j * best["q"].sum(axis=1)))
+    jumps = np.flatnonzero(np.abs(np.diff(ph)) > np.pi) + 1
+    for seg in np.split(np.arange(len(ph)), jumps):
+        ax.plot(best["t"][seg], ph[seg], "k-", lw=2)
+    ax.plot([], [], "k-", lw=2, label=f"bb best path (G = {best['cost']:.4f})")
+    ax.plot([], [], "s", color="0.75", label="reachable φ3 (two elbow solutions each)")
+    space = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")[1]
+    for tc in space["structure"]["crossing_t"]:
+        ax.axvline(tc, color="0.5", lw=0.6)
+    ax.set_xlabel("normalised time t (grey: coregular crossings)")
+    ax.set_ylabel("absolute angle of link 3, φ3 [rad]")
+    ax.set_ylim(-np.pi, np.pi)
+    ax.set_title(f"{task.name}: RIK solution space, top view (white: holes of the self-motion "
+                 "set)")
+    ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, out)
+
+
+def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
+    """Figs. 5 and 8: the bb-roadmap, layers left to right, edges coloured by the sub-task
+    homotopy optimal cost (Step 3), the best class drawn thick."""
+    _, data = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")
+    e = data["bb_roadmap"]
+    _, best = stages.load_segments(rd)
+    best_class = None
+    if stages.stage_path(rd, "optimize").exists():
+        best_class = [int(x) for x in stages.load_optimal(rd)[1]["best"]["class"]]
+    K = int(e["subtask"].max()) + 1
+    us = np.asarray(e["u"]).reshape(len(e["subtask"]), -1)[:, -1]  # (layer, index) -> index
+    vs = np.asarray(e["v"]).reshape(len(e["subtask"]), -1)[:, -1]
+    n_nodes = {}
+    for k, u, v in zip(e["subtask"], us, vs, strict=True):
+        n_nodes[k] = max(n_nodes.get(k, 0), int(u) + 1)
+        n_nodes[k + 1] = max(n_nodes.get(k + 1, 0), int(v) + 1)
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * K), 4))
+    costs = np.array([best.get((int(k), int(n)), np.inf) for k, n in zip(e["subtask"],
+                                                                         e["number"],
+                                                                         strict=True)])
+    finite = costs[np.isfinite(costs)]
+    norm = matplotlib.colors.LogNorm(vmin=max(finite.min(), 1e-6), vmax=finite.max())
+    cmap = plt.get_cmap("plasma")
+    count: dict = {}
+
+    def y(layer: int, i: int) -> float:
+        return i - (n_nodes[layer] - 1) / 2
+
+    for k, n, u, v, c in zip(e["subtask"], e["number"], us, vs, costs, strict=True):
+        key = (int(k), int(u), int(v))
+        m = count.get(key, 0)
+        count[key] = m + 1
+        bend = 0.12 * (m - 2)  # spread parallel edges
+        xs = np.linspace(k, k + 1, 30)
+        ys = np.interp(xs, [k, k + 1], [y(k, int(u)), y(k + 1, int(v))]) + bend * np.sin(
+            np.pi * (xs - k))
+        thick = best_class is not None and best_class[int(k)] == int(n)
+        ax.plot(xs, ys, color="k" if thick else cmap(norm(c)) if np.isfinite(c) else "0.8",
+                lw=3 if thick else 0.8, zorder=3 if thick else 1)
+    for layer, n in n_nodes.items():
+        for i in range(n):
+            ax.plot(layer, y(layer, i), "o", color="white", mec="k", ms=7, zorder=4)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=ax, label="sub-task homotopy optimal cost (log)")
+    ax.set_xticks(range(K + 1))
+    ax.set_xlabel("layer (coregular instant; 0 and last: task ends)")
+    ax.set_yticks([])
+    ax.set_title(f"{task.name}: bb-roadmap ({len(costs)} sub-task classes; thick: best class)")
+    return _save(fig, out)
+
+
+def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list[Path]:
+    fns = {"cost-rate": cost_rate, "arm": arm, "pruning": pruning,
+           "solution-space": solution_space, "roadmap": roadmap}
+    if figure not in fns:
+        raise InputError("--figure", f"must be one of {', '.join(FIGURES)}, got {figure!r}")
+    need = "roadmap" if figure == "solution-space" else "deform" if figure == "roadmap" else \
+        "optimize"
+    if not stages.stage_path(rd, need).exists():
+        raise InputError(str(stages.stage_path(rd, need)),
+                         f"missing: the {figure} figure needs `bb {need}` first (or `bb run`)")
+    if figure == "solution-space" and not stages.stage_path(rd, "optimize").exists():
+        raise InputError(str(stages.stage_path(rd, "optimize")),
+                         "missing: the solution-space figure draws the best path; run `bb run`")
+    return fns[figure](task, rd, (out_dir or rd / "figures") / figure)
