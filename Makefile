@@ -32,6 +32,9 @@ reproduce: $(STAMP)
 	  $(BIN)/bb run $$t && $(BIN)/bb multistart runs/$$n --starts 100 && \
 	  $(BIN)/bb dp runs/$$n --steps 50 --phi 1440 && $(BIN)/bb plot runs/$$n && \
 	  $(BIN)/bb compare runs/$$n || exit 1; done
+	@# how the DP's cost moves with its grid (Task 1: bb's optimum is 0.04406)
+	@for g in "25 180" "25 720" "100 360" "100 1440"; do set -- $$g; \
+	  $(BIN)/bb dp runs/task1 --steps $$1 --phi $$2 > /dev/null || exit 1; done
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 clean:

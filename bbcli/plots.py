@@ -16,7 +16,7 @@ from pipeline.errors import InputError  # noqa: E402
 from pipeline.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.task import Task  # noqa: E402
 
-FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "roadmap")
+FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d", "roadmap")
 
 
 def _save(fig, out: Path) -> list[Path]:
@@ -157,6 +157,30 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
     return _save(fig, out)
 
 
+def solution_space_3d(task: Task, rd: Path, out: Path, times: int = 80) -> list[Path]:
+    """Figs. 11–13 (3-D): the self-motion set over t on a cylinder (angle φ3 of link 3 around,
+    t along the axis); holes are where no solution exists; the best path drawn in."""
+    fig = plt.figure(figsize=(9, 5))
+    ax = fig.add_subplot(projection="3d")
+    ts = np.linspace(0, 1, times)
+    phi = np.linspace(-np.pi, np.pi, 361)
+    for t in ts:
+        ok = ~np.isnan(analytic_configurations(task.robot.links, task.path.x(t), phi)[:, 0, 0])
+        ax.scatter(np.full(ok.sum(), t), np.cos(phi[ok]), np.sin(phi[ok]), s=0.3, c="0.6",
+                   alpha=0.4, depthshade=False)
+    best = _bb_best(task, rd)
+    ph = best["q"].sum(axis=1)
+    ax.plot(best["t"], np.cos(ph), np.sin(ph), "k-", lw=2,
+            label=f"bb best path (G = {best['cost']:.4f})")
+    ax.set_xlabel("t")
+    ax.set_ylabel("cos φ3")
+    ax.set_zlabel("sin φ3")
+    ax.view_init(elev=20, azim=-60)
+    ax.set_title(f"{task.name}: RIK solution space (φ3 around the cylinder; gaps: holes)")
+    ax.legend(loc="upper left")
+    return _save(fig, out)
+
+
 def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
     """Figs. 5 and 8: the bb-roadmap, layers left to right, edges coloured by the sub-task
     homotopy optimal cost (Step 3), the best class drawn thick."""
@@ -210,15 +234,16 @@ def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
 
 def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list[Path]:
     fns = {"cost-rate": cost_rate, "arm": arm, "pruning": pruning,
-           "solution-space": solution_space, "roadmap": roadmap}
+           "solution-space": solution_space, "solution-space-3d": solution_space_3d,
+           "roadmap": roadmap}
     if figure not in fns:
         raise InputError("--figure", f"must be one of {', '.join(FIGURES)}, got {figure!r}")
-    need = "roadmap" if figure == "solution-space" else "deform" if figure == "roadmap" else \
-        "optimize"
+    need = ("roadmap" if figure.startswith("solution-space")
+            else "deform" if figure == "roadmap" else "optimize")
     if not stages.stage_path(rd, need).exists():
         raise InputError(str(stages.stage_path(rd, need)),
                          f"missing: the {figure} figure needs `bb {need}` first (or `bb run`)")
-    if figure == "solution-space" and not stages.stage_path(rd, "optimize").exists():
+    if figure.startswith("solution-space") and not stages.stage_path(rd, "optimize").exists():
         raise InputError(str(stages.stage_path(rd, "optimize")),
                          "missing: the solution-space figure draws the best path; run `bb run`")
     return fns[figure](task, rd, (out_dir or rd / "figures") / figure)

@@ -102,7 +102,9 @@ def main() -> None:
             vs = "" if r["vs_bb"] is None else f"{100 * r['vs_bb']:+.1f} %"
             lines.append(f"| {run.name} | {r['method']} | {r['best_cost']:.6f} | {vs} | "
                          f"{r['time_s']:.1f} | {rank} | {r['detail']} |")
-    lines += ["", "The paper's general task: bb 10 % cheaper than the 1000-start multi-start, "
+    lines += ["", "Task 1 carries a DP grid sweep (`make reproduce`): with Δφ/Δt large the DP "
+              "overestimates; as the angle grid refines it comes down to bb's optimum.", "",
+              "The paper's general task: bb 10 % cheaper than the 1000-start multi-start, "
               "whose best was 11th among bb's optima.  Our task paths are our own (the paper "
               "publishes no coordinates), so the numbers differ; the pattern is the same.", "",
               "## Figures", ""]
@@ -112,15 +114,17 @@ def main() -> None:
             continue
         lines.append(f"### {run.name}")
         lines.append("")
-        for name in ("roadmap", "solution-space", "arm", "cost-rate", "pruning"):
+        for name in ("roadmap", "solution-space", "solution-space-3d", "arm", "cost-rate",
+                     "pruning"):
             png = figs / f"{name}.png"
             if png.exists():
                 rel = Path("..") / png
                 lines.append(f"![{run.name} {name}]({rel})")
         lines.append("")
-    lines += ["Paper counterparts: roadmap — Figs. 5 and 8; solution-space — Figs. 11–13 (top "
-              "view only; the paper also shows 3-D views); arm — Fig. 14; cost-rate — "
-              "Fig. 15; pruning has no counterpart (the paper reports only the count)."]
+    lines += ["Paper counterparts: roadmap — Figs. 5 and 8; solution-space and "
+              "solution-space-3d — Figs. 11–13 (the paper draws the self-motion manifolds as "
+              "surfaces; we show where solutions exist as a function of φ3); arm — Fig. 14; "
+              "cost-rate — Fig. 15; pruning has no counterpart (the paper reports only the count)."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")

@@ -392,7 +392,8 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     assert (tmp_path / "multistart-4.h5").exists()
     figs = runner.invoke(app, ["plot", str(tmp_path)])
     assert figs.exit_code == 0, figs.output
-    for name in ("cost-rate", "arm", "pruning", "solution-space", "roadmap"):
+    for name in ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d",
+                 "roadmap"):
         for ext in ("png", "pdf"):
             assert (tmp_path / "figures" / f"{name}.{ext}").stat().st_size > 1000
     bad = runner.invoke(app, ["plot", str(tmp_path), "--figure", "nope"])
