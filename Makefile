@@ -32,9 +32,13 @@ reproduce: $(STAMP)
 	  $(BIN)/bb run $$t && $(BIN)/bb multistart runs/$$n --starts 100 && \
 	  $(BIN)/bb dp runs/$$n --steps 50 --phi 1440 && $(BIN)/bb plot runs/$$n && \
 	  $(BIN)/bb compare runs/$$n || exit 1; done
+	@# the paper's comparison on the general task: 1000 starts (100 ran above)
+	$(BIN)/bb multistart runs/general --starts 1000 > /dev/null
+	$(BIN)/bb plot runs/general --figure arm --figure cost-rate > /dev/null
 	@# how the DP's cost moves with its grid (Task 1: bb's optimum is 0.04406)
 	@for g in "25 180" "25 720" "100 360" "100 1440"; do set -- $$g; \
 	  $(BIN)/bb dp runs/task1 --steps $$1 --phi $$2 > /dev/null || exit 1; done
+	$(BIN)/bb compare runs/general
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 clean:
