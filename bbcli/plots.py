@@ -138,14 +138,36 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
                                                            phi)[:, 0, 0]) for t in ts])
     ax.imshow(feasible.T, origin="lower", aspect="auto", extent=(0, 1, -np.pi, np.pi),
               cmap="Greys", vmin=0, vmax=3, interpolation="nearest")
-    best = _bb_best(task, rd)
-    ph = np.angle(np.exp(1j * best["q"].sum(axis=1)))
-    jumps = np.flatnonzero(np.abs(np.diff(ph)) > np.pi) + 1
-    for seg in np.split(np.arange(len(ph)), jumps):
-        ax.plot(best["t"][seg], ph[seg], "k-", lw=2)
-    ax.plot([], [], "k-", lw=2, label=f"bb best path (G = {best['cost']:.4f})")
-    ax.plot([], [], "s", color="0.75", label="reachable φ3 (two elbow solutions each)")
     space = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")[1]
+
+    def wrapped_line(t, phi3, **kw):
+        ph = np.angle(np.exp(1j * phi3))
+        jumps = np.flatnonzero(np.abs(np.diff(ph)) > np.pi) + 1
+        for n, seg in enumerate(np.split(np.arange(len(ph)), jumps)):
+            ax.plot(t[seg], ph[seg], **(kw if n == 0 else {k: v for k, v in kw.items()
+                                                           if k != "label"}))
+
+    # coregular self-motions (the bb-nodes at crossing instants) and connection paths
+    for _, node in sorted(space["nodes"].items()):
+        if 0 < int(node["layer"]) < len(space["structure"]["crossing_t"]) + 1:
+            ax.plot(np.full(len(node["q"]), float(node["t"])),
+                    np.angle(np.exp(1j * np.asarray(node["q"]).sum(axis=1))), ".", ms=1.5,
+                    color="C0")
+    first = True
+    for sub in space.get("connections", {}).values():
+        for sol in sub.values():
+            wrapped_line(np.asarray(sol["t"]), np.asarray(sol["q"]).sum(axis=1), color="C3",
+                         lw=1, label="connection paths" if first else None)
+            first = False
+    ms = _multistart_best(task, rd)
+    if ms is not None:
+        wrapped_line(ms["t"], ms["q"].sum(axis=1), color="C1", lw=1.5, ls="--",
+                     label=f"{ms['label']} (G = {ms['cost']:.4f})")
+    best = _bb_best(task, rd)
+    wrapped_line(best["t"], best["q"].sum(axis=1), color="k", lw=2,
+                 label=f"bb best path (G = {best['cost']:.4f})")
+    ax.plot([], [], "s", color="0.75", label="reachable φ3 (two elbow solutions each)")
+    ax.plot([], [], ".", color="C0", label="coregular self-motions (bb-nodes)")
     for tc in space["structure"]["crossing_t"]:
         ax.axvline(tc, color="0.5", lw=0.6)
     ax.set_xlabel("normalised time t (grey: coregular crossings)")
@@ -153,7 +175,7 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
     ax.set_ylim(-np.pi, np.pi)
     ax.set_title(f"{task.name}: RIK solution space, top view (white: holes of the self-motion "
                  "set)")
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return _save(fig, out)
 
 
