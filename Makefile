@@ -25,6 +25,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run --out results
+	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 reproduce: $(STAMP)
 	@mkdir -p results

@@ -18,7 +18,8 @@ def main() -> None:
              "## Step 1: solution-space structure", "",
              "| task | crossings | sub-tasks | homotopy classes | roadmap time [s] |",
              "|---|---|---|---|---|"]
-    for run in sorted(p for p in args.runs.iterdir() if (p / "roadmap.h5").exists()):
+    runs = sorted(p for p in args.runs.iterdir() if p.is_dir()) if args.runs.is_dir() else []
+    for run in [r for r in runs if (r / "roadmap.h5").exists()]:
         s = artifacts.open_info(run / "roadmap.h5", "roadmap").summary
         lines.append(f"| {run.name} | {len(s['crossings'])} | {' '.join(s['subtasks'])} | "
                      f"{s['homotopy_classes']:,} | {s['elapsed_s']:.2f} |")
@@ -28,7 +29,6 @@ def main() -> None:
               "## Step 2: initial path network", "",
               "| task | coverage | valid paths | attempts | failed | max task error | time [s] |",
               "|---|---|---|---|---|---|---|"]
-    runs = sorted(p for p in args.runs.iterdir() if p.is_dir())
     for run in runs:
         if not (run / "network.h5").exists():
             continue
@@ -125,6 +125,26 @@ def main() -> None:
               "solution-space-3d — Figs. 11–13 (the paper draws the self-motion manifolds as "
               "surfaces; we show where solutions exist as a function of φ3); arm — Fig. 14; "
               "cost-rate — Fig. 15; pruning has no counterpart (the paper reports only the count)."]
+    bench = args.out.parent / "bench.json"
+    if bench.exists():
+        import json
+
+        b = json.loads(bench.read_text())
+        lines += ["", "## Benchmarks (`make bench`, results/bench.md has the rest)", "",
+                  f"Machine: {b['machine']['cpus']} CPUs, calibration workload "
+                  f"{b['machine']['calibration_s']:.3f} s.", "",
+                  "| task | bb [s] | bb cost | multi-start 1000 [s] | its cost | DP [s] | "
+                  "DP cost |",
+                  "|---|---|---|---|---|---|---|"]
+        for name, t in b.get("tasks", {}).items():
+            lines.append(f"| {name} | {t['bb_s']:.1f} | {t['bb_cost']:.6f} | "
+                         f"{t['multistart1000_s']:.1f} | {t['multistart1000_cost']:.6f} | "
+                         f"{t['dp_s']:.1f} | {t['dp_cost']:.6f} ({t['dp_grid']}) |")
+        r = b.get("benchmarks", {}).get("run_general")
+        if r:
+            per = ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_times"].items())
+            lines += ["", f"Time per stage of `bb run tasks/general.yaml` from nothing: {per}; "
+                      f"total {r['wall_s']:.1f} s (target 120 s)."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
