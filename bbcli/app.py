@@ -14,7 +14,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipeline import __version__, stages
+from pipeline import __version__, analysis, stages
 from pipeline.errors import BBError
 
 app = typer.Typer(
@@ -389,7 +389,7 @@ def multistart_cmd(target: TargetArg,
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            res = stages.run_multistart(task, rd, starts, force=force, jobs=jobs,
+            res = analysis.run_multistart(task, rd, starts, force=force, jobs=jobs,
                                         executor=executor, scheduler=scheduler, progress=say)
     if as_json:
         print_json(res.summary)
@@ -415,7 +415,7 @@ def dp_cmd(target: TargetArg,
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            res = stages.run_dp(task, rd, steps, phi, force=force, progress=say)
+            res = analysis.run_dp(task, rd, steps, phi, force=force, progress=say)
     s = res.summary
     if as_json:
         print_json(s)
@@ -466,7 +466,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
         if not stages.stage_path(rd, "optimize").exists():
             raise InputError(str(stages.stage_path(rd, "optimize")),
                              "missing: run `bb run` first")
-        table = stages.compare(task, rd)
+        table = analysis.compare(task, rd)
     if as_json:
         print_json(table)
         return
@@ -506,9 +506,9 @@ def export_cmd(target: TargetArg,
         if not stages.stage_path(rd, "optimize").exists():
             raise InputError(str(stages.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
-        data = stages.ranked_path(task, rd, rank, samples)
+        data = analysis.ranked_path(task, rd, rank, samples)
         dest = out or rd / f"path-rank{rank}.{fmt}"
-        stages.write_export(data, dest, fmt)
+        analysis.write_export(data, dest, fmt)
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
 
 

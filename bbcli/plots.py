@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline import artifacts, stages  # noqa: E402
+from pipeline import analysis, artifacts, stages  # noqa: E402
 from pipeline.errors import InputError  # noqa: E402
 from pipeline.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.task import Task  # noqa: E402
@@ -49,7 +49,7 @@ def _multistart_best(task: Task, rd: Path):
 
 
 def _bb_best(task: Task, rd: Path):
-    d = stages.ranked_path(task, rd, 1, 2001)
+    d = analysis.ranked_path(task, rd, 1, 2001)
     return {"label": "bb best", **d}
 
 

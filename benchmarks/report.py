@@ -89,13 +89,13 @@ def main() -> None:
               "value would mean a better basin than bb's.", "",
               "| task | method | best cost | vs bb | time [s] | rank among bb's optima | "
               "detail |", "|---|---|---|---|---|---|---|"]
-    from pipeline import stages
+    from pipeline import analysis
     from pipeline.task import load_task
 
     for run in runs:
         if not (run / "optimal.h5").exists():
             continue
-        table = stages.compare(load_task(run / "task.yaml"), run)
+        table = analysis.compare(load_task(run / "task.yaml"), run)
         for r in table["rows"]:
             rank = "" if "rank_among_bb" not in r else (
                 f"{r['rank_among_bb']}" if r["rank_exact"] else f"≥ {r['rank_among_bb']}")

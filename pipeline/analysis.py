@@ -1,0 +1,225 @@
+"""Work on top of the five stages: exporting a path, the baselines (multi-start, grid DP)
+as cached artifacts of their own, and the comparison table.  Artifact I/O goes through
+:mod:`pipeline.artifacts`; the algorithms are in :mod:`pipeline.baselines`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import artifacts
+from .baselines import MultiStartResult, grid_dp, multistart
+from .characterize import SolutionSpace
+from .errors import InputError
+from .segments import deform_params
+from .stages import (
+    Progress,
+    StageResult,
+    _deformed_data,
+    _executor,
+    _labels,
+    _read_deformed,
+    _require,
+    load_optimal,
+    load_solution_space,
+    stage_path,
+    stage_times,
+)
+from .task import Task
+
+
+def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
+                ) -> dict[str, Any]:
+    """The rank-th best complete path of ``optimal.h5`` sampled densely: t, q, q̇, x and the
+    cost rate ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools)."""
+    from .deform import node_spline
+
+    info, data = load_optimal(run_dir)
+    ranking = data["ranking"]
+    if not 1 <= rank <= len(ranking["cost"]):
+        raise InputError("--rank", f"must be between 1 and {len(ranking['cost'])} (the "
+                         f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
+    cls = [int(e) for e in ranking["class"][rank - 1]]
+    paths = {**_read_deformed(data["deformed"]),
+             **(_read_deformed(data["polished"]) if "polished" in data else {})}
+    key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
+    d = paths[key]
+    sp = node_spline(d.t, d.q, d.bc)
+    t = np.linspace(d.t[0], d.t[-1], samples)
+    q, v = sp(t), sp.derivative()(t)
+    W = task.robot.W
+    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
+            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, W, v),
+            "cost": float(ranking["cost"][rank - 1]), "rank": rank, "class": cls,
+            "labels": str(ranking["labels"][rank - 1]).split(" "), "task": task.name}
+
+
+def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
+    """Write a sampled path as csv (one row per sample), json or npz, atomically."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    n = path_data["q"].shape[1]
+    if fmt == "csv":
+        cols = (["t"] + [f"q{i + 1}" for i in range(n)] + [f"qdot{i + 1}" for i in range(n)]
+                + ["x", "y", "cost_rate"])
+        table = np.column_stack([path_data["t"], path_data["q"], path_data["qdot"],
+                                 path_data["x"], path_data["cost_rate"]])
+        header = (f"bb path of task {path_data['task']}, rank {path_data['rank']}, cost "
+                  f"{path_data['cost']!r}, class {' '.join(path_data['labels'])}; t normalised, "
+                  "q [rad], qdot [rad per unit t], x y [m]\n" + ",".join(cols))
+        np.savetxt(tmp, table, delimiter=",", header=header, comments="# ", fmt="%.17g")
+    elif fmt == "json":
+        tmp.write_text(json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                                   for k, v in path_data.items()}))
+    elif fmt == "npz":
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in path_data.items()})
+    else:
+        raise InputError("--format", f"must be csv, json or npz, got {fmt!r}")
+    tmp.replace(out)
+
+
+def run_multistart(task: Task, run_dir: Path, starts: int, *, force: bool = False,
+                   jobs: int | None = None, executor: str = "processes",
+                   scheduler: str | None = None, progress: Progress | None = None
+                   ) -> StageResult:
+    """The multi-start method of Section 7.3 with ``starts`` starts -> ``multistart-N.h5``
+    (cached like a stage; needs roadmap.h5)."""
+    if starts < 1:
+        raise InputError("--starts", f"must be a positive number of starts, got {starts}")
+    if task.boundary.kind != "free":
+        raise InputError("boundary", "the multi-start method needs a free start; this task's "
+                         f"boundary is {task.boundary.kind}")
+    _require(task, run_dir, "roadmap")
+    path = Path(run_dir) / artifacts.STAGE_FILES["multistart"].format(starts=starts)
+    params = {"starts": starts, "deform": task.stage_params("deform"),
+              "optimize": task.stage_params("optimize")}
+    up = artifacts.open_info(stage_path(run_dir, "roadmap"), "roadmap").input_hash
+    prov = artifacts.provenance("multistart", task.hash(), params, up)
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "multistart")
+        return StageResult("multistart", path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    space = load_solution_space(task, run_dir)
+    with _executor(jobs, executor, scheduler) as ex:
+        res = multistart(task, space, starts, deform_params(task.params["deform"]),
+                         task.params["optimize"], executor=ex, progress=progress)
+    elapsed = time.perf_counter() - start
+    summary = multistart_summary(space, res, elapsed)
+    artifacts.write_artifact(path, prov, params=params, summary=summary,
+                             data=_multistart_data(space, res), elapsed_s=elapsed)
+    return StageResult("multistart", path, {**summary, "cached": False}, False, elapsed)
+
+
+def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float) -> dict:
+    ok = [s for s in res.starts if s.result is not None]
+    before = [s.initial_cost for s in res.starts]
+    after = [o.cost for o in res.optima]
+    return {
+        "starts": len(res.starts),
+        "deformed": len(ok),
+        "failed": {"not-on-a-bb-node": sum(s.status != "ok" for s in res.starts)},
+        "distinct_optima": len(res.optima),
+        "best_cost": res.best.cost if res.best else None,
+        "best_class": _labels(space, res.best.route) if res.best else None,
+        "best_class_numbers": list(res.best.route) if res.best else None,
+        "cost_range_before": [float(np.nanmin(before)), float(np.nanmax(before))],
+        "cost_range_after": [min(after), max(after)] if after else None,
+        "left_initial_class": sum(1 for s in ok if tuple(s.result.measured) != s.initial_class),
+        "optima": [{"cost": o.cost, "class": list(o.route), "starts": len(o.starts)}
+                   for o in res.optima],
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _multistart_data(space: SolutionSpace, res: MultiStartResult) -> dict[str, Any]:
+    return {
+        "starts": {
+            "q0": np.array([s.q0 for s in res.starts]),
+            "initial_cost": np.array([s.initial_cost for s in res.starts]),
+            "initial_class": np.array([s.initial_class for s in res.starts], dtype=int),
+            "status": [s.status for s in res.starts],
+            "cost": np.array([np.nan if s.result is None else s.result.cost
+                              for s in res.starts]),
+            "units": "q0: start configurations [rad]; costs: G before / after deformation",
+        },
+        "optima": {
+            "starts": np.array([len(o.starts) for o in res.optima], dtype=int),
+            "labels": [" ".join(_labels(space, o.route)) for o in res.optima] or ["-"],
+            **_deformed_data([o.result for o in res.optima]),
+        },
+    }
+
+
+def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = False,
+           progress: Progress | None = None) -> StageResult:
+    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (cached; needs only the task)."""
+    for name, v in (("--steps", steps), ("--phi", phi)):
+        if v < 2:
+            raise InputError(name, f"must be at least 2, got {v}")
+    if task.robot.dof != 3 or len(task.robot.links) != 3:
+        raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
+    path = Path(run_dir) / artifacts.STAGE_FILES["dp"].format(steps=steps, phi=phi)
+    params = {"steps": steps, "phi": phi}
+    prov = artifacts.provenance("dp", task.hash(), params, "")
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "dp")
+        return StageResult("dp", path, {**info.summary, "cached": True}, True, 0.0)
+    if progress:
+        progress(f"dynamic programming over {steps} steps × {2 * phi} states")
+    start = time.perf_counter()
+    res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi)
+    elapsed = time.perf_counter() - start
+    summary = {"best_cost": res.cost, "steps": steps, "phi_samples": phi,
+               "states_per_step": res.states,
+               "min_feasible_states": int(res.feasible.min()),
+               "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(elapsed, 4)}
+    artifacts.write_artifact(path, prov, params=params, summary=summary,
+                             data={"path": {"t": res.t, "q": res.q,
+                                            "units": "the best grid path; q [rad]"}},
+                             elapsed_s=elapsed)
+    return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
+
+
+def compare(task: Task, run_dir: Path) -> dict[str, Any]:
+    """bb against the baselines found in the run directory: best cost, class, time, and the
+    rank of each multi-start best among bb's locally optimal complete paths."""
+    info, data = load_optimal(run_dir)
+    s = info.summary
+    times = stage_times(run_dir)
+    d = data["deformed"]
+    bb_costs = sorted(float(c) for k, c in zip(d["key"], d["cost"], strict=True)
+                      if k.startswith('["class"'))
+    rows = [{"method": "bb", "best_cost": s["best_cost"], "best_class": s["best_class"],
+             "time_s": round(sum(times.values()), 3), "detail":
+             f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"}]
+    for f in sorted(Path(run_dir).glob("multistart-*.h5"),
+                    key=lambda p: int(p.stem.split("-")[1])):
+        m = artifacts.open_info(f, "multistart").summary
+        cheaper = sum(1 for c in bb_costs if c < m["best_cost"] * (1 - 1e-9))
+        certain = m["best_cost"] <= s["stop_bound"]
+        rows.append({"method": f"multi-start {m['starts']}", "best_cost": m["best_cost"],
+                     "best_class": m["best_class"], "time_s": m["elapsed_s"],
+                     "rank_among_bb": cheaper + 1, "rank_exact": certain,
+                     "detail": f"{m['distinct_optima']} distinct optima"})
+    for f in sorted(Path(run_dir).glob("dp-*.h5")):
+        g = artifacts.open_info(f, "dp").summary
+        # the DP's cost is discrete (Σ ½ Δqᵀ W Δq / Δt): compare it with bb's best path
+        # sampled at the same times, which no grid path through on-task points can beat by
+        # more than the angle grid's error
+        bb_path = ranked_path(task, run_dir, 1, g["steps"] + 1)
+        dq = np.diff(bb_path["q"], axis=0)
+        bb_discrete = float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, task.robot.W, dq))
+                            * g["steps"])
+        rows.append({"method": f"DP {g['steps']}×{g['phi_samples']}", "best_cost":
+                     g["best_cost"], "best_class": None, "time_s": g["elapsed_s"],
+                     "bb_discrete": bb_discrete,
+                     "detail": f"discrete cost on the grid; bb's path at the same "
+                               f"{g['steps']} steps: {bb_discrete:.6f}"})
+    for r in rows:
+        r["vs_bb"] = (r["best_cost"] / s["best_cost"] - 1) if s["best_cost"] else None
+    return {"task": task.name, "rows": rows}
