@@ -98,9 +98,14 @@ def print_json(obj: Any) -> None:
     typer.echo(json.dumps(obj, indent=2, default=str, ensure_ascii=False))
 
 
-def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
+def _headline(stage: str, path: Path, cached: bool, summary: dict) -> None:
+    """First line of a stage's report: its artifact and whether it was reused or computed."""
     how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"roadmap  {path}  [{how}]")
+    typer.echo(f"{stage:<8} {path}  [{how}]")
+
+
+def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
+    _headline("roadmap", path, cached, summary)
     cr = summary["crossings"]
     typer.echo(f"  crossings        {len(cr)}")
     for c in cr:
@@ -151,8 +156,7 @@ def _stage_command(fn: Callable, printer: Callable, target: str, run_dir: Path |
 
 
 def _print_plan(summary: dict, path: Path, cached: bool) -> None:
-    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"plan     {path}  [{how}]")
+    _headline("plan", path, cached, summary)
     typer.echo(f"  coverage         {summary['covered_classes']}/{summary['total_classes']} "
                f"sub-task classes ({100 * summary['coverage']:.1f} %)")
     typer.echo(f"    per sub-task   {' '.join(summary['subtask_coverage'])}")
@@ -194,8 +198,7 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
 
 
 def _print_deform(summary: dict, path: Path, cached: bool) -> None:
-    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"deform   {path}  [{how}]")
+    _headline("deform", path, cached, summary)
     typer.echo(f"  segments         {summary['segments']} distinct locally optimal segments from "
                f"{summary['deformed']} initial paths")
     typer.echo(f"  classes          {summary['classes_covered']}/{summary['classes_total']} "
@@ -225,8 +228,7 @@ def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
 
 def _print_refine(summary: dict, path: Path, cached: bool) -> None:
-    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"refine   {path}  [{how}]")
+    _headline("refine", path, cached, summary)
     typer.echo(f"  kept sub-tasks   {summary['parity']}: {summary['kept_subtasks']} (best "
                f"segment of each of {summary['kept_segments']} classes); joins needed: even "
                f"{summary['joins_needed']['even']}, odd {summary['joins_needed']['odd']}")
@@ -243,8 +245,7 @@ def _print_refine(summary: dict, path: Path, cached: bool) -> None:
 
 
 def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
-    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"optimize {path}  [{how}]")
+    _headline("optimize", path, cached, summary)
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
     exact = "" if summary["promising_exact"] else "≥ "
     typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "
@@ -352,8 +353,7 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
 
 
 def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
-    how = "reused (fresh)" if cached else f"computed in {summary['elapsed_s']:.2f} s"
-    typer.echo(f"multistart {path}  [{how}]")
+    _headline("multistart", path, cached, summary)
     lo, hi = summary["cost_range_before"]
     typer.echo(f"  starts           {summary['starts']} ({summary['deformed']} deformed; "
                f"{summary['failed']['not-on-a-bb-node']} crossed a layer off its bb-nodes)")
@@ -420,8 +420,7 @@ def dp_cmd(target: TargetArg,
     if as_json:
         print_json(s)
         return
-    how = "reused (fresh)" if res.cached else f"computed in {s['elapsed_s']:.2f} s"
-    typer.echo(f"dp       {res.path}  [{how}]")
+    _headline("dp", res.path, res.cached, s)
     typer.echo(f"  grid             {s['steps']} steps × {s['states_per_step']} states "
                f"(φ3 step {s['grid_step_phi']:.4f} rad)")
     typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt)")
@@ -473,9 +472,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
     typer.echo(f"{'method':<18} {'best cost':>12} {'vs bb':>8} {'time [s]':>9}  "
                f"{'rank among bb':>13}  detail")
     for r in table["rows"]:
-        rank = "" if "rank_among_bb" not in r else (
-            f"{r['rank_among_bb']}" if r["rank_exact"] else f"≥ {r['rank_among_bb']}")
-        vs = "" if r["vs_bb"] is None else f"{100 * r['vs_bb']:+.1f} %"
+        rank, vs = analysis.compare_cells(r)
         typer.echo(f"{r['method']:<18} {r['best_cost']:>12.6f} {vs:>8} {r['time_s']:>9.1f}  "
                    f"{rank:>13}  {r['detail']}")
 

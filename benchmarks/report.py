@@ -8,6 +8,14 @@ from pathlib import Path
 from pipeline import artifacts
 
 
+def summaries(runs: list[Path], stage: str):
+    """(run directory, summary of its ``stage`` artifact) for the runs that have one."""
+    for run in runs:
+        path = run / artifacts.STAGE_FILES[stage]
+        if path.exists():
+            yield run, artifacts.open_info(path, stage).summary
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--runs", default="runs", type=Path)
@@ -19,8 +27,7 @@ def main() -> None:
              "| task | crossings | sub-tasks | homotopy classes | roadmap time [s] |",
              "|---|---|---|---|---|"]
     runs = sorted(p for p in args.runs.iterdir() if p.is_dir()) if args.runs.is_dir() else []
-    for run in [r for r in runs if (r / "roadmap.h5").exists()]:
-        s = artifacts.open_info(run / "roadmap.h5", "roadmap").summary
+    for run, s in summaries(runs, "roadmap"):
         lines.append(f"| {run.name} | {len(s['crossings'])} | {' '.join(s['subtasks'])} | "
                      f"{s['homotopy_classes']:,} | {s['elapsed_s']:.2f} |")
     lines += ["", "The paper's general task (Section 7.3) has 4,556,250 homotopy classes; "
@@ -29,20 +36,14 @@ def main() -> None:
               "## Step 2: initial path network", "",
               "| task | coverage | valid paths | attempts | failed | max task error | time [s] |",
               "|---|---|---|---|---|---|---|"]
-    for run in runs:
-        if not (run / "network.h5").exists():
-            continue
-        s = artifacts.open_info(run / "network.h5", "plan").summary
+    for run, s in summaries(runs, "plan"):
         lines.append(f"| {run.name} | {s['covered_classes']}/{s['total_classes']} | "
                      f"{s['paths']} | {s['attempts']} | {s['failed']} | "
                      f"{s['max_task_error']:.1e} | {s['elapsed_s']:.1f} |")
     lines += ["", "## Step 3: locally optimal sub-task segments", "",
               "| task | segments | classes with an optimum | per sub-task | max eq. (14) | "
               "time [s] |", "|---|---|---|---|---|---|"]
-    for run in runs:
-        if not (run / "segments.h5").exists():
-            continue
-        s = artifacts.open_info(run / "segments.h5", "deform").summary
+    for run, s in summaries(runs, "deform"):
         per = " ".join(f"{p['type']}:{p['segments']}" for p in s["per_subtask"])
         lines.append(f"| {run.name} | {s['segments']} | {s['classes_covered']}/"
                      f"{s['classes_total']} | {per} | {s['max_task_error']:.1e} | "
@@ -52,20 +53,14 @@ def main() -> None:
               "## Step 4: refined path network", "",
               "| task | kept sub-tasks | joins planned | complete classes with a route | "
               "max velocity gap | time [s] |", "|---|---|---|---|---|---|"]
-    for run in runs:
-        if not (run / "refined.h5").exists():
-            continue
-        s = artifacts.open_info(run / "refined.h5", "refine").summary
+    for run, s in summaries(runs, "refine"):
         lines.append(f"| {run.name} | {s['parity']} {s['kept_subtasks']} | {s['joins_ok']}/"
                      f"{s['joins']} | {s['joined_classes']:,}/{s['homotopy_classes']:,} | "
                      f"{s['max_velocity_gap']:.3f} | {s['elapsed_s']:.1f} |")
     lines += ["", "## Step 5: bounds, pruning and the best path", "",
               "| task | classes | promising | deformed (+ blocks) | sub-task bounds alone | "
               "best cost | bound violations | time [s] |", "|---|---|---|---|---|---|---|---|"]
-    for run in runs:
-        if not (run / "optimal.h5").exists():
-            continue
-        s = artifacts.open_info(run / "optimal.h5", "optimize").summary
+    for run, s in summaries(runs, "optimize"):
         best = "—" if s["best_cost"] is None else f"{s['best_cost']:.6f}"
         lines.append(f"| {run.name} | {s['homotopy_classes']:,} | {s['promising_classes']:,} | "
                      f"{s['deformed_classes']} (+{s['block_deformations']}) | ≥ "
@@ -97,9 +92,7 @@ def main() -> None:
             continue
         table = analysis.compare(load_task(run / "task.yaml"), run)
         for r in table["rows"]:
-            rank = "" if "rank_among_bb" not in r else (
-                f"{r['rank_among_bb']}" if r["rank_exact"] else f"≥ {r['rank_among_bb']}")
-            vs = "" if r["vs_bb"] is None else f"{100 * r['vs_bb']:+.1f} %"
+            rank, vs = analysis.compare_cells(r)
             lines.append(f"| {run.name} | {r['method']} | {r['best_cost']:.6f} | {vs} | "
                          f"{r['time_s']:.1f} | {rank} | {r['detail']} |")
     lines += ["", "Task 1 carries a DP grid sweep (`make reproduce`): with Δφ/Δt large the DP "

@@ -223,3 +223,12 @@ def compare(task: Task, run_dir: Path) -> dict[str, Any]:
     for r in rows:
         r["vs_bb"] = (r["best_cost"] / s["best_cost"] - 1) if s["best_cost"] else None
     return {"task": task.name, "rows": rows}
+
+
+def compare_cells(row: dict[str, Any]) -> tuple[str, str]:
+    """A comparison row's rank among bb's optima ("≥ n" when bb did not deform every class
+    that could be cheaper) and its cost relative to bb, as text."""
+    rank = "" if "rank_among_bb" not in row else (
+        f"{row['rank_among_bb']}" if row["rank_exact"] else f"≥ {row['rank_among_bb']}")
+    vs = "" if row["vs_bb"] is None else f"{100 * row['vs_bb']:+.1f} %"
+    return rank, vs

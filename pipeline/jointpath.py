@@ -22,12 +22,17 @@ def hermite(t: np.ndarray, q: np.ndarray, qdot: np.ndarray) -> CubicHermiteSplin
 
 def cost(t: np.ndarray, q: np.ndarray, qdot: np.ndarray, W: np.ndarray) -> float:
     """Exact G of the Hermite interpolant of (t, q, q̇)."""
-    sp = hermite(t, q, qdot).derivative()
+    return piecewise_cost(hermite(t, q, qdot).derivative(), t, W)
+
+
+def piecewise_cost(velocity, t: np.ndarray, W: np.ndarray) -> float:
+    """∫ ½ q̇ᵀ W q̇ dt over [t_0, t_-1] of a piecewise-quadratic velocity (the derivative of a
+    cubic spline with breakpoints t), exact by 3-point Gauss–Legendre on every interval."""
     a, b = t[:-1], t[1:]
     mid, half = 0.5 * (a + b), 0.5 * (b - a)
     total = 0.0
     for x, w in zip(_GL_X, _GL_W, strict=True):
-        v = sp(mid + half * x)
+        v = velocity(mid + half * x)
         total += float(np.sum(w * half * 0.5 * np.einsum("ni,ij,nj->n", v, W, v)))
     return total
 

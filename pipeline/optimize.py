@@ -31,6 +31,7 @@ from .characterize import SolutionSpace
 from .classify import classify
 from .deform import DeformParams, NodeBranch, Problem, deform_many, initial_nodes, node_spline
 from .executors import Executor, SerialExecutor
+from .jointpath import piecewise_cost
 from .params import OptimizeParams
 from .refine import RefinedNetwork, piece_cost, route_dp, subtask_edges
 from .task import Task
@@ -166,18 +167,8 @@ def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: 
     if not options:
         return None
     c, a, b = min(options)
-    full = [a, *numbers, b]
-    pieces = []
-    for i, k in enumerate(block):
-        if net.is_kept(k):
-            piece = net.kept[(k, full[i + 1])].hermite_data()
-        else:
-            j = net.joins[(k, full[i], full[i + 1], full[i + 2])]
-            piece = (j.t, j.q, j.qdot)
-        if pieces:
-            shift = 2 * np.pi * np.round((pieces[-1][1][-1] - piece[1][0]) / (2 * np.pi))
-            piece = (piece[0], piece[1] + shift, piece[2])
-        pieces.append(piece)
+    pieces = net.block_pieces(list(block), [a, *numbers, b])
+    assert pieces is not None  # every piece of the chosen option has a finite cost
     return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
 
 
@@ -386,16 +377,8 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
 
 def restricted_cost(d: Deformed, t0: float, t1: float, W: np.ndarray) -> float:
     """Exact cost of a deformed path's spline over [t0, t1] (both node times)."""
-    sp = d.spline().derivative()
-    x, w = np.polynomial.legendre.leggauss(3)
     i0, i1 = int(np.argmin(np.abs(d.t - t0))), int(np.argmin(np.abs(d.t - t1)))
-    a, b = d.t[i0:i1], d.t[i0 + 1:i1 + 1]
-    mid, half = 0.5 * (a + b), 0.5 * (b - a)
-    total = 0.0
-    for xi, wi in zip(x, w, strict=True):
-        v = sp(mid + half * xi)
-        total += float(np.sum(wi * half * 0.5 * np.einsum("ni,ij,nj->n", v, W, v)))
-    return total
+    return piecewise_cost(d.spline().derivative(), d.t[i0:i1 + 1], W)
 
 
 def check_bounds(task: Task, space: SolutionSpace, complete: list[Deformed],

@@ -102,16 +102,23 @@ class RefinedNetwork:
         """The (t, q, q̇) pieces of the refined route of a complete class (edge numbers per
         sub-task), each shifted to the 2π image where the previous one ended; None when a
         piece is missing."""
-        out = []
-        K = len(route)
-        for k, e in enumerate(route):
+        return self.block_pieces(list(range(len(route))), [-1, *route, -1])
+
+    def block_pieces(self, ks: list[int], full: list[int]
+                     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
+        """Pieces of consecutive sub-tasks ``ks``; ``full`` holds their edge numbers with the
+        neighbouring classes before and after (−1: none), which a joined sub-task's piece
+        depends on.  Each piece continues on the 2π image where the previous one ended."""
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for i, k in enumerate(ks):
+            prev, e, nxt = full[i], full[i + 1], full[i + 2]
             if self.is_kept(k):
                 seg = self.kept.get((k, e))
                 if seg is None:
                     return None
                 piece = seg.hermite_data()
             else:
-                j = self.joins.get(join_key(k, route))
+                j = self.joins.get((k, prev, e, nxt))
                 if j is None or not j.ok:
                     return None
                 piece = (j.t, j.q, j.qdot)
@@ -119,14 +126,20 @@ class RefinedNetwork:
                 shift = TWO_PI * np.round((out[-1][1][-1] - piece[1][0]) / TWO_PI)
                 piece = (piece[0], piece[1] + shift, piece[2])
             out.append(piece)
-        assert len(out) == K
         return out
 
 
-def join_key(j: int, route: list[int]) -> tuple[int, int, int, int]:
-    prev = route[j - 1] if j > 0 else -1
-    nxt = route[j + 1] if j + 1 < len(route) else -1
-    return (j, prev, route[j], nxt)
+def best_segments(segments: list[dict], best: dict[tuple[int, int], float],
+                  parity: int) -> dict[tuple[int, int], KeptSegment]:
+    """The sub-task homotopy optimal segment of every class of the kept parity (Step 3's
+    distinct optima as dicts; the first of equal-cost ones)."""
+    kept: dict[tuple[int, int], KeptSegment] = {}
+    for g in segments:
+        key = (g["subtask"], g["edge"])
+        if g["subtask"] % 2 == parity and g["cost"] == best.get(key) and key not in kept:
+            kept[key] = KeptSegment(g["subtask"], g["edge"], g["start_node"], g["end_node"],
+                                    g["cost"], np.asarray(g["t"]), np.asarray(g["q"]))
+    return kept
 
 
 def subtask_edges(space: SolutionSpace, k: int) -> list[tuple[int, int, int]]:
@@ -183,12 +196,7 @@ def refine_network(task: Task, space: SolutionSpace, segments: list[dict],
     executor = executor or SerialExecutor()
     K = len(space.structure.subtasks)
     parity, need = choose_parity(space, params.parity)
-    kept: dict[tuple[int, int], KeptSegment] = {}
-    for g in segments:
-        key = (g["subtask"], g["edge"])
-        if g["subtask"] % 2 == parity and g["cost"] == best.get(key) and key not in kept:
-            kept[key] = KeptSegment(g["subtask"], g["edge"], g["start_node"], g["end_node"],
-                                    g["cost"], np.asarray(g["t"]), np.asarray(g["q"]))
+    kept = best_segments(segments, best, parity)
     net = RefinedNetwork(parity, kept, {}, need, velocity_tol=params.velocity_tol)
     joined = [j for j in range(K) if j % 2 != parity]
     if not joined:

@@ -28,7 +28,7 @@ from .executors import make_executor
 from .initial_paths import plan_network
 from .optimize import Deformed, OptimizeResult, optimize
 from .params import params_dict
-from .refine import Join, KeptSegment, RefinedNetwork, joined_classes, refine_network
+from .refine import Join, RefinedNetwork, best_segments, joined_classes, refine_network
 from .segments import PathRecord, SegmentSet, deform_params, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
@@ -605,12 +605,7 @@ def load_refined(task: Task, space: SolutionSpace, run_dir: Path) -> RefinedNetw
     info, data = artifacts.read_data(stage_path(run_dir, "refine"), "refine")
     segments, best = load_segments(run_dir)
     parity = int(data["mapping"]["parity"])
-    kept = {}
-    for g in segments:
-        key = (g["subtask"], g["edge"])
-        if g["subtask"] % 2 == parity and g["cost"] == best.get(key) and key not in kept:
-            kept[key] = KeptSegment(g["subtask"], g["edge"], g["start_node"], g["end_node"],
-                                    g["cost"], np.asarray(g["t"]), np.asarray(g["q"]))
+    kept = best_segments(segments, best, parity)
     J = data["joins"]
     joins = {}
     for i in range(len(J["cost"])):
