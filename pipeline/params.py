@@ -144,9 +144,39 @@ class OptimizeParams:
     """Dense samples of the best path stored in optimal.h5 (t, q, q̇, x, cost rate)."""
 
 
+@dataclass(frozen=True)
+class CertifyParams:
+    """``bb certify``: the certified lower bound (cells × time grid dynamic programming)."""
+
+    gap: float = 0.005
+    """Stop once (best − bound) / best is at most this."""
+    time_budget_s: float = 60.0
+    """Do not start a level that is predicted to end after this many seconds."""
+    max_levels: int = 14
+    """Refinement levels at most (the result for a given number of levels is deterministic)."""
+    steps: int = 32
+    """Time steps of the first level's grid (uniform in t)."""
+    max_steps: int = 4096
+    """Time steps at most; beyond, only cells are refined."""
+    width: float = 0.2
+    """Widest cell of the first level, in its self-motion parameter (rad)."""
+    eps_initial: float = 2e-3
+    """Capsule thickness ε (W-norm) of the first level's cells; each space level divides it
+    by 4 (cells half as wide), each time level by 2."""
+    s_box: float = 0.05
+    """Where the task point is this close to a coregular value (coverage threshold μ below
+    it), the cover adds boxes |sin q2|, |sin q3| ≤ s_box around the singular configurations
+    instead of parametrising ever closer to the folds."""
+    space_gain: float = 0.25
+    """A space level is followed by another while it closed at least this fraction of the gap;
+    otherwise the next level refines the time grid."""
+    growth: float = 2.5
+    """Predicted time of the next level relative to the last, for the time budget."""
+
+
 STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams,
                                  "deform": DeformStageParams, "refine": RefineParams,
-                                 "optimize": OptimizeParams}
+                                 "optimize": OptimizeParams, "certify": CertifyParams}
 
 
 def _coerce(stage: str, cls: type, values: Any) -> Any:
