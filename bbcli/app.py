@@ -304,14 +304,19 @@ def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt =
 @app.command("run")
 def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
             jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
-            scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
+            scheduler: SchedulerOpt = None,
+            certify: Annotated[bool, typer.Option(
+                "--certify", help="Afterwards, certify a lower bound on the optimum "
+                "(bb certify with the task's defaults).")] = False,
+            as_json: JsonOpt = False) -> None:
     """Run all five stages in order, skipping fresh ones, and print a summary.
 
     --json prints the optimize summary's headline figures (homotopy_classes,
     promising_classes, deformed_classes, best_cost, best_class, max_task_error, stage_times,
-    elapsed_s) and every stage's own summary under "stages".
+    elapsed_s), every stage's own summary under "stages", and with --certify the
+    certificate's summary under "certificate".
 
-    Example:  bb run tasks/task2.yaml
+    Example:  bb run tasks/task2.yaml --certify
     """
     import time
 
@@ -328,6 +333,9 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
                 tagged("starting")
                 results[name] = fn(task, rd, force=force, jobs=jobs, executor=executor,
                                    scheduler=scheduler, progress=tagged)
+            cert = analysis.run_certify(task, rd, force=force,
+                                        progress=lambda m: say(f"[certify] {m}")) \
+                if certify else None
     elapsed = time.perf_counter() - start
     opt = results["optimize"].summary
     times = {name: (0.0 if r.cached else round(r.elapsed_s, 3)) for name, r in results.items()}
@@ -337,19 +345,81 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
     head.update(stage_times=times, cached=[n for n, r in results.items() if r.cached],
                 elapsed_s=round(elapsed, 3))
     if as_json:
-        print_json({**head, "stages": {name: r.summary for name, r in results.items()}})
+        extra = {"certificate": cert.summary} if cert else {}
+        print_json({**head, "stages": {name: r.summary for name, r in results.items()},
+                    **extra})
         return
     for name, r in results.items():
         PRINTERS[name](r.summary, r.path, r.cached)
+    if cert:
+        _print_certify(cert.summary, cert.path, cert.cached)
     typer.echo("")
     typer.echo(f"summary  {rd}")
     typer.echo(f"  classes {opt['homotopy_classes']:,}   promising {opt['promising_classes']:,}"
                f"   deformed {opt['deformed_classes']:,} (+{opt['block_deformations']} blocks)")
     if opt["best_cost"] is not None:
         typer.echo(f"  best cost {opt['best_cost']:.8g}   class {' '.join(opt['best_class'])}")
+    if cert:
+        c = cert.summary
+        typer.echo(f"  certified lower bound {c['lower_bound']:.8g}   gap "
+                   f"{100 * c['gap']:.3f} %")
     typer.echo("  time    " + "   ".join(
         f"{n} {'cached' if results[n].cached else f'{t:.1f} s'}" for n, t in times.items())
-        + f"   total {elapsed:.1f} s")
+        + (f"   certify {'cached' if cert.cached else f'{cert.elapsed_s:.1f} s'}"
+           if cert else "") + f"   total {elapsed:.1f} s")
+
+
+def _print_certify(summary: dict, path: Path, cached: bool) -> None:
+    _headline("certify", path, cached, summary)
+    s = summary
+    met = "met" if s["gap_met"] else "not met"
+    verdict = {True: "yes", False: "no", None: "unknown"}[s["tube_contains_only_best"]]
+    typer.echo(f"  best cost        {s['best_cost']:.8g} (bb optimize)")
+    typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
+               "class, costs less)")
+    typer.echo(f"  gap              {100 * s['gap']:.3f} % (target {100 * s['gap_target']:.2g} "
+               f"%: {met}; stopped: {s['stop_reason']})")
+    typer.echo(f"  refinement       {s['levels']} levels, {s['steps']} time steps, "
+               f"{s['tube_cells']:,} cells in the final tube")
+    typer.echo(f"  tube             ≤ {s['max_tube_components']} pieces per time; best path "
+               f"inside: {'yes' if s['best_path_in_tube'] else 'NO'}; only the best path's "
+               f"basin: {verdict}")
+
+
+@app.command("certify")
+def certify_cmd(
+    target: TargetArg,
+    gap: Annotated[float | None, typer.Option(
+        "--gap", help="Stop at this relative gap (best − bound)/best (default: the task's "
+        "params.certify.gap, 0.005).")] = None,
+    time_budget: Annotated[float | None, typer.Option(
+        "--time-budget", help="Seconds; no level starts that is predicted to end later "
+        "(default: params.certify.time_budget_s, 60).")] = None,
+    max_levels: Annotated[int | None, typer.Option(
+        "--max-levels", help="Refinement levels at most (deterministic, unlike the time "
+        "budget) (default: params.certify.max_levels).")] = None,
+    run_dir: RunDirOpt = None, force: ForceOpt = False, as_json: JsonOpt = False,
+) -> None:
+    """A certified lower bound on the global optimum -> certificate.h5.
+
+    Any joint path satisfies G ≥ Σ ½‖q(t_k+1) − q(t_k)‖²_W / Δt (Cauchy–Schwarz); every
+    q(t_k) lies in a cell of a cover of the self-motion set with a proven enclosure, so
+    dynamic programming over cells bounds the cost of every path, in every homotopy class,
+    from below.  Cells and time steps are refined where a path cheaper than the best known
+    one (bb optimize) could still pass: the surviving cells are the tube.  Prints the best
+    cost, the bound, the gap and whether the tube holds only the best path's basin.
+
+    Example:  bb certify runs/general --gap 0.005 --time-budget 60 --json
+    """
+    with handled():
+        task, rd = stages.resolve_target(target, run_dir)
+        with progress_line(not as_json) as say:
+            res = analysis.run_certify(task, rd, gap=gap, time_budget=time_budget,
+                                       max_levels=max_levels, force=force, progress=say)
+    if as_json:
+        print_json(res.summary)
+        return
+    _print_certify(res.summary, res.path, res.cached)
 
 
 def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
@@ -431,7 +501,9 @@ def plot_cmd(target: TargetArg,
              figure: Annotated[list[str] | None, typer.Option(
                  "--figure", help="cost-rate (Fig. 15), arm (Fig. 14, stroboscopic), pruning "
                  "(bounds of the search), solution-space (Figs. 11-13, top view), roadmap "
-                 "(Figs. 5/8) or all (default); repeat for several.")] = None,
+                 "(Figs. 5/8), certificate (gap by level and the tube; needs bb certify) or "
+                 "all (default; certificate only if certificate.h5 exists); repeat for "
+                 "several.")] = None,
              out: Annotated[Path | None, typer.Option("--out", help="Directory (default "
                                                       "RUN_DIR/figures).")] = None,
              run_dir: RunDirOpt = None) -> None:
@@ -442,9 +514,11 @@ def plot_cmd(target: TargetArg,
     """
     from bbcli.plots import FIGURES, plot
 
-    names = list(FIGURES) if not figure or "all" in figure else figure
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
+        names = figure if figure and "all" not in figure else [
+            f for f in FIGURES
+            if f != "certificate" or stages.stage_path(rd, "certify").exists()]
         for name in names:
             for p in plot(task, rd, name, out):
                 typer.echo(f"wrote {p}")

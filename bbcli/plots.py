@@ -16,7 +16,8 @@ from pipeline.errors import InputError  # noqa: E402
 from pipeline.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.task import Task  # noqa: E402
 
-FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d", "roadmap")
+FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d", "roadmap",
+           "certificate")
 
 
 def _save(fig, out: Path) -> list[Path]:
@@ -254,14 +255,58 @@ def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
     return _save(fig, out)
 
 
+def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
+    """The certificate: the gap level by level, and the tube — where a path cheaper than the
+    best one could still be — around the best path (absolute angle of link 3 over t)."""
+    info, data = artifacts.read_data(stages.stage_path(rd, "certify"), "certify")
+    s, lv, tube, grid = info.summary, data["levels"], data["tube"], data["grid"]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1, 2]})
+    gap = (s["best_cost"] - np.asarray(lv["certified"])) / s["best_cost"]
+    ok = gap > 0
+    ax.semilogy(np.asarray(lv["elapsed_s"])[ok], 100 * gap[ok], "o-")
+    for x, y, kind, steps in zip(np.asarray(lv["elapsed_s"])[ok], 100 * gap[ok],
+                                 np.asarray(lv["kind"])[ok], np.asarray(lv["steps"])[ok],
+                                 strict=True):
+        ax.annotate(f"{kind[0]}{steps}", (x, y), fontsize=7, xytext=(3, 3),
+                    textcoords="offset points")
+    ax.axhline(100 * s["gap_target"], color="C3", ls=":", label="target")
+    ax.set_xlabel("time [s]  (levels: i initial, s cells split, t time grid refined; steps)")
+    ax.set_ylabel("gap (best − bound)/best [%]")
+    ax.set_title(f"bound {s['lower_bound']:.6g} ≤ G* ≤ {s['best_cost']:.6g}", fontsize=10)
+    ax.legend(fontsize=8)
+    t = np.asarray(grid["t"])[np.asarray(tube["time_index"])]
+    centre = 0.5 * (np.asarray(tube["start"]) + np.asarray(tube["end"]))
+    through = (np.asarray(tube["come_m"]) + np.asarray(tube["go_m"])
+               - np.abs(np.asarray(tube["come_g"]) + np.asarray(tube["go_g"])))
+    slack = np.clip((s["best_cost"] - through) / s["best_cost"], 0, None)
+    sc = bx.scatter(t, np.angle(np.exp(1j * centre[:, 2])), c=100 * slack, s=2, cmap="viridis",
+                    vmin=0, vmax=max(100 * s["gap"], 1e-3), rasterized=True)
+    fig.colorbar(sc, ax=bx, label="room below the best cost [%]")
+    best = _bb_best(task, rd)
+    phi3 = np.angle(np.exp(1j * best["q"].sum(axis=1)))
+    jumps = np.flatnonzero(np.abs(np.diff(phi3)) > np.pi)
+    for seg_t, seg_p in zip(np.split(best["t"], jumps + 1), np.split(phi3, jumps + 1),
+                            strict=True):
+        bx.plot(seg_t, seg_p, color="C3", lw=1)
+    bx.plot([], [], color="C3", label="bb best path")
+    bx.set_xlabel("t")
+    bx.set_ylabel("absolute angle of link 3 [rad]")
+    verdict = {True: "only the best path's basin", False: "more than the best path's basin",
+               None: ""}[s["tube_contains_only_best"]]
+    bx.set_title(f"{task.name}: the tube (every cheaper path stays inside) — {verdict}",
+                 fontsize=10)
+    bx.legend(fontsize=8, loc="upper right")
+    return _save(fig, out)
+
+
 def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list[Path]:
     fns = {"cost-rate": cost_rate, "arm": arm, "pruning": pruning,
            "solution-space": solution_space, "solution-space-3d": solution_space_3d,
-           "roadmap": roadmap}
+           "roadmap": roadmap, "certificate": certificate}
     if figure not in fns:
         raise InputError("--figure", f"must be one of {', '.join(FIGURES)}, got {figure!r}")
-    need = ("roadmap" if figure.startswith("solution-space")
-            else "deform" if figure == "roadmap" else "optimize")
+    need = ("roadmap" if figure.startswith("solution-space") else "deform"
+            if figure == "roadmap" else "certify" if figure == "certificate" else "optimize")
     if not stages.stage_path(rd, need).exists():
         raise InputError(str(stages.stage_path(rd, need)),
                          f"missing: the {figure} figure needs `bb {need}` first (or `bb run`)")

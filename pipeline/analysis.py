@@ -1,9 +1,10 @@
 """Work on top of the five stages: exporting a path, the baselines (multi-start, grid DP)
-as cached artifacts of their own, and the comparison table.  Artifact I/O goes through
+and the certified lower bound as cached artifacts of their own, and the comparison table.  Artifact I/O goes through
 :mod:`pipeline.artifacts`; the algorithms are in :mod:`pipeline.baselines`."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -12,9 +13,13 @@ from typing import Any
 import numpy as np
 
 from . import artifacts
+from scipy.interpolate import PPoly
+
 from .baselines import MultiStartResult, grid_dp, multistart
+from .certify import Certificate, certify
 from .characterize import SolutionSpace
 from .errors import InputError
+from .params import params_dict
 from .segments import deform_params
 from .stages import (
     Progress,
@@ -185,6 +190,102 @@ def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = Fal
     return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
 
 
+def best_path_function(run_dir: Path) -> tuple[float, PPoly]:
+    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline."""
+    _, data = load_optimal(run_dir)
+    best = data["best"]
+    return float(best["cost"]), PPoly(np.asarray(best["spline_c"]), np.asarray(best["spline_x"]))
+
+
+def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
+                time_budget: float | None = None, max_levels: int | None = None,
+                force: bool = False, progress: Progress | None = None) -> StageResult:
+    """A certified lower bound on every joint path's cost -> ``certificate.h5`` (cached;
+    needs optimal.h5, whose best path is the upper bound and the pruning threshold)."""
+    if len(task.robot.links) != 3:
+        raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
+    overrides = {"gap": gap, "time_budget_s": time_budget, "max_levels": max_levels}
+    for name, v in (("--gap", gap), ("--time-budget", time_budget)):
+        if v is not None and not v > 0:
+            raise InputError(name, f"must be positive, got {v}")
+    if gap is not None and gap >= 1:
+        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+    if max_levels is not None and max_levels < 1:
+        raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
+    params = dataclasses.replace(task.params["certify"],
+                                 **{k: v for k, v in overrides.items() if v is not None})
+    _require(task, run_dir, "optimize")
+    path = stage_path(run_dir, "certify")
+    up = artifacts.open_info(stage_path(run_dir, "optimize"), "optimize").input_hash
+    prov = artifacts.provenance("certify", task.hash(), params_dict(params), up)
+    if not force and artifacts.staleness(path, prov) is None:
+        info = artifacts.open_info(path, "certify")
+        return StageResult("certify", path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    upper, best_q = best_path_function(run_dir)
+    cert = certify(task.robot, task.path, upper, params, best_q=best_q, progress=progress)
+    elapsed = time.perf_counter() - start
+    summary = certificate_summary(cert, params.gap, elapsed)
+    artifacts.write_artifact(path, prov, params=params_dict(params), summary=summary,
+                             data=_certificate_data(cert), elapsed_s=elapsed)
+    return StageResult("certify", path, {**summary, "cached": False}, False, elapsed)
+
+
+def certificate_summary(cert: Certificate, target: float, elapsed: float) -> dict[str, Any]:
+    last = cert.levels[-1]
+    comps = cert.tube_components
+    return {
+        "best_cost": cert.best_cost, "lower_bound": cert.lower_bound, "gap": cert.gap,
+        "gap_target": target, "gap_met": bool(cert.gap <= target),
+        "tube_contains_only_best": cert.tube_contains_only_best,
+        "best_path_in_tube": bool(np.all(cert.best_inside)),
+        "max_tube_components": int(comps.max()) if comps is not None and comps.size else 0,
+        "tube_max_radius": float(cert.tube_radius.max()) if cert.tube_radius is not None
+        and cert.tube_radius.size else 0.0,
+        "levels": len(cert.levels), "steps": last.steps, "tube_cells": int(sum(
+            len(L.cells.cells) for L in cert.layers)),
+        "stop_reason": cert.stop_reason,
+        "statement": f"no joint path of this task, in any homotopy class, costs less than "
+                     f"{cert.lower_bound:.8g}",
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def _certificate_data(cert: Certificate) -> dict[str, Any]:
+    lv = cert.levels
+    tube = {f: np.concatenate([getattr(L.cells.cells, f) for L in cert.layers])
+            for f in ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps")}
+    sizes = [len(L.cells.cells) for L in cert.layers]
+    tube["time_index"] = np.repeat(np.arange(len(cert.layers)), sizes)
+    for name in ("come", "go"):
+        tube[f"{name}_m"] = np.concatenate([getattr(L, name)[0] for L in cert.layers])
+        tube[f"{name}_g"] = np.concatenate([getattr(L, name)[1] for L in cert.layers])
+    tube["units"] = ("cells at grid time time_index: j 0-2 = parameter cell (absolute angle of "
+                     "link j in [a, b], branch sigma), j 3 = box q2 in [a, b], q3 in [a2, b2]; "
+                     "enclosure = segment start-end (absolute link angles, rad) thickened by "
+                     "eps (W-norm); cost to come/go >= m + g*lambda along the segment "
+                     "(lambda in [-1, 1])")
+    return {
+        "levels": {"level": np.array([r.level for r in lv]),
+                   "kind": [r.kind for r in lv], "steps": np.array([r.steps for r in lv]),
+                   "cells": np.array([r.cells for r in lv]),
+                   "eps_target": np.array([r.eps_target for r in lv]),
+                   "raw_bound": np.array([r.raw_bound for r in lv]),
+                   "lower_bound": np.array([r.lower_bound for r in lv]),
+                   "certified": np.array([r.certified for r in lv]),
+                   "elapsed_s": np.array([r.elapsed_s for r in lv]),
+                   "units": "per refinement level; certified = max of lower_bound so far"},
+        "grid": {"t": np.array([L.t for L in cert.layers]),
+                 "cells": np.array(sizes),
+                 "components": cert.tube_components,
+                 "best_inside": cert.best_inside,
+                 "radius": cert.tube_radius,
+                 "units": "final time grid; per time: tube cells, connected pieces, whether the "
+                          "best path lies in the tube, farthest tube point from it (W-norm)"},
+        "tube": tube,
+    }
+
+
 def compare(task: Task, run_dir: Path) -> dict[str, Any]:
     """bb against the baselines found in the run directory: best cost, class, time, and the
     rank of each multi-start best among bb's locally optimal complete paths."""
@@ -220,6 +321,12 @@ def compare(task: Task, run_dir: Path) -> dict[str, Any]:
                      "bb_discrete": bb_discrete,
                      "detail": f"discrete cost on the grid; bb's path at the same "
                                f"{g['steps']} steps: {bb_discrete:.6f}"})
+    cert_file = stage_path(run_dir, "certify")
+    if cert_file.is_file():
+        c = artifacts.open_info(cert_file, "certify").summary
+        rows.append({"method": "certified lower bound", "best_cost": c["lower_bound"],
+                     "best_class": None, "time_s": c["elapsed_s"],
+                     "detail": f"no path costs less; gap {100 * c['gap']:.3f} %"})
     for r in rows:
         r["vs_bb"] = (r["best_cost"] / s["best_cost"] - 1) if s["best_cost"] else None
     return {"task": task.name, "rows": rows}

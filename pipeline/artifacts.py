@@ -31,10 +31,11 @@ from .errors import ArtifactError
 from .task import sha256_of
 
 SCHEMA_VERSIONS = {"roadmap": 1, "plan": 1, "deform": 1, "refine": 1, "optimize": 1,
-                   "multistart": 1, "dp": 1}
+                   "multistart": 1, "dp": 1, "certify": 1}
 STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segments.h5",
                "refine": "refined.h5", "optimize": "optimal.h5",
-               "multistart": "multistart-{starts}.h5", "dp": "dp-{steps}x{phi}.h5"}
+               "multistart": "multistart-{starts}.h5", "dp": "dp-{steps}x{phi}.h5",
+               "certify": "certificate.h5"}
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class Provenance:
 
 STAGE_ENTRY = {"roadmap": "characterize", "plan": "initial_paths", "deform": "segments",
                "refine": "refine", "optimize": "optimize", "multistart": "baselines",
-               "dp": "baselines"}
+               "dp": "baselines", "certify": "certify"}
 _IMPORT = re.compile(r"^\s*from \.(\w+) import|^\s*from \. import ([\w, ]+)", re.M)
 
 
