@@ -1,6 +1,7 @@
 """Work on top of the five stages: exporting a path, the baselines (multi-start, grid DP)
-and the certified lower bound as cached artifacts of their own, and the comparison table.  Artifact I/O goes through
-:mod:`pipeline.artifacts`; the algorithms are in :mod:`pipeline.baselines`."""
+and the certified lower bound as cached artifacts of their own, and the comparison table.
+Artifact I/O goes through :mod:`pipeline.artifacts`; the algorithms are in
+:mod:`pipeline.baselines` and :mod:`pipeline.certify`."""
 
 from __future__ import annotations
 
@@ -11,10 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from . import artifacts
 from scipy.interpolate import PPoly
 
+from . import artifacts
 from .baselines import MultiStartResult, grid_dp, multistart
 from .certify import Certificate, certify
 from .characterize import SolutionSpace
