@@ -168,7 +168,7 @@ class Cells:
     # the derivative enclosure of the cell, kept for tests (N, 3) each
     dlo: np.ndarray
     dhi: np.ndarray
-    hint: np.ndarray  # a caller's lower bound carried from parent to children (default 0)
+    hint: np.ndarray  # (N, 2) a caller's lower bounds carried from parent to children (0)
 
     def __len__(self) -> int:
         return int(self.a.size)
@@ -214,7 +214,7 @@ class Spec:
         return Spec(*(getattr(self, f)[idx] for f in _SPEC))
 
     def repeat(self, k: int) -> Spec:
-        return Spec(*(np.repeat(getattr(self, f), k) for f in _SPEC))
+        return Spec(*(np.repeat(getattr(self, f), k, axis=0) for f in _SPEC))
 
     @staticmethod
     def concat(parts: list[Spec]) -> Spec:
@@ -224,7 +224,7 @@ class Spec:
 def empty_cells() -> Cells:
     z = np.zeros(0)
     z3 = np.zeros((0, 3))
-    return Cells(np.zeros(0, int), z, z, z, z, z, z3, z3, z, z3, z3, z)
+    return Cells(np.zeros(0, int), z, z, z, z, z, z3, z3, z, z3, z3, np.zeros((0, 2)))
 
 
 def _interval_div(nlo, nhi, dlo, dhi):
@@ -325,7 +325,7 @@ def _enclose_params(links: np.ndarray, W_phi: np.ndarray, x: np.ndarray, j: np.n
     zero = np.zeros(n)
     cells = Cells(j, sigma, a, b, zero, zero, np.where(valid[:, None], p_a, 0.0),
                   np.where(valid[:, None], p_b, 0.0), np.where(valid, eps, np.inf), dlo, dhi,
-                  zero.copy())
+                  np.zeros((n, 2)))
     return cells, valid
 
 
@@ -371,7 +371,7 @@ def _enclose_boxes(links: np.ndarray, W_phi: np.ndarray, x: np.ndarray, q2lo, q2
     centre = joint_to_absolute(centre_q)
     zero3 = np.zeros((n, 3))
     cells = Cells(np.full(n, BOX), np.zeros(n), q2lo, q2hi, q3lo, q3hi, centre, centre.copy(),
-                  np.where(ok, eps, np.inf), zero3, zero3, np.zeros(n))
+                  np.where(ok, eps, np.inf), zero3, zero3, np.zeros((n, 2)))
     return cells, ok, empty
 
 
@@ -440,14 +440,14 @@ def cover(links: np.ndarray, W_phi: np.ndarray, x: np.ndarray, *, width: float,
             for sigma in (1.0, -1.0):
                 z = np.zeros(k)
                 parts.append(Spec(np.full(k, j), np.full(k, sigma), e[:-1], e[1:], z, z,
-                                  z.copy()))
+                                  np.zeros((k, 2))))
     if mu < s_box:
         a = float(np.arcsin(s_box)) * (1 + 1e-9)
         for c2 in (0.0, np.pi):
             for c3 in (0.0, np.pi):
                 parts.append(Spec(np.array([BOX]), np.zeros(1), np.array([c2 - a]),
                                   np.array([c2 + a]), np.array([c3 - a]), np.array([c3 + a]),
-                                  np.zeros(1)))
+                                  np.zeros((1, 2))))
     if not parts:
         return empty_cells()
     return refine_to(links, W_phi, x, Spec.concat(parts), eps_target=eps_target,

@@ -275,9 +275,14 @@ class Layer:
     go: tuple[np.ndarray, np.ndarray] | None = None
 
     def through(self) -> np.ndarray:
-        """Lower bound of the cost of any path through each cell: min over λ of come + go."""
+        """Lower bound of the cost of any path through each cell: min over λ of come + go,
+        or the inherited floors' sum if larger."""
         (mc, gc), (mg, gg) = self.come, self.go
-        return mc + mg - np.abs(gc + gg)
+        return np.maximum(mc + mg - np.abs(gc + gg), self.cells.cells.hint.sum(axis=1))
+
+    def come_floor(self) -> np.ndarray:
+        """Lower bound of the cost to come to any point of each cell."""
+        return np.maximum(_floor(self.come), self.cells.cells.hint[:, 0])
 
 
 @dataclass
@@ -328,24 +333,35 @@ def _check_images(layers: list[Layer], metric: Metric, upper: float) -> None:
 def dynamic_program(layers: list[Layer], metric: Metric, upper: float) -> float:
     """Fill come/go of every layer (free start and end); return the raw bound.
 
-    The forward pass skips transitions that cannot stay below ``upper`` given each cell's
-    ``hint`` (a cost-to-go bound inherited from its parent cell); the backward pass uses the
-    fresh cost-to-come bounds the same way."""
+    Each cell's ``hint`` holds cost-to-come and cost-to-go floors inherited from its parent
+    cell (a coarser level's valid bounds on a superset; 0 at first, as costs are ≥ 0).  At
+    the last time a bound weaker than its hint is replaced by the hint, so a level's bound
+    (the minimum there) never ends below the one it refines.  Both passes skip transitions
+    that the other direction's bounds show cannot stay below ``upper``."""
     n0 = len(layers[0].cells.cells)
     layers[0].come = (np.zeros(n0), np.zeros(n0))
     for k in range(len(layers) - 1):
         dt = layers[k + 1].t - layers[k].t
         layers[k + 1].come = relax(layers[k].cells, *layers[k].come, layers[k + 1].cells, dt,
-                                   metric, upper, src_rest=layers[k].cells.cells.hint,
-                                   dst_rest=layers[k + 1].cells.cells.hint)
-    nT = len(layers[-1].cells.cells)
-    layers[-1].go = (np.zeros(nT), np.zeros(nT))
+                                   metric, upper, src_rest=layers[k].cells.cells.hint[:, 1],
+                                   dst_rest=layers[k + 1].cells.cells.hint[:, 1])
+    layers[-1].come = _at_least(layers[-1].come, layers[-1].cells.cells.hint[:, 0])
+    last = layers[-1].cells.cells
+    layers[-1].go = (np.zeros(len(last)), np.zeros(len(last)))
     for k in range(len(layers) - 2, -1, -1):
         dt = layers[k + 1].t - layers[k].t
         layers[k].go = relax(layers[k + 1].cells, *layers[k + 1].go, layers[k].cells, dt,
-                             metric, upper, src_rest=_floor(layers[k + 1].come),
-                             dst_rest=_floor(layers[k].come))
+                             metric, upper, src_rest=layers[k + 1].come_floor(),
+                             dst_rest=layers[k].come_floor())
     return float(_floor(layers[-1].come).min(initial=np.inf))
+
+
+def _at_least(bound: tuple[np.ndarray, np.ndarray], hint: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The affine bound, or the constant hint where that is larger than its minimum."""
+    m, g = bound
+    weak = m - np.abs(g) < hint
+    return np.where(weak, hint, m), np.where(weak, 0.0, g)
 
 
 def _floor(bound: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -355,10 +371,11 @@ def _floor(bound: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
 
 
 def _survivors(layer: Layer, upper: float) -> Cells:
-    """Cells some path cheaper than ``upper`` may pass, with their cost-to-go bound as hint."""
+    """Cells some path cheaper than ``upper`` may pass, with their come/go floors as hints."""
     keep = np.flatnonzero(layer.through() <= upper)
     cells = layer.cells.cells.take(keep)
-    cells.hint = np.maximum(cells.hint, _floor(layer.go)[keep])
+    cells.hint = np.maximum(cells.hint, np.stack([_floor(layer.come)[keep],
+                                                  _floor(layer.go)[keep]], axis=1))
     return cells
 
 
@@ -366,7 +383,7 @@ def _new_time_cells(links, metric, x, t, before: Layer, after: Layer, upper: flo
                     params: CertifyParams, eps_target: float) -> Cells:
     """Cells at a new time between two layers: from a coarse cover, keep those a path cheaper
     than ``upper`` can pass (come of ``before`` + transition, transition + go of ``after``),
-    split them, and repeat until ``eps_target``.  Their hint: the cost-to-go bound."""
+    split them, and repeat until ``eps_target``.  Their hints: these come and go floors."""
     eps = params.eps_initial
     cells = cover(links, metric.W_phi, x, width=params.width, eps_target=eps,
                   s_box=params.s_box)
@@ -379,34 +396,45 @@ def _new_time_cells(links, metric, x, t, before: Layer, after: Layer, upper: flo
         (mi, gi), (mo, go_) = come, go
         keep = np.flatnonzero(mi + mo - np.abs(gi + go_) <= upper)
         cells = cells.take(keep)
-        cells.hint = _floor(go)[keep]
+        cells.hint = np.stack([_floor(come)[keep], _floor(go)[keep]], axis=1)
         if eps <= eps_target or len(cells) == 0:
             return cells
         eps = max(eps_target, eps / 4)
         cells = refine_to(links, metric.W_phi, x, split(cells), eps_target=eps)
 
 
-def target_grid(best_q: Callable[[np.ndarray], np.ndarray] | None, W: np.ndarray,
-                upper: float, params: CertifyParams) -> np.ndarray | None:
+class ChordDeficit:
+    """How much the best path's own cost exceeds its chord sum on a time grid:
+    ``∫½q̇ᵀWq̇ − Σ ½ΔqᵀWΔq/Δt`` per interval.  No bound on a grid can exceed the chord sum of
+    the best path's samples, so this is the least the grid gives away."""
+
+    def __init__(self, best_q: Callable[[np.ndarray], np.ndarray], W: np.ndarray,
+                 n_fine: int) -> None:
+        self.best_q, self.W = best_q, np.asarray(W, float)
+        self.fine = np.linspace(0.0, 1.0, n_fine + 1)
+        dq = np.diff(best_q(self.fine), axis=0)
+        rate = 0.5 * np.einsum("ni,ij,nj->n", dq, self.W, dq) * n_fine
+        self.cum = np.concatenate([[0.0], np.cumsum(rate)])
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        d = np.diff(self.best_q(t), axis=0)
+        chord = 0.5 * np.einsum("ni,ij,nj->n", d, self.W, d) / np.diff(t)
+        return np.maximum(np.diff(np.interp(t, self.fine, self.cum)) - chord, 0.0)
+
+
+def target_grid(deficit: ChordDeficit | None, upper: float, params: CertifyParams
+                ) -> np.ndarray | None:
     """Times the grid should reach: from ``params.steps`` uniform intervals, bisect those where
-    the best path's own chord deficit ``∫½q̇ᵀWq̇ − ½ΔqᵀWΔq/Δt`` is largest until the total is
-    below ``params.gap·upper/4``.  No bound on a grid can exceed the chord sum of the best
-    path's samples, so the deficit is the least a grid gives away."""
-    if best_q is None or not np.isfinite(upper):
+    the best path's chord deficit is largest until its total is below ``params.gap·upper/4``."""
+    if deficit is None:
         return None
     t = np.linspace(0.0, 1.0, params.steps + 1)
-    n_fine = 8 * params.max_steps
-    fine = np.linspace(0.0, 1.0, n_fine + 1)
-    dq = np.diff(best_q(fine), axis=0)
-    cum = np.concatenate([[0.0], np.cumsum(0.5 * np.einsum("ni,ij,nj->n", dq, W, dq) * n_fine)])
     while len(t) - 1 < params.max_steps:
-        d = np.diff(best_q(t), axis=0)
-        chord = 0.5 * np.einsum("ni,ij,nj->n", d, W, d) / np.diff(t)
-        deficit = np.maximum(np.diff(np.interp(t, fine, cum)) - chord, 0.0)
-        if deficit.sum() <= params.gap * upper / 4:
+        d = deficit(t)
+        if d.sum() <= params.gap * upper / 4:
             break
-        order = np.argsort(-deficit, kind="stable")
-        share = np.cumsum(deficit[order])
+        order = np.argsort(-d, kind="stable")
+        share = np.cumsum(d[order])
         worst = order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1]
         t = np.sort(np.concatenate([t, 0.5 * (t[worst] + t[worst + 1])]))
     return t
@@ -439,7 +467,9 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     links = np.asarray(robot.links, float)
     metric = Metric.of(robot.W)
     say = progress or (lambda _m: None)
-    target = target_grid(best_q, robot.W, upper, params)
+    deficit = (ChordDeficit(best_q, robot.W, 8 * params.max_steps)
+               if best_q is not None and np.isfinite(upper) else None)
+    target = target_grid(deficit, upper, params)
 
     eps_target = params.eps_initial
     layers = [Layer(tk, path.x(tk), Prepared.of(
@@ -473,14 +503,18 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
         if time.perf_counter() - start + params.growth * level_s > params.time_budget_s:
             stop = "time_budget"
             break
-        # refine cells while that still closes a good part of the gap, else the time grid
-        spatial = kind != "space" or improvement >= params.space_gain * (upper - certified
-                                                                         + improvement)
+        # refine the time grid once the gap is down to what the grid itself gives away
+        # (the best path's chord deficit); without a best path, once splitting cells stalls
+        t = np.array([L.t for L in layers])
+        if deficit is not None:
+            spatial = upper - certified > params.time_factor * deficit(t).sum()
+        else:
+            spatial = (kind != "space" or certified <= 0 or improvement
+                       >= params.space_gain * (upper - certified + improvement))
         spatial = spatial or len(layers) - 1 >= params.max_steps
         kind = "space" if spatial else "time"
         eps_target /= 4
         survivors = [_survivors(L, upper) for L in layers]
-        t = np.array([L.t for L in layers])
         add = [np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
         new = []
         for k, (L, s) in enumerate(zip(layers, survivors, strict=True)):

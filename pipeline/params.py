@@ -167,9 +167,12 @@ class CertifyParams:
     """Where the task point is this close to a coregular value (coverage threshold μ below
     it), the cover adds boxes |sin q2|, |sin q3| ≤ s_box around the singular configurations
     instead of parametrising ever closer to the folds."""
+    time_factor: float = 2.0
+    """The time grid is refined once the gap is below this many times the best path's chord
+    deficit on it (what the grid itself gives away); cells are split otherwise."""
     space_gain: float = 0.25
-    """A space level is followed by another while it closed at least this fraction of the gap;
-    otherwise the next level refines the time grid."""
+    """Without a best path: a space level is followed by another while it closed at least
+    this fraction of the gap; otherwise the next level refines the time grid."""
     growth: float = 2.5
     """Predicted time of the next level relative to the last, for the time budget."""
 
