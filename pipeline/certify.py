@@ -441,14 +441,16 @@ def target_grid(deficit: ChordDeficit | None, upper: float, params: CertifyParam
 
 
 def _new_times(t: np.ndarray, target: np.ndarray | None) -> list[np.ndarray]:
-    """Times to add inside each interval of ``t``: the target grid's times there, or — once
-    the grid holds all of them — every interval's midpoint."""
+    """Times to add inside each interval of ``t``: its midpoint where the target grid is
+    finer there (every interval, once the grid is as fine as the target everywhere) — at
+    most doubling the steps, so cells keep pace with the shorter steps."""
+    mids = [np.array([0.5 * (a + b)]) for a, b in zip(t[:-1], t[1:], strict=True)]
     if target is not None:
-        add = [target[(target > a + 1e-12) & (target < b - 1e-12)]
-               for a, b in zip(t[:-1], t[1:], strict=True)]
-        if any(x.size for x in add):
-            return add
-    return [np.array([0.5 * (a + b)]) for a, b in zip(t[:-1], t[1:], strict=True)]
+        finer = [bool(np.any((target > a + 1e-12) & (target < b - 1e-12)))
+                 for a, b in zip(t[:-1], t[1:], strict=True)]
+        if any(finer):
+            return [m if f else np.zeros(0) for m, f in zip(mids, finer, strict=True)]
+    return mids
 
 
 def certify(robot, path, upper: float, params: CertifyParams, *,
