@@ -274,7 +274,9 @@ def _certificate_data(cert: Certificate) -> dict[str, Any]:
                    "lower_bound": np.array([r.lower_bound for r in lv]),
                    "certified": np.array([r.certified for r in lv]),
                    "elapsed_s": np.array([r.elapsed_s for r in lv]),
-                   "units": "per refinement level; certified = max of lower_bound so far"},
+                   "survivors": np.array([r.survivors for r in lv]),
+                   "units": "per refinement level; certified = max of lower_bound so far; "
+                            "survivors = cells a path cheaper than the best may pass"},
         "grid": {"t": np.array([L.t for L in cert.layers]),
                  "cells": np.array(sizes),
                  "components": cert.tube_components,

@@ -121,7 +121,7 @@ IMAGE_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for 
 
 def relax(src: Prepared, m: np.ndarray, g: np.ndarray, dst: Prepared, dt: float,
           metric: Metric, upper: float, *, src_rest: np.ndarray | None = None,
-          dst_rest: np.ndarray | None = None, chunk_pairs: int = 1_000_000
+          dst_rest: np.ndarray | None = None
           ) -> tuple[np.ndarray, np.ndarray]:
     """One DP step with affine cost bounds on cells.
 
@@ -296,6 +296,7 @@ class LevelReport:
     lower_bound: float  # min(raw, upper)
     certified: float  # max of lower_bound over levels so far
     elapsed_s: float
+    survivors: int = 0  # cells a path cheaper than the best known one may pass
 
 
 @dataclass
@@ -328,6 +329,16 @@ def _check_images(layers: list[Layer], metric: Metric, upper: float) -> None:
     if far <= 0 or 0.5 * far**2 / dt <= upper:
         raise ValueError(f"time steps too coarse for the best known cost {upper:.6g}: "
                          "raise params.certify.steps")
+
+
+def _first_steps(metric: Metric, upper: float, params: CertifyParams) -> int:
+    """``params.steps``, doubled while a jump to a far 2π image (≥ 3π − 2 rad in a
+    coordinate, for cells up to 1 rad long) could cost less than ``upper`` in one step."""
+    steps = params.steps
+    far = metric.sqrt_lmin * (3 * np.pi - 2.0)
+    while np.isfinite(upper) and 0.5 * far**2 * steps <= upper and steps < params.max_steps:
+        steps *= 2
+    return steps
 
 
 def dynamic_program(layers: list[Layer], metric: Metric, upper: float) -> float:
@@ -477,7 +488,7 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     layers = [Layer(tk, path.x(tk), Prepared.of(
         cover(links, metric.W_phi, path.x(tk), width=params.width, eps_target=eps_target,
               s_box=params.s_box), metric))
-        for tk in np.linspace(0.0, 1.0, params.steps + 1)]
+        for tk in np.linspace(0.0, 1.0, _first_steps(metric, upper, params) + 1)]
     reports: list[LevelReport] = []
     certified = -np.inf
     kind = "initial"
@@ -490,8 +501,9 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
         improvement = bound - certified
         certified = max(certified, bound)
         ncells = sum(len(L.cells.cells) for L in layers)
+        alive = sum(int(np.count_nonzero(L.through() <= upper)) for L in layers)
         reports.append(LevelReport(level, kind, len(layers) - 1, ncells, eps_target, raw,
-                                   bound, certified, time.perf_counter() - start))
+                                   bound, certified, time.perf_counter() - start, alive))
         gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
         say(f"level {level} ({kind}): {len(layers) - 1} steps, {ncells:,} cells, "
             f"bound {certified:.8g}, gap {100 * gap:.3f} %")
@@ -575,20 +587,25 @@ def tube_components(prep: Prepared, metric: Metric, tol: float = 1e-9) -> int:
     return int(connected_components(graph, directed=False)[0])
 
 
-def _tube_verdict(cert: Certificate, robot, path, metric: Metric,
-                  best_q: Callable[[np.ndarray], np.ndarray]) -> None:
-    """Per time: the tube's connected pieces, whether it holds the best path (its samples
-    pulled onto the self-motion first: a spline path is feasible only to its task tolerance),
-    and the tube's farthest point from it."""
+def path_in_tube(cert: Certificate, robot, path, q_of_t: Callable[[np.ndarray], np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per grid time: whether a joint path ``q_of_t`` lies in the tube (its samples pulled
+    onto the self-motion first: a spline path is on task only to its tolerance), and the
+    tube's farthest point from it.  Every path cheaper than the certificate's best cost must
+    be inside at every time."""
     ts = np.array([L.t for L in cert.layers])
-    q, _ = newton_project(robot, path.x(ts), best_q(ts), tol=1e-13)
-    phis = joint_to_absolute(q)
-    comps, inside, radius = [], [], []
-    for L, phi in zip(cert.layers, phis, strict=True):
+    q, _ = newton_project(robot, path.x(ts), q_of_t(ts), tol=1e-13)
+    metric = Metric.of(robot.W)
+    inside, radius = [], []
+    for L, phi in zip(cert.layers, joint_to_absolute(q), strict=True):
         ok, rad = _point_in(L.cells, phi, metric)
-        comps.append(tube_components(L.cells, metric))
         inside.append(ok)
         radius.append(rad)
-    cert.tube_components = np.array(comps)
-    cert.best_inside = np.array(inside)
-    cert.tube_radius = np.array(radius)
+    return np.array(inside), np.array(radius)
+
+
+def _tube_verdict(cert: Certificate, robot, path, metric: Metric,
+                  best_q: Callable[[np.ndarray], np.ndarray]) -> None:
+    """Per time: the tube's connected pieces, whether it holds the best path, its radius."""
+    cert.best_inside, cert.tube_radius = path_in_tube(cert, robot, path, best_q)
+    cert.tube_components = np.array([tube_components(L.cells, metric) for L in cert.layers])
