@@ -17,7 +17,12 @@ optimisation has one variable per node with simple bounds (eq. 13).
   each round the task error of eq. (14) is checked on a mesh 20× denser than the nodes and
   nodes are added where it is largest, before anything else; when the optimum touches a
   bound, the self-motion paths are rebuilt around the new nodes and the optimisation goes
-  on; finally the nodes are doubled until the cost moves by less than ``cost_tol``.
+  on.
+* Discretisation (``cost_tol`` > 0): graded refinement by an a-posteriori estimate — each
+  interval's change of cost when a node is added in its middle (:func:`doubling_estimate`)
+  — halving the worst intervals (boundary layers next to near-singular ends) until the
+  estimated doubling change is below ``estimate_tol`` × ``cost_tol``; then the check: all
+  nodes doubled and optimised again, the cost must move by less than ``cost_tol``.
 
 No I/O; every function takes arrays and returns a small result object.
 """
@@ -52,7 +57,9 @@ class DeformParams:
     # optimisation has converged (to an optimum on the boundary of its class)
     branch_margin: float = 1e-3  # closest approach to a bifurcation point, fraction of branch
     cost_tol: float = 1e-6  # relative cost change allowed when the nodes are doubled
-    max_doublings: int = 2
+    max_doublings: int = 2  # doubling checks (each after graded refinement)
+    estimate_tol: float = 0.25  # graded refinement goes on while the estimated doubling
+    # change exceeds this fraction of cost_tol
     gtol: float = 1e-9  # projected-gradient tolerance of the NLP solver
     max_iter: int = 500
     solver: str = "newton"  # "newton" (projected Newton, exact Hessian) or "lbfgsb"
@@ -421,13 +428,18 @@ def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
         st.node_limit = True
         return
     worst = worst[np.argsort(-per_interval[worst])][:room]
-    worst.sort()
-    tm = 0.5 * (st.t[worst] + st.t[worst + 1])
+    _split(robot, path, st, cost, np.sort(worst))
+
+
+def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+           intervals: np.ndarray) -> None:
+    """Insert a node in the middle of each of the given (sorted) intervals, on the task."""
+    tm = 0.5 * (st.t[intervals] + st.t[intervals + 1])
     qm, _ = newton_project(robot, path.x(tm), cost.values(st.Q, tm))
-    st.branches = {i + int(np.sum(worst < i)): b for i, b in st.branches.items()}
-    st.press = {(i + int(np.sum(worst < i)), side): n for (i, side), n in st.press.items()}
-    st.t = np.insert(st.t, worst + 1, tm)
-    st.Q = np.insert(st.Q, worst + 1, qm, axis=0)
+    st.branches = {i + int(np.sum(intervals < i)): b for i, b in st.branches.items()}
+    st.press = {(i + int(np.sum(intervals < i)), side): n for (i, side), n in st.press.items()}
+    st.t = np.insert(st.t, intervals + 1, tm)
+    st.Q = np.insert(st.Q, intervals + 1, qm, axis=0)
     st.reset(path)
     st.refinements += 1
     st.history.append(SplineCost(st.t, robot.W, st.bc).value_and_grad(st.Q)[0])
@@ -521,21 +533,66 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
     st.converged = (not np.any(at_bound) or st.limit) and err <= p.task_tol
     if st.node_limit and err > p.task_tol:
         st.message = f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e}"
-    # Discretisation check: the optimum must not move when the nodes are doubled.  Insert a
-    # node in every interval and optimise again; accept once the cost changes by less than
-    # cost_tol (relative), else keep doubling (the last doubling's result is returned).
+    # Discretisation (cost_tol > 0).  Graded refinement first: every interval's share of the
+    # cost change that doubling would cause is estimated (doubling_estimate) and the largest
+    # shares are halved until the estimated total is below estimate_tol × cost_tol.  Then the
+    # check: all nodes doubled, optimised again, accepted when G moves by less than cost_tol
+    # (relative); otherwise graded again from the doubled nodes, at most max_doublings
+    # checks.  The last check's (finer) result is returned.
     G = st.history[-1]
-    if (st.converged and p.cost_tol > 0 and st.doublings < p.max_doublings
-            and 2 * len(st.t) - 1 <= p.max_nodes and st.rounds < p.max_rounds
-            and (st.g_before_doubling is None
-                 or abs(G - st.g_before_doubling) > p.cost_tol * abs(G))):
-        st.g_before_doubling = G
-        st.doublings += 1
-        _refine(robot, path, st, cost, np.ones(len(st.t) - 1), p)
-        return
-    if st.g_before_doubling is not None:
+    if st.g_before_doubling is not None:  # this round optimised a doubled node set
         st.cost_change = abs(G - st.g_before_doubling) / max(abs(G), 1e-300)
+        st.g_before_doubling = None
+    passed = bool(st.cost_change <= p.cost_tol)  # False while unchecked (NaN)
+    if st.converged and p.cost_tol > 0 and st.rounds < p.max_rounds and not passed:
+        est = doubling_estimate(robot, path, st.t, st.Q, st.bc)
+        room = max(0, (p.max_nodes + 1) // 2 - len(st.t))  # the check must still fit
+        marked = _mark(est, p.estimate_tol * p.cost_tol * abs(G))[:room]
+        if marked.size:
+            _split(robot, path, st, cost, np.sort(marked))
+            return
+        if st.doublings < p.max_doublings and 2 * len(st.t) - 1 <= p.max_nodes:
+            st.g_before_doubling = G
+            st.doublings += 1
+            _split(robot, path, st, cost, np.arange(len(st.t) - 1))
+            return
     st.done = True
+
+
+def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free") -> np.ndarray:
+    """Each interval's share of G for the spline through the nodes (exact, 3-point Gauss)."""
+    v = node_spline(t, Q, bc).derivative()
+    mid, half = 0.5 * (t[1:] + t[:-1]), 0.5 * np.diff(t)
+    d = v((mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()).reshape(len(mid), 3, -1)
+    return 0.5 * np.einsum("kgi,ij,kgj,g->k", d, W, d, _GL_W) * half
+
+
+def doubling_estimate(robot: PlanarArm, path: TaskPath, t: np.ndarray, Q: np.ndarray,
+                      bc: str = "free") -> np.ndarray:
+    """A posteriori error of G per interval: how much its share of G changes when a node is
+    added in its middle (the spline there projected onto the task, the other nodes fixed).
+    The sum estimates the cost change of doubling all nodes; near-singular stretches, where
+    the spline gains most by leaving the task between nodes, stand out."""
+    tm = 0.5 * (t[1:] + t[:-1])
+    qm, _ = newton_project(robot, path.x(tm), node_spline(t, Q, bc)(tm))
+    t2 = np.empty(2 * len(t) - 1)
+    t2[0::2], t2[1::2] = t, tm
+    Q2 = np.empty((len(t2), Q.shape[1]))
+    Q2[0::2], Q2[1::2] = Q, qm
+    fine = interval_costs(t2, Q2, robot.W, bc)
+    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc)
+
+
+def _mark(est: np.ndarray, budget: float) -> np.ndarray:
+    """Intervals to halve, largest |estimate| first: the fewest whose removal leaves at most
+    half the budget (none when the whole estimate is within it)."""
+    a = np.abs(est)
+    if a.sum() <= budget:
+        return np.zeros(0, dtype=int)
+    order = np.argsort(-a, kind="stable")
+    rest = a.sum() - np.cumsum(a[order])
+    n = int(np.argmax(rest <= 0.5 * budget)) + 1 if np.any(rest <= 0.5 * budget) else len(a)
+    return order[:n]
 
 
 def initial_nodes(t_path: np.ndarray, q_path: np.ndarray, qdot_path: np.ndarray,

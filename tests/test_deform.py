@@ -98,9 +98,11 @@ def test_cost_never_increases_on_a_fixed_discretisation(c2_problem):
     assert res.cost < res.cost_history[0]
 
 
-def test_doubling_the_nodes_changes_the_cost_by_less_than_1e6(c2_problem):
-    task, space, rec, _ = c2_problem
-    _, segs = segments("task2")
+@pytest.mark.parametrize("name", ["task2", "task3"])
+def test_doubling_the_nodes_changes_the_cost_by_less_than_1e6(name):
+    """Independent of the stage's own check: the returned nodes doubled once more."""
+    task, space = solution_space(name)
+    _, segs = segments(name)
     for seg in segs.segments[::3]:
         r = seg.result
         tm = 0.5 * (r.t[:-1] + r.t[1:])
@@ -158,20 +160,13 @@ def test_duplicates_are_merged():
                             and same_path(a.result, b.result, 1e-3))
 
 
-def test_task2_discretisation_is_converged():
-    """Every Task 2 segment: doubling the nodes moved its cost by less than 1e-6."""
-    _, segs = segments("task2")
+@pytest.mark.parametrize("name", ["task2", "task3"])
+def test_discretisation_is_converged(name):
+    """Every segment: doubling its (graded) nodes moved its cost by less than 1e-6 relative
+    (Task 3 has optima ending close to a bifurcation point, in a boundary layer)."""
+    _, segs = segments(name)
     for seg in segs.segments:
-        assert seg.result.cost_change < 1e-6, seg.label
-
-
-@pytest.mark.xfail(strict=True, reason="Task 3 optima that end close to a bifurcation point "
-                   "converge slowly under node doubling (cost changes up to 1e-3 at 500 "
-                   "nodes); open in issue 4")
-def test_task3_discretisation_is_converged():
-    _, segs = segments("task3")
-    for seg in segs.segments:
-        assert seg.result.cost_change < 1e-6, seg.label
+        assert seg.result.cost_change < 1e-6, (seg.label, seg.result.cost_change)
 
 
 def test_segments_do_not_depend_on_the_executor():
@@ -197,3 +192,25 @@ def test_segments_do_not_depend_on_the_executor():
         (s.subtask, s.edge) for s in par.segments]
     for a, b in zip(serial.segments, par.segments, strict=True):
         assert a.cost == b.cost and np.array_equal(a.result.q, b.result.q)
+
+
+def test_doubling_estimate_is_the_change_of_cost_from_the_midpoints(c2_problem):
+    """The per-interval estimate sums to G(nodes + projected midpoints) − G(nodes), and each
+    interval's share of G (interval_costs) sums to the exact cost."""
+    from pipeline.deform import doubling_estimate, interval_costs
+    from pipeline.selfmotion import newton_project
+
+    task, _, _, pr = c2_problem
+    robot, path = task.robot, task.path
+    t, Q = pr.t, newton_project(robot, path.x(pr.t), pr.q)[0]
+    G = SplineCost(t, robot.W).value_and_grad(Q)[0]
+    assert interval_costs(t, Q, robot.W).sum() == pytest.approx(G, rel=1e-12)
+    tm = 0.5 * (t[1:] + t[:-1])
+    qm = newton_project(robot, path.x(tm), node_spline(t, Q)(tm))[0]
+    t2 = np.concatenate([t, tm])
+    order = np.argsort(t2)
+    Q2 = np.concatenate([Q, qm])[order]
+    G2 = SplineCost(t2[order], robot.W).value_and_grad(Q2)[0]
+    est = doubling_estimate(robot, path, t, Q)
+    assert est.shape == (len(t) - 1,)
+    assert est.sum() == pytest.approx(G2 - G, rel=1e-9, abs=1e-12 * G)
