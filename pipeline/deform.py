@@ -58,6 +58,7 @@ class DeformParams:
     branch_margin: float = 1e-3  # closest approach to a bifurcation point, fraction of branch
     cost_tol: float = 1e-6  # relative cost change allowed when the nodes are doubled
     max_doublings: int = 2  # doubling checks (each after graded refinement)
+    fine_trace_samples: int = 12  # with cost_tol > 0: least trace samples each way of a node
     estimate_tol: float = 0.25  # graded refinement goes on while the estimated doubling
     # change exceeds this fraction of cost_tol
     gtol: float = 1e-9  # projected-gradient tolerance of the NLP solver
@@ -249,7 +250,11 @@ def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
     instants use their bifurcation branch from Step 1.
     """
     def samples(span: float) -> int:
-        return 2 * int(np.ceil((span + 2 * p.trace_step) / p.trace_step - 1e-9)) + 1
+        # samples each way: trace_step apart, or (discretisation check on) at least
+        # fine_trace_samples: near-singular self-motions turn sharply, and when the nodes
+        # only move a little, a finer Hermite self-motion keeps the optimum on the task
+        side = int(np.ceil((span + 2 * p.trace_step) / p.trace_step - 1e-9))
+        return 2 * max(side, p.fine_trace_samples if p.cost_tol > 0 else 0) + 1
 
     frames, rows = [], []  # rows: (state index, node index)
     for si, st in enumerate(states):
