@@ -86,8 +86,9 @@ class DeformStageParams:
     branch_margin: float = 1e-3
     """Closest approach of a node to a bifurcation point, as a fraction of its branch."""
     cost_tol: float = 1e-6
-    """Each distinct optimum is re-optimised with doubled nodes until its cost changes by less
-    than this (relative): the result is insensitive to the discretisation."""
+    """Each distinct optimum is refined where an a-posteriori estimate says its cost is not
+    resolved (graded nodes), then re-optimised with its nodes doubled: the cost must change
+    by less than this (relative), the result is insensitive to the discretisation."""
     solver: str = "newton"
     """NLP solver: newton (projected Newton with the exact Hessian) or lbfgsb (scipy)."""
     same_cost: float = 1e-6

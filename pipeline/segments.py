@@ -149,8 +149,9 @@ def deform_segments(task: Task, space: SolutionSpace, records: list[PathRecord],
 
     Two passes: every initial path is deformed (nodes as eq. 12, refined until eq. 14 holds);
     results of one class that ended on the same path are merged; then each distinct optimum
-    is polished — its nodes doubled and the optimisation repeated until the cost moves by
-    less than ``cost_tol`` — and merged again with the strict criteria (cost within
+    is polished — nodes added where the estimated discretisation error of the cost is largest,
+    then all doubled, until the doubling moves the cost by less than ``cost_tol`` — and merged
+    again with the strict criteria (cost within
     ``same_cost`` relative, paths within ``same_path``).
     """
     say = progress or (lambda _m: None)
