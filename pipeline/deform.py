@@ -211,12 +211,20 @@ def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gto
         d[free] = -np.linalg.solve(L.T, np.linalg.solve(L, g[free]))
         alpha = 1.0
         while True:
-            xn = np.clip(x + alpha * d, lo, hi)
+            step = x + alpha * d
+            xn = np.clip(step, lo, hi)
             fn, gn, Hn = fgh(xn)
-            if fn <= f + 1e-4 * float(g @ (xn - x)) or alpha < 1e-12:
+            slope = float(g @ (xn - x))
+            if fn <= f + 1e-4 * slope:
+                flat = False
+                break
+            # once an unclipped step's first-order decrease is below the rounding of the cost,
+            # shorter steps (whose decrease shrinks with them) cannot show a decrease either
+            flat = alpha < 1e-12 or (-slope <= 1e-15 * abs(f) and bool(np.all(xn == step)))
+            if flat:
                 break
             alpha *= 0.5
-        if alpha < 1e-12 or f - fn <= 1e-16 * max(abs(f), 1.0):
+        if alpha < 1e-12 or flat or f - fn <= 1e-16 * max(abs(f), 1.0):
             message = "no further decrease (at the precision of the cost)"
             if fn <= f:
                 x, f, g, H = xn, fn, gn, Hn
