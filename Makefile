@@ -30,7 +30,7 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	@mkdir -p results
 	@for t in $(TASKS); do echo "== $$t"; n=$$(basename $$t .yaml); \
-	  $(BIN)/bb run $$t && $(BIN)/bb multistart runs/$$n --starts 100 && \
+	  $(BIN)/bb run $$t --certify && $(BIN)/bb multistart runs/$$n --starts 100 && \
 	  $(BIN)/bb dp runs/$$n --steps 50 --phi 1440 && $(BIN)/bb plot runs/$$n && \
 	  $(BIN)/bb compare runs/$$n || exit 1; done
 	@# the paper's comparison on the general task: 1000 starts (100 ran above)

@@ -74,6 +74,18 @@ def main() -> None:
               "'sub-task bounds alone' is the least number of deformations a search with the "
               "paper's bounds would need (classes whose sub-task bound is below the best "
               "cost)."]
+    lines += ["", "## Certified lower bound (`bb certify`)", "",
+              "No joint path of the task, in any homotopy class, costs less than the bound "
+              "(cells × time-grid dynamic programming, see the README).  Target: gap ≤ 0.5 % "
+              "in ≤ 60 s.", "",
+              "| task | best cost | lower bound | gap | levels | time steps | tube cells | "
+              "tube: pieces per time | only the best path's basin | time [s] |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for run, s in summaries(runs, "certify"):
+        lines.append(f"| {run.name} | {s['best_cost']:.6f} | {s['lower_bound']:.6f} | "
+                     f"{100 * s['gap']:.3f} % | {s['levels']} | {s['steps']} | "
+                     f"{s['tube_cells']:,} | ≤ {s['max_tube_components']} | "
+                     f"{s['tube_contains_only_best']} | {s['elapsed_s']:.1f} |")
     lines += ["", "## bb against the baselines", "",
               "Multi-start: Section 7.3's method (`bb multistart --starts 100`); DP: grid dynamic "
               "programming over 50 time steps × 2·1440 self-motion states (`bb dp`).  The DP's "
@@ -108,7 +120,7 @@ def main() -> None:
         lines.append(f"### {run.name}")
         lines.append("")
         for name in ("roadmap", "solution-space", "solution-space-3d", "arm", "cost-rate",
-                     "pruning"):
+                     "pruning", "certificate"):
             png = figs / f"{name}.png"
             if png.exists():
                 rel = Path("..") / png
@@ -117,7 +129,8 @@ def main() -> None:
     lines += ["Paper counterparts: roadmap — Figs. 5 and 8; solution-space and "
               "solution-space-3d — Figs. 11–13 (the paper draws the self-motion manifolds as "
               "surfaces; we show where solutions exist as a function of φ3); arm — Fig. 14; "
-              "cost-rate — Fig. 15; pruning has no counterpart (the paper reports only the count)."]
+              "cost-rate — Fig. 15; pruning and certificate have no counterpart (the paper "
+              "reports only the count, and no lower bound)."]
     bench = args.out.parent / "bench.json"
     if bench.exists():
         import json
@@ -138,6 +151,11 @@ def main() -> None:
             per = ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_times"].items())
             lines += ["", f"Time per stage of `bb run tasks/general.yaml` from nothing: {per}; "
                       f"total {r['wall_s']:.1f} s (target 120 s)."]
+        certs = b.get("certify", {})
+        if certs:
+            lines += ["", "`bb certify` in the bench (target gap ≤ 0.5 % in ≤ 60 s): " + "; ".join(
+                f"{n} {100 * c['gap']:.3f} % in {c['wall_s']:.1f} s" for n, c in certs.items())
+                + "."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")

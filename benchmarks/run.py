@@ -56,6 +56,13 @@ def time_command(args: list[str], repeats: int, setup: list[list[str]] = ()) -> 
     return statistics.median(walls), summary
 
 
+def _certificate_row(summary: dict, wall: float) -> dict:
+    keys = ("best_cost", "lower_bound", "gap", "gap_met", "tube_contains_only_best",
+            "levels", "steps", "elapsed_s", "stop_reason")
+    return {**{k: summary[k] for k in keys}, "wall_s": wall, "target_s": 60.0,
+            "target_gap": 0.005}
+
+
 def main() -> None:
     from benchmarks.integrators import compare
 
@@ -113,6 +120,8 @@ def main() -> None:
                                     summary["stages"]["optimize"]["needed_with_subtask_bounds"],
                                 "bound_checks": summary["stages"]["optimize"]["bound_checks"],
                                 "best_cost": summary["best_cost"]}
+        cert_wall, cert = bb("certify", general)
+        certificates = {"general": _certificate_row(cert, cert_wall)}
         ms_wall, ms = bb("multistart", general, "--starts", "1000")
         dp_wall, dp = bb("dp", general, "--steps", "50", "--phi", "1440")
         results["tasks"] = {"general": {
@@ -126,6 +135,16 @@ def main() -> None:
             bench[name] = {"command": f"bb optimize {general} --force " + " ".join(extra),
                            "wall_s": wall, "stage_s": summary["elapsed_s"],
                            "target_s": float("nan"), "best_cost": summary["best_cost"]}
+    for name in ("task1", "task2", "task3"):
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([sys.executable, "-m", "bbcli", "run", f"tasks/{name}.yaml",
+                            "--run-dir", tmp], cwd=ROOT, capture_output=True, check=True)
+            t0 = time.perf_counter()
+            out = subprocess.run([sys.executable, "-m", "bbcli", "certify", tmp, "--json"],
+                                 cwd=ROOT, capture_output=True, text=True, check=True)
+            certificates[name] = _certificate_row(json.loads(out.stdout),
+                                                  time.perf_counter() - t0)
+    results["certify"] = dict(sorted(certificates.items()))
     for b in bench.values():
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["integrators"] = compare(general)
@@ -158,6 +177,13 @@ def main() -> None:
               f" | {results['tasks']['general']['multistart1000_cost']:.6f} |",
               f"| DP, 50 steps × 2·1440 states | {results['tasks']['general']['dp_s']:.1f} | "
               f"{results['tasks']['general']['dp_cost']:.6f} |",
+              "", "## `bb certify`: certified lower bound (target: gap ≤ 0.5 % in ≤ 60 s)", "",
+              "| task | best cost | lower bound | gap | time [s] (wall) | levels, steps | "
+              "tube holds only the best basin |", "|---|---|---|---|---|---|---|",
+              *[f"| {n} | {c['best_cost']:.6f} | {c['lower_bound']:.6f} | "
+                f"{100 * c['gap']:.3f} % | {c['elapsed_s']:.1f} ({c['wall_s']:.1f}) | "
+                f"{c['levels']}, {c['steps']} | {c['tube_contains_only_best']} |"
+                for n, c in results["certify"].items()],
               "", f"## `bb run {general}` from nothing", "",
               "| stage | " + " | ".join(r["stage_times"]) + " | total (wall) |",
               "|---|" + "---|" * (len(r["stage_times"]) + 1),

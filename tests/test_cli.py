@@ -398,6 +398,27 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
             assert (tmp_path / "figures" / f"{name}.{ext}").stat().st_size > 1000
     bad = runner.invoke(app, ["plot", str(tmp_path), "--figure", "nope"])
     assert bad.exit_code == 2 and "--figure" in bad.output
+    # the certificate: a bound below the best cost, the gap it was asked for, cached
+    bad = runner.invoke(app, ["certify", str(tmp_path), "--gap", "5"])
+    assert bad.exit_code == 2 and "--gap" in bad.output and len(bad.output.splitlines()) == 1
+    assert not (tmp_path / "certificate.h5").exists()
+    cert = runner.invoke(app, ["certify", str(tmp_path), "--json"])
+    assert cert.exit_code == 0, cert.output
+    c = json.loads(cert.stdout)
+    for key in ("best_cost", "lower_bound", "gap", "tube_contains_only_best", "elapsed_s"):
+        assert key in c, key
+    assert c["best_cost"] == out["best_cost"]
+    assert 0 < c["lower_bound"] <= c["best_cost"] and c["gap"] <= 0.005
+    assert c["gap"] == pytest.approx((c["best_cost"] - c["lower_bound"]) / c["best_cost"])
+    again = json.loads(runner.invoke(app, ["certify", str(tmp_path), "--json"]).stdout)
+    assert again["cached"] is True and again["lower_bound"] == c["lower_bound"]
+    text = runner.invoke(app, ["certify", str(tmp_path)])
+    assert "lower bound" in text.stdout and "gap" in text.stdout
+    fig = runner.invoke(app, ["plot", str(tmp_path), "--figure", "certificate"])
+    assert fig.exit_code == 0, fig.output
+    assert (tmp_path / "figures" / "certificate.png").stat().st_size > 1000
+    run = json.loads(runner.invoke(app, ["run", str(tmp_path), "--certify", "--json"]).stdout)
+    assert run["certificate"]["lower_bound"] == c["lower_bound"]
 
 
 def test_bad_executor_is_one_line_error(tmp_path):
