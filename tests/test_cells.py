@@ -74,6 +74,11 @@ def test_parameter_cells_lie_in_their_capsules(x):
     v = w - lam[:, None] * d
     dist = np.sqrt((v @ W_PHI * v).sum(-1))
     assert np.all(dist <= np.repeat(par.eps, f.size)), "a cell leaves its capsule"
+    # and its ball: centre the chord's midpoint, radius half the chord plus ε
+    half = 0.5 * d
+    radius = np.sqrt((half @ W_PHI * half).sum(-1)) + np.repeat(par.eps, f.size)
+    off = phi - (start + half)
+    assert np.all(np.sqrt((off @ W_PHI * off).sum(-1)) <= radius), "a cell leaves its ball"
     # and the enclosure is not vacuous: ε is small where the cells are
     assert par.eps.max() <= 3e-3
 
