@@ -2,20 +2,22 @@
 
 For any joint path and times t_0 < … < t_T, Cauchy–Schwarz on each interval gives
 ``G ≥ Σ_k ½ ‖q(t_{k+1}) − q(t_k)‖²_W / Δt_k``.  Every q(t_k) lies in some cell of a cover of
-the self-motion set of x(t_k) (:mod:`pipeline.cells`), so a lower bound of each term is the
-W-distance between the two cells' enclosures; dynamic programming over cells with free start
-and end then bounds G from below for *every* path, in any homotopy class.
+the self-motion set of x(t_k) (:mod:`pipeline.cells`: a chord thickened by ε), so dynamic
+programming over cells with free start and end bounds G from below for *every* path, in any
+homotopy class.  Each cell carries an affine bound ``m + g·λ`` of the cost to come (and to
+go) along its chord, which keeps the slack second order in the cell size (:func:`relax`).
 
-Joint differences are taken to the 2π image nearest the cells' centres; every other image is
-at least ``√λ_min(W_φ)·(π − e_a − e_b)`` away (e the cells' coordinate extents), and that value
-enters the bound too (``min`` of the two), so no image is ever missed.
+Joint differences are taken to the 2π image nearest the cells' centres and, where a far-image
+bound allows a cheap jump, its 26 neighbours; images beyond are ≥ 3π − 2e away in a
+coordinate, which the first time grid makes too expensive (:func:`_check_images`).
 
-Levels refine the bound: each splits the surviving cells (space), or adds the interval
-midpoints to the time grid and splits the cells (time) once splitting alone stops paying.
-A cell survives when its cost-to-come plus cost-to-go bound is at most the best known cost U:
-every path cheaper than U passes through surviving cells only, so later levels refine only
-those — the *tube*.  Each level's value ``min(DP, U)`` is a valid bound; the certificate is
-the largest so far.
+Levels refine the bound: each splits the surviving cells (space), or — once the gap is down
+to what the time grid itself gives away (the best path's chord deficit) — bisects time
+intervals and splits the cells (time).  A cell survives when its cost-to-come plus
+cost-to-go bound is at most the best known cost U: every path cheaper than U passes through
+surviving cells only, so later levels refine only those — the *tube*.  Cells inherit their
+parent's floors, so no level ends below the one before; each level's ``min(DP, U)`` is a
+valid bound and the certificate is the largest.
 """
 
 from __future__ import annotations
