@@ -266,9 +266,8 @@ def _enclose_params(links: np.ndarray, W_phi: np.ndarray, x: np.ndarray, j: np.n
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     n = a.size
-    la = links[[PAIRS[k][0] for k in j]] if n else np.zeros(0)
-    lb = links[[PAIRS[k][1] for k in j]] if n else np.zeros(0)
-    lj = links[j] if n else np.zeros(0)
+    pair = np.asarray(PAIRS)[j]  # (n, 2): the 2R links of each cell's parametrisation
+    la, lb, lj = links[pair[:, 0]], links[pair[:, 1]], links[j]
     x = np.asarray(x, float)
     A = x @ x + lj * lj
     B = 2 * lj * np.hypot(x[0], x[1])

@@ -321,13 +321,20 @@ class Certificate:
         return bool(np.all(self.tube_components == 1) and np.all(self.best_inside))
 
 
+def _beyond_neighbours(metric: Metric, ext: float, eps: float) -> float:
+    """Least W-distance to a 2π image beyond the nearest one's 26 neighbours, for cells whose
+    coordinates extend ``ext`` about their centres (thickness ``eps``): ≥ 3π − 2·ext in one
+    coordinate."""
+    return metric.sqrt_lmin * (3 * np.pi - 2 * ext) - 2 * eps
+
+
 def _check_images(layers: list[Layer], metric: Metric, upper: float) -> None:
     """:func:`relax` takes the nearest 2π image and its 26 neighbours; any image beyond is
     ≥ 3π − 2e away in a coordinate.  Make sure that alone costs more than ``upper``."""
     ext = max(float(L.cells.extent.max(initial=0.0)) for L in layers)
     eps = max(float(L.cells.cells.eps.max(initial=0.0)) for L in layers)
     dt = float(np.diff([L.t for L in layers]).max())
-    far = metric.sqrt_lmin * (3 * np.pi - 2 * ext) - 2 * eps
+    far = _beyond_neighbours(metric, ext, eps)
     if far <= 0 or 0.5 * far**2 / dt <= upper:
         raise ValueError(f"time steps too coarse for the best known cost {upper:.6g}: "
                          "raise params.certify.steps")
@@ -337,7 +344,7 @@ def _first_steps(metric: Metric, upper: float, params: CertifyParams) -> int:
     """``params.steps``, doubled while a jump to a far 2π image (≥ 3π − 2 rad in a
     coordinate, for cells up to 1 rad long) could cost less than ``upper`` in one step."""
     steps = params.steps
-    far = metric.sqrt_lmin * (3 * np.pi - 2.0)
+    far = _beyond_neighbours(metric, 1.0, 0.0)
     while np.isfinite(upper) and 0.5 * far**2 * steps <= upper and steps < params.max_steps:
         steps *= 2
     return steps
@@ -496,7 +503,6 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     kind = "initial"
     stop = "max_levels"
     for level in range(params.max_levels):
-        t0 = time.perf_counter()
         _check_images(layers, metric, upper)
         raw = dynamic_program(layers, metric, upper)
         bound = min(raw, upper)
@@ -514,8 +520,8 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
             break
         if level + 1 >= params.max_levels:
             break
-        level_s = time.perf_counter() - t0 + (reports[-1].elapsed_s - reports[-2].elapsed_s
-                                              if len(reports) > 1 else 0.0)
+        # the last level's cost: its refinement and its dynamic program
+        level_s = reports[-1].elapsed_s - (reports[-2].elapsed_s if len(reports) > 1 else 0.0)
         if time.perf_counter() - start + params.growth * level_s > params.time_budget_s:
             stop = "time_budget"
             break

@@ -27,7 +27,7 @@ POINTS = [(0.6, -0.28), (0.2, 0.1), (0.47, 0.0), (0.999, 0.0), (0.334, 0.0),
           (7 / 15, 0.0), (0.0, 7 / 15), (5 / 15, 0.0), (0.0, -3 / 15), (0.05, 0.02)]
 
 
-def _w_distance_to_chords(phi, start, end, eps):
+def _in_some_capsule(phi, start, end, eps):
     """Whether each point φ (n, 3) lies in some capsule (start, end, eps) — nearest 2π image
     of the point per cell."""
     d = end - start
@@ -52,7 +52,7 @@ def test_cover_holds_every_self_motion_configuration(x):
     cells = cover(ARM.links, W_PHI, np.array(x), width=0.2, eps_target=1e-3)
     phi = joint_to_absolute(_self_motion_samples(x))
     assert len(phi) > 0
-    inside = np.array([_w_distance_to_chords(p[None], cells.start, cells.end, cells.eps)[0]
+    inside = np.array([_in_some_capsule(p[None], cells.start, cells.end, cells.eps)[0]
                        for p in phi])
     assert inside.all(), f"{(~inside).sum()} of {len(phi)} configurations outside the cover"
 
