@@ -313,22 +313,25 @@ def route_dp(space: SolutionSpace, piece_value: Callable[[int, int, int, int], f
     ends = {(k, e): (u, v) for k in range(K) for u, v, e in edges[k]}
     periodic = space.graph.graph.get("periodic", False)
     count = combine == "count"
-    # state after placing e_0..e_k with pieces 0..k−1 valued: (e_{k−1}, e_k) -> (value, route)
-    state: dict[tuple[int, int], tuple[float, list[int] | None]] = {}
-    for _, _, e in edges[0]:
-        state[(-1, e)] = (1.0 if count else 0.0, [e])
+    # state after placing e_0..e_k with pieces 0..k−1 valued:
+    # (start node, e_{k−1}, e_k) -> (value, route); the start node is kept only for periodic
+    # tasks, whose routes must end on the node they start from
+    State = tuple[int | None, int, int]
+    state: dict[State, tuple[float, list[int] | None]] = {}
+    for u, _, e in edges[0]:
+        state[(u if periodic else None, -1, e)] = (1.0 if count else 0.0, [e])
     for k in range(1, K + 1):
-        new: dict[tuple[int, int], tuple[float, list[int] | None]] = {}
-        for (e_pp, e_p), (val, route) in state.items():
+        new: dict[State, tuple[float, list[int] | None]] = {}
+        for (s, e_pp, e_p), (val, route) in state.items():
             nxt = [-1] if k == K else [e for u, _, e in edges[k] if u == ends[(k - 1, e_p)][1]]
             for e in nxt:
                 c = piece_value(k - 1, e_pp, e_p, e)
                 if not np.isfinite(c):
                     continue
-                if k == K and periodic and ends[(K - 1, e_p)][1] != ends[(0, route[0])][0]:
+                if k == K and periodic and ends[(K - 1, e_p)][1] != s:
                     continue
                 total = val if count else val + c
-                key = (e_p, e)
+                key = (s, e_p, e)
                 if count:
                     new[key] = (new.get(key, (0.0, None))[0] + total, None)
                 elif key not in new or total < new[key][0]:
