@@ -359,7 +359,11 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
             (c0 is not None, c1 is not None)]
         constraint = None
         if kind == "C":
-            constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
+            try:
+                constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
+            except ValueError as exc:  # a link set whose sheet has no connection paths
+                raise InputError("robot.links", f"{exc}: bb cannot label this sheet's "
+                                 "homotopy classes; the path must stay out of it") from None
         subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
                                 constraint))
     return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))
