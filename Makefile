@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TASKS   := $(wildcard tasks/*.yaml)
 
-.PHONY: all install test lint bench reproduce clean
+.PHONY: all install test lint bench verify reproduce clean
 
 all: test
 
@@ -26,6 +26,11 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.run --out results
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
+
+# the randomised campaign: >= 200 generated tasks (6 families), each bb run + certificate +
+# multi-start, judged; writes results/verify.json and results/verify.md (about an hour)
+verify: $(STAMP)
+	$(BIN)/python -m benchmarks.verify --per-family 34 --out results
 
 reproduce: $(STAMP)
 	@mkdir -p results

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -210,6 +211,13 @@ def _print_deform(summary: dict, path: Path, cached: bool) -> None:
                "class boundary (pressing towards a bifurcation point)")
     typer.echo(f"  max eq. (14)     {summary['max_task_error']:.2e}   max |x − f(q)| "
                f"{summary['max_point_error']:.2e}   max residual {summary['max_residual']:.1e}")
+    several = summary.get("several_optima", [])
+    if several:
+        w = several[0]
+        typer.echo(f"  several optima   {summary['classes_with_several_optima']} classes have "
+                   f"more than one local optimum (widest: sub-task {w['subtask']} {w['label']}, "
+                   f"{w['optima']} optima, costs {w['costs'][0]:.6g}–{w['costs'][-1]:.6g}); "
+                   "Step 5's bounds take the best found as the class optimum (heuristic)")
 
 
 @app.command("deform")
@@ -257,8 +265,9 @@ def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
     if summary["best_cost"] is None:
         typer.echo("  best             none (no complete path could be built)")
         return
-    typer.echo(f"  best cost        {summary['best_cost']:.8g}  (every other class is bounded "
-               f"below by ≥ {summary['stop_bound']:.6g} or deformed)")
+    typer.echo(f"  best cost        {summary['best_cost']:.8g}  (every other class has a "
+               f"heuristic bound ≥ {summary['stop_bound']:.6g} or was deformed; heuristic: "
+               "local optima stand in for class optima, bb certify proves)")
     typer.echo(f"  best class       {' '.join(summary['best_class'])}")
     typer.echo(f"  max eq. (14)     {summary['max_task_error']:.2e}")
     typer.echo("  ranking          " + ", ".join(
@@ -306,17 +315,23 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
             jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
             scheduler: SchedulerOpt = None,
             certify: Annotated[bool, typer.Option(
-                "--certify", help="Afterwards, certify a lower bound on the optimum "
-                "(bb certify with the task's defaults).")] = False,
+                "--certify/--no-certify", help="Afterwards certify the result (bb certify "
+                "with the task's defaults, repairing while the gap is open); --no-certify "
+                "stops after Step 5, whose bounds are heuristic.")] = True,
             as_json: JsonOpt = False) -> None:
     """Run all five stages in order, skipping fresh ones, and print a summary.
 
+    By default the result is then certified (bb certify): the last line says whether the
+    best path is within the target gap of a bound that holds for every joint path
+    ("certified") or not ("NOT certified"), never more than that bound backs.
+
     --json prints the optimize summary's headline figures (homotopy_classes,
     promising_classes, deformed_classes, best_cost, best_class, max_task_error, stage_times,
-    elapsed_s), every stage's own summary under "stages", and with --certify the
-    certificate's summary under "certificate".
+    elapsed_s), every stage's own summary under "stages", and the certificate's summary
+    under "certificate" (with "certified" and "statement"); with the certificate,
+    best_cost and best_class are the best known path's (repair may have found it).
 
-    Example:  bb run tasks/task2.yaml --certify
+    Example:  bb run tasks/task2.yaml
     """
     import time
 
@@ -344,6 +359,12 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
                                           "best_cost", "best_class", "max_task_error")}
     head.update(stage_times=times, cached=[n for n, r in results.items() if r.cached],
                 elapsed_s=round(elapsed, 3))
+    if cert:
+        c = cert.summary
+        head.update(best_cost=c["best_cost"], certified=c["certified"],
+                    statement=c["statement"])
+        if c["best_source"] == "repair":
+            head.update(best_class=c["best_class"])
     if as_json:
         extra = {"certificate": cert.summary} if cert else {}
         print_json({**head, "stages": {name: r.summary for name, r in results.items()},
@@ -358,11 +379,17 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
     typer.echo(f"  classes {opt['homotopy_classes']:,}   promising {opt['promising_classes']:,}"
                f"   deformed {opt['deformed_classes']:,} (+{opt['block_deformations']} blocks)")
     if opt["best_cost"] is not None:
-        typer.echo(f"  best cost {opt['best_cost']:.8g}   class {' '.join(opt['best_class'])}")
+        typer.echo(f"  best cost {opt['best_cost']:.8g}   class {' '.join(opt['best_class'])}"
+                   + ("   (Step 5)" if cert else "   (Step 5; heuristic bounds, not certified)"))
     if cert:
         c = cert.summary
+        if c["best_source"] == "repair":
+            cls = " ".join(c["best_class"]) if c["best_class"] else "(no roadmap class)"
+            typer.echo(f"  best cost {c['best_cost']:.8g}   class {cls}   (certificate-guided "
+                       "repair)")
         typer.echo(f"  certified lower bound {c['lower_bound']:.8g}   gap "
                    f"{100 * c['gap']:.3f} %")
+        typer.echo(f"  {c['statement']}")
     typer.echo("  time    " + "   ".join(
         f"{n} {'cached' if results[n].cached else f'{t:.1f} s'}" for n, t in times.items())
         + (f"   certify {'cached' if cert.cached else f'{cert.elapsed_s:.1f} s'}"
@@ -374,16 +401,25 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     s = summary
     met = "met" if s["gap_met"] else "not met"
     verdict = {True: "yes", False: "no", None: "unknown"}[s["tube_contains_only_best"]]
-    typer.echo(f"  best cost        {s['best_cost']:.8g} (bb optimize)")
+    source = {"optimize": "bb optimize", "repair": "certificate-guided repair"}
+    typer.echo(f"  best cost        {s['best_cost']:.8g} ({source[s['best_source']]})")
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
-               "class, costs less)")
+               f"class, costs less; ends: {s['boundary']})")
     typer.echo(f"  gap              {100 * s['gap']:.3f} % (target {100 * s['gap_target']:.2g} "
                f"%: {met}; stopped: {s['stop_reason']})")
+    for i, r in enumerate(s["repair"]):
+        if math.isfinite(r["deformed_cost"]):
+            typer.echo(f"  repair {i + 1}         gap {100 * r['gap']:.3f} %: cheapest cell path "
+                       f"{r['seed_cost']:.6g} deformed to {r['deformed_cost']:.8g}"
+                       + (" (new best)" if r["improved"] else ""))
+    if s["repair"] and s["repair"][-1]["reason"]:
+        typer.echo(f"  stopped because  {s['repair'][-1]['reason']}")
     typer.echo(f"  refinement       {s['levels']} levels, {s['steps']} time steps, "
                f"{s['tube_cells']:,} cells in the final tube")
     typer.echo(f"  tube             ≤ {s['max_tube_components']} pieces per time; best path "
                f"inside: {'yes' if s['best_path_in_tube'] else 'NO'}; only the best path's "
                f"basin: {verdict}")
+    typer.echo(f"  verdict          {s['statement']}")
 
 
 @app.command("certify")

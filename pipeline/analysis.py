@@ -16,10 +16,11 @@ from scipy.interpolate import PPoly
 
 from . import artifacts
 from .baselines import MultiStartResult, grid_dp, multistart
-from .certify import Certificate, certify
+from .certify import Certificate
 from .characterize import SolutionSpace
 from .errors import InputError
 from .params import params_dict
+from .repair import Repaired, certify_with_repair
 from .segments import deform_params
 from .stages import (
     Progress,
@@ -29,6 +30,7 @@ from .stages import (
     _labels,
     _read_deformed,
     _require,
+    best_path_data,
     load_optimal,
     load_solution_space,
     stage_path,
@@ -37,14 +39,45 @@ from .stages import (
 from .task import Task
 
 
+def repaired_best(run_dir: Path) -> dict[str, Any] | None:
+    """The best path found by certificate-guided repair (``certificate.h5``'s ``best/``),
+    when the certificate exists, belongs to the current ``optimal.h5`` and holds one."""
+    cert_file = stage_path(run_dir, "certify")
+    if not cert_file.is_file():
+        return None
+    info, data = artifacts.read_data(cert_file, "certify")
+    if info.upstream_hash != artifacts.open_info(stage_path(run_dir, "optimize"),
+                                                 "optimize").input_hash:
+        return None
+    return data.get("best")
+
+
+def _sampled(task: Task, sp, t_range: tuple[float, float], samples: int) -> dict[str, Any]:
+    t = np.linspace(*t_range, samples)
+    q, v = sp(t), sp.derivative()(t)
+    W = task.robot.W
+    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
+            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, W, v)}
+
+
 def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
                 ) -> dict[str, Any]:
-    """The rank-th best complete path of ``optimal.h5`` sampled densely: t, q, q̇, x and the
-    cost rate ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools)."""
+    """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
+    ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools).
+
+    Rank 1 is the best path known: the certificate's repaired path when repair found one
+    cheaper than Step 5's, else Step 5's best; ranks 2… are Step 5's ranking."""
     from .deform import node_spline
 
     info, data = load_optimal(run_dir)
     ranking = data["ranking"]
+    fixed = repaired_best(run_dir) if rank == 1 else None
+    if fixed is not None:
+        sp = PPoly(np.asarray(fixed["spline_c"]), np.asarray(fixed["spline_x"]))
+        return {**_sampled(task, sp, (0.0, 1.0), samples), "cost": float(fixed["cost"]),
+                "rank": 1, "class": [int(e) for e in fixed["class"]],
+                "labels": [str(x) for x in fixed["labels"]], "task": task.name,
+                "source": "repair"}
     if not 1 <= rank <= len(ranking["cost"]):
         raise InputError("--rank", f"must be between 1 and {len(ranking['cost'])} (the "
                          f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
@@ -54,13 +87,10 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
-    t = np.linspace(d.t[0], d.t[-1], samples)
-    q, v = sp(t), sp.derivative()(t)
-    W = task.robot.W
-    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
-            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, W, v),
+    return {**_sampled(task, sp, (d.t[0], d.t[-1]), samples),
             "cost": float(ranking["cost"][rank - 1]), "rank": rank, "class": cls,
-            "labels": str(ranking["labels"][rank - 1]).split(" "), "task": task.name}
+            "labels": str(ranking["labels"][rank - 1]).split(" "), "task": task.name,
+            "source": "optimize"}
 
 
 def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
@@ -190,18 +220,22 @@ def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = Fal
     return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
 
 
-def best_path_function(run_dir: Path) -> tuple[float, PPoly]:
-    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline."""
+def best_path_function(run_dir: Path) -> tuple[float, PPoly | None]:
+    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline; (inf, None)
+    when Step 5 found no complete path."""
     _, data = load_optimal(run_dir)
-    best = data["best"]
+    best = data.get("best")
+    if best is None:
+        return np.inf, None
     return float(best["cost"]), PPoly(np.asarray(best["spline_c"]), np.asarray(best["spline_x"]))
 
 
 def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
                 time_budget: float | None = None, max_levels: int | None = None,
                 force: bool = False, progress: Progress | None = None) -> StageResult:
-    """A certified lower bound on every joint path's cost -> ``certificate.h5`` (cached;
-    needs optimal.h5, whose best path is the upper bound and the pruning threshold)."""
+    """A certified lower bound on every joint path's cost, with certificate-guided repair
+    while the gap is open -> ``certificate.h5`` (cached; needs optimal.h5, whose best path is
+    the first upper bound and the pruning threshold)."""
     if len(task.robot.links) != 3:
         raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
     overrides = {"gap": gap, "time_budget_s": time_budget, "max_levels": max_levels}
@@ -223,32 +257,77 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
         return StageResult("certify", path, {**info.summary, "cached": True}, True, 0.0)
     start = time.perf_counter()
     upper, best_q = best_path_function(run_dir)
-    cert = certify(task.robot, task.path, upper, params, best_q=best_q, progress=progress)
+    space = load_solution_space(task, run_dir)
+    rep = certify_with_repair(task, space, upper, best_q, params,
+                              deform_params(task.params["deform"]), progress=progress)
     elapsed = time.perf_counter() - start
-    summary = certificate_summary(cert, params.gap, elapsed)
+    summary = certificate_summary(task, space, rep, elapsed)
+    data = _certificate_data(rep.certificate)
+    data["repair"] = _repair_data(rep)
+    if rep.best is not None:
+        data["best"] = best_path_data(task, space, rep.best, task.params["optimize"].samples)
     artifacts.write_artifact(path, prov, params=params_dict(params), summary=summary,
-                             data=_certificate_data(cert), elapsed_s=elapsed)
+                             data=data, elapsed_s=elapsed)
     return StageResult("certify", path, {**summary, "cached": False}, False, elapsed)
 
 
-def certificate_summary(cert: Certificate, target: float, elapsed: float) -> dict[str, Any]:
+def certified_statement(task: Task, rep: Repaired) -> str:
+    """One sentence that claims exactly what the certificate backs."""
+    cert = rep.certificate
+    ends = {"free": "", "fixed": " with the given end configurations",
+            "periodic": " that is periodic"}[task.boundary.kind]
+    bound = (f"no joint path of this task{ends}, in any homotopy class, costs less than "
+             f"{cert.lower_bound:.8g}")
+    if not np.isfinite(cert.best_cost):
+        return f"not certified: no path was found; {bound}"
+    if rep.certified:
+        return (f"certified: the best path ({cert.best_cost:.8g}) is within "
+                f"{100 * cert.gap:.3g} % of the global optimum; {bound}")
+    return (f"NOT certified: the best path ({cert.best_cost:.8g}) may be up to "
+            f"{100 * cert.gap:.3g} % above the global optimum (target "
+            f"{100 * rep.target:.3g} %); {bound}")
+
+
+def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
+                        elapsed: float) -> dict[str, Any]:
+    cert = rep.certificate
     last = cert.levels[-1]
     comps = cert.tube_components
+    repaired = rep.best is not None
     return {
         "best_cost": cert.best_cost, "lower_bound": cert.lower_bound, "gap": cert.gap,
-        "gap_target": target, "gap_met": bool(cert.gap <= target),
+        "gap_target": rep.target, "gap_met": rep.certified, "certified": rep.certified,
+        "boundary": task.boundary.kind,
+        "best_source": "repair" if repaired else "optimize",
+        "best_class": (_labels(space, rep.best.measured)
+                       if repaired and min(rep.best.measured) >= 0 else None),
+        "best_class_numbers": list(rep.best.measured) if repaired else None,
+        "repair_rounds": len(rep.rounds) - 1,
+        "repair": [dataclasses.asdict(r) | {"measured": list(r.measured)} for r in rep.rounds],
         "tube_contains_only_best": cert.tube_contains_only_best,
-        "best_path_in_tube": bool(np.all(cert.best_inside)),
+        "best_path_in_tube": bool(np.all(cert.best_inside)) if cert.best_inside is not None
+        else None,
         "max_tube_components": int(comps.max()) if comps is not None and comps.size else 0,
         "tube_max_radius": float(cert.tube_radius.max()) if cert.tube_radius is not None
         and cert.tube_radius.size else 0.0,
         "levels": len(cert.levels), "steps": last.steps, "tube_cells": int(sum(
             len(L.cells.cells) for L in cert.layers)),
         "stop_reason": cert.stop_reason,
-        "statement": f"no joint path of this task, in any homotopy class, costs less than "
-                     f"{cert.lower_bound:.8g}",
+        "statement": certified_statement(task, rep),
         "elapsed_s": round(elapsed, 4),
     }
+
+
+def _repair_data(rep: Repaired) -> dict[str, Any]:
+    rows = rep.rounds
+    return {name: np.array([getattr(r, name) for r in rows], dtype=float)
+            for name in ("upper", "lower", "gap", "certify_s", "seed_cost", "deformed_cost",
+                         "task_error")} | {
+        "improved": np.array([r.improved for r in rows], dtype=bool),
+        "reason": [r.reason or "-" for r in rows],
+        "units": "one row per certificate: the best cost it pruned with (upper), its bound, "
+                 "gap, time; the cheapest cell path's discrete cost, its deformed cost and "
+                 "task error, whether it became the best path"}
 
 
 def _certificate_data(cert: Certificate) -> dict[str, Any]:
@@ -297,17 +376,24 @@ def compare(task: Task, run_dir: Path) -> dict[str, Any]:
     d = data["deformed"]
     bb_costs = sorted(float(c) for k, c in zip(d["key"], d["cost"], strict=True)
                       if k.startswith('["class"'))
-    rows = [{"method": "bb", "best_cost": s["best_cost"], "best_class": s["best_class"],
-             "time_s": round(sum(times.values()), 3), "detail":
-             f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"}]
+    fixed = repaired_best(run_dir)
+    best_cost = float(fixed["cost"]) if fixed is not None else s["best_cost"]
+    detail = f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"
+    if fixed is not None:
+        bb_costs = sorted([*bb_costs, best_cost])
+        detail += f"; best path from certificate-guided repair (Step 5: {s['best_cost']:.6g})"
+    rows = [{"method": "bb", "best_cost": best_cost,
+             "best_class": [str(x) for x in fixed["labels"]] if fixed is not None
+             else s["best_class"], "time_s": round(sum(times.values()), 3), "detail": detail}]
     for f in sorted(Path(run_dir).glob("multistart-*.h5"),
                     key=lambda p: int(p.stem.split("-")[1])):
         m = artifacts.open_info(f, "multistart").summary
         cheaper = sum(1 for c in bb_costs if c < m["best_cost"] * (1 - 1e-9))
-        certain = m["best_cost"] <= s["stop_bound"]
+        # exact only as far as Step 5's heuristic bounds hold
+        heuristic_exact = m["best_cost"] <= s["stop_bound"]
         rows.append({"method": f"multi-start {m['starts']}", "best_cost": m["best_cost"],
                      "best_class": m["best_class"], "time_s": m["elapsed_s"],
-                     "rank_among_bb": cheaper + 1, "rank_exact": certain,
+                     "rank_among_bb": cheaper + 1, "rank_exact": heuristic_exact,
                      "detail": f"{m['distinct_optima']} distinct optima"})
     for f in sorted(Path(run_dir).glob("dp-*.h5")):
         g = artifacts.open_info(f, "dp").summary
@@ -330,7 +416,7 @@ def compare(task: Task, run_dir: Path) -> dict[str, Any]:
                      "best_class": None, "time_s": c["elapsed_s"],
                      "detail": f"no path costs less; gap {100 * c['gap']:.3f} %"})
     for r in rows:
-        r["vs_bb"] = (r["best_cost"] / s["best_cost"] - 1) if s["best_cost"] else None
+        r["vs_bb"] = (r["best_cost"] / best_cost - 1) if best_cost else None
     return {"task": task.name, "rows": rows}
 
 

@@ -57,7 +57,7 @@ class Provenance:
 
 STAGE_ENTRY = {"roadmap": "characterize", "plan": "initial_paths", "deform": "segments",
                "refine": "refine", "optimize": "optimize", "multistart": "baselines",
-               "dp": "baselines", "certify": "certify"}
+               "dp": "baselines", "certify": "repair"}
 _IMPORT = re.compile(r"^\s*from \.(\w+) import|^\s*from \. import ([\w, ]+)", re.M)
 
 

@@ -201,6 +201,13 @@ def _deform_work(w: _Work) -> list[Deformed]:
     return out
 
 
+def deform_and_measure(task: Task, space: SolutionSpace, items: list,
+                       params: DeformParams) -> list[Deformed]:
+    """Deform paths given as (key, problem, initial cost, sub-tasks) in this process and
+    measure the class of each sub-task piece of the results."""
+    return _deform_work(_Work(task, space, params, items))
+
+
 def _run(executor: Executor, task: Task, space: SolutionSpace, params: DeformParams,
          items: list, item_size: int, done: dict[Key, Deformed],
          checkpoint: Callable[[dict[Key, Deformed]], None] | None,

@@ -155,6 +155,9 @@ class CertifyParams:
     """Do not start a level that is predicted to end after this many seconds."""
     max_levels: int = 14
     """Refinement levels at most (the result for a given number of levels is deterministic)."""
+    repair_rounds: int = 4
+    """While the gap is above ``gap``: how many times at most the certificate's cheapest cell
+    path is deformed, and the task certified again if that found a cheaper path (0: never)."""
     steps: int = 32
     """Time steps of the first level's grid (uniform in t)."""
     max_steps: int = 4096

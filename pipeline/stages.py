@@ -417,8 +417,11 @@ def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> di
                             "classes_covered": int(sum(np.isfinite(segs.best[k]) for k in keys)),
                             "classes": len(keys)})
     res = [g.result for g in segs.segments]
+    several = _classes_with_several_optima(space, segs)
     return {
         "segments": len(segs.segments),
+        "classes_with_several_optima": len(several),
+        "several_optima": several[:20],
         "classes_covered": covered,
         "classes_total": len(segs.best),
         "deformed": segs.deformed,
@@ -434,6 +437,21 @@ def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> di
         "per_subtask": per_subtask,
         "elapsed_s": round(elapsed, 4),
     }
+
+
+def _classes_with_several_optima(space: SolutionSpace, segs: SegmentSet) -> list[dict]:
+    """Sub-task classes with more than one distinct local optimum, widest cost spread first.
+
+    Their best optimum found stands in for the class optimum in Step 5's (heuristic) bounds;
+    where optima disagree, an unfound one could be cheaper still."""
+    by_class: dict[tuple[int, int], list[float]] = {}
+    for g in segs.segments:
+        by_class.setdefault((g.subtask, g.edge), []).append(g.cost)
+    lab = {key: d["label"] for _, _, key, d in space.graph.edges(keys=True, data=True)}
+    out = [{"subtask": k, "edge": e, "label": lab[(k, e)], "optima": len(c),
+            "costs": sorted(c), "spread": (max(c) - min(c)) / max(min(c), 1e-300)}
+           for (k, e), c in by_class.items() if len(c) > 1]
+    return sorted(out, key=lambda r: -r["spread"])
 
 
 def _deform_data(space: SolutionSpace, segs: SegmentSet) -> dict[str, Any]:
@@ -756,7 +774,7 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
     deformed = sum(1 for k in res.deformed if k[0] == "class")
     best = res.best
     ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
-                "certain": bool(d.cost <= res.stop_bound)}
+                "heuristic_exact": bool(d.cost <= res.stop_bound)}
                for i, d in enumerate(complete[:task.params["optimize"].ranking])]
     times = stage_times(run_dir)
     times["optimize"] = round(elapsed, 3)
@@ -788,38 +806,49 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
     }
 
 
+def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
+                   ) -> dict[str, Any]:
+    """A best path as stored in an artifact: its nodes, spline and dense samples."""
+    robot = task.robot
+    sp = d.spline()
+    tt = np.linspace(d.t[0], d.t[-1], samples)
+    q, v = sp(tt), sp.derivative()(tt)
+    classes = d.key[1:] if d.key[0] == "class" else d.measured
+    known = len(classes) and min(classes) >= 0
+    return {
+        "class": np.array(classes, dtype=int),
+        "labels": _labels(space, tuple(classes)) if known else ["-"],
+        "cost": d.cost, "task_error": d.task_error,
+        "nodes_t": d.t, "nodes_q": d.q, "spline_x": sp.x, "spline_c": sp.c,
+        "t": tt, "q": q, "qdot": v, "x": robot.fk(q),
+        "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, robot.W, v),
+        "units": "t normalised; q [rad] (covering space); qdot [rad per unit t]; x [m]; "
+                 "cost_rate = ½ q̇ᵀ W q̇; spline_c: scipy PPoly coefficients (4, k-1, 3) "
+                 "on breakpoints spline_x; class -1: a piece in no class of the roadmap",
+    }
+
+
 def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
     robot, p = task.robot, task.params["optimize"]
+    K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
     out: dict[str, Any] = {}
     complete = res.complete()
     if res.best is not None:
-        b = res.best
-        sp = b.spline()
-        tt = np.linspace(b.t[0], b.t[-1], p.samples)
-        q, v = sp(tt), sp.derivative()(tt)
-        out["best"] = {
-            "class": np.array(b.key[1:], dtype=int), "labels": _labels(space, b.key[1:]),
-            "cost": b.cost, "task_error": b.task_error,
-            "nodes_t": b.t, "nodes_q": b.q, "spline_x": sp.x, "spline_c": sp.c,
-            "t": tt, "q": q, "qdot": v, "x": robot.fk(q),
-            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, robot.W, v),
-            "units": "t normalised; q [rad] (covering space); qdot [rad per unit t]; x [m]; "
-                     "cost_rate = ½ q̇ᵀ W q̇; spline_c: scipy PPoly coefficients (4, k-1, 3) "
-                     "on breakpoints spline_x",
-        }
+        out["best"] = best_path_data(task, space, res.best, p.samples)
     ranked = complete[:p.ranking]
     out["ranking"] = {
         "cost": np.array([d.cost for d in ranked]),
-        "class": np.array([d.key[1:] for d in ranked], dtype=int).reshape(len(ranked), -1),
+        "class": np.array([d.key[1:] for d in ranked], dtype=int).reshape(len(ranked), K),
         "labels": [" ".join(_labels(space, d.key[1:])) for d in ranked] or ["-"],
         "initial_cost": np.array([d.initial_cost for d in ranked]),
-        "certain": np.array([d.cost <= res.stop_bound for d in ranked], dtype=bool),
-        "units": "certain: no undeformed class can rank above this one",
+        "heuristic_exact": np.array([d.cost <= res.stop_bound for d in ranked], dtype=bool),
+        "units": "heuristic_exact: no undeformed class has a heuristic bound (a local optimum "
+                 "used as a lower bound) below this cost; a proof needs bb certify",
     }
     out["search"] = {
         "lower_bound": np.array([o[0] for o in res.order]),
         "subtask_lower_bound": np.array([o[1] for o in res.order]),
-        "class": np.array([o[2] for o in res.order], dtype=int).reshape(len(res.order), -1),
+        "class": np.array([o[2] for o in res.order], dtype=int).reshape(len(res.order), K),
         "upper_bounds": np.array(res.upper_bounds),
         "stop_bound": res.stop_bound, "first_upper_bound": res.first_upper_bound,
         "units": "classes in the order the search took them (bound of the search, sub-task "

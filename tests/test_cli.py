@@ -342,7 +342,8 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     """`bb run` on the smallest shipped task: all five steps, then a second run reuses all."""
     runner = CliRunner()
     task = Path(__file__).resolve().parents[1] / "tasks" / "task1.yaml"
-    args = ["run", str(task), "--run-dir", str(tmp_path), "--json", "--jobs", "1"]
+    args = ["run", str(task), "--run-dir", str(tmp_path), "--json", "--jobs", "1",
+            "--no-certify"]
     first = runner.invoke(app, args)
     assert first.exit_code == 0, first.output
     out = json.loads(first.stdout)
@@ -417,8 +418,12 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     fig = runner.invoke(app, ["plot", str(tmp_path), "--figure", "certificate"])
     assert fig.exit_code == 0, fig.output
     assert (tmp_path / "figures" / "certificate.png").stat().st_size > 1000
-    run = json.loads(runner.invoke(app, ["run", str(tmp_path), "--certify", "--json"]).stdout)
+    # bb run certifies by default (here: the cached certificate) and says what it backs
+    run = json.loads(runner.invoke(app, ["run", str(tmp_path), "--json"]).stdout)
     assert run["certificate"]["lower_bound"] == c["lower_bound"]
+    assert run["certified"] is True and run["statement"].startswith("certified: ")
+    assert "certain" not in json.dumps(run)  # claims rest on the certificate, not Step 5
+    assert all("heuristic_exact" in r for r in run["stages"]["optimize"]["ranking"])
 
 
 def test_bad_executor_is_one_line_error(tmp_path):

@@ -1,0 +1,106 @@
+"""``make verify``: the randomised verification campaign (see :mod:`benchmarks.campaign`).
+
+Every task runs in its own process (two at a time on this 2-core machine; a stuck task is
+ended after ``--timeout`` seconds and counted as an error), and the per-family table goes to
+``results/verify.json`` and ``results/verify.md``.
+
+    python -m benchmarks.verify --per-family 34            # the campaign (204 tasks)
+    python -m benchmarks.verify --family open-free --seed 17   # one task, to reproduce it
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter, defaultdict
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from .campaign import FAMILIES, Outcome, as_row, run_one
+
+ROOT = Path(__file__).resolve().parents[1]
+VERDICTS = ("optimal", "repaired", "gave-up", "beaten", "wrong", "error")
+
+
+def _one_in_subprocess(family: str, seed: int, starts: int, timeout: float) -> dict:
+    cmd = [sys.executable, "-m", "benchmarks.verify", "--family", family, "--seed", str(seed),
+           "--starts", str(starts), "--json"]
+    try:
+        out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return as_row(Outcome(family, seed, verdict="error",
+                              reason=f"timed out after {timeout:.0f} s", seconds=timeout))
+    try:
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    except (json.JSONDecodeError, IndexError):
+        return as_row(Outcome(family, seed, verdict="error",
+                              reason=f"exit {out.returncode}: {out.stderr.strip()[-300:]}"))
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown: per family, how many tasks got each verdict, and why the others gave up."""
+    by = defaultdict(Counter)
+    for r in rows:
+        by[r["family"]][r["verdict"]] += 1
+    head = "| family | tasks | " + " | ".join(VERDICTS) + " |"
+    lines = [head, "|" + "---|" * (len(VERDICTS) + 2)]
+    for f in FAMILIES:
+        if by[f]:
+            lines.append(f"| {f} | {sum(by[f].values())} | "
+                         + " | ".join(str(by[f][v]) for v in VERDICTS) + " |")
+    total = Counter(r["verdict"] for r in rows)
+    lines.append(f"| **all** | {len(rows)} | " + " | ".join(str(total[v]) for v in VERDICTS)
+                 + " |")
+    notes = [f"- `{r['family']}` seed {r['seed']} ({r['crossings']} crossings, "
+             f"{r['boundary']}): **{r['verdict']}**: {r['reason']}"
+             for r in rows if r["verdict"] not in ("optimal", "repaired")]
+    return "\n".join(lines) + ("\n\nNot certified optimal:\n" + "\n".join(notes) if notes
+                               else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--per-family", type=int, default=34)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--family", choices=FAMILIES)
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--starts", type=int, default=20, help="multi-start starts per task")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--json", action="store_true", help="(one task) print its outcome row")
+    ap.add_argument("--out", type=Path, default=ROOT / "results")
+    a = ap.parse_args(argv)
+    if a.seed is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            row = as_row(run_one(a.family or FAMILIES[0], a.seed, Path(tmp), starts=a.starts))
+        print(json.dumps(row) if a.json else json.dumps(row, indent=1))
+        return 0
+    families = [a.family] if a.family else list(FAMILIES)
+    jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
+    start = time.perf_counter()
+    rows = []
+    with ThreadPoolExecutor(a.jobs) as pool:
+        futures = [pool.submit(_one_in_subprocess, f, s, a.starts, a.timeout) for f, s in jobs]
+        for i, fut in enumerate(futures, 1):
+            r = fut.result()
+            rows.append(r)
+            print(f"[{i}/{len(jobs)}] {r['family']} seed {r['seed']}: {r['verdict']} "
+                  f"({r['seconds']:.0f} s) {r['reason'][:100]}", flush=True)
+    a.out.mkdir(parents=True, exist_ok=True)
+    summary = {"tasks": len(rows), "elapsed_s": round(time.perf_counter() - start, 1),
+               "verdicts": dict(Counter(r["verdict"] for r in rows)), "rows": rows}
+    (a.out / "verify.json").write_text(json.dumps(summary, indent=1))
+    md = (f"# Verification campaign\n\n{len(rows)} generated tasks, "
+          f"{summary['elapsed_s']:.0f} s, `python -m benchmarks.verify --per-family "
+          f"{a.per_family}`\n\n" + table(rows) + "\n")
+    (a.out / "verify.md").write_text(md)
+    print(md)
+    return 1 if any(r["verdict"] in ("wrong", "error") for r in rows) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

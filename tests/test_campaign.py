@@ -1,0 +1,30 @@
+"""The fast subset of the randomised verification campaign (``make verify`` runs the rest):
+one generated task of every family, run end to end and judged against the task, its
+boundary condition, the certified bound and a multi-start."""
+
+import numpy as np
+import pytest
+
+from benchmarks.campaign import FAMILIES, generate, run_one
+from pipeline.task import parse_task
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generated_tasks_load_and_reproduce(family):
+    a, b = generate(family, 3), generate(family, 3)
+    assert a == b  # a pure function of (family, seed)
+    task = parse_task(a)
+    assert task.boundary.kind == {"open-fixed": "fixed", "closed-periodic": "periodic"}.get(
+        family, task.boundary.kind)
+    if family.startswith("closed"):
+        assert np.allclose(task.path.x(0.0), task.path.x(1.0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", FAMILIES)
+def test_generated_task_is_certified_optimal(family, tmp_path):
+    out = run_one(family, 0, tmp_path, starts=8)
+    assert out.verdict in ("optimal", "repaired"), (out.verdict, out.reason, out.problems)
+    assert out.task_error <= 1e-6 and out.boundary_error <= 1e-7
+    assert out.lower_bound <= out.best_cost <= out.lower_bound / (1 - 0.005) + 1e-12
+    assert not out.multistart_best < out.best_cost * (1 - 1e-7)
