@@ -13,6 +13,11 @@ optimisation has one variable per node with simple bounds (eq. 13).
   ``span`` of arc length; a node at a coregular instant moves on its bifurcation branch, at
   most half way to the branch's end (the bifurcation point) per round, so the path can come
   arbitrarily close to the singularity but never cross it: no jump to another class.
+* Periodic boundary (``bc="periodic"``): the last node is an image of the first,
+  Q_last = Q_first + c with c ∈ 2πℤⁿ fixed per problem (the class decides it), and the end
+  slopes agree.  The spline is q(t) = p(t) + c·s(t), s = (t − t0)/(t1 − t0), with p the
+  periodic spline through P_i = Q_i − c·s_i; since ∫ ṗ = 0, G(Q) = G_per(P) + ½ cᵀWc/(t1 − t0)
+  and the derivatives in Q are those in P.  c = 0 is the plain periodic spline.
 * Bounded projected Newton with the exact Hessian (scipy's L-BFGS-B as an option).  After
   each round the task error of eq. (14) is checked on a mesh 20× denser than the nodes and
   nodes are added where it is largest, before anything else; when the optimum touches a
@@ -36,7 +41,7 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
 
 from .robots import PlanarArm
-from .selfmotion import SelfMotionPath, nearest_on, newton_project, trace_fixed
+from .selfmotion import TWO_PI, SelfMotionPath, nearest_on, newton_project, trace_fixed
 from .task import TaskPath
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
@@ -86,14 +91,50 @@ class DeformResult:
     bc: str = "free"
     on_boundary: bool = False  # converged with a node pressing on its bound (class boundary)
     cost_change: float = np.nan  # relative change of G when the nodes were last doubled
+    shift: np.ndarray | None = None  # periodic: q_last − q_first ∈ 2πℤⁿ (zeros otherwise)
 
     def spline(self) -> CubicSpline:
-        return node_spline(self.t, self.q, self.bc)
+        return node_spline(self.t, self.q, self.bc, self.shift)
 
 
-def node_spline(t: np.ndarray, q: np.ndarray, bc: str = "free") -> CubicSpline:
-    """The cubic spline through the nodes (not-a-knot ends; periodic for periodic BCs)."""
-    return CubicSpline(t, q, axis=0, bc_type=_bc_type(len(t), bc))
+def periodic_shift(q: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """The 2π shift c = q_last − q_first of periodic nodes (rounded to 2πℤⁿ).
+
+    Raises ValueError when the last node is not within ``tol`` of an image of the first: such
+    nodes do not describe a periodic path."""
+    q = np.asarray(q, dtype=float)
+    c = TWO_PI * np.round((q[-1] - q[0]) / TWO_PI)
+    gap = float(np.abs(q[-1] - q[0] - c).max())
+    if gap > tol:
+        raise ValueError(f"periodic nodes must end on a 2π image of the first node; the last "
+                         f"node is {gap:.3g} rad away from the nearest one")
+    return c
+
+
+def _ramp(t: np.ndarray, tt: np.ndarray | float) -> np.ndarray:
+    """s(tt) = (tt − t0)/(t1 − t0): the share of the 2π shift a periodic path has made."""
+    return (np.asarray(tt, dtype=float) - t[0]) / (t[-1] - t[0])
+
+
+def node_spline(t: np.ndarray, q: np.ndarray, bc: str = "free",
+                shift: np.ndarray | None = None) -> CubicSpline:
+    """The cubic spline through the nodes (not-a-knot ends; periodic for periodic BCs).
+
+    Periodic: q(t) = p(t) + c·s(t) with p periodic through Q_i − c·s_i (see the module
+    docstring); ``shift`` c defaults to :func:`periodic_shift` of the nodes.  With c ≠ 0 the
+    spline extrapolates polynomially (it is no longer periodic in q)."""
+    if bc != "periodic":
+        return CubicSpline(t, q, axis=0, bc_type=_bc_type(len(t), bc))
+    c = periodic_shift(q) if shift is None else np.asarray(shift, dtype=float)
+    s = _ramp(t, t)
+    P = np.asarray(q, dtype=float) - c * s[:, None]
+    P[-1] = P[0]
+    sp = CubicSpline(t, P, axis=0, bc_type="periodic")
+    if np.any(c != 0):
+        sp.c[2] += c / (t[-1] - t[0])  # the linear term c·s(t) on every interval
+        sp.c[3] += c * s[:-1, None]
+        sp.extrapolate = True
+    return sp
 
 
 def _bc_type(k: int, bc: str) -> str:
@@ -105,9 +146,13 @@ def _bc_type(k: int, bc: str) -> str:
 class SplineCost:
     """Exact spline cost and its gradient for fixed node times (the matrix M of the docstring)."""
 
-    def __init__(self, t: np.ndarray, W: np.ndarray, bc: str = "free") -> None:
+    def __init__(self, t: np.ndarray, W: np.ndarray, bc: str = "free",
+                 shift: np.ndarray | None = None) -> None:
         k = len(t)
         self.t, self.W, self.bc = t, W, bc
+        # periodic 2π shift c (Q_last = Q_first + c); zero for free and fixed ends
+        self.shift = np.zeros(len(W)) if shift is None else np.asarray(shift, dtype=float)
+        self._shifted = bc == "periodic" and bool(np.any(self.shift != 0))
         basis = np.eye(k)
         if bc == "periodic":
             basis = np.vstack([np.eye(k - 1), np.eye(k - 1)[:1]])  # Q_last = Q_first
@@ -123,21 +168,32 @@ class SplineCost:
         self.M_full = self.M if bc != "periodic" else np.pad(self.M, ((0, 1), (0, 1)))
 
     def free(self, Q: np.ndarray) -> np.ndarray:
-        """Node values the basis acts on (periodic: drop the duplicated last node)."""
-        return Q[:-1] if self.bc == "periodic" else Q
+        """Node values the basis acts on (periodic: drop the duplicated last node, and
+        take off the 2π shift's ramp, P_i = Q_i − c·s_i)."""
+        if self.bc != "periodic":
+            return Q
+        if self._shifted:
+            return (Q - self.shift * _ramp(self.t, self.t)[:, None])[:-1]
+        return Q[:-1]
 
     def value_and_grad(self, Q: np.ndarray) -> tuple[float, np.ndarray]:
-        """G and ∂G/∂Q (k, n) for node values Q."""
+        """G and ∂G/∂Q (k, n) for node values Q (periodic with shift c: G_per(P) + the
+        constant ½ cᵀWc/(t1 − t0); the derivatives are those in P)."""
         F = self.free(Q)
         MF = self.M @ F @ self.W
         G = 0.5 * float(np.sum(F * MF))
+        if self._shifted:
+            G += 0.5 * float(self.shift @ self.W @ self.shift) / (self.t[-1] - self.t[0])
         if self.bc == "periodic":
             MF = np.vstack([MF, np.zeros((1, MF.shape[1]))])
         return G, MF
 
     def values(self, Q: np.ndarray, tt: np.ndarray) -> np.ndarray:
         """The spline at times tt."""
-        return self._basis(tt) @ self.free(Q)
+        out = self._basis(tt) @ self.free(Q)
+        if self._shifted:
+            out = out + _ramp(self.t, tt)[..., None] * self.shift
+        return out
 
 
 @dataclass
@@ -248,6 +304,7 @@ class Problem:
     q: np.ndarray
     branches: dict[int, NodeBranch] = field(default_factory=dict)
     bc: str = "free"
+    shift: np.ndarray | None = None  # periodic: q_last − q_first (default: from the nodes)
 
 
 def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
@@ -345,6 +402,8 @@ class _State:
     Q: np.ndarray
     branches: dict[int, NodeBranch]
     bc: str
+    # periodic: Q_last = Q_first + shift (zeros otherwise)
+    shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
     history: list[float] = field(default_factory=list)
     rounds: int = 0
     iterations: int = 0
@@ -382,14 +441,17 @@ class _State:
 
 def deform(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
            branches: dict[int, NodeBranch] | None = None, bc: str = "free",
-           params: DeformParams | None = None) -> DeformResult:
+           params: DeformParams | None = None,
+           shift: np.ndarray | None = None) -> DeformResult:
     """Deform the path through nodes (t, q) into a locally optimal one (Section 6).
 
     ``branches`` maps node indices at coregular instants to the bifurcation branch the node
     must stay on.  ``bc``: ``free`` (end nodes move on their self-motions), ``fixed`` (end
-    nodes stay), ``periodic`` (last node = first node, equal end slopes).
+    nodes stay), ``periodic`` (last node = first node + ``shift`` ∈ 2πℤⁿ, equal end slopes;
+    the first node moves, the last follows it; ``shift`` defaults to the nodes' own).
     """
-    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc)], params)[0]
+    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc, shift)],
+                       params)[0]
 
 
 def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
@@ -401,17 +463,21 @@ def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
     for pr in problems:
         t = np.asarray(pr.t, dtype=float)
         Q, _ = newton_project(robot, path.x(t), np.asarray(pr.q, dtype=float))
-        st = _State(t, Q, dict(pr.branches), pr.bc)
+        shift = np.zeros(Q.shape[1])
+        if pr.bc == "periodic":
+            shift = periodic_shift(Q) if pr.shift is None else np.asarray(pr.shift, float)
+            Q[-1] = Q[0] + shift
+        st = _State(t, Q, dict(pr.branches), pr.bc, shift)
         st.span = p.span
         st.reset(path)
         # the initial spline must already hold the task to the tolerance
         for _ in range(p.max_rounds):
-            cost = SplineCost(st.t, robot.W, st.bc)
+            cost = _cost(robot, st)
             err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
             if err <= p.task_tol or st.node_limit:
                 break
             _refine(robot, path, st, cost, per, p)
-        st.history = [SplineCost(st.t, robot.W, st.bc).value_and_grad(st.Q)[0]]
+        st.history = [_cost(robot, st).value_and_grad(st.Q)[0]]
         states.append(st)
     while True:
         active = [st for st in states if not st.done]
@@ -422,13 +488,18 @@ def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
             _optimise(robot, path, st, fr, p)
     out = []
     for st in states:
-        cost = SplineCost(st.t, robot.W, st.bc)
+        cost = _cost(robot, st)
         err, worst, _ = task_error(robot, path, cost, st.Q, p.mesh_factor)
         out.append(DeformResult(st.t, st.Q, cost.value_and_grad(st.Q)[0], err, worst,
                                 st.residual, st.rounds, st.iterations, st.history,
                                 st.refinements, st.converged, st.message, st.bc, st.limit,
-                                st.cost_change))
+                                st.cost_change, st.shift))
     return out
+
+
+def _cost(robot: PlanarArm, st: _State) -> SplineCost:
+    """The exact cost of a state's current nodes (its times, boundary condition and shift)."""
+    return SplineCost(st.t, robot.W, st.bc, st.shift)
 
 
 def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
@@ -455,13 +526,13 @@ def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
     st.Q = np.insert(st.Q, intervals + 1, qm, axis=0)
     st.reset(path)
     st.refinements += 1
-    st.history.append(SplineCost(st.t, robot.W, st.bc).value_and_grad(st.Q)[0])
+    st.history.append(_cost(robot, st).value_and_grad(st.Q)[0])
 
 
 def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
               p: DeformParams) -> None:
     """One round: L-BFGS-B on the current self-motions, then decide what comes next."""
-    cost = SplineCost(st.t, robot.W, st.bc)
+    cost = _cost(robot, st)
     var = np.flatnonzero(st.movable)
     periodic = st.bc == "periodic"
 
@@ -470,7 +541,7 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
         u[var] = uv
         Qu, T = frame.eval(u)
         if periodic:
-            Qu[-1] = Qu[0]
+            Qu[-1] = Qu[0] + st.shift
         G, dQ = cost.value_and_grad(Qu)
         return G, np.einsum("ij,ij->i", dQ, T)[var]
 
@@ -481,7 +552,7 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
         u[var] = uv
         Qu, T, C = frame.eval(u, curvature=True)
         if periodic:
-            Qu[-1], T[-1], C[-1] = Qu[0], 0.0, 0.0
+            Qu[-1], T[-1], C[-1] = Qu[0] + st.shift, 0.0, 0.0
         G, dQ = cost.value_and_grad(Qu)
         Mfull = cost.M_full
         H = Mfull * (T @ robot.W @ T.T)
@@ -505,8 +576,10 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
     u[var] = res.x
     Qn, _ = frame.eval(u)
     if periodic:
-        Qn[-1] = Qn[0]
+        Qn[-1] = Qn[0] + st.shift
     st.Q, _ = newton_project(robot, st.x, Qn)
+    if periodic:
+        st.Q[-1] = st.Q[0] + st.shift  # exactly the image (projection rounds differently)
     st.history.append(cost.value_and_grad(st.Q)[0])
     st.last_gain = st.history[-2] - st.history[-1]  # this round's decrease (same nodes)
     low = res.x <= frame.lo[var] + p.bound_margin
@@ -558,7 +631,7 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
         st.g_before_doubling = None
     passed = bool(st.cost_change <= p.cost_tol)  # False while unchecked (NaN)
     if st.converged and p.cost_tol > 0 and st.rounds < p.max_rounds and not passed:
-        est = doubling_estimate(robot, path, st.t, st.Q, st.bc)
+        est = doubling_estimate(robot, path, st.t, st.Q, st.bc, st.shift)
         room = max(0, (p.max_nodes + 1) // 2 - len(st.t))  # the check must still fit
         marked = _mark(est, p.estimate_tol * p.cost_tol * abs(G))[:room]
         if marked.size:
@@ -572,28 +645,29 @@ def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
     st.done = True
 
 
-def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free") -> np.ndarray:
+def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free",
+                   shift: np.ndarray | None = None) -> np.ndarray:
     """Each interval's share of G for the spline through the nodes (exact, 3-point Gauss)."""
-    v = node_spline(t, Q, bc).derivative()
+    v = node_spline(t, Q, bc, shift).derivative()
     mid, half = 0.5 * (t[1:] + t[:-1]), 0.5 * np.diff(t)
     d = v((mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()).reshape(len(mid), 3, -1)
     return 0.5 * np.einsum("kgi,ij,kgj,g->k", d, W, d, _GL_W) * half
 
 
 def doubling_estimate(robot: PlanarArm, path: TaskPath, t: np.ndarray, Q: np.ndarray,
-                      bc: str = "free") -> np.ndarray:
+                      bc: str = "free", shift: np.ndarray | None = None) -> np.ndarray:
     """A posteriori error of G per interval: how much its share of G changes when a node is
     added in its middle (the spline there projected onto the task, the other nodes fixed).
     The sum estimates the cost change of doubling all nodes; near-singular stretches, where
     the spline gains most by leaving the task between nodes, stand out."""
     tm = 0.5 * (t[1:] + t[:-1])
-    qm, _ = newton_project(robot, path.x(tm), node_spline(t, Q, bc)(tm))
+    qm, _ = newton_project(robot, path.x(tm), node_spline(t, Q, bc, shift)(tm))
     t2 = np.empty(2 * len(t) - 1)
     t2[0::2], t2[1::2] = t, tm
     Q2 = np.empty((len(t2), Q.shape[1]))
     Q2[0::2], Q2[1::2] = Q, qm
-    fine = interval_costs(t2, Q2, robot.W, bc)
-    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc)
+    fine = interval_costs(t2, Q2, robot.W, bc, shift)
+    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc, shift)
 
 
 def _mark(est: np.ndarray, budget: float) -> np.ndarray:

@@ -214,3 +214,36 @@ def test_doubling_estimate_is_the_change_of_cost_from_the_midpoints(c2_problem):
     est = doubling_estimate(robot, path, t, Q)
     assert est.shape == (len(t) - 1,)
     assert est.sum() == pytest.approx(G2 - G, rel=1e-9, abs=1e-12 * G)
+
+
+def test_periodic_spline_with_a_2pi_shift_is_exact_and_closes_on_the_image(rng):
+    """Q_last = Q_first + c, c ∈ 2πℤ³: the spline interpolates every node, q(1) = q(0) + c,
+    q̇(1) = q̇(0), G (SplineCost) equals dense quadrature of the spline, and ∂G/∂Q matches
+    finite differences (the last node follows the first: P_last = P_first)."""
+    t = np.sort(np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 9)]))
+    W = np.array([[1.0, 0.2, 0.0], [0.2, 0.5, 0.1], [0.0, 0.1, 0.3]])
+    c = 2 * np.pi * np.array([1.0, 0.0, -1.0])
+    Q = rng.normal(size=(len(t), 3))
+    Q[-1] = Q[0] + c
+    sp = node_spline(t, Q, "periodic")  # c from the nodes
+    assert np.allclose(sp(t), Q, atol=1e-12)
+    assert np.allclose(sp(1.0) - sp(0.0), c, atol=1e-12)
+    v = sp.derivative()
+    assert np.allclose(v(1.0), v(0.0), atol=1e-12)
+    cost = SplineCost(t, W, "periodic", c)
+    G, dQ = cost.value_and_grad(Q)
+    tt = np.linspace(0, 1, 400001)
+    dense = np.trapezoid(0.5 * np.einsum("ni,ij,nj->n", v(tt), W, v(tt)), tt)
+    assert G == pytest.approx(dense, rel=1e-8)
+    assert np.allclose(cost.values(Q, tt[::997]), sp(tt[::997]), atol=1e-12)
+    h = 1e-6
+    for i, j in [(0, 0), (4, 1), (len(t) - 2, 2)]:
+        E = np.zeros_like(Q)
+        E[i, j] = h
+        if i == 0:
+            E[-1, j] = h  # the last node is the first node's image
+        fd = (cost.value_and_grad(Q + E)[0] - cost.value_and_grad(Q - E)[0]) / (2 * h)
+        assert dQ[i, j] == pytest.approx(fd, rel=1e-7, abs=1e-9)
+    assert np.all(dQ[-1] == 0)
+    with pytest.raises(ValueError, match="2π image"):
+        node_spline(t, Q + np.linspace(0, 0.1, len(t))[:, None], "periodic")
