@@ -14,6 +14,15 @@
 4. The best few optima are deformed again with doubled nodes (the search's costs are those of
    real paths, hence valid upper bounds, and within the node-doubling tolerance of these).
 
+Boundary conditions (:mod:`pipeline.boundary`): for ``fixed`` and ``periodic`` tasks a complete
+class's initial path has its ends pinned before the deformation (fixed: onto images of the
+given configurations; periodic: the end onto the nearest image of the start, which decides
+the 2π shift), one candidate per way round each end's self-motion manifold; all candidates
+are deformed and the cheapest valid one is the class's result.  Routes whose start (end)
+bb-node does not contain the fixed start (end) configuration cannot meet the condition and
+are left out of the search graph.  Block and sub-task bounds keep free ends: a free-end
+optimum is a relaxation, so they remain lower bounds of the constrained classes.
+
 Work goes to an executor in fixed batches whose composition never depends on it, and every
 finished deformation is handed to a checkpoint callback, so a run that is interrupted
 resumes without redoing work and ends with the same result.  No I/O here.
@@ -24,12 +33,22 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
+import networkx as nx
 import numpy as np
 
-from . import bounds
+from . import bounds, roadmap
+from .boundary import Unpinnable, blend_windows, containing_sets, pin_fixed, pin_periodic
 from .characterize import SolutionSpace
 from .classify import classify
-from .deform import DeformParams, NodeBranch, Problem, deform_many, initial_nodes, node_spline
+from .deform import (
+    DeformParams,
+    NodeBranch,
+    Problem,
+    deform_many,
+    initial_nodes,
+    node_spline,
+    periodic_shift,
+)
 from .executors import Executor, SerialExecutor
 from .jointpath import piecewise_cost
 from .params import OptimizeParams
@@ -59,6 +78,13 @@ class Deformed:
     def in_class(self) -> bool:
         return tuple(self.measured) == tuple(self.key[-len(self.measured):])
 
+    @property
+    def shift(self) -> np.ndarray:
+        """Periodic: q_last − q_first ∈ 2πℤⁿ (the nodes close on that image); else zeros."""
+        if self.bc == "periodic":
+            return periodic_shift(self.q)
+        return np.zeros(self.q.shape[1])
+
     def spline(self):
         return node_spline(self.t, self.q, self.bc)
 
@@ -85,6 +111,8 @@ class OptimizeResult:
     search_graph: object = None  # the block graph the search enumerated (edge attr "lb")
     bound_checks: dict = field(default_factory=dict)  # see check_bounds
     resumed: int = 0  # deformations taken from an interrupted run's checkpoint
+    feasible_classes: int | None = None  # fixed ends: classes that can meet them (else None)
+    unbuildable_reasons: dict[tuple[int, ...], str] = field(default_factory=dict)
 
     def complete(self) -> list[Deformed]:
         """Deformed complete paths (polished where polished), cheapest first."""
@@ -127,18 +155,98 @@ def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], rout
     return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc)
 
 
-def class_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, route: tuple[int, ...],
-                  p: OptimizeParams) -> tuple[Problem, float] | None:
-    """The refined route of a complete class as a deformation problem, with its cost."""
+@dataclass
+class ClassBuild:
+    """The deformation problems of one complete class and its refined route's cost.
+
+    Free ends: one problem.  Fixed or periodic ends: one per way of pinning them (the
+    windings of :mod:`pipeline.boundary`), the shortest moves first.  No problems and a
+    ``reason`` when the class has no refined route or cannot meet the boundary condition."""
+
+    problems: list[Problem]
+    cost: float
+    reason: str = ""
+
+
+def pinned_problems(task: Task, space: SolutionSpace, route: tuple[int, ...], pr: Problem,
+                    both_ways: bool = True) -> list[Problem]:
+    """The complete-path problem ``pr`` of class ``route`` with its ends pinned to the task's
+    boundary condition (unchanged for free ends); raises :class:`Unpinnable`.
+
+    The blend windows (:func:`~pipeline.boundary.blend_windows`) lie in the first and last
+    sub-task, so no node moves across a coregular instant."""
+    kind = task.boundary.kind
+    if kind == "free":
+        return [pr]
+    subs = space.structure.subtasks
+    K = len(subs)
+    nodes = _nodes_of(space)
+    start_set = space.nodes[(0, nodes[0][route[0]][0])]
+    end_set = space.nodes[(K, nodes[K - 1][route[-1]][1])]
+    w0, w1 = blend_windows(subs)
+    robot, path = task.robot, task.path
+    if kind == "fixed":
+        cands = pin_fixed(robot, path, pr.t, pr.q, start_set, end_set,
+                          np.array(task.boundary.start), np.array(task.boundary.end), w0, w1,
+                          both_ways=both_ways)
+    else:
+        cands = pin_periodic(robot, path, pr.t, pr.q, end_set, w1, both_ways=both_ways)
+    return [Problem(c.t, c.q, dict(pr.branches), kind, c.shift) for c in cands]
+
+
+def class_problems(task: Task, space: SolutionSpace, net: RefinedNetwork,
+                   route: tuple[int, ...], p: OptimizeParams) -> ClassBuild:
+    """The refined route of a complete class as deformation problems (ends pinned to the
+    boundary condition, every way round), with the route's cost."""
     pieces = net.pieces(list(route))
     if pieces is None:
-        return None
+        return ClassBuild([], np.inf, "no refined route (a kept segment or join is missing)")
     cost = piece_cost(net)
     K = len(route)
     c0 = sum(cost(k, route[k - 1] if k else -1, route[k], route[k + 1] if k + 1 < K else -1)
              for k in range(K))
     bc = task.boundary.kind
-    return _problem(task, space, pieces, list(range(K)), list(route), p, bc), c0
+    pr = _problem(task, space, pieces, list(range(K)), list(route), p, bc)
+    try:
+        return ClassBuild(pinned_problems(task, space, tuple(route), pr), c0)
+    except Unpinnable as exc:
+        return ClassBuild([], c0, str(exc))
+
+
+def class_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, route: tuple[int, ...],
+                  p: OptimizeParams) -> tuple[Problem, float] | None:
+    """The refined route of a complete class as a deformation problem, with its cost (fixed
+    or periodic ends: pinned by the shortest moves); None when it cannot be built."""
+    built = class_problems(task, space, net, route, p)
+    return (built.problems[0], built.cost) if built.problems else None
+
+
+def fixed_end_nodes(task: Task, space: SolutionSpace) -> tuple[list[int], list[int]] | None:
+    """Fixed ends: the start bb-nodes (layer 0) containing boundary.start and the end bb-nodes
+    (last layer) containing boundary.end; None for other boundary conditions."""
+    if task.boundary.kind != "fixed":
+        return None
+    K = len(space.structure.subtasks)
+    robot = task.robot
+    return (containing_sets(robot, space.layer_nodes(0), np.array(task.boundary.start)),
+            containing_sets(robot, space.layer_nodes(K), np.array(task.boundary.end)))
+
+
+def boundary_graph(G: nx.MultiDiGraph, ends: tuple[list[int], list[int]] | None
+                   ) -> nx.MultiDiGraph:
+    """The bb-roadmap without the edges that leave a start node or reach an end node outside
+    ``ends`` (from :func:`fixed_end_nodes`): its routes are the classes that can meet fixed
+    ends.  The roadmap itself when ``ends`` is None."""
+    if ends is None:
+        return G
+    lay = roadmap.layers(G)
+    first, last = set(lay[0]), set(lay[-1])
+    start_ok, end_ok = ends
+    H = G.copy()
+    drop = [(u, v, k) for u, v, k in G.edges(keys=True)
+            if (u in first and u[1] not in start_ok) or (v in last and v[1] not in end_ok)]
+    H.remove_edges_from(drop)
+    return H
 
 
 def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: tuple[int, ...],
@@ -180,24 +288,34 @@ class _Work:
     task: Task
     space: SolutionSpace
     params: DeformParams
-    items: list[tuple[Key, Problem, float, list[int]]]  # key, problem, initial cost, sub-tasks
+    items: list[tuple[Key, Problem, float, list[int]]]  # key, problem(s), initial cost, sub-tasks
 
 
 def _deform_work(w: _Work) -> list[Deformed]:
-    """Deform a batch of paths and measure the class of every sub-task piece."""
+    """Deform a batch of paths and measure the class of every sub-task piece.
+
+    An item may hold a list of candidate problems (the windings of pinned ends): all are
+    deformed, and the item's result is the cheapest one that stayed in its class and holds
+    the task (else the first candidate's)."""
     robot, path = w.task.robot, w.task.path
-    results = deform_many(robot, path, [it[1] for it in w.items], w.params)
+    groups = [it[1] if isinstance(it[1], list) else [it[1]] for it in w.items]
+    results = iter(deform_many(robot, path, [pr for g in groups for pr in g], w.params))
     layer_t = w.space.layer_times
     out = []
-    for (key, _, c0, ks), res in zip(w.items, results, strict=True):
-        sp = res.spline()
-        measured = []
-        for k in ks:
-            tt = np.linspace(layer_t[k], layer_t[k + 1], max(200, 20 * len(res.t) // len(ks)))
-            m = classify(robot, w.space, k, tt, sp(tt), node_tol=1e-5)
-            measured.append(-1 if m.edge is None else m.edge)
-        out.append(Deformed(key, res.t, res.q, res.cost, c0, res.task_error, res.residual,
-                            bool(res.converged), tuple(measured), res.bc))
+    for (key, _, c0, ks), group in zip(w.items, groups, strict=True):
+        cands = []
+        for res in [next(results) for _ in group]:
+            sp = res.spline()
+            measured = []
+            for k in ks:
+                tt = np.linspace(layer_t[k], layer_t[k + 1],
+                                 max(200, 20 * len(res.t) // len(ks)))
+                m = classify(robot, w.space, k, tt, sp(tt), node_tol=1e-5)
+                measured.append(-1 if m.edge is None else m.edge)
+            cands.append(Deformed(key, res.t, res.q, res.cost, c0, res.task_error,
+                                  res.residual, bool(res.converged), tuple(measured), res.bc))
+        valid = [d for d in cands if d.in_class and d.task_error <= w.params.task_tol]
+        out.append(min(valid, key=lambda d: d.cost) if valid else cands[0])
     return out
 
 
@@ -244,7 +362,9 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     done = {} if done is None else dict(done)
     resumed = len(done)
     K = len(space.structure.subtasks)
-    G = space.graph
+    ends = fixed_end_nodes(task, space)
+    G = boundary_graph(space.graph, ends)  # fixed ends: only the classes that can meet them
+    feasible = None if ends is None else roadmap.count_routes(G)
     coarse = replace(deform, cost_tol=0.0, max_nodes=max(deform.max_nodes, 200 * K))
 
     def ok_cost(d: Deformed) -> float:
@@ -267,17 +387,19 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
 
     D_sub = bounds.block_graph(G, bounds.block_partition(K, 1), lambda b, n: bound(0, b, n))
 
-    # 1. first upper bound: the cheapest refined route, deformed
-    c0, r0 = route_dp(space, piece_cost(net))
+    # 1. first upper bound: the cheapest refined route (that can meet fixed ends), deformed
+    c0, r0 = route_dp(space, _feasible_pieces(space, piece_cost(net), ends))
     ub = np.inf
     upper: list[float] = []
+    reasons: dict[tuple[int, ...], str] = {}
     if r0 is not None:
-        built = class_problem(task, space, net, tuple(r0), p)
-        assert built is not None
-        key = ("class", *r0)
-        run([(key, built[0], built[1], list(range(K)))], "deforming the cheapest refined route")
-        ub = ok_cost(done[key])
-        upper.append(ub)
+        first = class_problems(task, space, net, tuple(r0), p)
+        if first.problems:
+            key = ("class", *r0)
+            run([(key, first.problems, first.cost, list(range(K)))],
+                "deforming the cheapest refined route")
+            ub = ok_cost(done[key])
+        upper.append(ub)  # (a class that cannot be built is filed by the search below)
     first_ub = ub
     say("counting promising classes")
     promising, exact = bounds.count_below(D_sub, first_ub, p.count_limit)
@@ -327,11 +449,12 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
             key = ("class", *route)
             # classes finished earlier (the first UB, a resumed run) are not deformed again
             # but still take part in the round, so UB evolves exactly as in one go
-            built = class_problem(task, space, net, route, p)
-            if built is None:
+            built = class_problems(task, space, net, route, p)
+            if not built.problems:
                 unbuildable.append((lb, route))
+                reasons[tuple(route)] = built.reason
             else:
-                batch.append((key, built[0], built[1], list(range(K))))
+                batch.append((key, built.problems, built.cost, list(range(K))))
             pending = next(gen, None)
         rounds += 1
         run(batch, f"search round {rounds}: deforming {len(batch)} classes (UB {ub:.6g})")
@@ -352,7 +475,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
         for layer in range(1, K):
             i = int(np.argmin(np.abs(d.t - space.layer_times[layer])))
             branches[i] = NodeBranch(space.nodes[(layer, nodes[layer][route[layer]][0])])
-        items.append((("polish", *route), Problem(d.t, d.q, branches, d.bc), d.cost,
+        items.append((("polish", *route), Problem(d.t, d.q, branches, d.bc, d.shift), d.cost,
                       list(range(K))))
     fine = replace(deform, max_nodes=max(deform.max_nodes, 400 * K))
     _run(executor, task, space, fine, items, 1, done, checkpoint, say,
@@ -372,7 +495,27 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     return OptimizeResult(int(space.homotopy_classes), float(first_ub), promising, exact,
                           {k: d for k, d in done.items() if k[0] != "polish"}, order,
                           best_path, polished, needed, needed_exact, unbuildable, block_opt,
-                          float(stop), upper, top, D, checks, resumed)
+                          float(stop), upper, top, D, checks, resumed, feasible, reasons)
+
+
+def _feasible_pieces(space: SolutionSpace, value: Callable[[int, int, int, int], float],
+                     ends: tuple[list[int], list[int]] | None
+                     ) -> Callable[[int, int, int, int], float]:
+    """Piece values for :func:`route_dp` with the classes that cannot meet fixed ends (see
+    :func:`boundary_graph`) priced out: their first or last piece costs inf."""
+    if ends is None:
+        return value
+    K = len(space.structure.subtasks)
+    nodes = _nodes_of(space)
+    start_ok, end_ok = ends
+
+    def feasible(k: int, e_prev: int, e: int, e_next: int) -> float:
+        if (k == 0 and nodes[0][e][0] not in start_ok) or (
+                k == K - 1 and nodes[K - 1][e][1] not in end_ok):
+            return np.inf
+        return value(k, e_prev, e, e_next)
+
+    return feasible
 
 
 def restricted_cost(d: Deformed, t0: float, t1: float, W: np.ndarray) -> float:
