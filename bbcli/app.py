@@ -425,8 +425,13 @@ def certify_cmd(
 def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
     _headline("multistart", path, cached, summary)
     lo, hi = summary["cost_range_before"]
+    failed = summary["failed"]
     typer.echo(f"  starts           {summary['starts']} ({summary['deformed']} deformed; "
-               f"{summary['failed']['not-on-a-bb-node']} crossed a layer off its bb-nodes)")
+               f"{failed['not-on-a-bb-node']} crossed a layer off its bb-nodes"
+               + (f"; {failed['cannot-meet-boundary']} cannot meet the boundary condition"
+                  if failed.get("cannot-meet-boundary") else "") + ")")
+    if summary.get("note"):
+        typer.echo(f"  note             {summary['note']}")
     typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation"
                + ("" if not summary["cost_range_after"] else
                   f", {summary['cost_range_after'][0]:.4g}–{summary['cost_range_after'][1]:.4g}"
@@ -449,7 +454,9 @@ def multistart_cmd(target: TargetArg,
                    as_json: JsonOpt = False) -> None:
     """Baseline: the multi-start method of Section 7.3 — N starts equally spaced on the start
     self-motion manifold(s), instantaneous resolution with zero self-motion, each path deformed
-    to a local optimum, duplicates merged (-> multistart-N.h5).
+    to a local optimum, duplicates merged (-> multistart-N.h5).  A fixed boundary has one
+    start, boundary.start (the end pinned to boundary.end); a periodic one pins each path's
+    end to its start's nearest image.
 
     Needs roadmap.h5 (for the bifurcation branches the deformation holds nodes on).
 
@@ -476,9 +483,11 @@ def dp_cmd(target: TargetArg,
            run_dir: RunDirOpt = None, force: ForceOpt = False,
            as_json: JsonOpt = False) -> None:
     """Baseline: dynamic programming over a time × self-motion grid (Ferrentino and
-    Chiacchio's approach), free start and end -> dp-TxN.h5.  Shares only the kinematics with
-    the bb stages.  On a fixed grid a path moves in whole grid steps, so the cost depends on
-    T/N (staircasing): compare several grids.
+    Chiacchio's approach) -> dp-TxN.h5.  Free ends by default; a fixed boundary makes the first
+    and last layers the given configurations; a periodic one takes the best closed grid path
+    ((2N)³·T work: refused beyond about a minute).  Shares only the kinematics with the bb
+    stages.  On a fixed grid a path moves in whole grid steps, so the cost depends on T/N
+    (staircasing): compare several grids.
 
     Example:  bb dp tasks/general.yaml --steps 200 --phi 720 --json
     """
@@ -493,7 +502,8 @@ def dp_cmd(target: TargetArg,
     _headline("dp", res.path, res.cached, s)
     typer.echo(f"  grid             {s['steps']} steps × {s['states_per_step']} states "
                f"(φ3 step {s['grid_step_phi']:.4f} rad)")
-    typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt)")
+    typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt; "
+               f"{s.get('boundary', 'free')} ends)")
 
 
 @app.command("plot")

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.interpolate import PPoly
 
 from . import artifacts
-from .baselines import MultiStartResult, grid_dp, multistart
+from .baselines import MultiStartResult, grid_dp, multistart, periodic_dp_work
 from .certify import Certificate, certify
 from .characterize import SolutionSpace
 from .errors import InputError
@@ -93,12 +93,9 @@ def run_multistart(task: Task, run_dir: Path, starts: int, *, force: bool = Fals
                    scheduler: str | None = None, progress: Progress | None = None
                    ) -> StageResult:
     """The multi-start method of Section 7.3 with ``starts`` starts -> ``multistart-N.h5``
-    (cached like a stage; needs roadmap.h5)."""
+    (cached like a stage; needs roadmap.h5).  Fixed ends: one start, boundary.start."""
     if starts < 1:
         raise InputError("--starts", f"must be a positive number of starts, got {starts}")
-    if task.boundary.kind != "free":
-        raise InputError("boundary", "the multi-start method needs a free start; this task's "
-                         f"boundary is {task.boundary.kind}")
     _require(task, run_dir, "roadmap")
     path = Path(run_dir) / artifacts.STAGE_FILES["multistart"].format(starts=starts)
     params = {"starts": starts, "deform": task.stage_params("deform"),
@@ -114,20 +111,24 @@ def run_multistart(task: Task, run_dir: Path, starts: int, *, force: bool = Fals
         res = multistart(task, space, starts, deform_params(task.params["deform"]),
                          task.params["optimize"], executor=ex, progress=progress)
     elapsed = time.perf_counter() - start
-    summary = multistart_summary(space, res, elapsed)
+    summary = multistart_summary(space, res, elapsed, task.boundary.kind)
     artifacts.write_artifact(path, prov, params=params, summary=summary,
                              data=_multistart_data(space, res), elapsed_s=elapsed)
     return StageResult("multistart", path, {**summary, "cached": False}, False, elapsed)
 
 
-def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float) -> dict:
+def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float,
+                       boundary: str = "free") -> dict:
     ok = [s for s in res.starts if s.result is not None]
     before = [s.initial_cost for s in res.starts]
     after = [o.cost for o in res.optima]
     return {
         "starts": len(res.starts),
+        "boundary": boundary,
+        "note": res.note,
         "deformed": len(ok),
-        "failed": {"not-on-a-bb-node": sum(s.status != "ok" for s in res.starts)},
+        "failed": {status: sum(s.status == status for s in res.starts)
+                   for status in ("not-on-a-bb-node", "cannot-meet-boundary")},
         "distinct_optima": len(res.optima),
         "best_cost": res.best.cost if res.best else None,
         "best_class": _labels(space, res.best.route) if res.best else None,
@@ -160,14 +161,26 @@ def _multistart_data(space: SolutionSpace, res: MultiStartResult) -> dict[str, A
     }
 
 
+PERIODIC_DP_WORK = 2e10  # (2N)³·T operations the periodic grid DP may take (≲ a minute)
+
+
 def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = False,
            progress: Progress | None = None) -> StageResult:
-    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (cached; needs only the task)."""
+    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (cached; needs only the task).
+
+    Fixed ends: the first and last layers are boundary.start and boundary.end.  Periodic: the
+    best closed grid path, refused when its (2N)³·T work exceeds ``PERIODIC_DP_WORK``."""
     for name, v in (("--steps", steps), ("--phi", phi)):
         if v < 2:
             raise InputError(name, f"must be at least 2, got {v}")
     if task.robot.dof != 3 or len(task.robot.links) != 3:
         raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
+    kind = task.boundary.kind
+    if kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
+        most = int((PERIODIC_DP_WORK / steps) ** (1 / 3) / 2)
+        raise InputError("--phi", f"the periodic DP runs one DP per start state, (2N)³·T = "
+                         f"{periodic_dp_work(steps, phi):.2g} operations here; with --steps "
+                         f"{steps} use --phi {most} or less (or fewer --steps)")
     path = Path(run_dir) / artifacts.STAGE_FILES["dp"].format(steps=steps, phi=phi)
     params = {"steps": steps, "phi": phi}
     prov = artifacts.provenance("dp", task.hash(), params, "")
@@ -177,9 +190,14 @@ def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = Fal
     if progress:
         progress(f"dynamic programming over {steps} steps × {2 * phi} states")
     start = time.perf_counter()
-    res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi)
+    fixed = kind == "fixed"
+    res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
+                  start=np.array(task.boundary.start) if fixed else None,
+                  end=np.array(task.boundary.end) if fixed else None,
+                  periodic=kind == "periodic")
     elapsed = time.perf_counter() - start
-    summary = {"best_cost": res.cost, "steps": steps, "phi_samples": phi,
+    summary = {"best_cost": res.cost, "boundary": res.boundary, "steps": steps,
+               "phi_samples": phi,
                "states_per_step": res.states,
                "min_feasible_states": int(res.feasible.min()),
                "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(elapsed, 4)}

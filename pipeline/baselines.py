@@ -5,7 +5,17 @@ manifold(s); from each, instantaneous resolution with q̇_N = 0 over the whole t
 each path deformed into a locally optimal one (free ends, nodes at the coregular instants held
 on the bifurcation branch the path crosses there, exactly as in Step 5); duplicates merged.
 It finds the optima whose basins the instantaneous paths happen to start in — the paper's
-point is that the global one is often not among them.  No I/O here.
+point is that the global one is often not among them.
+
+Boundary conditions: ``fixed`` has one start, boundary.start itself (the instantaneous
+resolution from a given configuration is unique, so more starts would repeat it); its
+resolved path's end is pinned to boundary.end (:mod:`pipeline.boundary`, the shortest way
+along the end self-motion) and the path deformed with fixed ends.  ``periodic`` keeps the
+equally spaced starts; each path's end is pinned to the nearest image of its start and the
+path deformed periodic.
+
+Grid DP (:func:`grid_dp`): fixed ends make the first and last layers single states; periodic
+takes the best closed grid path (start and end on the same state, modulo 2π).  No I/O here.
 """
 
 from __future__ import annotations
@@ -16,6 +26,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import jointpath
+from .boundary import Unpinnable, blend_windows, pin_fixed, pin_periodic
 from .characterize import SolutionSpace
 from .classify import classify, locate
 from .deform import DeformParams, NodeBranch, Problem, initial_nodes
@@ -38,7 +49,9 @@ class Start:
     q0: np.ndarray
     initial_cost: float = np.nan
     initial_class: tuple[int, ...] = ()
-    status: str = "ok"  # ok | not-on-a-bb-node (the path crossed a layer away from its nodes)
+    # ok | not-on-a-bb-node (the path crossed a layer away from its nodes) | cannot-meet-boundary
+    # (its end self-motion set does not hold the fixed end, or its start's image)
+    status: str = "ok"
     reason: str = ""
     result: Deformed | None = None
 
@@ -63,10 +76,36 @@ class Optimum:
 class MultiStartResult:
     starts: list[Start]
     optima: list[Optimum]  # cheapest first
-
+    note: str = ""  # how the boundary condition shaped the starts
     @property
     def best(self) -> Optimum | None:
         return self.optima[0] if self.optima else None
+
+
+def pinned_start_problem(task: Task, space: SolutionSpace, pr: Problem) -> Problem:
+    """A multi-start path's problem with its ends pinned to the task's boundary condition
+    (the shortest way along its end self-motion set; free ends: unchanged).  Raises
+    :class:`~pipeline.boundary.Unpinnable` when the path's end set cannot meet it."""
+    kind = task.boundary.kind
+    if kind == "free":
+        return pr
+    robot, path = task.robot, task.path
+    K = len(space.structure.subtasks)
+    sets = []
+    for layer, q in ((0, pr.q[0]), (K, pr.q[-1])):
+        node, _, dist = locate(robot, space, layer, q, 1e-5)
+        if node < 0:
+            raise Unpinnable(f"the path's end is {dist:.1e} from the nearest bb-node of layer "
+                             f"{layer}")
+        sets.append(space.nodes[(layer, node)])
+    w0, w1 = blend_windows(space.structure.subtasks)
+    if kind == "fixed":
+        pinned = pin_fixed(robot, path, pr.t, pr.q, sets[0], sets[1],
+                           np.array(task.boundary.start), np.array(task.boundary.end), w0, w1,
+                           both_ways=False)[0]
+    else:
+        pinned = pin_periodic(robot, path, pr.t, pr.q, sets[1], w1, both_ways=False)[0]
+    return Problem(pinned.t, pinned.q, pr.branches, kind, pinned.shift)
 
 
 def start_configurations(space: SolutionSpace, n: int) -> np.ndarray:
@@ -137,10 +176,15 @@ def _run_starts(w: _StartWork) -> list[Start]:
                     break
                 branches[count - 1] = NodeBranch(space.nodes[(k + 1, node)])
         out.append(st)
-        if st.status == "ok":
-            items.append((("start", i), Problem(np.concatenate(ts), np.concatenate(qs),
-                                                branches, task.boundary.kind),
-                          st.initial_cost, list(range(K))))
+        if st.status != "ok":
+            continue
+        pr = Problem(np.concatenate(ts), np.concatenate(qs), branches, task.boundary.kind)
+        try:
+            pr = pinned_start_problem(task, space, pr)
+        except Unpinnable as exc:
+            st.status, st.reason = "cannot-meet-boundary", str(exc)
+            continue
+        items.append((("start", i), pr, st.initial_cost, list(range(K))))
     deformed = _deform_work(_Work(task, space, w.deform, items)) if items else []
     by_key = {d.key: d for d in deformed}
     for st in out:
@@ -159,12 +203,21 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
     Optima are compared as deformed (without the node-doubling polish, which would cost as
     much again): results of one class within ``same_cost`` (relative) and ``same_path_tol``
     (rad) of each other are one optimum — the tolerances of Step 3's first merge.
+
+    Fixed ends: one start, boundary.start (``n`` is ignored; see the module docstring).
     """
-    if task.boundary.kind != "free":
-        raise ValueError("the multi-start method needs a free start (boundary: free)")
     say = progress or (lambda _m: None)
     executor = executor or SerialExecutor()
-    q0 = start_configurations(space, n)
+    note = ""
+    if task.boundary.kind == "fixed":
+        q0 = np.array([task.boundary.start], dtype=float)
+        note = (f"boundary fixed: one start, boundary.start ({n} requested): the resolution "
+                "from a given configuration is unique, more starts would repeat it")
+    else:
+        q0 = start_configurations(space, n)
+        if task.boundary.kind == "periodic":
+            note = ("boundary periodic: each path's end pinned to the nearest image of its "
+                    "start, deformed periodic")
     coarse = replace(deform, cost_tol=0.0,
                      max_nodes=max(deform.max_nodes, 200 * len(space.structure.subtasks)))
     works = [_StartWork(task, space, coarse, params, [(i, q0[i]) for i in range(a, min(a + chunk,
@@ -190,7 +243,7 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
         else:
             optima.append(Optimum(d, [st.index]))
     optima.sort(key=lambda o: (o.cost, o.route))
-    return MultiStartResult(starts, optima)
+    return MultiStartResult(starts, optima, note)
 
 
 @dataclass
@@ -202,13 +255,26 @@ class GridDP:
     q: np.ndarray  # (T+1, 3) the best grid path, unwrapped into the covering space
     states: int  # grid states per time step (2 elbow branches × φ3 samples)
     feasible: np.ndarray  # (T+1,) feasible states per time
+    boundary: str = "free"  # free | fixed | periodic
 
 
-def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256) -> GridDP:
+def periodic_dp_work(steps: int, phi_samples: int) -> float:
+    """Elementary operations of the periodic grid DP: every start state's own DP, (2N)³·T."""
+    return float(2 * phi_samples) ** 3 * steps
+
+
+def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256,
+            start: np.ndarray | None = None, end: np.ndarray | None = None,
+            periodic: bool = False) -> GridDP:
     """Ferrentino–Chiacchio style DP: at each of ``steps`` + 1 times, the self-motion set
     sampled by the absolute angle φ3 of link 3 (``phi_samples`` values) and the elbow branch of
     links 1–2 (analytic inverse kinematics of the planar 3R arm); transition cost
-    ½ Δqᵀ W Δq / Δt with joint differences to the nearest 2π image; free start and end.
+    ½ Δqᵀ W Δq / Δt with joint differences to the nearest 2π image.
+
+    Ends: free by default; ``start``/``end`` make the first/last layer that single state
+    (fixed ends; they need not lie on the φ3 grid); ``periodic`` (a closed task path) takes
+    the cheapest grid path that ends on the state it starts from (mod 2π): the minimum over
+    start states of their own DP, (2N)³·T operations (:func:`periodic_dp_work`).
 
     It shares nothing with Steps 2–5 beyond the kinematics.  On a fixed grid a path moves in
     whole grid steps, so its cost depends on the ratio of time to angle resolution.
@@ -221,10 +287,42 @@ def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256) -> G
                   for tk in t])  # (T+1, S, 3), NaN where infeasible
     S = Q.shape[1]
     ok = ~np.isnan(Q[..., 0])
-    V = np.where(ok[0], 0.0, np.inf)
-    back = np.zeros((steps, S), dtype=np.int32)
+    for layer, q in ((0, start), (steps, end)):
+        if q is not None:  # that layer is the one given state
+            Q[layer] = np.asarray(q, dtype=float)
+            ok[layer] = np.arange(S) == 0
     W = robot.W
     diagonal = bool(np.all(W == np.diag(np.diag(W))))
+    if periodic:
+        closed = _closed_costs(Q, ok, t, W, diagonal, chunk)
+        s = int(np.flatnonzero(ok[0])[np.argmin(closed)])
+        ok[0] = ok[steps] = np.arange(S) == s  # recover the path: the DP from s back to s
+    cost, idx = _layered_dp(Q, ok, t, W, diagonal, chunk)
+    q = Q[np.arange(steps + 1), idx]
+    q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
+    kind = "periodic" if periodic else ("fixed" if start is not None or end is not None
+                                        else "free")
+    return GridDP(cost, t, q, S, ok.sum(axis=1), kind)
+
+
+def _transitions(qa: np.ndarray, qb: np.ndarray, W: np.ndarray, dt: float,
+                 diagonal: bool) -> np.ndarray:
+    """½ Δqᵀ W Δq / Δt from every state qa (Sa, 3) to every state qb (Sb, 3), with the joint
+    differences taken to the nearest 2π image: (Sa, Sb)."""
+    d = qb[None, :, :] - qa[:, None, :]
+    d -= 2 * np.pi * np.round(d / (2 * np.pi))
+    if diagonal:
+        return (d * d) @ (0.5 * np.diag(W) / dt)
+    return 0.5 * np.einsum("ijk,kl,ijl->ij", d, W, d) / dt
+
+
+def _layered_dp(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray, diagonal: bool,
+                chunk: int) -> tuple[float, list[int]]:
+    """The cheapest path through the layered grid (states Q, feasibility ok) from any feasible
+    first-layer state to any feasible last-layer state: its cost and state per layer."""
+    steps, S = len(t) - 1, Q.shape[1]
+    V = np.where(ok[0], 0.0, np.inf)
+    back = np.zeros((steps, S), dtype=np.int32)
     for k in range(steps):
         dt = t[k + 1] - t[k]
         new = np.full(S, np.inf)
@@ -232,12 +330,7 @@ def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256) -> G
         qa = np.nan_to_num(Q[k])
         for j0 in range(0, S, chunk):
             qb = np.nan_to_num(Q[k + 1, j0:j0 + chunk])
-            d = qb[None, :, :] - qa[:, None, :]  # (S, chunk, 3), to the nearest 2π image:
-            d -= 2 * np.pi * np.round(d / (2 * np.pi))
-            if diagonal:
-                c = (d * d) @ (0.5 * np.diag(W) / dt) + V[:, None]
-            else:
-                c = 0.5 * np.einsum("ijk,kl,ijl->ij", d, W, d) / dt + V[:, None]
+            c = _transitions(qa, qb, W, dt, diagonal) + V[:, None]
             i = np.argmin(c, axis=0)
             new[j0:j0 + chunk] = c[i, np.arange(c.shape[1])]
             arg[j0:j0 + chunk] = i
@@ -248,7 +341,29 @@ def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256) -> G
     idx = [j]
     for k in range(steps - 1, -1, -1):
         idx.append(int(back[k, idx[-1]]))
-    idx = idx[::-1]
-    q = Q[np.arange(steps + 1), idx]
-    q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
-    return GridDP(cost, t, q, S, ok.sum(axis=1))
+    return cost, idx[::-1]
+
+
+def _closed_costs(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray,
+                  diagonal: bool, chunk: int, batch: int = 32) -> np.ndarray:
+    """For every feasible first-layer state s, the cost of the cheapest grid path from s back
+    to state s of the last layer (a closed task path: the same states).  All start states
+    advance together, a (min, +) product per step; no back-pointers (the caller reruns the
+    DP of the best one)."""
+    steps, S = len(t) - 1, Q.shape[1]
+    starts = np.flatnonzero(ok[0])
+    V = np.full((len(starts), S), np.inf)
+    V[np.arange(len(starts)), starts] = 0.0
+    for k in range(steps):
+        C = np.empty((S, S))
+        qa = np.nan_to_num(Q[k])
+        for j0 in range(0, S, chunk):
+            C[:, j0:j0 + chunk] = _transitions(qa, np.nan_to_num(Q[k + 1, j0:j0 + chunk]), W,
+                                               t[k + 1] - t[k], diagonal)
+        new = np.empty_like(V)
+        for b0 in range(0, len(starts), batch):
+            for j0 in range(0, S, chunk):
+                new[b0:b0 + batch, j0:j0 + chunk] = np.min(
+                    V[b0:b0 + batch, :, None] + C[None, :, j0:j0 + chunk], axis=1)
+        V = np.where(ok[k + 1][None, :], new, np.inf)
+    return V[np.arange(len(starts)), starts]
