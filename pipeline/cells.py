@@ -195,6 +195,20 @@ class Cells:
 _FIELDS = ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps", "dlo", "dhi", "hint")
 _SPEC = ("j", "sigma", "a", "b", "a2", "b2", "hint")
 BOX = 3
+POINT = 4  # an exact configuration (a fixed end): a zero-length chord, never split
+
+
+def point_cells(phi: np.ndarray) -> Cells:
+    """Cells that are single configurations φ (N, 3): fixed start or end configurations.
+
+    The chord has zero length and ε = ``SAFETY`` (rounding only): the cell holds exactly the
+    given configuration (and, like every cell, its 2π images).  Nothing encloses or splits
+    them (:func:`split` refuses), so they stay exact through every refinement."""
+    phi = np.atleast_2d(np.asarray(phi, float))
+    n = len(phi)
+    z, z3 = np.zeros(n), np.zeros((n, 3))
+    return Cells(np.full(n, POINT), z, z, z, z, z, phi.copy(), phi.copy(), np.full(n, SAFETY),
+                 z3, z3.copy(), np.zeros((n, 2)))
 
 
 @dataclass
@@ -403,6 +417,8 @@ def enclose(links: np.ndarray, W_phi: np.ndarray, x: np.ndarray, spec: Spec
 def split(cells: Cells | Spec) -> Spec:
     """Children of every cell: parameter intervals halved, boxes quartered."""
     sp = cells.spec if isinstance(cells, Cells) else cells
+    if np.any(sp.j == POINT):
+        raise ValueError("point cells are exact configurations: they are never split")
     box = sp.j == BOX
     p = sp.take(np.flatnonzero(~box))
     mid = 0.5 * (p.a + p.b)
