@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 from numba import njit
@@ -245,12 +246,13 @@ def _candidate_pairs(src: Prepared, dst: Prepared, live: np.ndarray, floor: np.n
         radius = np.sqrt(2 * dt * np.where(ok, room, 0.0)) + pad
         tree = cKDTree(metric.embed(dst.centre[part]), boxsize=metric.box)
         found = tree.query_ball_point(za[ok], radius[ok], return_sorted=False)
-        sizes = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
-        if sizes.sum() == 0:
+        sizes = np.fromiter(map(len, found), dtype=np.int64, count=len(found))
+        total = int(sizes.sum())
+        if total == 0:
             continue
         out_a.append(np.repeat(srcs[ok], sizes))
-        out_b.append(part[np.concatenate([np.asarray(f, dtype=np.int64) for f in found
-                                          if len(f)])])
+        out_b.append(part[np.fromiter(chain.from_iterable(found), dtype=np.int64,
+                                      count=total)])
     if not out_a:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(out_a), np.concatenate(out_b)
