@@ -4,8 +4,10 @@ For any joint path and times t_0 < … < t_T, Cauchy–Schwarz on each interval 
 ``G ≥ Σ_k ½ ‖q(t_{k+1}) − q(t_k)‖²_W / Δt_k``.  Every q(t_k) lies in some cell of a cover of
 the self-motion set of x(t_k) (:mod:`pipeline.cells`: a chord thickened by ε), so dynamic
 programming over cells with free start and end bounds G from below for *every* path, in any
-homotopy class.  Each cell carries an affine bound ``m + g·λ`` of the cost to come (and to
-go) along its chord, which keeps the slack second order in the cell size (:func:`relax`).
+homotopy class.  Fixed ends are exact point cells; closed paths (periodic) are bounded per
+group of start cells (:func:`periodic_program`).  Each cell carries an affine bound
+``m + g·λ`` of the cost to come (and to go) along its chord, which keeps the slack second
+order in the cell size (:func:`relax`).
 
 Joint differences are taken to the 2π image nearest the cells' centres and, where a far-image
 bound allows a cheap jump, its 26 neighbours; images beyond are ≥ 3π − 2e away in a
@@ -33,7 +35,18 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .cells import TWO_PI, Cells, absolute_metric, cover, joint_to_absolute, refine_to, split
+from .cells import (
+    BOX,
+    TWO_PI,
+    Cells,
+    absolute_metric,
+    cover,
+    joint_to_absolute,
+    point_cells,
+    refine_to,
+    split,
+)
+from .errors import InputError
 from .params import CertifyParams
 from .selfmotion import newton_project
 
@@ -267,22 +280,35 @@ def _chord(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return m, g
 
 
+Bound = tuple[np.ndarray, np.ndarray]  # (m, g): a cost bound m + g·λ along each cell's chord
+
+
 @dataclass
 class Layer:
     """The cells at one time of the grid, with affine cost-to-come and cost-to-go bounds
-    ``m + g·λ`` along each cell's chord (λ ∈ [−1, 1])."""
+    ``m + g·λ`` along each cell's chord (λ ∈ [−1, 1]).
+
+    ``pinned``: the layer is a fixed end's point cell, kept as it is by every refinement.
+    ``floor``: a lower bound of any admissible path through each cell that the dynamic
+    program knows besides come + go (periodic: the minimum over start groups of each group's
+    come + go; at the two ends, the closed-path bound).  ``seed_go``: the cost-to-go bound
+    :func:`cheapest_path` follows, when not ``go`` (periodic: the best group's)."""
 
     t: float
     x: np.ndarray
     cells: Prepared
-    come: tuple[np.ndarray, np.ndarray] | None = None
-    go: tuple[np.ndarray, np.ndarray] | None = None
+    come: Bound | None = None
+    go: Bound | None = None
+    pinned: bool = False
+    floor: np.ndarray | None = None
+    seed_go: Bound | None = None
 
     def through(self) -> np.ndarray:
         """Lower bound of the cost of any path through each cell: min over λ of come + go,
-        or the inherited floors' sum if larger."""
+        or the inherited floors' sum or ``floor`` if larger."""
         (mc, gc), (mg, gg) = self.come, self.go
-        return np.maximum(mc + mg - np.abs(gc + gg), self.cells.cells.hint.sum(axis=1))
+        out = np.maximum(mc + mg - np.abs(gc + gg), self.cells.cells.hint.sum(axis=1))
+        return out if self.floor is None else np.maximum(out, self.floor)
 
     def come_floor(self) -> np.ndarray:
         """Lower bound of the cost to come to any point of each cell."""
@@ -315,6 +341,8 @@ class Certificate:
     tube_components: np.ndarray | None = None  # per time, connected pieces of the tube
     best_inside: np.ndarray | None = None  # per time, the best path lies in the tube
     tube_radius: np.ndarray | None = None  # per time, farthest tube point from the best path
+    boundary: str = "free"  # free, fixed or periodic: the paths the bound holds for
+    fixed_ends: tuple[np.ndarray, np.ndarray] | None = None  # fixed: joint start and end
 
     @property
     def tube_contains_only_best(self) -> bool | None:
@@ -352,30 +380,179 @@ def _first_steps(metric: Metric, upper: float, params: CertifyParams) -> int:
     return steps
 
 
+def _forward(layers: list[Layer], metric: Metric, upper: float, first: Bound,
+             rest: list[np.ndarray]) -> list[Bound]:
+    """Cost-to-come bounds of every layer from ``first`` at the first one (``rest``: per
+    layer, lower bounds of the cost to go, for skipping transitions only)."""
+    out = [first]
+    for k in range(len(layers) - 1):
+        out.append(relax(layers[k].cells, *out[k], layers[k + 1].cells,
+                         layers[k + 1].t - layers[k].t, metric, upper, src_rest=rest[k],
+                         dst_rest=rest[k + 1]))
+    return out
+
+
+def _backward(layers: list[Layer], metric: Metric, upper: float, last: Bound,
+              rest: list[np.ndarray]) -> list[Bound]:
+    """Cost-to-go bounds of every layer from ``last`` at the last one (``rest``: per layer,
+    lower bounds of the cost to come, for skipping transitions only)."""
+    out = [last]
+    for k in range(len(layers) - 2, -1, -1):
+        out.append(relax(layers[k + 1].cells, *out[-1], layers[k].cells,
+                         layers[k + 1].t - layers[k].t, metric, upper, src_rest=rest[k + 1],
+                         dst_rest=rest[k]))
+    return out[::-1]
+
+
+def _start(mask: np.ndarray) -> Bound:
+    """The bound 0 on the cells of ``mask``, +inf (no admissible path) elsewhere."""
+    return np.where(mask, 0.0, np.inf), np.zeros(mask.size)
+
+
 def dynamic_program(layers: list[Layer], metric: Metric, upper: float) -> float:
     """Fill come/go of every layer (free start and end); return the raw bound.
+
+    A fixed end is the same program: its layer is one point cell (:func:`point_cells`).
 
     Each cell's ``hint`` holds cost-to-come and cost-to-go floors inherited from its parent
     cell (a coarser level's valid bounds on a superset; 0 at first, as costs are ≥ 0).  At
     the last time a bound weaker than its hint is replaced by the hint, so a level's bound
     (the minimum there) never ends below the one it refines.  Both passes skip transitions
     that the other direction's bounds show cannot stay below ``upper``."""
-    n0 = len(layers[0].cells.cells)
-    layers[0].come = (np.zeros(n0), np.zeros(n0))
-    for k in range(len(layers) - 1):
-        dt = layers[k + 1].t - layers[k].t
-        layers[k + 1].come = relax(layers[k].cells, *layers[k].come, layers[k + 1].cells, dt,
-                                   metric, upper, src_rest=layers[k].cells.cells.hint[:, 1],
-                                   dst_rest=layers[k + 1].cells.cells.hint[:, 1])
-    layers[-1].come = _at_least(layers[-1].come, layers[-1].cells.cells.hint[:, 0])
-    last = layers[-1].cells.cells
-    layers[-1].go = (np.zeros(len(last)), np.zeros(len(last)))
-    for k in range(len(layers) - 2, -1, -1):
-        dt = layers[k + 1].t - layers[k].t
-        layers[k].go = relax(layers[k + 1].cells, *layers[k + 1].go, layers[k].cells, dt,
-                             metric, upper, src_rest=layers[k + 1].come_floor(),
-                             dst_rest=layers[k].come_floor())
+    come = _forward(layers, metric, upper, _start(np.ones(len(layers[0].cells.cells), bool)),
+                    [L.cells.cells.hint[:, 1] for L in layers])
+    come[-1] = _at_least(come[-1], layers[-1].cells.cells.hint[:, 0])
+    for L, c in zip(layers, come, strict=True):
+        L.come = c
+    go = _backward(layers, metric, upper, _start(np.ones(len(layers[-1].cells.cells), bool)),
+                   [L.come_floor() for L in layers])
+    for L, g in zip(layers, go, strict=True):
+        L.go = g
     return float(_floor(layers[-1].come).min(initial=np.inf))
+
+
+def periodic_program(layers: list[Layer], metric: Metric, upper: float, max_groups: int,
+                     momentum: np.ndarray | None = None) -> float:
+    """Fill come/go of every layer for closed paths, q(1) ≡ q(0) (mod 2π); return the bound.
+
+    The first and last layers hold the same cells (x(1) = x(0)), each cell a set of
+    configurations taken modulo 2π, so a closed path whose q(0) lies in cell a (at chord
+    position λ) has q(1) in the same cell a, at the same λ.  Split the possible start cells
+    into groups G (:func:`_start_groups`); per group, run the dynamic program from
+    come = s on G (+inf elsewhere) to go = −s on G, for an affine s(a, λ) ≥ 0 of each
+    cell's chord.  The bounds hold for the path's own representation (a, λ) of q(0) and
+    q(1), so for a closed path through a ∈ G, at λ:
+
+        come_1(a, λ) ≤ s(a, λ) + G(path)    and    go_0(a, λ) ≤ −s(a, λ) + G(path),
+
+    and G(path) ≥ min_λ (come_1 − s), ≥ min_λ (s + go_0): the larger of the two, over all
+    start cells, bounds every closed path from below, whatever s is.  With s = 0 a path may
+    end anywhere in its start's group, which loses about |p|·diam(G) (p the momentum along
+    the self-motion); s = p·(φ − φ_ref), a linear potential that the closed path's end
+    and start terms cancel, removes that first-order loss: ``momentum`` (W_φ φ̇(0) of the
+    best closed path, when known).  Sums come + go along a path are exact in s too, so
+    each group's come + go bounds its closed paths through every cell.
+
+    Stored per layer: come/go bounds valid for every closed path (chords of the minimum over
+    groups; come less the largest s; at the two ends the own group only, come = 0 at the
+    first and go = 0 at the last), and ``floor`` — the minimum over groups of each group's
+    come + go (at the ends: the closed-path bound itself).  The free program runs first:
+    its bounds hold for closed paths as well, prune the group passes and leave out start
+    cells no closed path cheaper than ``upper`` can use.  Forward passes prune against
+    ``upper`` + max s (their come carries s ≥ 0); go carries −s ≤ 0, a lower bound as is."""
+    dynamic_program(layers, metric, upper)
+    first, last = layers[0], layers[-1]
+    n = len(first.cells.cells)
+    closed = np.maximum.reduce([first.through(), last.through(), first.cells.cells.hint[:, 1],
+                                last.cells.cells.hint[:, 0]])
+    free_go = [np.maximum(_floor(L.go), L.cells.cells.hint[:, 1]) for L in layers]
+    sizes = [len(L.cells.cells) for L in layers]
+    lo_c, hi_c, lo_g, hi_g, thr = ([np.full(s, np.inf) for s in sizes] for _ in range(5))
+    own_closed = np.full(n, -np.inf)
+    best, seed = np.inf, None
+    for idx in _start_groups(first.cells, np.flatnonzero(closed <= upper), max_groups):
+        own = np.zeros(n, bool)
+        own[idx] = True
+        (m0, g0), span = _potential(first.cells, idx, momentum)
+        start = (np.where(own, m0, np.inf), np.where(own, g0, 0.0))
+        come = _forward(layers, metric, upper + span, start, free_go)
+        go = _backward(layers, metric, upper, (np.where(own, -m0, np.inf), -start[1]),
+                       [np.maximum(_floor(c) - span, L.cells.cells.hint[:, 0])
+                        for c, L in zip(come, layers, strict=True)])
+        for k, ((mc, gc), (mg, gg)) in enumerate(zip(come, go, strict=True)):
+            keep = own if k in (0, len(layers) - 1) else slice(None)  # ends: own group only
+            if k == 0:  # the cost to come to the first layer is 0
+                lo_c[0][own] = hi_c[0][own] = 0.0
+            else:  # come carries the start's s ≤ span
+                lo_c[k][keep] = np.minimum(lo_c[k][keep], (mc - gc - span)[keep])
+                hi_c[k][keep] = np.minimum(hi_c[k][keep], (mc + gc - span)[keep])
+            if k == len(layers) - 1:  # the cost to go from the last layer is 0
+                lo_g[k][own] = hi_g[k][own] = 0.0
+            else:  # go carries −s ≤ 0 of the end: a lower bound as it is
+                lo_g[k][keep] = np.minimum(lo_g[k][keep], (mg - gg)[keep])
+                hi_g[k][keep] = np.minimum(hi_g[k][keep], (mg + gg)[keep])
+            thr[k] = np.minimum(thr[k], mc + mg - np.abs(gc + gg))
+        # through the first layer: s + go; through the last: come − s
+        via = np.maximum(_floor((m0 + go[0][0], g0 + go[0][1]))[idx],
+                         _floor((come[-1][0] - m0, come[-1][1] - g0))[idx])
+        own_closed[idx] = via
+        if via.min() < best:
+            best = float(via.min())
+            seed = [(m0 + go[0][0], g0 + go[0][1])] + go[1:]
+    closed = np.maximum(closed, own_closed)
+    for k, L in enumerate(layers):
+        L.come, L.go, L.floor = _chord(lo_c[k], hi_c[k]), _chord(lo_g[k], hi_g[k]), thr[k]
+        L.seed_go = None if seed is None else seed[k]
+    first.floor = last.floor = closed
+    return float(closed.min(initial=np.inf))
+
+
+def _potential(prep: Prepared, idx: np.ndarray, momentum: np.ndarray | None
+               ) -> tuple[Bound, float]:
+    """s(a, λ) = p·(φ − φ_ref) along the chords of the group ``idx`` (its cells moved to the
+    2π image nearest its first cell), shifted to be ≥ 0 on the group; and its largest value.
+    p = 0 (no momentum known): s = 0."""
+    n = len(prep.cells)
+    if momentum is None or idx.size == 0:
+        return (np.zeros(n), np.zeros(n)), 0.0
+    c = prep.centre[idx]
+    ref = c[0]
+    c = c - TWO_PI * np.round((c - ref) / TWO_PI)
+    m = np.zeros(n)
+    g = np.zeros(n)
+    m[idx] = (c - ref) @ momentum
+    g[idx] = (0.5 * (prep.cells.end[idx] - prep.cells.start[idx])) @ momentum
+    m[idx] -= float((m[idx] - np.abs(g[idx])).min())
+    return (m, g), float((m[idx] + np.abs(g[idx])).max())
+
+
+def _start_groups(prep: Prepared, idx: np.ndarray, max_groups: int) -> list[np.ndarray]:
+    """The cells ``idx`` in at most ``max_groups`` groups of neighbours on the self-motion.
+
+    Cells sorted by parametrisation, branch and parameter form pieces of adjacent cells
+    (boxes: one piece); neighbouring pieces are merged down to half of ``max_groups``, and
+    each piece is cut into chunks of at most equal length (chord + 2ε, W-norm) so that the
+    count fits.  Any grouping gives a valid bound; small groups give a tight one."""
+    if idx.size == 0:
+        return []
+    c = prep.cells
+    order = idx[np.lexsort((c.a2[idx], c.a[idx], c.sigma[idx], c.j[idx]))]
+    j, s, a, b = c.j[order], c.sigma[order], c.a[order], c.b[order]
+    new = np.ones(order.size, bool)
+    new[1:] = (j[1:] != j[:-1]) | (s[1:] != s[:-1]) | ((j[1:] != BOX) & (a[1:] > b[:-1] + 1e-12))
+    piece = np.cumsum(new) - 1
+    pieces = int(piece[-1]) + 1
+    half = max(1, max_groups // 2)
+    if pieces > half:
+        piece = piece * half // pieces
+        pieces = half
+    length = np.sqrt(((prep.q[order] - prep.p[order]) ** 2).sum(-1)) + 2 * c.eps[order]
+    before = np.cumsum(length) - length
+    piece_start = before[np.searchsorted(piece, piece, side="left")]
+    chunk = max(float(length.sum()) / max(max_groups - pieces, 1), 1e-300)
+    label = piece * (order.size + 1) + np.floor((before - piece_start) / chunk).astype(np.int64)
+    _, first_at = np.unique(label, return_index=True)
+    return np.split(order, np.sort(first_at)[1:])
 
 
 def _at_least(bound: tuple[np.ndarray, np.ndarray], hint: np.ndarray
@@ -398,6 +575,16 @@ def _survivors(layer: Layer, upper: float) -> Cells:
     cells = layer.cells.cells.take(keep)
     cells.hint = np.maximum(cells.hint, np.stack([_floor(layer.come)[keep],
                                                   _floor(layer.go)[keep]], axis=1))
+    return cells
+
+
+def _closed_survivors(first: Layer, upper: float) -> Cells:
+    """A periodic task's first-layer cells some closed path cheaper than ``upper`` may start
+    in, with that closed-path bound (``floor``) as their cost-to-go floor (come: 0)."""
+    keep = np.flatnonzero(first.floor <= upper)
+    cells = first.cells.cells.take(keep)
+    cells.hint = np.stack([np.zeros(keep.size),
+                           np.maximum(cells.hint[:, 1], first.floor[keep])], axis=1)
     return cells
 
 
@@ -475,18 +662,118 @@ def _new_times(t: np.ndarray, target: np.ndarray | None) -> list[np.ndarray]:
     return mids
 
 
+END_TOL = 1e-9  # how far a fixed end may be from the task's end point, and x(1) from x(0)
+
+
+def boundary_ends(boundary, robot, path) -> tuple[str, tuple[np.ndarray, np.ndarray] | None]:
+    """The boundary's kind and, for ``fixed``, its joint start and end configurations —
+    checked: 3 finite joint angles each on the task's end points; periodic: a closed task."""
+    kind = "free" if boundary is None else boundary.kind
+    if kind == "free":
+        return kind, None
+    if kind == "periodic":
+        gap = float(np.linalg.norm(path.x(1.0) - path.x(0.0)))
+        if gap > END_TOL:
+            raise InputError("boundary", f"periodic needs a closed task path, but x(1) is "
+                             f"{gap:.3g} away from x(0)")
+        return kind, None
+    if kind != "fixed":
+        raise InputError("boundary", f"must be free, fixed or periodic, got {kind!r}")
+    ends = []
+    for key, t in (("start", 0.0), ("end", 1.0)):
+        q = getattr(boundary, key)
+        q = None if q is None else np.asarray(q, float)
+        if q is None or q.shape != (3,) or not np.all(np.isfinite(q)):
+            raise InputError(f"boundary.{key}", "fixed needs 3 finite joint angles [rad]")
+        err = float(np.linalg.norm(robot.fk(q) - path.x(t)))
+        if err > END_TOL:
+            raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
+                             "task path's end point; it must satisfy f(q) = x")
+        ends.append(q)
+    return kind, (ends[0], ends[1])
+
+
+def _momentum(best_q: Callable[[np.ndarray], np.ndarray], metric: Metric,
+              h: float = 1e-6) -> np.ndarray:
+    """W_φ φ̇ of a closed path at t = 0 (= t = 1), by one-sided differences at both ends."""
+    q = best_q(np.array([0.0, h, 1.0 - h, 1.0]))
+    dq = 0.5 * ((q[1] - q[0]) + (q[3] - q[2])) / h
+    return metric.W_phi @ joint_to_absolute(dq)
+
+
+def _initial_layers(links: np.ndarray, metric: Metric, path, times: np.ndarray,
+                    params: CertifyParams, kind: str,
+                    ends: tuple[np.ndarray, np.ndarray] | None) -> list[Layer]:
+    """The first level's layers: a cover per time; fixed ends are one point cell each, and a
+    periodic task's last layer is a copy of the first (same task point, same cells)."""
+    layers = []
+    for k, tk in enumerate(times):
+        x = path.x(tk)
+        if kind == "fixed" and k in (0, len(times) - 1):
+            q = ends[0] if k == 0 else ends[1]
+            layers.append(Layer(tk, x, Prepared.of(point_cells(joint_to_absolute(q)), metric),
+                                pinned=True))
+        elif kind == "periodic" and k == len(times) - 1:
+            layers.append(Layer(tk, layers[0].x, Prepared.of(_mirror(layers[0].cells.cells),
+                                                             metric)))
+        else:
+            layers.append(Layer(tk, x, Prepared.of(
+                cover(links, metric.W_phi, x, width=params.width,
+                      eps_target=params.eps_initial, s_box=params.s_box), metric)))
+    return layers
+
+
+def _mirror(cells: Cells) -> Cells:
+    """The same cells with come and go floors swapped: a periodic task's first layer seen
+    as its last (the floor of a closed path through a cell is the same at both ends)."""
+    out = cells.take(np.arange(len(cells)))
+    out.hint = out.hint[:, ::-1].copy()
+    return out
+
+
+def _program(layers: list[Layer], metric: Metric, upper: float, kind: str,
+             params: CertifyParams, momentum: np.ndarray | None) -> float:
+    """The level's dynamic program for the boundary (fixed ends are point-cell layers)."""
+    if kind == "periodic":
+        return periodic_program(layers, metric, upper, params.groups, momentum)
+    return dynamic_program(layers, metric, upper)
+
+
+def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: str,
+                eps_target: float) -> list[Cells]:
+    """Every layer's survivors, split and refined to ``eps_target``; point cells stay as
+    they are, and a periodic task's last layer stays the copy of its first."""
+    out = []
+    for k, L in enumerate(layers):
+        if kind == "periodic" and k == len(layers) - 1:
+            out.append(_mirror(out[0]))
+            continue
+        s = _closed_survivors(L, upper) if kind == "periodic" and k == 0 else \
+            _survivors(L, upper)
+        out.append(s if L.pinned else refine_to(links, metric.W_phi, L.x, split(s),
+                                                eps_target=eps_target))
+    return out
+
+
 def certify(robot, path, upper: float, params: CertifyParams, *,
             best_q: Callable[[np.ndarray], np.ndarray] | None = None,
-            progress: Progress | None = None) -> Certificate:
+            progress: Progress | None = None, boundary=None) -> Certificate:
     """Certified lower bound on ``min G`` over all joint paths of the task.
 
     ``upper`` is the best known cost (a path achieving it exists); cells that no path cheaper
     than it can visit are pruned.  ``best_q(t)`` (joint angles of that path, vectorised over
     t) tells where the time grid needs to be fine and gives the tube verdict.  Stops at
     ``params.gap``, ``params.time_budget_s`` or ``params.max_levels``.
+
+    ``boundary`` (a task's :class:`~pipeline.task.Boundary`, or None: free) restricts the
+    paths: ``fixed`` — q(0) ≡ start and q(1) ≡ end (mod 2π per joint), the first and last
+    layers are one exact point cell each; ``periodic`` — q(1) ≡ q(0) on a closed task path
+    (:func:`periodic_program`; the velocity condition is dropped, which only lowers the
+    bound).  ``upper`` must then be the cost of a path meeting the boundary.
     """
     if len(robot.links) != 3:
         raise ValueError("certify covers the self-motions of planar 3R arms only")
+    bc, ends = boundary_ends(boundary, robot, path)
     start = time.perf_counter()
     links = np.asarray(robot.links, float)
     metric = Metric.of(robot.W)
@@ -494,19 +781,19 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     deficit = (ChordDeficit(best_q, robot.W, 8 * params.max_steps)
                if best_q is not None and np.isfinite(upper) else None)
     target = target_grid(deficit, upper, params)
+    momentum = _momentum(best_q, metric) if bc == "periodic" and best_q is not None else None
 
     eps_target = params.eps_initial
-    layers = [Layer(tk, path.x(tk), Prepared.of(
-        cover(links, metric.W_phi, path.x(tk), width=params.width, eps_target=eps_target,
-              s_box=params.s_box), metric))
-        for tk in np.linspace(0.0, 1.0, _first_steps(metric, upper, params) + 1)]
+    layers = _initial_layers(links, metric, path,
+                             np.linspace(0.0, 1.0, _first_steps(metric, upper, params) + 1),
+                             params, bc, ends)
     reports: list[LevelReport] = []
     certified = -np.inf
     kind = "initial"
     stop = "max_levels"
     for level in range(params.max_levels):
         _check_images(layers, metric, upper)
-        raw = dynamic_program(layers, metric, upper)
+        raw = _program(layers, metric, upper, bc, params, momentum)
         bound = min(raw, upper)
         improvement = bound - certified
         certified = max(certified, bound)
@@ -538,12 +825,11 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
         spatial = spatial or len(layers) - 1 >= params.max_steps
         kind = "space" if spatial else "time"
         eps_target /= 4
-        survivors = [_survivors(L, upper) for L in layers]
         add = [np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
         new = []
-        for k, (L, s) in enumerate(zip(layers, survivors, strict=True)):
-            cells = refine_to(links, metric.W_phi, L.x, split(s), eps_target=eps_target)
-            new.append(Layer(L.t, L.x, Prepared.of(cells, metric)))
+        cells_of = _next_cells(links, metric, layers, upper, bc, eps_target)
+        for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
+            new.append(Layer(L.t, L.x, Prepared.of(cells, metric), pinned=L.pinned))
             for tm in add[k] if k < len(add) else ():
                 xm = path.x(tm)
                 mid = _new_time_cells(links, metric, xm, float(tm), L, layers[k + 1], upper,
@@ -552,7 +838,7 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
         layers = new
     gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
     cert = Certificate(upper, certified, gap, reports, layers, stop,
-                       time.perf_counter() - start)
+                       time.perf_counter() - start, boundary=bc, fixed_ends=ends)
     if best_q is not None and np.isfinite(upper):
         _tube_verdict(cert, robot, path, metric, best_q)
     return cert
@@ -619,3 +905,4 @@ def _tube_verdict(cert: Certificate, robot, path, metric: Metric,
     """Per time: the tube's connected pieces, whether it holds the best path, its radius."""
     cert.best_inside, cert.tube_radius = path_in_tube(cert, robot, path, best_q)
     cert.tube_components = np.array([tube_components(L.cells, metric) for L in cert.layers])
+

@@ -176,6 +176,10 @@ class CertifyParams:
     this fraction of the gap; otherwise the next level refines the time grid."""
     growth: float = 2.5
     """Predicted time of the next level relative to the last, for the time budget."""
+    groups: int = 16
+    """Periodic boundary: per level, a closed path's possible start cells are split into at
+    most this many groups of neighbours, one dynamic program each (more groups: a tighter
+    bound for proportionally more time)."""
 
 
 STAGE_PARAMS: dict[str, type] = {"roadmap": RoadmapParams, "plan": PlanParams,
