@@ -5,7 +5,8 @@ For any joint path and times t_0 < … < t_T, Cauchy–Schwarz on each interval 
 the self-motion set of x(t_k) (:mod:`pipeline.cells`: a chord thickened by ε), so dynamic
 programming over cells with free start and end bounds G from below for *every* path, in any
 homotopy class.  Fixed ends are exact point cells; closed paths (periodic) are bounded per
-group of start cells (:func:`periodic_program`).  Each cell carries an affine bound
+group of start cells (:func:`periodic_program`).  :func:`cheapest_path` follows the cells of
+least bound: a seed for deformations, not a bound.  Each cell carries an affine bound
 ``m + g·λ`` of the cost to come (and to go) along its chord, which keeps the slack second
 order in the cell size (:func:`relax`).
 
@@ -40,6 +41,7 @@ from .cells import (
     TWO_PI,
     Cells,
     absolute_metric,
+    absolute_to_joint,
     cover,
     joint_to_absolute,
     point_cells,
@@ -906,3 +908,81 @@ def _tube_verdict(cert: Certificate, robot, path, metric: Metric,
     cert.best_inside, cert.tube_radius = path_in_tube(cert, robot, path, best_q)
     cert.tube_components = np.array([tube_components(L.cells, metric) for L in cert.layers])
 
+
+def chord_cost(t: np.ndarray, q: np.ndarray, W: np.ndarray) -> float:
+    """Σ ½ Δqᵀ W Δq / Δt of joint samples q (K+1, n) at times t: the discrete cost (a lower
+    bound of the cost of any path through these samples, by Cauchy–Schwarz)."""
+    dq = np.diff(np.asarray(q, float), axis=0)
+    return float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, np.asarray(W, float), dq)
+                        / np.diff(np.asarray(t, float))))
+
+
+def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarray]:
+    """A joint path along the certificate's cells of least bound: a heuristic seed for new
+    deformations where the gap is large — not a bound, and not an optimum.
+
+    At the first grid time: the chord point of least come + go (fixed: the start itself);
+    at each next time: the chord point that minimises the exact transition ½‖Δφ‖²_W/Δt from
+    the previous point (nearest 2π image) plus that cell's cost-to-go bound (periodic: the
+    best start group's, so the path heads back to where it started).  The points are then
+    Newton-projected onto the task, unwrapped (consecutive q differ by the nearest 2π
+    image) and the ends set to the boundary: fixed, q_0 = start and q_K the image of end
+    nearest the path; periodic, q_K the image of q_0 nearest the path (a multiple of 2π
+    per joint may remain: the path may wind).  Returns the final grid's times t (K+1,) and
+    q (K+1, 3); :func:`chord_cost` gives its discrete cost."""
+    metric = Metric.of(robot.W)
+    layers = cert.layers
+    t = np.array([L.t for L in layers])
+    phi = np.empty((len(layers), 3))
+    phi[0] = _first_point(layers[0])
+    for k in range(len(layers) - 1):
+        phi[k + 1] = _next_point(phi[k], layers[k + 1], t[k + 1] - t[k], metric)
+    q, _ = newton_project(robot, path.x(t), absolute_to_joint(phi))
+    shift = np.concatenate([[np.zeros(3)], np.round((q[:-1] - q[1:]) / TWO_PI)])
+    q = q + TWO_PI * np.cumsum(shift, axis=0)
+    if cert.boundary == "fixed":
+        start, end = cert.fixed_ends
+        q = q + TWO_PI * np.round((start - q[0]) / TWO_PI)
+        q[0] = start
+        q[-1] = end + TWO_PI * np.round((q[-1] - end) / TWO_PI)
+    elif cert.boundary == "periodic":
+        q[-1] = q[0] + TWO_PI * np.round((q[-1] - q[0]) / TWO_PI)
+    return t, q
+
+
+def _seed_go(layer: Layer) -> Bound:
+    """The cost-to-go bound :func:`cheapest_path` follows (zero where none is finite)."""
+    go = layer.seed_go if layer.seed_go is not None else layer.go
+    if go is None or not np.isfinite(go[0]).any():
+        n = len(layer.cells.cells)
+        return np.zeros(n), np.zeros(n)
+    return go
+
+
+def _first_point(layer: Layer) -> np.ndarray:
+    """The chord point of the first layer with the least come + go."""
+    (mc, gc), (mg, gg) = layer.come, _seed_go(layer)
+    m, g = mc + mg, gc + gg
+    m = np.where(np.isfinite(m), m, np.inf)
+    if not np.isfinite(m).any():
+        m = np.zeros(m.size)
+    a = int(np.argmin(m - np.abs(g)))
+    lam = -np.sign(g[a])
+    c = layer.cells.cells
+    return 0.5 * (c.start[a] + c.end[a]) + lam * 0.5 * (c.end[a] - c.start[a])
+
+
+def _next_point(phi: np.ndarray, layer: Layer, dt: float, metric: Metric) -> np.ndarray:
+    """The chord point of ``layer`` minimising ½‖Δφ‖²_W/dt from φ (nearest 2π image of each
+    cell) plus the cell's cost-to-go bound, as an unwrapped continuation of φ."""
+    m, g = _seed_go(layer)
+    c = layer.cells.cells
+    half = 0.5 * (c.end - c.start)
+    d = c.centre - TWO_PI * np.round((c.centre - phi) / TWO_PI) - phi
+    w, u = d @ metric.R.T, half @ metric.R.T
+    uu = (u * u).sum(-1)
+    mu = np.clip(-((w * u).sum(-1) + dt * g) / np.maximum(uu, 1e-300), -1.0, 1.0)
+    r = w + mu[:, None] * u
+    val = 0.5 * (r * r).sum(-1) / dt + np.where(np.isfinite(m), m + g * mu, np.inf)
+    b = int(np.argmin(val))
+    return phi + d[b] + mu[b] * half[b]
