@@ -375,8 +375,12 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     met = "met" if s["gap_met"] else "not met"
     verdict = {True: "yes", False: "no", None: "unknown"}[s["tube_contains_only_best"]]
     typer.echo(f"  best cost        {s['best_cost']:.8g} (bb optimize)")
+    bc = s.get("boundary", "free")
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
-               "class, costs less)")
+               f"class{'' if bc == 'free' else f', {bc} boundary'}, costs less)")
+    if "cheapest_cost" in s:
+        typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (a path along the cells of "
+                   "least bound, discrete cost: a seed, not a bound)")
     typer.echo(f"  gap              {100 * s['gap']:.3f} % (target {100 * s['gap_target']:.2g} "
                f"%: {met}; stopped: {s['stop_reason']})")
     typer.echo(f"  refinement       {s['levels']} levels, {s['steps']} time steps, "

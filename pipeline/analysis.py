@@ -16,7 +16,7 @@ from scipy.interpolate import PPoly
 
 from . import artifacts
 from .baselines import MultiStartResult, grid_dp, multistart
-from .certify import Certificate, certify
+from .certify import Certificate, certify, cheapest_path, chord_cost
 from .characterize import SolutionSpace
 from .errors import InputError
 from .params import params_dict
@@ -223,11 +223,15 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
         return StageResult("certify", path, {**info.summary, "cached": True}, True, 0.0)
     start = time.perf_counter()
     upper, best_q = best_path_function(run_dir)
-    cert = certify(task.robot, task.path, upper, params, best_q=best_q, progress=progress)
+    cert = certify(task.robot, task.path, upper, params, best_q=best_q, progress=progress,
+                   boundary=task.boundary)
+    seed = cheapest_path(cert, task.robot, task.path)
     elapsed = time.perf_counter() - start
     summary = certificate_summary(cert, params.gap, elapsed)
+    summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
     artifacts.write_artifact(path, prov, params=params_dict(params), summary=summary,
-                             data=_certificate_data(cert), elapsed_s=elapsed)
+                             data=_certificate_data(cert, seed, task.robot.W),
+                             elapsed_s=elapsed)
     return StageResult("certify", path, {**summary, "cached": False}, False, elapsed)
 
 
@@ -236,6 +240,7 @@ def certificate_summary(cert: Certificate, target: float, elapsed: float) -> dic
     comps = cert.tube_components
     return {
         "best_cost": cert.best_cost, "lower_bound": cert.lower_bound, "gap": cert.gap,
+        "boundary": cert.boundary,
         "gap_target": target, "gap_met": bool(cert.gap <= target),
         "tube_contains_only_best": cert.tube_contains_only_best,
         "best_path_in_tube": bool(np.all(cert.best_inside)),
@@ -246,12 +251,14 @@ def certificate_summary(cert: Certificate, target: float, elapsed: float) -> dic
             len(L.cells.cells) for L in cert.layers)),
         "stop_reason": cert.stop_reason,
         "statement": f"no joint path of this task, in any homotopy class, costs less than "
-                     f"{cert.lower_bound:.8g}",
+                     f"{cert.lower_bound:.8g}"
+                     + ("" if cert.boundary == "free" else f" ({cert.boundary} boundary)"),
         "elapsed_s": round(elapsed, 4),
     }
 
 
-def _certificate_data(cert: Certificate) -> dict[str, Any]:
+def _certificate_data(cert: Certificate, seed: tuple[np.ndarray, np.ndarray],
+                      W: np.ndarray) -> dict[str, Any]:
     lv = cert.levels
     tube = {f: np.concatenate([getattr(L.cells.cells, f) for L in cert.layers])
             for f in ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps")}
@@ -285,6 +292,11 @@ def _certificate_data(cert: Certificate) -> dict[str, Any]:
                  "units": "final time grid; per time: tube cells, connected pieces, whether the "
                           "best path lies in the tube, farthest tube point from it (W-norm)"},
         "tube": tube,
+        "cheapest": {"t": seed[0], "q": seed[1], "cost": chord_cost(*seed, W),
+                     "boundary": cert.boundary,
+                     "units": "the cheapest cell path (a seed for deformations, not a bound): "
+                              "final grid times t, joint angles q [rad] on the task, unwrapped; "
+                              "cost = sum of 1/2 dq^T W dq / dt"},
     }
 
 
