@@ -405,6 +405,9 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  best cost        {s['best_cost']:.8g} ({source[s['best_source']]})")
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
                f"class, costs less; ends: {s['boundary']})")
+    if "cheapest_cost" in s:
+        typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (a path along the cells of "
+                   "least bound, discrete cost: a seed, not a bound)")
     typer.echo(f"  gap              {100 * s['gap']:.3f} % (target {100 * s['gap_target']:.2g} "
                f"%: {met}; stopped: {s['stop_reason']})")
     for i, r in enumerate(s["repair"]):

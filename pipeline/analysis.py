@@ -16,7 +16,7 @@ from scipy.interpolate import PPoly
 
 from . import artifacts
 from .baselines import MultiStartResult, grid_dp, multistart, periodic_dp_work
-from .certify import Certificate
+from .certify import Certificate, cheapest_path, chord_cost
 from .characterize import SolutionSpace
 from .errors import InputError
 from .params import params_dict
@@ -280,7 +280,9 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
                               deform_params(task.params["deform"]), progress=progress)
     elapsed = time.perf_counter() - start
     summary = certificate_summary(task, space, rep, elapsed)
-    data = _certificate_data(rep.certificate)
+    seed = cheapest_path(rep.certificate, task.robot, task.path)
+    summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
+    data = _certificate_data(rep.certificate, seed, task.robot.W)
     data["repair"] = _repair_data(rep)
     if rep.best is not None:
         data["best"] = best_path_data(task, space, rep.best, task.params["optimize"].samples)
@@ -348,7 +350,8 @@ def _repair_data(rep: Repaired) -> dict[str, Any]:
                  "task error, whether it became the best path"}
 
 
-def _certificate_data(cert: Certificate) -> dict[str, Any]:
+def _certificate_data(cert: Certificate, seed: tuple[np.ndarray, np.ndarray],
+                      W: np.ndarray) -> dict[str, Any]:
     lv = cert.levels
     tube = {f: np.concatenate([getattr(L.cells.cells, f) for L in cert.layers])
             for f in ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps")}
@@ -382,6 +385,11 @@ def _certificate_data(cert: Certificate) -> dict[str, Any]:
                  "units": "final time grid; per time: tube cells, connected pieces, whether the "
                           "best path lies in the tube, farthest tube point from it (W-norm)"},
         "tube": tube,
+        "cheapest": {"t": seed[0], "q": seed[1], "cost": chord_cost(*seed, W),
+                     "boundary": cert.boundary,
+                     "units": "the cheapest cell path (a seed for deformations, not a bound): "
+                              "final grid times t, joint angles q [rad] on the task, unwrapped; "
+                              "cost = sum of 1/2 dq^T W dq / dt"},
     }
 
 
