@@ -106,9 +106,9 @@ def _random_ik(links: np.ndarray, W: Any, x: np.ndarray, rng: np.random.Generato
     raise RuntimeError("no IK solution found")
 
 
-def generate(family: str, seed: int) -> dict[str, Any]:
+def generate(family: str, seed: int, max_crossings: int = MAX_CROSSINGS) -> dict[str, Any]:
     """The task (as a YAML-ready dict) of ``family`` number ``seed``: redrawn with the next
-    sub-seed until it loads and crosses at most MAX_CROSSINGS coregular circles."""
+    sub-seed until it loads and crosses at most ``max_crossings`` coregular circles."""
     from pipeline.errors import InputError
     from pipeline.structure import analyse
     from pipeline.task import parse_task
@@ -124,7 +124,7 @@ def generate(family: str, seed: int) -> dict[str, Any]:
         except InputError:
             continue
         crossings = sum(1 for c in st.crossings if c.direction != 0)
-        if crossings <= MAX_CROSSINGS:
+        if crossings <= max_crossings:
             raw["description"] = f"generated: {family} seed {seed} (sub-seed {sub}), " \
                                  f"{crossings} crossings"
             return raw
@@ -172,7 +172,7 @@ class Outcome:
     crossings: int = 0
     classes: int = 0
     boundary: str = "free"
-    verdict: str = "error"  # optimal | repaired | gave-up | beaten | wrong | error
+    verdict: str = "error"  # optimal | repaired | within-gap | gave-up | beaten | wrong | error
     reason: str = ""
     best_cost: float = math.nan
     lower_bound: float = math.nan
@@ -187,7 +187,8 @@ class Outcome:
 
 TASK_TOL = 1e-6  # largest |x(t) − f(q(t))| of the best path on a dense mesh
 BC_TOL = 1e-7  # largest end-condition error (rad; velocity: relative)
-COST_TOL = 1e-7  # relative: a multi-start path cheaper than this beats bb
+COST_TOL = 2e-6  # relative: both paths are node-doubled to 1e-6; a multi-start path
+# cheaper by more than that beats bb
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -207,7 +208,8 @@ def boundary_error(task, q: np.ndarray, qdot: np.ndarray) -> float:
     return 0.0
 
 
-def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20) -> Outcome:
+def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
+            max_crossings: int = MAX_CROSSINGS) -> Outcome:
     """Generate, run ``bb run`` (serial, with the certificate) and a ``starts``-start
     multi-start, and judge the result."""
     import yaml
@@ -217,7 +219,7 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20) -> Outco
     out = Outcome(family, seed)
     t0 = time.perf_counter()
     try:
-        raw = generate(family, seed)
+        raw = generate(family, seed, max_crossings)
         out.boundary = raw.get("boundary", "free") if isinstance(raw.get("boundary"), str) \
             else "fixed"
         rd = Path(workdir) / f"{family}-{seed}"
@@ -240,9 +242,8 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20) -> Outco
             out.task_error = float(np.linalg.norm(p["x"] - task.path.x(p["t"]), axis=1).max())
             out.boundary_error = boundary_error(task, p["q"], p["qdot"])
         try:
-            ms = analysis.run_multistart(task, rd, starts, jobs=1, executor="serial").summary
-            out.multistart_best = (math.inf if ms["best_cost"] is None
-                                   else float(ms["best_cost"]))
+            analysis.run_multistart(task, rd, starts, jobs=1, executor="serial")
+            out.multistart_best = polished_multistart_best(task, rd, starts)
         except Exception as exc:  # a refusal is information, not a failure of bb
             out.problems.append(f"multistart: {exc}")
         _judge(out, cert)
@@ -252,6 +253,33 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20) -> Outco
         out.problems.append(traceback.format_exc(limit=4))
     out.seconds = round(time.perf_counter() - t0, 2)
     return out
+
+
+def polished_multistart_best(task, rd: Path, starts: int) -> float:
+    """The multi-start's cheapest optimum, deformed again with Step 3's node-doubling check
+    (multi-start optima are not node-doubled, and a spline on too few nodes cuts corners:
+    up to ~1e-4 cheaper than the converged path), so it compares with bb's polished best."""
+    from pipeline import artifacts, stages
+    from pipeline.deform import Problem
+    from pipeline.optimize import deform_and_measure
+    from pipeline.segments import deform_params
+
+    _, data = artifacts.read_data(rd / f"multistart-{starts}.h5", "multistart")
+    opt = data["optima"]
+    ok = [i for i in range(len(opt["cost"])) if opt["task_error"][i] <= 1e-9]
+    if not ok:
+        return math.inf
+    i = min(ok, key=lambda j: opt["cost"][j])
+    a, n = int(opt["offset"][i]), int(opt["length"][i])
+    t, q = np.asarray(opt["t"][a:a + n]), np.asarray(opt["q"][a:a + n])
+    space = stages.load_solution_space(task, rd)
+    params = deform_params(task.params["deform"])
+    d = deform_and_measure(task, space, [(("check",), Problem(t, q, {}, task.boundary.kind),
+                                          float(opt["cost"][i]),
+                                          list(range(len(space.structure.subtasks))))],
+                           params)[0]
+    polished = d.cost if d.task_error <= params.task_tol else math.inf
+    return float(polished if math.isfinite(polished) else opt["cost"][i])
 
 
 def _judge(out: Outcome, cert: dict) -> None:
@@ -269,9 +297,14 @@ def _judge(out: Outcome, cert: dict) -> None:
             f"bound ({out.lower_bound:.8g})")
         return
     if out.multistart_best < out.best_cost * (1 - COST_TOL):
-        out.verdict, out.reason = "beaten", (
-            f"multi-start {out.multistart_best:.8g} < bb {out.best_cost:.8g}"
-            + (" (within the certified gap)" if cert["certified"] else ""))
+        # bb's path is not the best known; if certified, its claim (within the gap of the
+        # optimum) still holds, since the cheaper path is above the certified bound
+        excess = out.best_cost / out.multistart_best - 1
+        out.verdict = "within-gap" if cert["certified"] else "beaten"
+        out.reason = (f"multi-start {out.multistart_best:.8g} < bb {out.best_cost:.8g} "
+                      f"(bb {100 * excess:.2g} % above it"
+                      + (f", inside the certified gap {100 * out.gap:.3g} %)"
+                         if cert["certified"] else ", not certified)"))
         return
     if not feasible:
         out.verdict, out.reason = "gave-up", cert["statement"]

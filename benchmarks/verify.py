@@ -23,7 +23,8 @@ from pathlib import Path
 from .campaign import FAMILIES, Outcome, as_row, run_one
 
 ROOT = Path(__file__).resolve().parents[1]
-VERDICTS = ("optimal", "repaired", "gave-up", "beaten", "wrong", "error")
+VERDICTS = ("optimal", "repaired", "within-gap", "gave-up", "beaten", "wrong", "error")
+CERTIFIED = ("optimal", "repaired", "within-gap")  # bb's certified claim holds
 
 
 def _one_in_subprocess(family: str, seed: int, starts: int, timeout: float) -> dict:
@@ -46,20 +47,28 @@ def table(rows: list[dict]) -> str:
     by = defaultdict(Counter)
     for r in rows:
         by[r["family"]][r["verdict"]] += 1
-    head = "| family | tasks | " + " | ".join(VERDICTS) + " |"
-    lines = [head, "|" + "---|" * (len(VERDICTS) + 2)]
+    head = "| family | tasks | certified within the gap | " + " | ".join(VERDICTS) + " |"
+    lines = [head, "|" + "---|" * (len(VERDICTS) + 3)]
     for f in FAMILIES:
         if by[f]:
             lines.append(f"| {f} | {sum(by[f].values())} | "
+                         f"{sum(by[f][v] for v in CERTIFIED)} | "
                          + " | ".join(str(by[f][v]) for v in VERDICTS) + " |")
     total = Counter(r["verdict"] for r in rows)
-    lines.append(f"| **all** | {len(rows)} | " + " | ".join(str(total[v]) for v in VERDICTS)
-                 + " |")
+    lines.append(f"| **all** | {len(rows)} | {sum(total[v] for v in CERTIFIED)} | "
+                 + " | ".join(str(total[v]) for v in VERDICTS) + " |")
     notes = [f"- `{r['family']}` seed {r['seed']} ({r['crossings']} crossings, "
              f"{r['boundary']}): **{r['verdict']}**: {r['reason']}"
              for r in rows if r["verdict"] not in ("optimal", "repaired")]
-    return "\n".join(lines) + ("\n\nNot certified optimal:\n" + "\n".join(notes) if notes
-                               else "")
+    legend = ("\n\nVerdicts: *optimal* certified, nothing cheaper found; *repaired* certified "
+              "after certificate-guided repair found a cheaper path than Step 5; *within-gap* "
+              "certified, a polished multi-start path is cheaper than bb's but above the "
+              "certified bound (the claim holds, bb's path is not the best known); *gave-up* "
+              "not certified, said so; *beaten* not certified and a multi-start path is "
+              "cheaper; *wrong* certified but contradicted (a path below the bound, or the best "
+              "path off the task or its boundary condition); *error* a crash or a time-out.")
+    return "\n".join(lines) + legend + ("\n\nAll but optimal and repaired:\n"
+                                        + "\n".join(notes) if notes else "")
 
 
 def main(argv: list[str] | None = None) -> int:

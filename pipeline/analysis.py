@@ -275,6 +275,10 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
         return StageResult("certify", path, {**info.summary, "cached": True}, True, 0.0)
     start = time.perf_counter()
     upper, best_q = best_path_function(run_dir)
+    if not np.isfinite(upper):
+        raise InputError("optimize", "Step 5 found no complete path that meets the task and "
+                         "its boundary condition, so there is nothing to certify (bb optimize "
+                         "--json lists why under unbuildable_reasons)")
     space = load_solution_space(task, run_dir)
     rep = certify_with_repair(task, space, upper, best_q, params,
                               deform_params(task.params["deform"]), progress=progress)

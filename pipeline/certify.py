@@ -757,9 +757,22 @@ def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: 
     return out
 
 
+def _stalled(reports: list[LevelReport], upper: float, params: CertifyParams) -> bool:
+    """The last space level closed less than ``params.stall_gain`` of the gap before it
+    while the gap is still above ``params.stall_gap``: a bound converging to a value well
+    below the best cost, the mark of a cheaper basin (worth a repair) rather than of slack."""
+    if len(reports) < 3 or reports[-1].kind != "space" or not np.isfinite(upper) \
+            or reports[-2].certified <= 0:
+        return False  # the first levels only start the bound off
+    before, now = reports[-2].certified, reports[-1].certified
+    gap = (upper - now) / upper
+    return bool(gap > params.stall_gap and now - before < params.stall_gain * (upper - before))
+
+
 def certify(robot, path, upper: float, params: CertifyParams, *,
             best_q: Callable[[np.ndarray], np.ndarray] | None = None,
-            progress: Progress | None = None, boundary=None) -> Certificate:
+            progress: Progress | None = None, boundary=None,
+            stop_on_stall: bool = False) -> Certificate:
     """Certified lower bound on ``min G`` over all joint paths of the task.
 
     ``upper`` is the best known cost (a path achieving it exists); cells that no path cheaper
@@ -810,6 +823,9 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
             stop = "gap"
             break
         if level + 1 >= params.max_levels:
+            break
+        if stop_on_stall and _stalled(reports, upper, params):
+            stop = "stalled"
             break
         # the last level's cost: its refinement and its dynamic program
         level_s = reports[-1].elapsed_s - (reports[-2].elapsed_s if len(reports) > 1 else 0.0)

@@ -122,8 +122,12 @@ def crossing_change(label: str) -> int:
 
 
 def _endpoint_samples(task: Task, space: SolutionSpace, samples, k: int, u: int, v: int):
-    q_start = samples[(k, u)][1]
-    q_end = samples[(k + 1, v)][1]
+    """Configurations to plan sub-task k from (bb-node u) and to (v), the fixed ends where
+    they apply; empty where a node has none (Step 4 joins only from kept segments' ends, and
+    with fixed ends some bb-nodes are reached by no kept class)."""
+    none = np.zeros((0, 3))
+    q_start = samples[(k, u)][1] if (k, u) in samples else none
+    q_end = samples[(k + 1, v)][1] if (k + 1, v) in samples else none
     if task.boundary.kind == "fixed":
         if k == 0:
             q_start = np.array([task.boundary.start])

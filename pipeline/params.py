@@ -158,6 +158,12 @@ class CertifyParams:
     repair_rounds: int = 4
     """While the gap is above ``gap``: how many times at most the certificate's cheapest cell
     path is deformed, and the task certified again if that found a cheaper path (0: never)."""
+    stall_gap: float = 0.02
+    """With repair rounds left, a certificate stops early ("stalled") when its gap is above
+    this and its last space level closed less than ``stall_gain`` of the gap: the bound is
+    converging below the best cost, so a cheaper path is likely; repair comes first."""
+    stall_gain: float = 0.25
+    """See ``stall_gap``."""
     steps: int = 32
     """Time steps of the first level's grid (uniform in t)."""
     max_steps: int = 4096

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .certify import Certificate, certify, cheapest_path
+from .certify import Certificate, certify, cheapest_path, chord_cost
 from .characterize import SolutionSpace
 from .deform import DeformParams, Problem
 from .optimize import Deformed, deform_and_measure
@@ -76,8 +76,8 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     """Certify; while the gap is above ``params.gap`` and rounds remain, deform the
     certificate's cheapest cell path and certify again if it beat the best known cost.
 
-    ``upper`` and ``best_q`` describe Step 5's best path (``inf`` and None when it found
-    none: the first certificate then bounds without pruning and its seed gives a first path).
+    ``upper`` and ``best_q`` describe Step 5's best path (finite: the certificate's first
+    time grid is sized so that no jump to a far 2π image can beat it).
     """
     say = progress or (lambda _m: None)
     start = time.perf_counter()
@@ -85,40 +85,48 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     best: Deformed | None = None
     rounds: list[RepairRound] = []
     fine = replace(deform, max_nodes=max(deform.max_nodes, 400 * len(space.structure.subtasks)))
+    # while repairs are left, a certificate whose bound stalls well below the best cost stops
+    # early and repair goes first; once repair has nothing more to offer (no rounds left, or
+    # a seed that found nothing cheaper), one certificate runs to its full budget
+    early = params.repair_rounds > 0
+    repairs = 0
     while True:
         t0 = time.perf_counter()
         cert = certify(robot, path, upper, params, best_q=best_q, progress=say,
-                       boundary=task.boundary)
+                       boundary=task.boundary, stop_on_stall=early)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)
         rounds.append(rnd)
         if cert.gap <= params.gap:
             rnd.reason = "gap closed"
             break
-        if len(rounds) > params.repair_rounds:
-            rnd.reason = f"gap open after {params.repair_rounds} repair rounds"
+        if not early and len(rounds) > 1:
+            rnd.reason = rounds[-2].reason or "gap open"
             break
+        if repairs >= params.repair_rounds:
+            if early:
+                early = False
+                rnd.reason = f"gap open after {repairs} repair rounds"
+                continue
+            rnd.reason = f"gap open ({params.repair_rounds} repair rounds allowed)"
+            break
+        repairs += 1
         t, q = cheapest_path(cert, robot, path)
-        W = robot.W
-        dq = np.diff(q, axis=0)
-        rnd.seed_cost = float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, W, dq)
-                                     / np.diff(t)))
-        say(f"repair {len(rounds)}: gap {100 * cert.gap:.3f} %, deforming the certificate's "
+        rnd.seed_cost = chord_cost(t, q, robot.W)
+        say(f"repair {repairs}: gap {100 * cert.gap:.3f} %, deforming the certificate's "
             f"cheapest cell path (discrete cost {rnd.seed_cost:.6g})")
-        key = ("repair", len(rounds))
+        key = ("repair", repairs)
         d = deform_and_measure(task, space, [(key, _seed_problem(task, t, q), rnd.seed_cost,
                                               list(range(len(space.structure.subtasks))))],
                                fine)[0]
         rnd.deformed_cost, rnd.task_error, rnd.measured = d.cost, d.task_error, d.measured
         ok = d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)
-        if not ok:
-            rnd.reason = "the deformed seed did not converge on the task"
-            break
-        if not d.cost < upper * (1 - 1e-9):
-            rnd.reason = ("the seed settled in a basin no cheaper than the best path: the "
-                          "open gap is the bound's own slack")
-            break
-        rnd.improved = True
-        best, upper = d, d.cost
-        best_q = d.spline()
-        say(f"repair {len(rounds)}: new best path {d.cost:.8g}")
+        if ok and d.cost < upper * (1 - 1e-9):
+            rnd.improved = True
+            best, upper, best_q = d, d.cost, d.spline()
+            say(f"repair {repairs}: new best path {d.cost:.8g}")
+            continue
+        rnd.reason = ("the cheapest cell path, deformed, did not converge on the task" if not ok
+                      else "the cheapest cell path settled in a basin no cheaper than the "
+                      "best path: the open gap is the bound's own slack")
+        early = False  # certify again, to the full budget
     return Repaired(cert, best, params.gap, rounds, time.perf_counter() - start)

@@ -829,7 +829,7 @@ def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
 
 
 def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
-    robot, p = task.robot, task.params["optimize"]
+    p = task.params["optimize"]
     K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
     out: dict[str, Any] = {}
     complete = res.complete()

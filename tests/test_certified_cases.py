@@ -1,0 +1,113 @@
+"""The five cases of issue #8 (a wrong optimum called certain, fixed ends ignored, periodic
+ends crashing, a one-class task crashing, baselines silently solving the free problem), run
+end to end as a user would: the right optimum, certified, or a clear refusal."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from bbcli.app import app
+from pipeline import analysis, stages
+from pipeline.selfmotion import wrap
+
+LOOP = [[0.57, 0.1], [0.5349, 0.1849], [0.45, 0.22], [0.3651, 0.1849], [0.33, 0.1],
+        [0.3651, 0.0151], [0.45, -0.02], [0.5349, 0.0151], [0.57, 0.1]]
+TASK2 = [[0.62, -0.10], [0.42, 0.10], [0.25, 0.32], [0.05, 0.60]]
+FIXED_ENDS = {"type": "fixed",
+              "start": [0.7493717360141501, -1.0731096613430406, -1.2052879200378863],
+              "end": [1.4021615241872083, -0.6751719266977693, -3.8090456843517466]}
+
+
+def _run(tmp_path: Path, raw: dict) -> tuple[dict, dict, dict, object]:
+    """``bb run`` (serial) with the certificate: the optimize and certificate summaries, the
+    best path sampled and the task."""
+    f = tmp_path / f"{raw['name']}.yaml"
+    f.write_text(yaml.safe_dump(raw))
+    task, rd = stages.resolve_target(f, tmp_path / raw["name"])
+    for fn in stages.IMPLEMENTED.values():
+        opt = fn(task, rd, jobs=1, executor="serial").summary
+    cert = analysis.run_certify(task, rd).summary
+    return opt, cert, analysis.ranked_path(task, rd, 1, 4001), task
+
+
+@pytest.mark.slow
+def test_closed_path_free_ends_finds_the_class_step5_pruned(tmp_path):
+    """Step 5's block bound pruned class [1, 1, 1] (0.436568, found by a 50-start
+    multi-start); the certificate's gap exposes it and repair finds it."""
+    raw = {"name": "loop", "robot": "paper-3r",
+           "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "free"}
+    opt, cert, best, _ = _run(tmp_path, raw)
+    assert cert["certified"] and cert["statement"].startswith("certified: ")
+    assert best["cost"] == pytest.approx(0.436568, abs=2e-6)
+    assert cert["best_cost"] == best["cost"] <= opt["best_cost"]
+    assert cert["best_class_numbers"] == [1, 1, 1]
+    assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+
+
+@pytest.mark.slow
+def test_fixed_ends_are_met_and_the_optimum_is_the_free_one(tmp_path):
+    """The free optimum's own ends as fixed ends: the fixed optimum is the free one."""
+    raw = {"name": "fixed2", "robot": "paper-3r", "path": {"waypoints": TASK2},
+           "boundary": FIXED_ENDS, "seed": 2}
+    _, cert, best, _ = _run(tmp_path, raw)
+    assert cert["certified"] and cert["boundary"] == "fixed"
+    assert best["cost"] == pytest.approx(0.494458, abs=2e-6)
+    assert np.abs(wrap(best["q"][0] - FIXED_ENDS["start"])).max() < 1e-9
+    assert np.abs(wrap(best["q"][-1] - FIXED_ENDS["end"])).max() < 1e-9
+
+
+@pytest.mark.slow
+def test_periodic_closed_path_crossing_coregular_circles(tmp_path):
+    raw = {"name": "loopper", "robot": "paper-3r",
+           "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "periodic"}
+    opt, cert, best, task = _run(tmp_path, raw)
+    assert cert["certified"] and cert["boundary"] == "periodic"
+    assert cert["best_cost"] <= opt["best_cost"]
+    q, v = best["q"], best["qdot"]
+    assert np.abs(wrap(q[-1] - q[0])).max() < 1e-9
+    assert np.abs(v[-1] - v[0]).max() < 1e-6 * np.abs(v).max()
+    assert np.abs(best["x"] - task.path.x(best["t"])).max() < 1e-6
+    # periodic is a restriction of free: its certified bound is at least the free optimum's
+    # lower bound, and its best path costs at least the free best (0.436568)
+    assert best["cost"] >= 0.436568 * (1 - 0.005)
+
+
+@pytest.mark.slow
+def test_one_class_task_runs_end_to_end(tmp_path):
+    res = CliRunner().invoke(app, ["run", "--json", "--jobs", "1", "--run-dir",
+                                   str(tmp_path / "one"), str(_write(tmp_path, {
+                                       "name": "one", "robot": "paper-3r",
+                                       "path": {"waypoints": [[0.62, 0.05], [0.55, 0.15],
+                                                              [0.58, 0.25]]}}))])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["homotopy_classes"] == 1 and out["certified"] is True
+
+
+def _write(tmp_path: Path, raw: dict) -> Path:
+    f = tmp_path / f"{raw['name']}.yaml"
+    f.write_text(yaml.safe_dump(raw))
+    return f
+
+
+def test_baselines_and_certificate_honour_or_refuse_the_boundary(tmp_path):
+    """dp with fixed ends starts and ends on the given states; a periodic dp too large to
+    run is refused in one line with exit 2 (never the free problem without a word)."""
+    f = _write(tmp_path, {"name": "loopdp", "robot": "paper-3r",
+                          "path": {"waypoints": LOOP, "spline": "periodic"},
+                          "boundary": "periodic"})
+    res = CliRunner().invoke(app, ["dp", str(f), "--run-dir", str(tmp_path / "p"),
+                                   "--steps", "200", "--phi", "1440"])
+    assert res.exit_code == 2 and res.output.startswith("error: ")
+    assert len(res.output.strip().splitlines()) == 1
+    assert not list((tmp_path / "p").glob("dp-*.h5"))
+    ok = CliRunner().invoke(app, ["dp", str(f), "--run-dir", str(tmp_path / "p"),
+                                  "--steps", "20", "--phi", "36", "--json"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["boundary"] == "periodic"
