@@ -94,6 +94,9 @@ class RefinedNetwork:
     attempts: int = 0
     velocity_tol: float = 0.1
     notes: list[str] = field(default_factory=list)
+    # Step 3's distinct optima of every class of every sub-task, cheapest first (the kept
+    # segments are the first ones of their parity); Step 5 starts block classes from them too
+    optima: dict[tuple[int, int], list[KeptSegment]] = field(default_factory=dict)
 
     def is_kept(self, k: int) -> bool:
         return k % 2 == self.parity
@@ -127,6 +130,17 @@ class RefinedNetwork:
                 piece = (piece[0], piece[1] + shift, piece[2])
             out.append(piece)
         return out
+
+
+def all_optima(segments: list[dict]) -> dict[tuple[int, int], list[KeptSegment]]:
+    """Step 3's distinct optima (dicts) of every sub-task class, cheapest first (stable: equal
+    costs keep Step 3's order)."""
+    out: dict[tuple[int, int], list[KeptSegment]] = {}
+    for g in segments:
+        out.setdefault((g["subtask"], g["edge"]), []).append(
+            KeptSegment(g["subtask"], g["edge"], g["start_node"], g["end_node"], g["cost"],
+                        np.asarray(g["t"]), np.asarray(g["q"])))
+    return {key: sorted(v, key=lambda s: s.cost) for key, v in sorted(out.items())}
 
 
 def best_segments(segments: list[dict], best: dict[tuple[int, int], float],
@@ -197,7 +211,8 @@ def refine_network(task: Task, space: SolutionSpace, segments: list[dict],
     K = len(space.structure.subtasks)
     parity, need = choose_parity(space, params.parity)
     kept = best_segments(segments, best, parity)
-    net = RefinedNetwork(parity, kept, {}, need, velocity_tol=params.velocity_tol)
+    net = RefinedNetwork(parity, kept, {}, need, velocity_tol=params.velocity_tol,
+                         optima=all_optima(segments))
     joined = [j for j in range(K) if j % 2 != parity]
     if not joined:
         return net

@@ -28,7 +28,14 @@ from .executors import make_executor
 from .initial_paths import plan_network
 from .optimize import Deformed, OptimizeResult, optimize
 from .params import params_dict
-from .refine import Join, RefinedNetwork, best_segments, joined_classes, refine_network
+from .refine import (
+    Join,
+    RefinedNetwork,
+    all_optima,
+    best_segments,
+    joined_classes,
+    refine_network,
+)
 from .segments import PathRecord, SegmentSet, deform_params, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
@@ -639,7 +646,7 @@ def load_refined(task: Task, space: SolutionSpace, run_dir: Path) -> RefinedNetw
     s = info.summary
     return RefinedNetwork(parity, kept, joins, {0: s["joins_needed"]["even"],
                                                 1: s["joins_needed"]["odd"]},
-                          s["planned_paths"], s["velocity_tol"])
+                          s["planned_paths"], s["velocity_tol"], optima=all_optima(segments))
 
 
 # -- Step 5 ------------------------------------------------------------------------------------
@@ -829,7 +836,7 @@ def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
 
 
 def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
-    robot, p = task.robot, task.params["optimize"]
+    p = task.params["optimize"]
     K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
     out: dict[str, Any] = {}
     complete = res.complete()
