@@ -3,9 +3,13 @@
 1. The cheapest refined route of Step 4 is deformed into a locally optimal complete path; its
    cost is the first upper bound UB.  Classes whose sub-task bound (sum of the sub-task
    homotopy optimal costs, Step 3) is at most UB are the paper's *promising* classes.
-2. Tighter bounds (:mod:`pipeline.bounds`): every pair class (e_k, e_{k+1}) of a partition of
-   the sub-tasks into pairs that lies on some promising route is deformed with free ends;
-   its cost replaces the two sub-task bounds where it is higher.
+2. Tighter bounds (:mod:`pipeline.bounds`): every block class (e_k, …) of a partition of the
+   sub-tasks into blocks of 2, then 4 and 8, that lies on some route still within UB is
+   deformed with free ends; its cost replaces the sum of its halves' bounds where it is
+   higher.  A class with several local optima can land in a costlier one, so where that
+   first optimum raised the bound enough to prune, the class is deformed again from other
+   initial paths (``block_starts``, :func:`block_alternatives`) and its bound is the least
+   optimum found; classes whose optima disagree are reported.
 3. Classes are enumerated lazily in increasing bound and deformed in fixed-size batches; UB
    drops as better paths appear, and the search stops when the next bound exceeds UB.  No
    class whose bound is below the best cost found is left undeformed, so the best path is the
@@ -37,7 +41,16 @@ import networkx as nx
 import numpy as np
 
 from . import bounds, roadmap
-from .boundary import Unpinnable, blend_windows, containing_sets, pin_fixed, pin_periodic
+from .boundary import (
+    BLEND,
+    Unpinnable,
+    blend_windows,
+    blended_moves,
+    containing_sets,
+    end_moves,
+    pin_fixed,
+    pin_periodic,
+)
 from .characterize import SolutionSpace
 from .classify import classify
 from .deform import (
@@ -52,11 +65,12 @@ from .deform import (
 from .executors import Executor, SerialExecutor
 from .jointpath import piecewise_cost
 from .params import OptimizeParams
-from .refine import RefinedNetwork, piece_cost, route_dp, subtask_edges
+from .refine import TWO_PI, RefinedNetwork, piece_cost, route_dp, subtask_edges
+from .selfmotion import nearest_on, newton_project
 from .task import Task
 
 Progress = Callable[[str], None]
-Key = tuple  # ("class", e_0, …, e_{K−1}) or ("pair", k, e_k, e_{k+1})
+Key = tuple  # ("class", e_0, …, e_{K−1}), ("block", start, k, e_k, …) or ("polish", e_0, …)
 
 
 @dataclass
@@ -113,6 +127,23 @@ class OptimizeResult:
     resumed: int = 0  # deformations taken from an interrupted run's checkpoint
     feasible_classes: int | None = None  # fixed ends: classes that can meet them (else None)
     unbuildable_reasons: dict[tuple[int, ...], str] = field(default_factory=dict)
+    # every valid optimum found in a block class with an optimum of its own: (key of the
+    # deformation, cost), its own starts first (see block_minima); bound = the least
+    block_optima: dict[tuple[int, ...], list[tuple[Key, float]]] = field(default_factory=dict)
+
+    def blocks_with_several_optima(self, rel_tol: float = 1e-6
+                                   ) -> list[tuple[float, tuple[int, ...], list[float]]]:
+        """Block classes whose optima disagree by more than ``rel_tol`` (relative to the
+        least): (relative spread, block class, costs), widest first.  Their bound is the
+        least; a single start could have landed in the costlier basin."""
+        out = []
+        for bk, found in self.block_optima.items():
+            costs = [c for _, c in found]
+            lo, hi = min(costs), max(costs)
+            spread = (hi - lo) / max(abs(lo), 1e-300)
+            if spread > rel_tol:
+                out.append((spread, bk, costs))
+        return sorted(out, key=lambda e: (-e[0], e[1]))
 
     def complete(self) -> list[Deformed]:
         """Deformed complete paths (polished where polished), cheapest first."""
@@ -129,18 +160,35 @@ def _nodes_of(space: SolutionSpace) -> list[dict[int, tuple[int, int]]]:
 
 
 def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], route: list[int],
-             p: OptimizeParams, bc: str) -> Problem:
+             p: OptimizeParams, bc: str, pin: bool = False) -> Problem:
     """Nodes (eq. 12) over the given sub-task pieces, with bifurcation-branch constraints at
-    every interior coregular instant (the bb-node the class passes there)."""
+    every interior coregular instant (the bb-node the class passes there).
+
+    Pieces that do not meet (Step 3 optima of neighbouring sub-tasks) are joined with
+    ``pin``: each piece's first node moves along its coregular branch onto the previous
+    piece's last node, the piece's nodes in the first half of its sub-task following by a
+    smoothly decaying share (:func:`~pipeline.boundary.blended_moves`); raises
+    :class:`~pipeline.boundary.Unpinnable` when a node is not on its branch."""
     subs = space.structure.subtasks
     nodes = _nodes_of(space)
-    W = task.robot.W
+    robot = task.robot
+    W = robot.W
     ts, qs, branches = [], [], {}
     n = 0
     for i, (k, (t, q, v)) in enumerate(zip(ks, pieces, strict=True)):
         s = subs[k]
         tk, qk = initial_nodes(t, q, v, W, s.t0, s.t1, density=p.nodes_per_unit_time,
                                min_nodes=p.min_nodes, max_step=p.max_node_step)
+        if pin and i > 0:
+            qk, _ = newton_project(robot, task.path.x(tk), qk)
+            prev = qs[-1][-1]
+            qk = qk + TWO_PI * np.round((prev - qk[0]) / TWO_PI)
+            branch = space.nodes[(k, nodes[k][route[i]][0])]
+            moves = end_moves(robot, branch, qk[0], prev)[:1]
+            ((idx, new),) = blended_moves(robot, task.path, tk, qk, 0, branch, moves,
+                                          BLEND * (s.t1 - s.t0))
+            qk = qk.copy()
+            qk[idx] = new
         if i > 0:
             tk, qk = tk[1:], qk[1:]
         if k > 0:  # the coregular instant at the start of sub-task k
@@ -257,6 +305,19 @@ def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: 
     A joined sub-task's path depends on its neighbours' classes; outside the block the
     cheapest available neighbours are taken (any path of the block class is a valid start).
     """
+    options = _neighbour_options(space, net, block, numbers)
+    if not options:
+        return None
+    c, a, b = options[0]
+    pieces = net.block_pieces(list(block), [a, *numbers, b])
+    assert pieces is not None  # every piece of the chosen option has a finite cost
+    return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
+
+
+def _neighbour_options(space: SolutionSpace, net: RefinedNetwork, block: tuple[int, ...],
+                       numbers: tuple[int, ...]) -> list[tuple[float, int, int]]:
+    """(refined pieces' cost, a, b) of every neighbour option of a block class with a
+    refined path, cheapest first (``block_problem`` takes the first)."""
     K = len(space.structure.subtasks)
     cost = piece_cost(net)
     nodes = _nodes_of(space)
@@ -271,13 +332,102 @@ def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: 
         return sum(cost(k, full[i], full[i + 1], full[i + 2]) for i, k in enumerate(block))
 
     options = [(total(a, b), a, b) for a in before for b in after]
-    options = [o for o in options if np.isfinite(o[0])]
-    if not options:
-        return None
-    c, a, b = min(options)
-    pieces = net.block_pieces(list(block), [a, *numbers, b])
-    assert pieces is not None  # every piece of the chosen option has a finite cost
-    return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
+    return sorted(o for o in options if np.isfinite(o[0]))
+
+
+def cheapest_rank_vectors(costs: list[list[float]], n: int) -> list[tuple[int, ...]]:
+    """The ``n`` cheapest choices of one optimum per sub-task (rank vectors; ``costs[i]`` the
+    costs of sub-task i's optima, cheapest first) other than the all-best one, in increasing
+    total cost (ties by rank vector); best-first, so the product is never listed."""
+    import heapq
+
+    if not costs or any(not c for c in costs):
+        return []
+    zero = (0,) * len(costs)
+    heap = [(sum(c[0] for c in costs), zero)]
+    seen = {zero}
+    out: list[tuple[int, ...]] = []
+    while heap and len(out) < n:
+        total, r = heapq.heappop(heap)
+        if r != zero:
+            out.append(r)
+        for i in range(len(r)):
+            if r[i] + 1 < len(costs[i]):
+                nxt = r[:i] + (r[i] + 1,) + r[i + 1:]
+                if nxt not in seen:
+                    seen.add(nxt)
+                    heapq.heappush(heap, (total - costs[i][r[i]] + costs[i][r[i] + 1], nxt))
+    return out
+
+
+CHAIN_ARC = 1.0
+"""Largest move (arc length along the coregular branch, W-norm) of a chain's joint: Step 3
+optima that end and start further apart on the branch are not chained (a long move of the
+joint's neighbours along their own self-motions, which near a bifurcation point are not the
+branch's, makes a poor start, and it tends to cross into another class)."""
+CHAIN_CANDIDATES = 64
+"""Combinations of Step 3 optima examined per block class for chains."""
+
+
+def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
+                       block: tuple[int, ...], numbers: tuple[int, ...], p: OptimizeParams,
+                       n: int) -> list[tuple[Problem, float]]:
+    """Up to ``n`` further initial paths of a block class, besides :func:`block_problem`'s,
+    in a fixed order (free ends; each with its initial cost):
+
+    1. chains of Step 3's distinct optima of the block's sub-tasks (one optimum each, the
+       next one's start pinned onto the previous one's end, see :func:`_problem`), only
+       where each joint moves at most ``CHAIN_ARC`` along its branch — the cheapest
+       combinations other than the all-best one first (the refined network already starts
+       from the best segments; a sub-task's other optima lie in other regions of its class,
+       Section 3.3), then the all-best one;
+    2. the refined pieces with the second, third, … cheapest neighbour option (a, b).
+    """
+    if n <= 0:
+        return []
+    robot = task.robot
+    nodes = _nodes_of(space)
+    out: list[tuple[Problem, float]] = []
+    lists = [net.optima.get((k, e), []) for k, e in zip(block, numbers, strict=True)]
+    ranks = cheapest_rank_vectors([[g.cost for g in lst] for lst in lists], CHAIN_CANDIDATES)
+    if all(lists):
+        ranks.append((0,) * len(block))
+    psi: dict[tuple[int, int, str], float] = {}  # (position in block, rank, end) -> ψ
+
+    def at(i: int, r: int, end: str) -> float:
+        if (i, r, end) not in psi:
+            k = block[i]
+            branch = space.nodes[(k, nodes[k][numbers[i]][0])] if end == "start" else \
+                space.nodes[(k + 1, nodes[k][numbers[i]][1])]
+            q = lists[i][r].q[0] if end == "start" else lists[i][r].q[-1]
+            psi[(i, r, end)] = nearest_on(robot, branch, q)[0]
+        return psi[(i, r, end)]
+
+    for r in ranks:
+        if len(out) >= n:
+            return out
+        if any(abs(at(i, r[i], "start") - at(i - 1, r[i - 1], "end")) > CHAIN_ARC
+               for i in range(1, len(block))):
+            continue
+        pieces: list = []
+        for lst, i in zip(lists, r, strict=True):
+            piece = lst[i].hermite_data()
+            if pieces:
+                shift = TWO_PI * np.round((pieces[-1][1][-1] - piece[1][0]) / TWO_PI)
+                piece = (piece[0], piece[1] + shift, piece[2])
+            pieces.append(piece)
+        try:
+            pr = _problem(task, space, pieces, list(block), list(numbers), p, "free", pin=True)
+        except Unpinnable:
+            continue
+        out.append((pr, piecewise_cost(node_spline(pr.t, pr.q).derivative(), pr.t, robot.W)))
+    for c, a, b in _neighbour_options(space, net, block, numbers)[1:]:
+        if len(out) >= n:
+            break
+        pieces = net.block_pieces(list(block), [a, *numbers, b])
+        assert pieces is not None
+        out.append((_problem(task, space, pieces, list(block), list(numbers), p, "free"), c))
+    return out
 
 
 # -- deforming in batches ------------------------------------------------------------------
@@ -384,12 +534,15 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     # bounded by the larger of its deformed optimum and the sum of its level L−1 halves.
     block_opt: dict[tuple[int, ...], float] = {}  # (first sub-task, *edge numbers) -> cost
 
+    def halves(level: int, block: tuple[int, ...], numbers: tuple[int, ...]) -> float:
+        half = 2 ** (level - 1)
+        return sum(bound(level - 1, block[i:i + half], numbers[i:i + half])
+                   for i in range(0, len(block), half))
+
     def bound(level: int, block: tuple[int, ...], numbers: tuple[int, ...]) -> float:
         if level == 0 or len(block) == 1:
             return sum(best[(k, e)] for k, e in zip(block, numbers, strict=True))
-        half = 2 ** (level - 1)
-        parts = sum(bound(level - 1, block[i:i + half], numbers[i:i + half])
-                    for i in range(0, len(block), half))
+        parts = halves(level, block, numbers)
         return max(parts, block_opt.get((block[0], *numbers), parts))
 
     D_sub = bounds.block_graph(G, bounds.block_partition(K, 1), lambda b, n: bound(0, b, n))
@@ -421,7 +574,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
         blocks = bounds.block_partition(K, size)
         D_prev = bounds.block_graph(G, blocks, lambda b, n, L=level: bound(L - 1, b, n))
         through = bounds.through_bound(D_prev)
-        items = []
+        items, wanted = [], []
         for (u, v, bkey), lb in sorted(through.items(), key=lambda e: e[0][2]):
             block = blocks[bkey[0]]
             if len(block) <= size // 2 or lb > ub:
@@ -429,12 +582,35 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
             numbers = D_prev.edges[u, v, bkey]["numbers"]
             built = block_problem(task, space, net, block, numbers, p)
             if built is not None:
-                items.append((("block", block[0], *numbers), built[0], built[1], list(block)))
+                items.append((("block", 0, block[0], *numbers), built[0], built[1],
+                              list(block)))
+                wanted.append((block, numbers))
         run(items, f"bounds of level {level} ({size} sub-tasks): deforming {len(items)} "
                    "block classes")
-        for key, d in done.items():
-            if key[0] == "block" and d.in_class and d.task_error <= deform.task_tol:
-                block_opt[key[1:]] = d.cost
+        # Further starts only where the first start's optimum can have pruned: it raised the
+        # class's bound above the sum of its halves (another optimum can only lower it, and
+        # not below that sum), and with the class at that sum (every other class as it is)
+        # the cheapest route through it would be within UB.
+        more = []
+        if p.block_starts > 1 and wanted:
+            block_opt.clear()
+            block_opt.update(block_minima(done, deform.task_tol)[0])
+            D_now = bounds.block_graph(G, blocks, lambda b, n, L=level: bound(L, b, n))
+            through_now = {(blocks[e[2][0]][0], *D_now.edges[e]["numbers"]): lb
+                           for e, lb in bounds.through_bound(D_now).items()}
+            for block, numbers in wanted:
+                d = done[("block", 0, block[0], *numbers)]
+                floor = halves(level, block, numbers)
+                if not (d.in_class and np.isfinite(ok_cost(d)) and d.cost > floor):
+                    continue
+                if through_now[(block[0], *numbers)] - (d.cost - floor) > ub:
+                    continue
+                for s, (pr, c) in enumerate(block_alternatives(
+                        task, space, net, block, numbers, p, p.block_starts - 1), start=1):
+                    more.append((("block", s, block[0], *numbers), pr, c, list(block)))
+        run(more, f"bounds of level {level}: {len(more)} further starts of block classes")
+        block_opt.clear()
+        block_opt.update(block_minima(done, deform.task_tol)[0])
     top = max(level, 0)
     D = bounds.block_graph(G, bounds.block_partition(K, 2 ** top), lambda b, n: bound(top, b, n))
 
@@ -502,7 +678,28 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     return OptimizeResult(int(space.homotopy_classes), float(first_ub), promising, exact,
                           {k: d for k, d in done.items() if k[0] != "polish"}, order,
                           best_path, polished, needed, needed_exact, unbuildable, block_opt,
-                          float(stop), upper, top, D, checks, resumed, feasible, reasons)
+                          float(stop), upper, top, D, checks, resumed, feasible, reasons,
+                          block_minima(done, deform.task_tol)[1])
+
+
+def block_minima(done: dict[Key, Deformed], task_tol: float
+                 ) -> tuple[dict[tuple[int, ...], float],
+                            dict[tuple[int, ...], list[tuple[Key, float]]]]:
+    """Block bounds from the block deformations in ``done``: the least cost of a valid
+    optimum (task error ≤ ``task_tol``) found in each block class (first sub-task, *edge
+    numbers) over all its starts.  A start that ended in another class of its block lowers
+    that class's bound too, never creates one: a class whose own starts all left it keeps
+    the sum of its halves.  Also every optimum per class, (deformation key, cost) in key
+    order (the starts of the class first, then those of other classes)."""
+    own: dict[tuple[int, ...], list[tuple[Key, float]]] = {}
+    other: dict[tuple[int, ...], list[tuple[Key, float]]] = {}
+    for key, d in sorted(done.items(), key=lambda e: str(e[0])):
+        if key[0] != "block" or d.task_error > task_tol or min(d.measured, default=-1) < 0:
+            continue
+        (own if d.in_class else other).setdefault((key[2], *d.measured), []).append(
+            (key, float(d.cost)))
+    found = {bk: v + other.get(bk, []) for bk, v in sorted(own.items())}
+    return {bk: min(c for _, c in v) for bk, v in found.items()}, found
 
 
 def _feasible_pieces(space: SolutionSpace, value: Callable[[int, int, int, int], float],

@@ -128,6 +128,11 @@ class OptimizeParams:
     """Tighter lower bounds: free-boundary optima of blocks of 2, 4, … (2^levels) consecutive
     sub-tasks, each block computed only where it can still matter; 0 = the paper's sub-task
     bounds alone."""
+    block_starts: int = 2
+    """Initial paths per block class (the bound is the least optimum found; 1 = one start):
+    the refined network's first, then chains of Step 3's other optima or other neighbour
+    classes (``optimize.block_alternatives``).  Further starts only for block classes whose
+    first optimum raised their bound and may thereby have pruned a route within UB."""
     ranking: int = 20
     """Locally optimal complete paths listed in the ranking."""
     polish: int = 3

@@ -677,7 +677,8 @@ def _deformed_data(items: list[Deformed]) -> dict[str, Any]:
         "length": np.array([len(d.t) for d in items], dtype=np.int64),
         "t": np.concatenate(ts) if ts else np.zeros(0),
         "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-        "units": "key: [\"class\", e_0..] complete class, [\"block\", k, e_k..] block class, "
+        "units": "key: [\"class\", e_0..] complete class, [\"block\", start, k, e_k..] a "
+                 "start (0, 1, ..) of a block class, "
                  "[\"polish\", ..] node-doubled re-deformation; t, q: spline nodes [rad]",
     }
 
@@ -865,7 +866,8 @@ def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dic
     out["block_bounds"] = {
         "key": [json.dumps(list(k)) for k in keys] or ["-"],
         "cost": np.array([res.block_bounds[k] for k in keys]),
-        "units": "key: [first sub-task, edge numbers…]; cost: free-boundary block optimum",
+        "units": "key: [first sub-task, edge numbers…]; cost: least free-boundary block "
+                 "optimum found (over the block class's starts)",
     }
     out["deformed"] = _deformed_data([d for k, d in sorted(res.deformed.items(),
                                                             key=lambda e: str(e[0]))])

@@ -3,6 +3,7 @@ depend on the executor, and an interrupted run resumes to the same result."""
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 import subprocess
@@ -15,7 +16,14 @@ from threadpoolctl import threadpool_limits
 
 from pipeline import artifacts, roadmap, stages
 from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
-from pipeline.optimize import optimize, restricted_cost
+from pipeline.optimize import (
+    Deformed,
+    OptimizeResult,
+    block_minima,
+    cheapest_rank_vectors,
+    optimize,
+    restricted_cost,
+)
 from pipeline.segments import deform_params
 from pipeline.task import load_task
 
@@ -80,11 +88,103 @@ def test_serial_processes_and_dask_give_identical_results():
     pytest.importorskip("distributed")
     results = [_run(SerialExecutor()), _run(ProcessExecutor(2)), _run(DaskExecutor(None, 2))]
     ref = results[0]
+    assert any(k[0] == "block" and k[1] > 0 for k in ref.deformed)  # further block starts
     for other in results[1:]:
         assert sorted(other.deformed) == sorted(ref.deformed)
         assert other.best.key == ref.best.key and other.best.cost == ref.best.cost
         assert np.array_equal(other.best.q, ref.best.q)
         assert other.upper_bounds == ref.upper_bounds
+        assert other.block_bounds == ref.block_bounds
+        assert other.block_optima == ref.block_optima
+
+
+def _deformed(key, cost, measured, task_error=0.0):
+    return Deformed(key, np.zeros(2), np.zeros((2, 3)), cost, 2 * cost, task_error, 0.0, True,
+                    measured)
+
+
+def test_block_bound_is_the_least_optimum_over_its_starts():
+    done = {d.key: d for d in [
+        _deformed(("class", 1, 2, 3), 9.0, (1, 2, 3)),
+        _deformed(("block", 0, 4, 1, 2), 2.0, (1, 2)),
+        _deformed(("block", 1, 4, 1, 2), 1.5, (1, 2)),  # a second start, cheaper basin
+        _deformed(("block", 2, 4, 1, 2), 1.0, (1, 2), task_error=1.0),  # off the task
+        _deformed(("block", 0, 4, 3, 3), 1.9, (3, 3)),
+        _deformed(("block", 1, 4, 3, 3), 1.9 * (1 + 1e-9), (3, 3)),  # the same optimum
+        _deformed(("block", 1, 4, 2, 2), 1.2, (3, 3)),  # left its class for (3, 3)
+        _deformed(("block", 0, 4, 2, 2), 0.7, (2, 1)),  # left for (2, 1), which has none
+        _deformed(("block", 0, 6, 5, 5), 3.0, (5, -1)),  # ended in no class
+    ]}
+    bound, found = block_minima(done, task_tol=1e-9)
+    assert bound == {(4, 1, 2): 1.5, (4, 3, 3): 1.2}
+    assert [c for _, c in found[(4, 1, 2)]] == [2.0, 1.5]
+    assert [k for k, _ in found[(4, 3, 3)]] == [("block", 0, 4, 3, 3), ("block", 1, 4, 3, 3),
+                                                ("block", 1, 4, 2, 2)]
+    res = OptimizeResult(0, 0.0, 0, True, done, [], None, {}, 0, True, [], bound, 0.0,
+                         block_optima=found)
+    several = res.blocks_with_several_optima()
+    assert [(bk, costs) for _, bk, costs in several] == [
+        ((4, 3, 3), [1.9, 1.9 * (1 + 1e-9), 1.2]), ((4, 1, 2), [2.0, 1.5])]
+    assert several[0][0] == pytest.approx((1.9 * (1 + 1e-9) - 1.2) / 1.2)
+
+
+def test_cheapest_rank_vectors_are_the_cheapest_combinations_in_order():
+    rng = np.random.default_rng(3)
+    costs = [sorted(rng.uniform(0, 1, n)) for n in (3, 1, 4, 2)]
+    brute = sorted((sum(c[i] for c, i in zip(costs, r, strict=True)), r)
+                   for r in itertools.product(*[range(len(c)) for c in costs]))
+    want = [r for _, r in brute if any(r)]
+    assert cheapest_rank_vectors(costs, 7) == want[:7]
+    assert cheapest_rank_vectors(costs, 100) == want
+    assert cheapest_rank_vectors([[1.0], [2.0]], 5) == []
+    assert cheapest_rank_vectors([[1.0], []], 5) == []
+
+
+def test_block_bounds_are_the_least_optimum_found_and_further_starts_follow_the_rule():
+    task, space = solution_space("task2")
+    res = optimized("task2")
+    for bk, found in res.block_optima.items():
+        assert res.block_bounds[bk] == min(c for _, c in found)
+    starts = {k[2:]: k[1] for k in res.deformed if k[0] == "block"}
+    extra = [k for k in res.deformed if k[0] == "block" and k[1] > 0]
+    assert extra
+    for k in extra:
+        assert ("block", 0, *k[2:]) in res.deformed  # only after the first start
+        first = res.deformed[("block", 0, *k[2:])]
+        assert first.in_class  # and only where the first one found an optimum of the class
+    assert max(starts.values()) < task.params["optimize"].block_starts
+
+
+@pytest.mark.parametrize("stop_when", ["first block", "first further start"])
+def test_interrupted_optimize_resumes_in_process_to_the_same_result(stop_when):
+    """In-process twin of the killed-CLI test below: the checkpoint passes through the
+    artifact's flat arrays, and the resumed run's schedule of further block starts is
+    rebuilt from checkpointed first starts."""
+    task, space = solution_space("task2")
+    _, best, net = refined("task2")
+    whole = optimized("task2")
+    saved: dict = {}
+
+    class Stop(Exception):
+        pass
+
+    def checkpoint(done):
+        keys = [k for k in done if k[0] == "block" and (stop_when == "first block" or k[1])]
+        if keys:
+            saved.update(stages._read_deformed(stages._deformed_data(list(done.values()))))
+            raise Stop
+
+    args = (task, space, net, best, deform_params(task.params["deform"]),
+            task.params["optimize"])
+    with pytest.raises(Stop):
+        optimize(*args, checkpoint=checkpoint)
+    res = optimize(*args, done=saved)
+    assert res.resumed == len(saved) > 0
+    assert sorted(res.deformed) == sorted(whole.deformed)
+    assert res.block_bounds == whole.block_bounds
+    assert res.upper_bounds == whole.upper_bounds
+    assert res.best.key == whole.best.key and res.best.cost == whole.best.cost
+    assert np.array_equal(res.best.q, whole.best.q)
 
 
 def _prepared_run_dir(tmp: Path) -> Path:
