@@ -255,6 +255,9 @@ def _print_refine(summary: dict, path: Path, cached: bool) -> None:
 def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
     _headline("optimize", path, cached, summary)
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
+    feasible = summary.get("feasible_classes")
+    if feasible is not None and feasible != summary["homotopy_classes"]:
+        typer.echo(f"  feasible         {feasible:,} (classes that can meet the fixed ends)")
     exact = "" if summary["promising_exact"] else "≥ "
     typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "
                f"first upper bound {summary['first_upper_bound']:.6g})")
@@ -262,6 +265,15 @@ def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
                f"{summary['block_deformations']:,} blocks for bounds (level "
                f"{summary['block_level']}); sub-task bounds alone would need ≥ "
                f"{summary['needed_with_subtask_bounds']:,}")
+    if summary.get("block_extra_starts") or summary.get("blocks_with_several_optima"):
+        several = summary["blocks_with_several_optima"]
+        widest = summary["several_optima_widest"]
+        tail = (f"; widest {widest[0]['spread']:.1%} ("
+                + ", ".join(f"{c:.6g}" for c in widest[0]["costs"]) + ")") if widest else ""
+        typer.echo(f"  block starts     {summary['block_extra_starts']:,} further starts; "
+                   f"{several:,} block classes with several optima (bound: the least){tail}")
+    for r in summary.get("unbuildable_reasons", []):
+        typer.echo(f"  unbuildable      {r['classes']:,} promising: {r['reason']}")
     if summary["best_cost"] is None:
         typer.echo("  best             none (no complete path could be built)")
         return

@@ -786,14 +786,24 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
                for i, d in enumerate(complete[:task.params["optimize"].ranking])]
     times = stage_times(run_dir)
     times["optimize"] = round(elapsed, 3)
+    several = res.blocks_with_several_optima()
+    reasons: dict[str, list] = {}
+    for route, why in sorted(res.unbuildable_reasons.items()):
+        reasons.setdefault(why, []).append(list(route))
     return {
         "homotopy_classes": res.homotopy_classes,
+        "feasible_classes": res.feasible_classes,
         "first_upper_bound": res.first_upper_bound,
         "promising_classes": res.promising,
         "promising_exact": res.promising_exact,
         "deformed_classes": deformed,
         "block_deformations": blocks,
         "block_level": res.block_level,
+        "block_extra_starts": sum(1 for k in res.deformed if k[0] == "block" and k[1] > 0),
+        "blocks_with_several_optima": len(several),
+        "several_optima_widest": [{"block": list(bk), "spread": spread, "costs": costs,
+                                   "starts": [list(k) for k, _ in res.block_optima[bk]]}
+                                  for spread, bk, costs in several[:20]],
         "needed_with_subtask_bounds": res.needed_with_subtask_bounds,
         "deformations_saved": res.needed_with_subtask_bounds - deformed - blocks,
         "search_rounds": max(len(res.upper_bounds) - 1, 0),
@@ -805,6 +815,8 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
         "left_class": sum(1 for d in complete if not d.in_class) + sum(
             1 for k, d in res.deformed.items() if k[0] == "class" and not d.in_class),
         "unbuildable_promising": len(res.unbuildable),
+        "unbuildable_reasons": [{"reason": why, "classes": len(routes),
+                                 "examples": routes[:5]} for why, routes in reasons.items()],
         "max_task_error": max((d.task_error for d in complete), default=0.0),
         "bound_checks": res.bound_checks,
         "resumed_deformations": res.resumed,

@@ -4,6 +4,7 @@ depend on the executor, and an interrupted run resumes to the same result."""
 from __future__ import annotations
 
 import itertools
+import json
 import os
 import shutil
 import subprocess
@@ -153,6 +154,19 @@ def test_block_bounds_are_the_least_optimum_found_and_further_starts_follow_the_
         first = res.deformed[("block", 0, *k[2:])]
         assert first.in_class  # and only where the first one found an optimum of the class
     assert max(starts.values()) < task.params["optimize"].block_starts
+
+
+def test_optimize_summary_reports_block_classes_with_several_optima(tmp_path):
+    task, space = solution_space("task2")
+    res = optimized("task2")
+    s = stages.optimize_summary(task, space, res, tmp_path, 1.0)
+    json.dumps(s)
+    assert s["block_extra_starts"] == sum(1 for k in res.deformed
+                                          if k[0] == "block" and k[1] > 0) > 0
+    assert s["blocks_with_several_optima"] == len(res.blocks_with_several_optima())
+    assert len(s["several_optima_widest"]) == min(20, s["blocks_with_several_optima"])
+    assert s["feasible_classes"] is None  # free ends
+    assert s["unbuildable_reasons"] == []
 
 
 @pytest.mark.parametrize("stop_when", ["first block", "first further start"])
