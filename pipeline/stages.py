@@ -28,7 +28,14 @@ from .executors import make_executor
 from .initial_paths import plan_network
 from .optimize import Deformed, OptimizeResult, optimize
 from .params import params_dict
-from .refine import Join, RefinedNetwork, best_segments, joined_classes, refine_network
+from .refine import (
+    Join,
+    RefinedNetwork,
+    all_optima,
+    best_segments,
+    joined_classes,
+    refine_network,
+)
 from .segments import PathRecord, SegmentSet, deform_params, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
@@ -639,7 +646,7 @@ def load_refined(task: Task, space: SolutionSpace, run_dir: Path) -> RefinedNetw
     s = info.summary
     return RefinedNetwork(parity, kept, joins, {0: s["joins_needed"]["even"],
                                                 1: s["joins_needed"]["odd"]},
-                          s["planned_paths"], s["velocity_tol"])
+                          s["planned_paths"], s["velocity_tol"], optima=all_optima(segments))
 
 
 # -- Step 5 ------------------------------------------------------------------------------------
@@ -670,7 +677,8 @@ def _deformed_data(items: list[Deformed]) -> dict[str, Any]:
         "length": np.array([len(d.t) for d in items], dtype=np.int64),
         "t": np.concatenate(ts) if ts else np.zeros(0),
         "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-        "units": "key: [\"class\", e_0..] complete class, [\"block\", k, e_k..] block class, "
+        "units": "key: [\"class\", e_0..] complete class, [\"block\", start, k, e_k..] a "
+                 "start (0, 1, ..) of a block class, "
                  "[\"polish\", ..] node-doubled re-deformation; t, q: spline nodes [rad]",
     }
 
@@ -778,14 +786,24 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
                for i, d in enumerate(complete[:task.params["optimize"].ranking])]
     times = stage_times(run_dir)
     times["optimize"] = round(elapsed, 3)
+    several = res.blocks_with_several_optima()
+    reasons: dict[str, list] = {}
+    for route, why in sorted(res.unbuildable_reasons.items()):
+        reasons.setdefault(why, []).append(list(route))
     return {
         "homotopy_classes": res.homotopy_classes,
+        "feasible_classes": res.feasible_classes,
         "first_upper_bound": res.first_upper_bound,
         "promising_classes": res.promising,
         "promising_exact": res.promising_exact,
         "deformed_classes": deformed,
         "block_deformations": blocks,
         "block_level": res.block_level,
+        "block_extra_starts": sum(1 for k in res.deformed if k[0] == "block" and k[1] > 0),
+        "blocks_with_several_optima": len(several),
+        "several_optima_widest": [{"block": list(bk), "spread": spread, "costs": costs,
+                                   "starts": [list(k) for k, _ in res.block_optima[bk]]}
+                                  for spread, bk, costs in several[:20]],
         "needed_with_subtask_bounds": res.needed_with_subtask_bounds,
         "deformations_saved": res.needed_with_subtask_bounds - deformed - blocks,
         "search_rounds": max(len(res.upper_bounds) - 1, 0),
@@ -797,6 +815,8 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
         "left_class": sum(1 for d in complete if not d.in_class) + sum(
             1 for k, d in res.deformed.items() if k[0] == "class" and not d.in_class),
         "unbuildable_promising": len(res.unbuildable),
+        "unbuildable_reasons": [{"reason": why, "classes": len(routes),
+                                 "examples": routes[:5]} for why, routes in reasons.items()],
         "max_task_error": max((d.task_error for d in complete), default=0.0),
         "bound_checks": res.bound_checks,
         "resumed_deformations": res.resumed,
@@ -858,7 +878,8 @@ def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dic
     out["block_bounds"] = {
         "key": [json.dumps(list(k)) for k in keys] or ["-"],
         "cost": np.array([res.block_bounds[k] for k in keys]),
-        "units": "key: [first sub-task, edge numbers…]; cost: free-boundary block optimum",
+        "units": "key: [first sub-task, edge numbers…]; cost: least free-boundary block "
+                 "optimum found (over the block class's starts)",
     }
     out["deformed"] = _deformed_data([d for k, d in sorted(res.deformed.items(),
                                                             key=lambda e: str(e[0]))])
