@@ -17,7 +17,7 @@ import sys
 import tempfile
 import time
 from collections import Counter, defaultdict
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from .campaign import FAMILIES, Outcome, as_row, run_one
@@ -71,6 +71,20 @@ def table(rows: list[dict]) -> str:
                                         + "\n".join(notes) if notes else "")
 
 
+def _write(a: argparse.Namespace, rows: list[dict], planned: int, elapsed: float) -> str:
+    """results/verify.json and verify.md for the tasks finished so far."""
+    rows = sorted(rows, key=lambda r: (FAMILIES.index(r["family"]), r["seed"]))
+    summary = {"tasks": len(rows), "planned": planned, "elapsed_s": round(elapsed, 1),
+               "verdicts": dict(Counter(r["verdict"] for r in rows)), "rows": rows}
+    (a.out / "verify.json").write_text(json.dumps(summary, indent=1))
+    done = "" if len(rows) == planned else f" (of {planned} planned, still running)"
+    md = (f"# Verification campaign\n\n{len(rows)} generated tasks{done}, {elapsed:.0f} s, "
+          f"`python -m benchmarks.verify --per-family {a.per_family} --first-seed "
+          f"{a.first_seed}`\n\n" + table(rows) + "\n")
+    (a.out / "verify.md").write_text(md)
+    return md
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-family", type=int, default=34)
@@ -91,22 +105,16 @@ def main(argv: list[str] | None = None) -> int:
     families = [a.family] if a.family else list(FAMILIES)
     jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
     start = time.perf_counter()
-    rows = []
+    rows: list[dict] = []
+    a.out.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(a.jobs) as pool:
         futures = [pool.submit(_one_in_subprocess, f, s, a.starts, a.timeout) for f, s in jobs]
-        for i, fut in enumerate(futures, 1):
+        for i, fut in enumerate(as_completed(futures), 1):
             r = fut.result()
             rows.append(r)
             print(f"[{i}/{len(jobs)}] {r['family']} seed {r['seed']}: {r['verdict']} "
                   f"({r['seconds']:.0f} s) {r['reason'][:100]}", flush=True)
-    a.out.mkdir(parents=True, exist_ok=True)
-    summary = {"tasks": len(rows), "elapsed_s": round(time.perf_counter() - start, 1),
-               "verdicts": dict(Counter(r["verdict"] for r in rows)), "rows": rows}
-    (a.out / "verify.json").write_text(json.dumps(summary, indent=1))
-    md = (f"# Verification campaign\n\n{len(rows)} generated tasks, "
-          f"{summary['elapsed_s']:.0f} s, `python -m benchmarks.verify --per-family "
-          f"{a.per_family}`\n\n" + table(rows) + "\n")
-    (a.out / "verify.md").write_text(md)
+            md = _write(a, rows, len(jobs), time.perf_counter() - start)  # after every task
     print(md)
     return 1 if any(r["verdict"] in ("wrong", "error") for r in rows) else 0
 
