@@ -63,6 +63,17 @@ class Repaired:
         return bool(self.certificate.gap <= self.target)
 
 
+def _open_gap_reason(cert: Certificate, repair: str) -> str:
+    """Why the gap stayed open: the certificate's own limit when it hit one, else what the
+    last repair found."""
+    limit = {"time_budget": "its time budget (params.certify.time_budget_s, --time-budget)",
+             "max_levels": "its level limit (params.certify.max_levels, --max-levels)"}
+    if cert.stop_reason in limit:
+        return (f"the certificate stopped at {limit[cert.stop_reason]} with the gap at "
+                f"{100 * cert.gap:.3g} %; repair: {repair or 'none'}")
+    return repair or "gap open"
+
+
 def _seed_problem(task: Task, t: np.ndarray, q: np.ndarray) -> Problem:
     """The cheapest cell path as a deformation problem (no branch constraints: the deformed
     path may settle in any class, which is measured afterwards)."""
@@ -100,14 +111,15 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
             rnd.reason = "gap closed"
             break
         if not early and len(rounds) > 1:
-            rnd.reason = rounds[-2].reason or "gap open"
+            rnd.reason = _open_gap_reason(cert, rounds[-2].reason)
             break
         if repairs >= params.repair_rounds:
             if early:
                 early = False
                 rnd.reason = f"gap open after {repairs} repair rounds"
                 continue
-            rnd.reason = f"gap open ({params.repair_rounds} repair rounds allowed)"
+            rnd.reason = _open_gap_reason(cert, f"{params.repair_rounds} repair rounds "
+                                          "allowed")
             break
         repairs += 1
         t, q = cheapest_path(cert, robot, path)

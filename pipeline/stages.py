@@ -72,6 +72,10 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
                              "or a run directory made by a bb stage")
         return load_task(task_file), Path(run_dir) if run_dir else target
     task = load_task(target)
+    # the path's geometry (reach, tangencies) is checked before anything is written
+    rp = task.params["roadmap"]
+    analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
+            tangency_tol=rp.tangency_tol)
     out = Path(run_dir) if run_dir else default_run_dir(task)
     out.mkdir(parents=True, exist_ok=True)
     dest = out / "task.yaml"

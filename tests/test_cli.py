@@ -450,3 +450,17 @@ def test_dp_command_is_cached_and_reports_its_grid(tmp_path):
     assert (tmp_path / "dp-10x36.h5").exists()
     again = json.loads(CliRunner().invoke(app, args).stdout)
     assert again["cached"] is True and again["best_cost"] == s["best_cost"]
+
+
+@pytest.mark.parametrize("waypoints", [
+    [[0.75, 0.0], [0.95, 0.35], [0.4, 0.30]],  # leaves the reachable workspace
+    [["7/15", -0.1], ["7/15", 0.0], ["7/15", 0.1]],  # runs along a coregular circle
+])
+def test_a_path_refused_for_its_geometry_writes_nothing(tmp_path, waypoints):
+    f = tmp_path / "bad.yaml"
+    f.write_text(yaml.safe_dump({"name": "bad", "robot": "paper-3r",
+                                 "path": {"waypoints": waypoints}}))
+    res = CliRunner().invoke(app, ["run", str(f), "--run-dir", str(tmp_path / "rd")])
+    assert res.exit_code == 2 and res.output.startswith("error: path")
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "rd").exists()
