@@ -33,6 +33,7 @@ from .stages import (
     best_path_data,
     load_optimal,
     load_solution_space,
+    sampled_path,
     stage_path,
     stage_times,
 )
@@ -52,14 +53,6 @@ def repaired_best(run_dir: Path) -> dict[str, Any] | None:
     return data.get("best")
 
 
-def _sampled(task: Task, sp, t_range: tuple[float, float], samples: int) -> dict[str, Any]:
-    t = np.linspace(*t_range, samples)
-    q, v = sp(t), sp.derivative()(t)
-    W = task.robot.W
-    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
-            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, W, v)}
-
-
 def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
                 ) -> dict[str, Any]:
     """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
@@ -74,7 +67,7 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
     fixed = repaired_best(run_dir) if rank == 1 else None
     if fixed is not None:
         sp = PPoly(np.asarray(fixed["spline_c"]), np.asarray(fixed["spline_x"]))
-        return {**_sampled(task, sp, (0.0, 1.0), samples), "cost": float(fixed["cost"]),
+        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": float(fixed["cost"]),
                 "rank": 1, "class": [int(e) for e in fixed["class"]],
                 "labels": [str(x) for x in fixed["labels"]], "task": task.name,
                 "source": "repair"}
@@ -87,7 +80,7 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
-    return {**_sampled(task, sp, (d.t[0], d.t[-1]), samples),
+    return {**sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
             "cost": float(ranking["cost"][rank - 1]), "rank": rank, "class": cls,
             "labels": str(ranking["labels"][rank - 1]).split(" "), "task": task.name,
             "source": "optimize"}

@@ -830,13 +830,20 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
     }
 
 
+def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int
+                 ) -> dict[str, np.ndarray]:
+    """A joint path q(t) (a spline with ``derivative``) sampled uniformly: t, q, q̇, the
+    end effector f(q) and the cost rate ½ q̇ᵀ W q̇."""
+    t = np.linspace(*t_range, samples)
+    q, v = sp(t), sp.derivative()(t)
+    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
+            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
+
+
 def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
                    ) -> dict[str, Any]:
     """A best path as stored in an artifact: its nodes, spline and dense samples."""
-    robot = task.robot
     sp = d.spline()
-    tt = np.linspace(d.t[0], d.t[-1], samples)
-    q, v = sp(tt), sp.derivative()(tt)
     classes = d.key[1:] if d.key[0] == "class" else d.measured
     known = len(classes) and min(classes) >= 0
     return {
@@ -844,8 +851,7 @@ def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
         "labels": _labels(space, tuple(classes)) if known else ["-"],
         "cost": d.cost, "task_error": d.task_error,
         "nodes_t": d.t, "nodes_q": d.q, "spline_x": sp.x, "spline_c": sp.c,
-        "t": tt, "q": q, "qdot": v, "x": robot.fk(q),
-        "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, robot.W, v),
+        **sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
         "units": "t normalised; q [rad] (covering space); qdot [rad per unit t]; x [m]; "
                  "cost_rate = ½ q̇ᵀ W q̇; spline_c: scipy PPoly coefficients (4, k-1, 3) "
                  "on breakpoints spline_x; class -1: a piece in no class of the roadmap",
