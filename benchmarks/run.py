@@ -108,8 +108,9 @@ def main() -> None:
                                  check=True)
             return time.perf_counter() - t0, json.loads(out.stdout)
 
-        wall, summary = bb("run", general)
-        bench["run_general"] = {"command": f"bb run {general}", "wall_s": wall,
+        # the five stages alone (bb run certifies by default; the certificate is timed next)
+        wall, summary = bb("run", general, "--no-certify")
+        bench["run_general"] = {"command": f"bb run {general} --no-certify", "wall_s": wall,
                                 "stage_s": summary["elapsed_s"], "target_s": 120.0,
                                 "stage_times": summary["stage_times"],
                                 "homotopy_classes": summary["homotopy_classes"],
@@ -138,7 +139,8 @@ def main() -> None:
     for name in ("task1", "task2", "task3"):
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([sys.executable, "-m", "bbcli", "run", f"tasks/{name}.yaml",
-                            "--run-dir", tmp], cwd=ROOT, capture_output=True, check=True)
+                            "--run-dir", tmp, "--no-certify"], cwd=ROOT, capture_output=True,
+                           check=True)
             t0 = time.perf_counter()
             out = subprocess.run([sys.executable, "-m", "bbcli", "certify", tmp, "--json"],
                                  cwd=ROOT, capture_output=True, text=True, check=True)
