@@ -215,13 +215,14 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
     import yaml
 
     from pipeline import analysis, stages
+    from pipeline.errors import InputError
 
     out = Outcome(family, seed)
     t0 = time.perf_counter()
     try:
         raw = generate(family, seed, max_crossings)
-        out.boundary = raw.get("boundary", "free") if isinstance(raw.get("boundary"), str) \
-            else "fixed"
+        b = raw.get("boundary", "free")
+        out.boundary = b if isinstance(b, str) else "fixed"
         rd = Path(workdir) / f"{family}-{seed}"
         rd.mkdir(parents=True, exist_ok=True)
         task_file = rd.parent / f"{family}-{seed}.yaml"
@@ -247,6 +248,8 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
         except Exception as exc:  # a refusal is information, not a failure of bb
             out.problems.append(f"multistart: {exc}")
         _judge(out, cert)
+    except InputError as exc:  # bb refused, in one line: honest, but no answer
+        out.verdict, out.reason = "gave-up", f"refused: {exc}"
     except Exception as exc:
         out.verdict = "error"
         out.reason = f"{type(exc).__name__}: {exc}"
