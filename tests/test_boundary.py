@@ -27,7 +27,7 @@ from pipeline.task import Boundary, parse_task
 
 from .conftest import optimized, refined, solution_space
 
-# /tmp/cases/fixed2.yaml: task 2 with fixed ends at its free optimum's own ends, so the fixed
+# issue #8, case 2 ("fixed2"): task 2 with fixed ends at its free optimum's own ends, so the fixed
 # optimum is the free optimum
 FIXED2_START = np.array([0.7493717360141501, -1.0731096613430406, -1.2052879200378863])
 FIXED2_END = np.array([1.4021615241872083, -0.6751719266977693, -3.8090456843517466])
@@ -125,7 +125,7 @@ def test_a_fixed_end_on_another_manifold_cannot_be_met():
 
 
 def test_fixed_ends_at_the_free_optimum_give_the_free_optimum():
-    """/tmp/cases/fixed2.yaml in process: the fixed optimum ends exactly on the given
+    """Issue #8 case 2 (fixed2) in process: the fixed optimum ends exactly on the given
     configurations (mod 2π) and costs what the free optimum costs."""
     task, space = _fixed2()
     _, best, net = refined("task2")
