@@ -31,7 +31,7 @@ from .characterize import SolutionSpace
 from .classify import classify, locate
 from .deform import DeformParams, NodeBranch, Problem, initial_nodes
 from .executors import Executor, SerialExecutor
-from .optimize import Deformed, _deform_work, _Work
+from .optimize import Deformed, deform_and_measure
 from .params import OptimizeParams
 from .planner import qdot, resolve
 from .segments import same_path
@@ -185,7 +185,7 @@ def _run_starts(w: _StartWork) -> list[Start]:
             st.status, st.reason = "cannot-meet-boundary", str(exc)
             continue
         items.append((("start", i), pr, st.initial_cost, list(range(K))))
-    deformed = _deform_work(_Work(task, space, w.deform, items)) if items else []
+    deformed = deform_and_measure(task, space, items, w.deform) if items else []
     by_key = {d.key: d for d in deformed}
     for st in out:
         st.result = by_key.get(("start", st.index))
