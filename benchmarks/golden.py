@@ -1,0 +1,96 @@
+"""``make golden``: did a change of code change a result?  Record or check the headline
+results of every shipped task against ``benchmarks/golden.json``.
+
+Each task runs from nothing through the command line (``bb run TASK --json``, serial, with
+the certificate), so the check does not depend on how ``pipeline/`` is laid out inside.
+Everything numeric in the JSON is compared (best cost and class, bounds, class counts,
+pruning figures, the certificate's bound and gap) except what measures time; floats must
+agree to ``--rtol`` (default 1e-12), everything else exactly.
+
+    python -m benchmarks.golden --record          # write benchmarks/golden.json
+    python -m benchmarks.golden                   # check; exit 1 and list every difference
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = Path(__file__).with_name("golden.json")
+TIMING = ("time", "elapsed", "seconds", "_s")  # key fragments of wall-clock figures
+
+
+def _is_timing(key: str) -> bool:
+    return any(f in key for f in TIMING[:3]) or key.endswith(TIMING[3])
+
+
+def headline(obj: Any) -> Any:
+    """The JSON without wall-clock figures (they change every run)."""
+    if isinstance(obj, dict):
+        return {k: headline(v) for k, v in obj.items() if not _is_timing(k)}
+    if isinstance(obj, list):
+        return [headline(v) for v in obj]
+    return obj
+
+
+def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
+    """Every place where ``new`` differs from ``old`` (floats to ``rtol``)."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = [f"{where}.{k}: missing" for k in old if k not in new]
+        out += [f"{where}.{k}: new" for k in new if k not in old]
+        for k in old.keys() & new.keys():
+            out += differences(old[k], new[k], rtol, f"{where}.{k}")
+        return out
+    if isinstance(old, list) and isinstance(new, list):
+        if len(old) != len(new):
+            return [f"{where}: length {len(old)} -> {len(new)}"]
+        return [d for i, (a, b) in enumerate(zip(old, new))
+                for d in differences(a, b, rtol, f"{where}[{i}]")]
+    if isinstance(old, float) or isinstance(new, float):
+        if isinstance(old, (int, float)) and isinstance(new, (int, float)):
+            if math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new:
+                return []
+        return [f"{where}: {old!r} -> {new!r}"]
+    return [] if old == new else [f"{where}: {old!r} -> {new!r}"]
+
+
+def run_task(task: Path) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "bbcli", "run", str(task), "--run-dir", tmp,
+               "--jobs", "1", "--json"]
+        out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
+    return headline(json.loads(out.stdout))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--record", action="store_true", help="write the golden file")
+    ap.add_argument("--rtol", type=float, default=1e-12)
+    ap.add_argument("--tasks", nargs="*", type=Path,
+                    default=sorted((ROOT / "tasks").glob("*.yaml")))
+    a = ap.parse_args(argv)
+    results = {}
+    for t in a.tasks:
+        print(f"== {t.name}", flush=True)
+        results[t.stem] = run_task(t)
+    if a.record:
+        GOLDEN.write_text(json.dumps(results, indent=1, sort_keys=True) + "\n")
+        print(f"recorded {len(results)} tasks in {GOLDEN.relative_to(ROOT)}")
+        return 0
+    golden = json.loads(GOLDEN.read_text())
+    bad = [f"{name}{d}" for name in results
+           for d in differences(golden.get(name, {}), results[name], a.rtol)]
+    print("\n".join(bad) if bad else f"{len(results)} tasks: every result as recorded "
+          f"(rtol {a.rtol:g})")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
