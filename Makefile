@@ -28,9 +28,12 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 # the randomised campaign: >= 200 generated tasks (6 families), each bb run + certificate +
-# multi-start, judged; writes results/verify.json and results/verify.md (about an hour)
+# multi-start, judged; writes results/verify.json and results/verify.md after every task
+# (3-4 h on 2 cores). `make verify VERIFY_ARGS="--resume results/verify.json"` goes on
+# from an earlier run: the tasks it judged are kept, each row names its commit.
+VERIFY_ARGS ?=
 verify: $(STAMP)
-	$(BIN)/python -m benchmarks.verify --per-family 34 --out results
+	$(BIN)/python -m benchmarks.verify --per-family 34 --out results $(VERIFY_ARGS)
 
 reproduce: $(STAMP)
 	@mkdir -p results

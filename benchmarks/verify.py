@@ -6,6 +6,10 @@ ended after ``--timeout`` seconds and counted as an error), and the per-family t
 
     python -m benchmarks.verify --per-family 34            # the campaign (204 tasks)
     python -m benchmarks.verify --family open-free --seed 17   # one task, to reproduce it
+    python -m benchmarks.verify --per-family 34 --resume results/verify.json  # go on
+
+A campaign that spans sessions resumes from its own ``verify.json``: tasks already judged are
+kept (each row names the commit it ran on), the others run.
 """
 
 from __future__ import annotations
@@ -25,6 +29,18 @@ from .campaign import FAMILIES, Outcome, as_row, run_one
 ROOT = Path(__file__).resolve().parents[1]
 VERDICTS = ("optimal", "repaired", "within-gap", "gave-up", "beaten", "wrong", "error")
 CERTIFIED = ("optimal", "repaired", "within-gap")  # bb's certified claim holds
+
+
+def _commit() -> str:
+    """The commit the campaign runs on (with ``+dirty`` when the tree has changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=ROOT,
+                              capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def _one_in_subprocess(family: str, seed: int, starts: int, timeout: float) -> dict:
@@ -74,15 +90,29 @@ def table(rows: list[dict]) -> str:
 def _write(a: argparse.Namespace, rows: list[dict], planned: int, elapsed: float) -> str:
     """results/verify.json and verify.md for the tasks finished so far."""
     rows = sorted(rows, key=lambda r: (FAMILIES.index(r["family"]), r["seed"]))
+    commits = sorted({r.get("commit", "unknown") for r in rows})
     summary = {"tasks": len(rows), "planned": planned, "elapsed_s": round(elapsed, 1),
+               "commits": commits,
                "verdicts": dict(Counter(r["verdict"] for r in rows)), "rows": rows}
     (a.out / "verify.json").write_text(json.dumps(summary, indent=1))
     done = "" if len(rows) == planned else f" (of {planned} planned, still running)"
     md = (f"# Verification campaign\n\n{len(rows)} generated tasks{done}, {elapsed:.0f} s, "
           f"`python -m benchmarks.verify --per-family {a.per_family} --first-seed "
-          f"{a.first_seed}`\n\n" + table(rows) + "\n")
+          f"{a.first_seed}` on commit(s) {', '.join(commits)}\n\n" + table(rows) + "\n")
     (a.out / "verify.md").write_text(md)
     return md
+
+
+def _resumed(path: Path | None, jobs: list[tuple[str, int]]) -> tuple[list[dict], float]:
+    """Rows of an earlier run of the same campaign that belong to ``jobs``, and its time."""
+    if path is None:
+        return [], 0.0
+    if not path.is_file():
+        raise SystemExit(f"error: --resume: {path} does not exist; drop --resume to start anew")
+    old = json.loads(path.read_text())
+    wanted = set(jobs)
+    rows = [r for r in old["rows"] if (r["family"], r["seed"]) in wanted]
+    return rows, float(old.get("elapsed_s", 0.0))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--json", action="store_true", help="(one task) print its outcome row")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
+    ap.add_argument("--resume", type=Path, metavar="VERIFY.json",
+                    help="keep the tasks this earlier verify.json judged; run the rest")
     a = ap.parse_args(argv)
     if a.seed is not None:
         with tempfile.TemporaryDirectory() as tmp:
@@ -104,18 +136,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     families = [a.family] if a.family else list(FAMILIES)
     jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
-    start = time.perf_counter()
-    rows: list[dict] = []
+    rows, before = _resumed(a.resume, jobs)
+    planned = len(jobs)
+    jobs = [j for j in jobs if j not in {(r["family"], r["seed"]) for r in rows}]
+    commit = _commit()
+    start = time.perf_counter() - before
     a.out.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(a.jobs) as pool:
         futures = [pool.submit(_one_in_subprocess, f, s, a.starts, a.timeout) for f, s in jobs]
-        for i, fut in enumerate(as_completed(futures), 1):
+        for fut in as_completed(futures):
             r = fut.result()
+            r["commit"] = commit
             rows.append(r)
-            print(f"[{i}/{len(jobs)}] {r['family']} seed {r['seed']}: {r['verdict']} "
+            print(f"[{len(rows)}/{planned}] {r['family']} seed {r['seed']}: {r['verdict']} "
                   f"({r['seconds']:.0f} s) {r['reason'][:100]}", flush=True)
-            md = _write(a, rows, len(jobs), time.perf_counter() - start)  # after every task
-    print(md)
+            _write(a, rows, planned, time.perf_counter() - start)  # after every task
+    print(_write(a, rows, planned, time.perf_counter() - start))
     return 1 if any(r["verdict"] in ("wrong", "error") for r in rows) else 0
 
 

@@ -30,3 +30,16 @@ def test_generated_task_is_certified_optimal(family, tmp_path):
     assert out.task_error <= 1e-6 and out.boundary_error <= 1e-7
     assert out.lower_bound <= out.best_cost <= out.lower_bound / (1 - 0.005) + 1e-12
     assert out.multistart_best >= out.lower_bound  # no path below the certified bound
+
+
+def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
+    from benchmarks.verify import _resumed
+
+    rows = [{"family": "open-free", "seed": 0, "verdict": "optimal", "commit": "abc"},
+            {"family": "open-free", "seed": 9, "verdict": "optimal", "commit": "abc"}]
+    old = tmp_path / "verify.json"
+    old.write_text(__import__("json").dumps({"rows": rows, "elapsed_s": 12.5}))
+    kept, elapsed = _resumed(old, [("open-free", 0), ("open-free", 1)])
+    assert kept == rows[:1] and elapsed == 12.5  # seed 9 is not in this campaign
+    with pytest.raises(SystemExit, match="--resume"):
+        _resumed(tmp_path / "missing.json", [])
