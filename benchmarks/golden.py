@@ -51,7 +51,7 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
     if isinstance(old, list) and isinstance(new, list):
         if len(old) != len(new):
             return [f"{where}: length {len(old)} -> {len(new)}"]
-        return [d for i, (a, b) in enumerate(zip(old, new))
+        return [d for i, (a, b) in enumerate(zip(old, new, strict=True))
                 for d in differences(a, b, rtol, f"{where}[{i}]")]
     if isinstance(old, float) or isinstance(new, float):
         if isinstance(old, (int, float)) and isinstance(new, (int, float)):

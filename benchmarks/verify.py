@@ -104,14 +104,18 @@ def _write(a: argparse.Namespace, rows: list[dict], planned: int, elapsed: float
 
 
 def _resumed(path: Path | None, jobs: list[tuple[str, int]]) -> tuple[list[dict], float]:
-    """Rows of an earlier run of the same campaign that belong to ``jobs``, and its time."""
+    """Rows of an earlier run of the same campaign that belong to ``jobs``, and its time.
+
+    A time-out says nothing about the answer (it depends on the machine's load), so a task
+    that timed out runs again."""
     if path is None:
         return [], 0.0
     if not path.is_file():
         raise SystemExit(f"error: --resume: {path} does not exist; drop --resume to start anew")
     old = json.loads(path.read_text())
     wanted = set(jobs)
-    rows = [r for r in old["rows"] if (r["family"], r["seed"]) in wanted]
+    rows = [r for r in old["rows"] if (r["family"], r["seed"]) in wanted
+            and not r["reason"].startswith("timed out")]
     return rows, float(old.get("elapsed_s", 0.0))
 
 
@@ -123,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int)
     ap.add_argument("--starts", type=int, default=20, help="multi-start starts per task")
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--timeout", type=float, default=2400.0,
+                    help="seconds before a task counts as stuck (a loaded machine is slow)")
     ap.add_argument("--json", action="store_true", help="(one task) print its outcome row")
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     ap.add_argument("--resume", type=Path, metavar="VERIFY.json",

@@ -36,10 +36,14 @@ def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
     from benchmarks.verify import _resumed
 
     rows = [{"family": "open-free", "seed": 0, "verdict": "optimal", "commit": "abc"},
-            {"family": "open-free", "seed": 9, "verdict": "optimal", "commit": "abc"}]
+            {"family": "open-free", "seed": 9, "verdict": "optimal", "commit": "abc"},
+            {"family": "open-fixed", "seed": 0, "verdict": "error", "commit": "abc",
+             "reason": "timed out after 900 s"}]
+    for r in rows[:2]:
+        r["reason"] = "certified: ..."
     old = tmp_path / "verify.json"
     old.write_text(__import__("json").dumps({"rows": rows, "elapsed_s": 12.5}))
-    kept, elapsed = _resumed(old, [("open-free", 0), ("open-free", 1)])
-    assert kept == rows[:1] and elapsed == 12.5  # seed 9 is not in this campaign
+    kept, elapsed = _resumed(old, [("open-free", 0), ("open-free", 1), ("open-fixed", 0)])
+    assert kept == rows[:1] and elapsed == 12.5  # seed 9 is not in it; a time-out reruns
     with pytest.raises(SystemExit, match="--resume"):
         _resumed(tmp_path / "missing.json", [])
