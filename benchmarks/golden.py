@@ -55,7 +55,8 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
                 for d in differences(a, b, rtol, f"{where}[{i}]")]
     if isinstance(old, float) or isinstance(new, float):
         if isinstance(old, (int, float)) and isinstance(new, (int, float)):
-            if math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new:
+            if (math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new
+                    or (math.isnan(old) and math.isnan(new))):
                 return []
         return [f"{where}: {old!r} -> {new!r}"]
     return [] if old == new else [f"{where}: {old!r} -> {new!r}"]
