@@ -57,7 +57,7 @@ def concatenate(pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
 
 
 def densify(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
-            *, tol: float = 1e-10, max_rounds: int = 12
+            *, tol: float = 1e-10, max_rounds: int = 12, max_growth: int = 16
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Insert samples until the Hermite interpolant holds the task to ``tol`` between samples.
 
@@ -65,10 +65,16 @@ def densify(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot
     a new sample at its midpoint: the interpolant there projected onto the task (Newton), with
     the velocity of eq. (2) — the task part J†ẋ exactly, the self-motion part taken from the
     interpolant.  Samples of the input are kept unchanged.
+
+    Insertion stops once the path has ``max_growth`` times its samples: a path that still
+    misses the task then (one through a singular configuration, where J† blows up) is left as
+    it is, and the caller's task-error check rejects it, instead of doubling towards millions
+    of samples.
     """
     from .selfmotion import newton_project
 
     check = np.arange(len(t) - 1)  # intervals to check this round
+    cap = max_growth * len(t)
     for _ in range(max_rounds):
         sp = hermite(t, q, qdot)
         a, b = t[check], t[check + 1]
@@ -77,7 +83,7 @@ def densify(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot
             tt = a + f * (b - a)
             worst = np.maximum(worst, np.linalg.norm(robot.fk(sp(tt)) - path.x(tt), axis=-1))
         bad = check[worst > tol]
-        if bad.size == 0:
+        if bad.size == 0 or len(t) + bad.size > cap:
             break
         tm = 0.5 * (t[bad] + t[bad + 1])
         qm, _ = newton_project(robot, path.x(tm), sp(tm))

@@ -279,6 +279,11 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     boundary = _parse_boundary(raw.get("boundary"))
     if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
         raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
+    if boundary.kind == "periodic" and path.spline_kind != "periodic":
+        # a periodic joint path has q̇(1) = q̇(0), so J q̇ = ẋ needs ẋ(1) = ẋ(0): only a
+        # periodic spline guarantees that (any other one has a corner where the loop closes)
+        raise InputError("boundary", "periodic ends need a task path that closes smoothly: "
+                         "add `spline: periodic` under path")
     if boundary.kind == "fixed":
         for key, q in (("start", boundary.start), ("end", boundary.end)):
             x = path.x(0.0 if key == "start" else 1.0)

@@ -292,6 +292,10 @@ def test_boundary_fixed_needs_configurations():
     fails(task_with(boundary="sometimes"), "boundary", "free, periodic")
     fails(task_with(boundary={"type": "free", "start": [0, 0, 0]}), "boundary", "type: fixed")
     fails(task_with(boundary="periodic"), "boundary", "closed")
+    loop = {"waypoints": [[0.55, 0.0], [0.42, 0.18], [0.30, 0.05], [0.40, -0.12], [0.55, 0.0]]}
+    fails(task_with(path=loop, boundary="periodic"), "boundary", "spline: periodic")
+    assert parse_task(task_with(path={**loop, "spline": "periodic"}, boundary="periodic")
+                      ).boundary.kind == "periodic"
 
 
 def test_boundary_fixed_off_the_path():
