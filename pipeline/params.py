@@ -157,7 +157,8 @@ class CertifyParams:
     gap: float = 0.005
     """Stop once (best − bound) / best is at most this."""
     time_budget_s: float = 60.0
-    """Do not start a level that is predicted to end after this many seconds."""
+    """Do not start a level that is predicted to end after this many seconds (one budget for
+    the whole of ``bb certify``, repair rounds included)."""
     max_levels: int = 14
     """Refinement levels at most (the result for a given number of levels is deterministic)."""
     repair_rounds: int = 4

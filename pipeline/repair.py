@@ -29,6 +29,7 @@ from .params import CertifyParams
 from .task import Task
 
 Progress = Callable[[str], None]
+MIN_GAIN = 0.05  # a repair that closes less of the gap than this ends the early rounds
 
 
 @dataclass
@@ -103,7 +104,9 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     repairs = 0
     while True:
         t0 = time.perf_counter()
-        cert = certify(robot, path, upper, params, best_q=best_q, progress=say,
+        # one wall-clock budget for the whole repair loop, not one per certificate
+        left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 0.0))
+        cert = certify(robot, path, upper, left, best_q=best_q, progress=say,
                        boundary=task.boundary, stop_on_stall=early)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)
         rounds.append(rnd)
@@ -134,8 +137,14 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
         ok = d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)
         if ok and d.cost < upper * (1 - 1e-9):
             rnd.improved = True
+            gain = (upper - d.cost) / max(upper - cert.lower_bound, 1e-300)
             best, upper, best_q = d, d.cost, d.spline()
             say(f"repair {repairs}: new best path {d.cost:.8g}")
+            if gain >= MIN_GAIN:
+                continue
+            rnd.reason = (f"the deformed seed was cheaper by only {100 * gain:.2g} % of the "
+                          "gap: the open gap is mostly the bound's own slack")
+            early = False  # certify again with the new best, to the full budget
             continue
         rnd.reason = ("the cheapest cell path, deformed, did not converge on the task" if not ok
                       else "the cheapest cell path settled in a basin no cheaper than the "
