@@ -4,17 +4,20 @@ from stale without recomputing anything.
 Root attributes (see ../shared/DESIGN.md): ``schema`` (``bb.<stage>``), ``schema_version``,
 ``stage``, ``bb_version``, ``input_hash`` with its parts ``task_hash``, ``params_hash`` and
 ``upstream_hash``, ``params`` (YAML text), ``created``, ``elapsed_s``, ``summary`` (JSON text) and
-``complete``, written last.  Data are plain groups and datasets (units and meaning in their
-attributes), so ``h5ls -r`` and ``h5dump`` read them without ``bb``.
+``complete``, written last.  The data are one typed record (:mod:`pipeline.records`) stored
+by :mod:`pipeline.codec` as plain groups and datasets (units and meaning in their
+attributes), so ``h5ls -r`` and ``h5dump`` read them without ``bb``; reading validates them
+against the record.  A stage's cache key includes :func:`code_hash`, from the stage's import
+graph.
 """
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import json
 import os
-import re
 import time
 import uuid
 from collections.abc import Mapping
@@ -26,16 +29,29 @@ import h5py
 import numpy as np
 import yaml
 
-from . import __version__
+from . import __version__, codec
 from .errors import ArtifactError
 from .task import sha256_of
 
-SCHEMA_VERSIONS = {"roadmap": 1, "plan": 1, "deform": 1, "refine": 1, "optimize": 1,
-                   "multistart": 1, "dp": 1, "certify": 1}
+# Version 2: every artifact is a typed record written by pipeline.codec (version 1 was
+# written group by group by hand).
+SCHEMA_VERSIONS = {"roadmap": 2, "plan": 2, "deform": 2, "refine": 2, "optimize": 2,
+                   "multistart": 2, "dp": 2, "certify": 2}
 STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segments.h5",
                "refine": "refined.h5", "optimize": "optimal.h5",
                "multistart": "multistart-{starts}.h5", "dp": "dp-{steps}x{phi}.h5",
                "certify": "certificate.h5"}
+
+
+METADATA = frozenset({"schema", "schema_version", "stage", "bb_version", "input_hash",
+                      "task_hash", "params_hash", "upstream_hash", "code_hash", "params",
+                      "created", "elapsed_s", "summary", "complete"})  # root attributes
+
+
+def stage_path(run_dir: Path, stage: str, **name: Any) -> Path:
+    """Where a stage's artifact lives in a run directory (``name`` fills in the file name of
+    multistart and dp, e.g. ``starts=100``)."""
+    return Path(run_dir) / STAGE_FILES[stage].format(**name)
 
 
 @dataclass(frozen=True)
@@ -55,40 +71,93 @@ class Provenance:
                           "upstream": self.upstream_hash, "code": self.code_hash})
 
 
-STAGE_ENTRY = {"roadmap": "characterize", "plan": "initial_paths", "deform": "segments",
-               "refine": "refine", "optimize": "optimize", "multistart": "baselines",
-               "dp": "baselines", "certify": "repair"}
-_IMPORT = re.compile(r"^\s*from \.(\w+) import|^\s*from \. import ([\w, ]+)", re.M)
+STAGE_ENTRY = {"roadmap": ("characterize",), "plan": ("initial_paths",),
+               "deform": ("segments",), "refine": ("refine",), "optimize": ("optimize",),
+               "multistart": ("baselines",), "dp": ("baselines",),
+               "certify": ("repair", "certify")}
+# Stage glue: the runner, the per-stage conversions and this store.  Their own code is part
+# of every stage's key; their imports are not followed (the glue imports every stage).
+GLUE = {"roadmap": "stages", "plan": "stages", "deform": "stages", "refine": "stages",
+        "optimize": "stages", "multistart": "analysis", "dp": "analysis",
+        "certify": "analysis"}
+STORE = ("runner", "records", "codec", "artifacts")
+PACKAGE = Path(__file__).parent
 
 
-def _closure(module: str) -> list[str]:
-    """``module`` and every pipeline module it imports, transitively."""
-    here = Path(__file__).parent
-    seen, todo = set(), [module]
+def _imports(tree: ast.AST, package: str) -> set[str]:
+    """Names of the modules of ``package`` that a module's syntax tree imports (anywhere,
+    including imports inside functions)."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 1 and node.module is None:  # from . import a, b
+                out.update(a.name for a in node.names)
+            elif node.level == 1:  # from .a import x
+                out.add(node.module.split(".")[0])
+            elif node.level == 0 and (node.module or "").split(".")[0] == package:
+                rest = node.module.split(".")[1:]
+                out.update(rest[:1] if rest else [a.name for a in node.names])
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                parts = a.name.split(".")
+                if parts[0] == package and len(parts) > 1:
+                    out.add(parts[1])
+    return out
+
+
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            body = node.body
+            if (body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+    return tree
+
+
+def module_code(path: Path) -> str:
+    """A module's code without comments, docstrings or layout: ``ast.dump`` of its syntax
+    tree, docstrings removed (so editing prose never invalidates a cached result)."""
+    return ast.dump(_strip_docstrings(ast.parse(path.read_text(), str(path))))
+
+
+def closure(roots: tuple[str, ...], package_dir: Path = PACKAGE,
+            follow: bool = True) -> list[str]:
+    """``roots`` and, with ``follow``, every module of the package they import, transitively
+    (found in the syntax trees, not by pattern matching)."""
+    seen: set[str] = set()
+    todo = list(roots)
     while todo:
         m = todo.pop()
-        f = here / f"{m}.py"
-        if m in seen or not f.exists():
+        f = package_dir / f"{m}.py"
+        if m in seen or not f.is_file():
             continue
         seen.add(m)
-        for a, b in _IMPORT.findall(f.read_text()):
-            todo.extend([a] if a else [x.strip() for x in b.split(",")])
+        if follow:
+            todo.extend(_imports(ast.parse(f.read_text()), package_dir.name))
     return sorted(seen)
 
 
+def stage_modules(stage: str, package_dir: Path = PACKAGE) -> list[str]:
+    """The modules a stage's result depends on: the import closure of its algorithm, its
+    glue and the store."""
+    return sorted(set(closure(STAGE_ENTRY[stage], package_dir))
+                  | set(closure((GLUE[stage], *STORE), package_dir, follow=False)))
+
+
 @functools.cache
-def code_hash(stage: str) -> str:
-    """sha256 of the source of the modules a stage's algorithm is made of.
+def code_hash(stage: str, package_dir: Path = PACKAGE) -> str:
+    """sha256 of the code (not the prose) of the modules a stage's result depends on.
 
     A result computed by other code is not reused: a reference implementation under
-    development must never serve a cached answer its current code would not give.  (Only the
-    stage's own import closure counts, so editing Step 3 leaves Step 1's cache valid.)
+    development must never serve a cached answer its current code would not give.  Only the
+    stage's own modules count, so editing Step 3 leaves Step 1's cache valid, and a
+    docstring or comment edit leaves every cache valid.
     """
     h = hashlib.sha256()
-    here = Path(__file__).parent
-    for m in _closure(STAGE_ENTRY.get(stage, stage)):
+    for m in stage_modules(stage, package_dir):
         h.update(m.encode())
-        h.update((here / f"{m}.py").read_bytes())
+        h.update(module_code(package_dir / f"{m}.py").encode())
     return h.hexdigest()
 
 
@@ -98,38 +167,16 @@ def provenance(stage: str, task_hash: str, params: Mapping[str, Any],
                       code_hash(stage))
 
 
-def _write_tree(group: h5py.Group, tree: Mapping[str, Any]) -> None:
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            _write_tree(group.create_group(key), value)
-        elif isinstance(value, np.ndarray) and value.dtype.kind in "fiub" and value.size > 0:
-            kwargs = {}
-            if value.size >= 1024:
-                kwargs = dict(compression="gzip", shuffle=True, fletcher32=True,
-                              chunks=True)
-            group.create_dataset(key, data=value, **kwargs)
-        elif isinstance(value, np.ndarray) and value.size == 0:
-            group.create_dataset(key, data=value)
-        elif isinstance(value, list | tuple) and value and isinstance(value[0], str):
-            group.create_dataset(key, data=np.array(value, dtype=h5py.string_dtype()))
-        elif isinstance(value, str | int | float | bool | np.integer | np.floating):
-            group.attrs[key] = value
-        elif value is None:
-            group.attrs[key] = "null"
-        else:
-            group.create_dataset(key, data=np.asarray(value))
-
-
 def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
-                   summary: Mapping[str, Any], data: Mapping[str, Any],
-                   elapsed_s: float) -> None:
-    """Write an artifact to a temporary file beside ``path``, then rename it into place."""
+                   summary: Mapping[str, Any], record: Any, elapsed_s: float) -> None:
+    """Write a stage's record (see :mod:`pipeline.codec`) with its provenance to a temporary
+    file beside ``path``, then rename it into place."""
     path = Path(path)
-    for key, value in data.items():
-        if not isinstance(value, Mapping | np.ndarray | list | tuple):
-            # scalars would become root attributes, mixed with (and able to overwrite) metadata
-            raise TypeError(f"top-level data entry {key!r} must be a group (mapping) or an array, "
-                            f"got {type(value).__name__}")
+    scalars = codec.scalar_fields(type(record))
+    if scalars:
+        # they would become root attributes, mixed with (and able to overwrite) metadata
+        raise TypeError(f"a file's root record has no scalar fields: {type(record).__name__} "
+                        f"has {', '.join(scalars)}")
     path.parent.mkdir(parents=True, exist_ok=True)
     # A fresh name beside the target, created by h5py itself (not mkstemp, whose 0600 mode
     # would survive the rename): the artifact gets the usual umask permissions.
@@ -150,7 +197,7 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             a["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             a["elapsed_s"] = float(elapsed_s)
             a["summary"] = json.dumps(summary, default=_json_default)
-            _write_tree(f, data)
+            codec.write(f, record)
             f.flush()
             a["complete"] = True
         os.replace(tmp, path)
@@ -167,34 +214,6 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def read_tree(group: h5py.Group) -> dict[str, Any]:
-    """A group as nested dicts: datasets become arrays (strings decoded), attributes values."""
-    out: dict[str, Any] = {}
-    for key, value in group.attrs.items():
-        out[key] = None if isinstance(value, str) and value == "null" else _plain(value)
-    out.update(_read_items(group))
-    return out
-
-
-def _read_items(group: h5py.Group) -> dict[str, Any]:
-    """The sub-groups and datasets of a group (not its attributes)."""
-    out: dict[str, Any] = {}
-    for key, item in group.items():
-        if isinstance(item, h5py.Group):
-            out[key] = read_tree(item)
-        elif item.dtype.kind == "O" or h5py.check_string_dtype(item.dtype):
-            out[key] = [s.decode() if isinstance(s, bytes) else s for s in item[()]]
-        else:
-            out[key] = item[()]
-    return out
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 @dataclass
@@ -245,12 +264,25 @@ def open_info(path: Path, stage: str | None = None) -> ArtifactInfo:
     )
 
 
-def read_data(path: Path, stage: str | None = None) -> tuple[ArtifactInfo, dict[str, Any]]:
-    """Metadata and the full data tree of an artifact."""
+def read_artifact(path: Path, cls: type, stage: str | None = None
+                  ) -> tuple[ArtifactInfo, Any]:
+    """Metadata and the record of an artifact, checked against the record's layout."""
     info = open_info(path, stage)
-    with h5py.File(path, "r") as f:
-        data = _read_items(f)  # root attributes are the metadata, not data
-    return info, data
+    if info.schema_version != SCHEMA_VERSIONS[info.stage]:
+        raise ArtifactError(f"{path}: {_old_schema(info)}; rerun `bb {info.stage}`")
+    try:
+        with h5py.File(path, "r") as f:
+            return info, codec.read(f, cls, METADATA)
+    except codec.CodecError as exc:
+        raise ArtifactError(f"{path}: malformed {info.stage} artifact: {exc}") from None
+    except OSError as exc:  # damaged after its metadata (HDF5 reports a read error)
+        raise ArtifactError(f"{path}: unreadable {info.stage} artifact ({exc})") from None
+
+
+def _old_schema(info: ArtifactInfo) -> str:
+    current = SCHEMA_VERSIONS[info.stage]
+    return (f"written with artifact schema version {info.schema_version} (by bb "
+            f"{info.bb_version}); this bb reads version {current}, so it is recomputed")
 
 
 def staleness(path: Path, prov: Provenance) -> str | None:
@@ -263,8 +295,7 @@ def staleness(path: Path, prov: Provenance) -> str | None:
     except ArtifactError as exc:
         return str(exc).split(": ", 1)[-1]
     if info.schema_version != SCHEMA_VERSIONS[prov.stage]:
-        current = SCHEMA_VERSIONS[prov.stage]
-        return f"schema version {info.schema_version} is not the current {current}"
+        return _old_schema(info)
     reasons = []
     if info.task_hash != prov.task_hash:
         reasons.append("the task changed")

@@ -1,27 +1,29 @@
 """Tests of the HDF5 artifacts (pipeline/artifacts.py): round trip, atomic writes, refusal of
-foreign or broken files, and staleness reasons."""
+foreign, broken or old files, staleness reasons, and code hashes from the import graph."""
 
 from __future__ import annotations
 
 import json
 import shutil
 import stat
+from dataclasses import dataclass
 
 import h5py
 import numpy as np
 import pytest
 import yaml
 
-from pipeline import __version__
+from pipeline import __version__, artifacts
 from pipeline.artifacts import (
     SCHEMA_VERSIONS,
     STAGE_FILES,
     open_info,
     provenance,
-    read_data,
+    read_artifact,
     staleness,
     write_artifact,
 )
+from pipeline.codec import Ragged, Table, col
 from pipeline.errors import ArtifactError
 
 TASK_HASH = "a" * 64
@@ -32,24 +34,53 @@ SUMMARY = {"crossings": [{"t": 0.25, "radius": 7 / 15}], "homotopy_classes": 10,
 BIG = np.linspace(0.0, 1.0, 6000).reshape(2000, 3)  # >= 1024 entries: chunked + gzip
 
 
-def make_data():
-    return {
-        "structure": {
-            "coregular_radii": np.array([1 / 5, 1 / 3, 7 / 15]),
-            "crossing_direction": np.array([1, -1], dtype=int),
-            "flags": np.array([True, False]),
-            "empty": np.zeros((0, 3)),
-        },
-        "subtasks": {
-            "type": ["S1", "C2", "T1"],
-            "note": "units: radians",
-            "count": 3,
-            "ratio": 0.5,
-            "ok": True,
-            "missing": None,
-            "nested": {"deeper": {"q": BIG, "label": "δψ [W-norm]"}},
-        },
-    }
+@dataclass
+class Deeper:
+    label: str
+    q: np.ndarray = col("f", 2)
+
+
+@dataclass
+class Subtasks(Table):
+    type: list[str] = col()
+    sheet: np.ndarray = col("i")
+    path: Ragged = col("f", 2)
+
+
+@dataclass
+class Structure:
+    note: str
+    count: int
+    ratio: float
+    ok: bool
+    coregular_radii: np.ndarray = col()
+    crossing_direction: np.ndarray = col("i")
+    flags: np.ndarray = col("b")
+    empty: np.ndarray = col("f", 2)
+    nested: Deeper | None = None
+    missing: Deeper | None = None
+
+
+@dataclass
+class Example:
+    structure: Structure
+    subtasks: Subtasks
+
+
+@dataclass
+class WithScalar:
+    stage: str
+
+
+def make_data() -> Example:
+    return Example(
+        structure=Structure(note="units: radians", count=3, ratio=0.5, ok=True,
+                            coregular_radii=np.array([1 / 5, 1 / 3, 7 / 15]),
+                            crossing_direction=np.array([1, -1]),
+                            flags=np.array([True, False]), empty=np.zeros((0, 3)),
+                            nested=Deeper("δψ [W-norm]", BIG)),
+        subtasks=Subtasks.of([{"type": t, "sheet": i, "path": np.ones((i, 3))}
+                              for i, t in enumerate(["S1", "C2", "T1"])]))
 
 
 def prov(task_hash=TASK_HASH, params=PARAMS, upstream="", stage="roadmap"):
@@ -58,7 +89,7 @@ def prov(task_hash=TASK_HASH, params=PARAMS, upstream="", stage="roadmap"):
 
 def write(path, p=None, data=None, summary=SUMMARY):
     write_artifact(path, p or prov(), params=PARAMS, summary=summary,
-                   data=make_data() if data is None else data, elapsed_s=1.25)
+                   record=make_data() if data is None else data, elapsed_s=1.25)
 
 
 @pytest.fixture()
@@ -92,46 +123,54 @@ def test_round_trip_metadata(artifact):
 
 
 def test_round_trip_data(artifact):
-    info, data = read_data(artifact, "roadmap")
+    info, data = read_artifact(artifact, Example, "roadmap")
     assert info.stage == "roadmap"
     expected = make_data()
-    assert set(data) == set(expected)
-    s = data["structure"]
-    np.testing.assert_array_equal(s["coregular_radii"], expected["structure"]["coregular_radii"])
-    np.testing.assert_array_equal(s["crossing_direction"], [1, -1])
-    assert s["crossing_direction"].dtype.kind == "i"
-    np.testing.assert_array_equal(s["flags"], [True, False])
-    assert s["empty"].shape == (0, 3)
-    sub = data["subtasks"]
-    assert sub["type"] == ["S1", "C2", "T1"]
-    assert all(isinstance(x, str) for x in sub["type"])
-    assert sub["note"] == "units: radians" and isinstance(sub["note"], str)
-    assert sub["count"] == 3 and isinstance(sub["count"], int)
-    assert sub["ratio"] == 0.5
-    assert sub["ok"] is True
-    assert sub["missing"] is None
-    np.testing.assert_array_equal(sub["nested"]["deeper"]["q"], BIG)
-    assert sub["nested"]["deeper"]["label"] == "δψ [W-norm]"
+    s = data.structure
+    np.testing.assert_array_equal(s.coregular_radii, expected.structure.coregular_radii)
+    np.testing.assert_array_equal(s.crossing_direction, [1, -1])
+    assert s.crossing_direction.dtype.kind == "i"
+    np.testing.assert_array_equal(s.flags, [True, False])
+    assert s.empty.shape == (0, 3)
+    assert s.note == "units: radians" and isinstance(s.note, str)
+    assert s.count == 3 and isinstance(s.count, int)
+    assert s.ratio == 0.5
+    assert s.ok is True
+    assert s.missing is None
+    np.testing.assert_array_equal(s.nested.q, BIG)
+    assert s.nested.label == "δψ [W-norm]"
+    sub = data.subtasks
+    assert sub.type == ["S1", "C2", "T1"]
+    assert all(isinstance(x, str) for x in sub.type)
+    assert [len(p) for p in sub.path] == [0, 1, 2]
+    np.testing.assert_array_equal(sub.path[2], np.ones((2, 3)))
 
 
-def test_round_trip_top_level_datasets(tmp_path):
+def test_root_records_have_no_scalars(tmp_path):
+    """A root scalar would be a root attribute: it could overwrite the metadata."""
     path = tmp_path / "roadmap.h5"
-    write(path, data={"labels": ["a", "b"], "x": np.arange(4), "g": {"y": np.ones(2)}})
-    info, data = read_data(path)
-    assert info.stage == "roadmap"
-    assert data["labels"] == ["a", "b"]
-    np.testing.assert_array_equal(data["x"], np.arange(4))
-    np.testing.assert_array_equal(data["g"]["y"], np.ones(2))
-    assert set(data) == {"labels", "x", "g"}  # root metadata is not data
-
-
-@pytest.mark.parametrize("value", ["oops", 3, None])
-def test_top_level_scalars_are_refused(tmp_path, value):
-    """A top-level scalar would be a root attribute: it could overwrite the metadata."""
-    path = tmp_path / "roadmap.h5"
-    with pytest.raises(TypeError, match="top-level data entry 'stage'"):
-        write(path, data={"stage": value})
+    with pytest.raises(TypeError, match="root record has no scalar fields.*stage"):
+        write(path, data=WithScalar("oops"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_old_schema_is_refused_with_its_reason(artifact):
+    """An artifact of the hand-written layout (schema version 1) is stale, and reading it
+    says why instead of failing on a missing member."""
+    with h5py.File(artifact, "a") as f:
+        f.attrs["schema_version"] = 1
+    reason = staleness(artifact, prov())
+    assert reason is not None and "schema version 1" in reason and "recomputed" in reason
+    with pytest.raises(ArtifactError, match="schema version 1.*rerun `bb roadmap`"):
+        read_artifact(artifact, Example, "roadmap")
+
+
+def test_malformed_data_is_refused_by_name(artifact):
+    with h5py.File(artifact, "a") as f:
+        del f["structure/flags"]
+    with pytest.raises(ArtifactError, match="malformed roadmap artifact.*structure/flags: "
+                                            "missing"):
+        read_artifact(artifact, Example, "roadmap")
 
 
 def test_layout_is_plain_hdf5(artifact):
@@ -143,7 +182,7 @@ def test_layout_is_plain_hdf5(artifact):
         assert bool(a["complete"]) is True
         assert yaml.safe_load(a["params"]) == PARAMS
         assert json.loads(a["summary"])["homotopy_classes"] == 10
-        big = f["subtasks/nested/deeper/q"]
+        big = f["structure/nested/q"]
         assert big.compression == "gzip" and big.fletcher32 and big.shuffle
         assert f["structure/coregular_radii"].compression is None
 
@@ -153,8 +192,10 @@ def test_layout_is_plain_hdf5(artifact):
 
 def test_failed_write_leaves_nothing(tmp_path):
     target = tmp_path / "roadmap.h5"
-    with pytest.raises(TypeError):
-        write(target, data={"good": {"x": np.arange(3)}, "bad": {"obj": object()}})
+    bad = make_data()
+    bad.subtasks.type = ["S1", 2, "T1"]  # labels must be strings: fails mid-write
+    with pytest.raises(TypeError, match="labels must be strings"):
+        write(target, data=bad)
     assert not target.exists()
     assert list(tmp_path.iterdir()) == []
 
@@ -162,8 +203,10 @@ def test_failed_write_leaves_nothing(tmp_path):
 def test_failed_write_keeps_older_artifact(artifact):
     before = artifact.read_bytes()
     newer = prov(task_hash="b" * 64)
+    bad = make_data()
+    bad.subtasks.type = ["S1", 2, "T1"]
     with pytest.raises(TypeError):
-        write(artifact, newer, data={"ok": {"x": BIG}, "bad": {"obj": object()}})
+        write(artifact, newer, data=bad)
     assert artifact.read_bytes() == before
     assert [p.name for p in artifact.parent.iterdir()] == [artifact.name]
     assert open_info(artifact).task_hash == TASK_HASH
@@ -232,7 +275,7 @@ def test_refuses_truncated_file(artifact, tmp_path):
     with pytest.raises(ArtifactError, match="truncated"):
         open_info(path)
     with pytest.raises(ArtifactError):
-        read_data(path)
+        read_artifact(path, Example)
 
 
 @pytest.mark.parametrize("how", ["deleted", "false"])
@@ -245,7 +288,7 @@ def test_refuses_incomplete_file(artifact, how):
     with pytest.raises(ArtifactError, match="incomplete"):
         open_info(artifact)
     with pytest.raises(ArtifactError, match="incomplete"):
-        read_data(artifact)
+        read_artifact(artifact, Example)
     reason = staleness(artifact, prov())
     assert reason is not None and "incomplete" in reason
 
@@ -303,3 +346,46 @@ def test_copy_of_artifact_is_fresh(artifact, tmp_path):
     other.parent.mkdir()
     shutil.copyfile(artifact, other)
     assert staleness(other, prov()) is None
+
+
+# -- code hashes from the import graph -------------------------------------------------------
+
+
+def _package(tmp_path, modules: dict[str, str]):
+    pkg = tmp_path / "pipeline"
+    pkg.mkdir()
+    for name, text in modules.items():
+        (pkg / f"{name}.py").write_text(text)
+    return pkg
+
+
+def test_closure_follows_every_import_form(tmp_path):
+    pkg = _package(tmp_path, {
+        "entry": "from . import a, b\nfrom .c import x\n\ndef f():\n    from .d import y\n",
+        "a": "import pipeline.e\n", "b": "from pipeline import f\n", "c": "", "d": "",
+        "e": "", "f": "from pipeline.g import z\n", "g": "import numpy\n",
+        "unused": "x = 'from . import entry'\n"})  # text that looks like an import is none
+    assert artifacts.closure(("entry",), pkg) == ["a", "b", "c", "d", "e", "entry", "f", "g"]
+    assert artifacts.closure(("entry",), pkg, follow=False) == ["entry"]
+
+
+def test_module_code_ignores_prose_not_code(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text('"""Doc."""\n\ndef g(x):\n    """What g does."""\n    return x + 1  # one\n')
+    base = artifacts.module_code(f)
+    f.write_text('"""Another doc."""\n# a comment\n\ndef g(x):\n    """Changed."""\n\n'
+                 '    return x + 1  # two\n')
+    assert artifacts.module_code(f) == base
+    f.write_text('"""Doc."""\n\ndef g(x):\n    return x + 2\n')
+    assert artifacts.module_code(f) != base
+
+
+def test_every_stage_hashes_its_glue_and_the_store():
+    for stage in artifacts.STAGE_ENTRY:
+        mods = artifacts.stage_modules(stage)
+        assert {"runner", "records", "codec", "artifacts", artifacts.GLUE[stage]} <= set(mods)
+    assert "stages" in artifacts.stage_modules("deform")
+    assert "certify" in artifacts.stage_modules("certify")
+    # Step 1 does not depend on the deformation code, so editing Step 3 keeps it fresh
+    assert "deform" not in artifacts.stage_modules("roadmap")
+    assert "deform" in artifacts.stage_modules("deform")
