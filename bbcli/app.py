@@ -15,7 +15,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipeline import __version__, analysis, stages
+from pipeline import __version__, analysis, artifacts, runner, stages
 from pipeline.errors import BBError
 
 app = typer.Typer(
@@ -135,21 +135,17 @@ def _check_executor(executor: str, scheduler: str | None) -> None:
                             "'bb[dask]' (make install does)"))
 
 
-def _run_stage(fn: Callable, target: str, run_dir: Path | None, force: bool, as_json: bool,
-               jobs: int | None = None, executor: str = "processes",
-               scheduler: str | None = None):
+def _stage_command(stage: str, printer: Callable, target: str, run_dir: Path | None,
+                   force: bool, as_json: bool, jobs: int | None = None,
+                   executor: str = "processes", scheduler: str | None = None,
+                   **options: Any) -> None:
+    """Resolve the target, run one cached stage, print its summary."""
     _check_executor(executor, scheduler)
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            return fn(task, rd, force=force, jobs=jobs, executor=executor, scheduler=scheduler,
-                      progress=say)
-
-
-def _stage_command(fn: Callable, printer: Callable, target: str, run_dir: Path | None,
-                   force: bool, as_json: bool, jobs: int | None = None,
-                   executor: str = "processes", scheduler: str | None = None) -> None:
-    res = _run_stage(fn, target, run_dir, force, as_json, jobs, executor, scheduler)
+            res = runner.run_stage(stage, task, rd, force=force, jobs=jobs, executor=executor,
+                                   scheduler=scheduler, progress=say, **options)
     if as_json:
         print_json(res.summary)
     else:
@@ -180,7 +176,7 @@ def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = 
 
     Example:  bb roadmap tasks/general.yaml --json
     """
-    _stage_command(stages.run_roadmap, _print_roadmap, target, run_dir, force, as_json)
+    _stage_command("roadmap", _print_roadmap, target, run_dir, force, as_json)
 
 
 @app.command("plan")
@@ -194,7 +190,7 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
 
     Example:  bb plan runs/general --jobs 2
     """
-    _stage_command(stages.run_plan, _print_plan, target, run_dir, force, as_json, jobs,
+    _stage_command("plan", _print_plan, target, run_dir, force, as_json, jobs,
                    executor, scheduler)
 
 
@@ -231,7 +227,7 @@ def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
     Example:  bb deform runs/task2 --json
     """
-    _stage_command(stages.run_deform, _print_deform, target, run_dir, force, as_json, jobs,
+    _stage_command("deform", _print_deform, target, run_dir, force, as_json, jobs,
                    executor, scheduler)
 
 
@@ -301,7 +297,7 @@ def refine_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
     Example:  bb refine runs/general --json
     """
-    _stage_command(stages.run_refine, _print_refine, target, run_dir, force, as_json, jobs,
+    _stage_command("refine", _print_refine, target, run_dir, force, as_json, jobs,
                    executor, scheduler)
 
 
@@ -318,7 +314,7 @@ def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt =
 
     Example:  bb optimize runs/general --executor dask
     """
-    _stage_command(stages.run_optimize, _print_optimize, target, run_dir, force, as_json, jobs,
+    _stage_command("optimize", _print_optimize, target, run_dir, force, as_json, jobs,
                    executor, scheduler)
 
 
@@ -345,43 +341,17 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
 
     Example:  bb run tasks/task2.yaml
     """
-    import time
-
     _check_executor(executor, scheduler)
-    results = {}
-    start = time.perf_counter()
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            for n, (name, fn) in enumerate(stages.IMPLEMENTED.items(), start=1):
-                def tagged(msg: str, n: int = n, name: str = name) -> None:
-                    say(f"[{n}/5 {name}] {msg}")
-
-                tagged("starting")
-                results[name] = fn(task, rd, force=force, jobs=jobs, executor=executor,
-                                   scheduler=scheduler, progress=tagged)
-            cert = analysis.run_certify(task, rd, force=force,
-                                        progress=lambda m: say(f"[certify] {m}")) \
-                if certify else None
-    elapsed = time.perf_counter() - start
-    opt = results["optimize"].summary
-    times = {name: (0.0 if r.cached else round(r.elapsed_s, 3)) for name, r in results.items()}
-    head = {key: opt.get(key) for key in ("homotopy_classes", "promising_classes",
-                                          "deformed_classes", "block_deformations",
-                                          "best_cost", "best_class", "max_task_error")}
-    head.update(stage_times=times, cached=[n for n, r in results.items() if r.cached],
-                elapsed_s=round(elapsed, 3))
-    if cert:
-        c = cert.summary
-        head.update(best_cost=c["best_cost"], certified=c["certified"],
-                    statement=c["statement"])
-        if c["best_source"] == "repair":
-            head.update(best_class=c["best_class"])
+            report = runner.run_all(task, rd, certify=certify, force=force, jobs=jobs,
+                                    executor=executor, scheduler=scheduler, progress=say)
     if as_json:
-        extra = {"certificate": cert.summary} if cert else {}
-        print_json({**head, "stages": {name: r.summary for name, r in results.items()},
-                    **extra})
+        print_json(report.summary)
         return
+    results, cert, elapsed = report.results, report.certificate, report.elapsed_s
+    opt, times = results["optimize"].summary, report.summary["stage_times"]
     for name, r in results.items():
         PRINTERS[name](r.summary, r.path, r.cached)
     if cert:
@@ -465,8 +435,8 @@ def certify_cmd(
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            res = analysis.run_certify(task, rd, gap=gap, time_budget=time_budget,
-                                       max_levels=max_levels, force=force, progress=say)
+            res = runner.run_stage("certify", task, rd, gap=gap, time_budget=time_budget,
+                                   max_levels=max_levels, force=force, progress=say)
     if as_json:
         print_json(res.summary)
         return
@@ -517,8 +487,9 @@ def multistart_cmd(target: TargetArg,
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            res = analysis.run_multistart(task, rd, starts, force=force, jobs=jobs,
-                                        executor=executor, scheduler=scheduler, progress=say)
+            res = runner.run_stage("multistart", task, rd, starts=starts, force=force,
+                                   jobs=jobs, executor=executor, scheduler=scheduler,
+                                   progress=say)
     if as_json:
         print_json(res.summary)
     else:
@@ -545,7 +516,8 @@ def dp_cmd(target: TargetArg,
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
         with progress_line(not as_json) as say:
-            res = analysis.run_dp(task, rd, steps, phi, force=force, progress=say)
+            res = runner.run_stage("dp", task, rd, steps=steps, phi=phi, force=force,
+                                   progress=say)
     s = res.summary
     if as_json:
         print_json(s)
@@ -579,7 +551,7 @@ def plot_cmd(target: TargetArg,
         task, rd = stages.resolve_target(target, run_dir)
         names = figure if figure and "all" not in figure else [
             f for f in FIGURES
-            if f != "certificate" or stages.stage_path(rd, "certify").exists()]
+            if f != "certificate" or artifacts.stage_path(rd, "certify").exists()]
         for name in names:
             for p in plot(task, rd, name, out):
                 typer.echo(f"wrote {p}")
@@ -597,10 +569,10 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
 
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
-        if not stages.stage_path(rd, "optimize").exists():
-            raise InputError(str(stages.stage_path(rd, "optimize")),
+        if not artifacts.stage_path(rd, "optimize").exists():
+            raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb run` first")
-        table = analysis.compare(task, rd)
+        table = analysis.compare(task, rd, runner.stage_times(rd))
     if as_json:
         print_json(table)
         return
@@ -635,8 +607,8 @@ def export_cmd(target: TargetArg,
         fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
-        if not stages.stage_path(rd, "optimize").exists():
-            raise InputError(str(stages.stage_path(rd, "optimize")),
+        if not artifacts.stage_path(rd, "optimize").exists():
+            raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
         data = analysis.ranked_path(task, rd, rank, samples)
         dest = out or rd / f"path-rank{rank}.{fmt}"
@@ -652,7 +624,7 @@ def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = 
     """
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
-        rows = stages.status(task, rd)
+        rows = runner.status(task, rd)
     if as_json:
         print_json({"run_dir": str(rd), "stages": [{"stage": s, "state": st, "reason": r}
                                                    for s, st, r in rows]})

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -11,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline import analysis, artifacts, stages  # noqa: E402
+from pipeline import analysis, artifacts, records, stages  # noqa: E402
 from pipeline.errors import InputError  # noqa: E402
 from pipeline.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.task import Task  # noqa: E402
@@ -34,19 +33,13 @@ def _multistart_best(task: Task, rd: Path):
     files = sorted(rd.glob("multistart-*.h5"), key=lambda p: int(p.stem.split("-")[1]))
     if not files:
         return None
-    info, data = artifacts.read_data(files[-1], "multistart")
-    opt = data["optima"]
-    if not len(opt["cost"]):
+    info, rec = records.load_file(files[-1], "multistart")
+    paths = rec.optima.paths
+    if not len(paths):
         return None
-    n = int(opt["length"][0])
-    from pipeline.deform import node_spline
-
-    sp = node_spline(opt["t"][:n], opt["q"][:n], str(opt["bc"][0]))
-    t = np.linspace(0, 1, 2001)
-    q, v = sp(t), sp.derivative()(t)
-    return {"label": f"multi-start best ({info.summary['starts']} starts)", "t": t, "q": q,
-            "qdot": v, "cost": float(opt["cost"][0]),
-            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
+    best = paths.deformed()[paths.key(0)]
+    return {"label": f"multi-start best ({info.summary['starts']} starts)", "cost": best.cost,
+            **stages.sampled_path(task, best.spline(), (0.0, 1.0), 2001)}
 
 
 def _bb_best(task: Task, rd: Path):
@@ -62,8 +55,7 @@ def cost_rate(task: Task, rd: Path, out: Path) -> list[Path]:
             continue
         ax.plot(path["t"], path["cost_rate"], style,
                 label=f"{path['label']}: G = {path['cost']:.4f}")
-    space_t = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")[1]
-    for tc in space_t["structure"]["crossing_t"]:
+    for tc in records.load(rd, "roadmap")[1].structure.crossing_t:
         ax.axvline(tc, color="0.8", lw=0.8, zorder=0)
     ax.set_xlabel("normalised time t")
     ax.set_ylabel("cost rate ½ q̇ᵀ W q̇  [1 / unit t²]")
@@ -98,33 +90,31 @@ def arm(task: Task, rd: Path, out: Path, frames: int = 13) -> list[Path]:
 
 def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
     """The search: lower bounds of the classes it took, in order, against the upper bound."""
-    _, data = stages.load_optimal(rd)
-    s = data["search"]
+    rec = records.load(rd, "optimize")[1]
+    s = rec.search
     fig, ax = plt.subplots(figsize=(8, 4))
-    n = np.arange(1, len(s["lower_bound"]) + 1)
-    ax.plot(n, s["subtask_lower_bound"], ".", ms=3, color="0.6",
+    n = np.arange(1, len(s.lower_bound) + 1)
+    ax.plot(n, s.subtask_lower_bound, ".", ms=3, color="0.6",
             label="sub-task bound (the paper's)")
-    ax.plot(n, s["lower_bound"], ".", ms=4, label="block-tightened bound (used)")
-    d = data["deformed"]
-    done = {tuple(json.loads(k)[1:]): c for k, c in zip(d["key"], d["cost"], strict=True)
-            if k.startswith('["class"')}
-    got = [(i + 1, done[tuple(int(e) for e in c)]) for i, c in enumerate(s["class"])
+    ax.plot(n, s.lower_bound, ".", ms=4, label="block-tightened bound (used)")
+    d = rec.deformed
+    done = {d.key(i)[1:]: float(d.cost[i]) for i in range(len(d)) if d.kind[i] == "class"}
+    got = [(i + 1, done[tuple(int(e) for e in c)]) for i, c in enumerate(s.class_)
            if tuple(int(e) for e in c) in done]
     if got:
         ax.plot(*zip(*got, strict=True), "x", ms=4, color="C4",
                 label="cost of the deformed class")
-    costs = {tuple(int(e) for e in c): v for c, v in zip(data["ranking"]["class"],
-                                                        data["ranking"]["cost"], strict=True)}
-    ax.axhline(float(s["first_upper_bound"]), color="C3", ls=":",
-               label=f"first upper bound {float(s['first_upper_bound']):.4f}")
-    best = float(data["best"]["cost"])
-    ax.axhline(best, color="C2", label=f"best cost {best:.4f}")
-    ax.axhline(float(s["stop_bound"]), color="C1", ls="--",
-               label=f"next bound (search stops) {float(s['stop_bound']):.4f}")
+    ranked = len(rec.ranking)
+    ax.axhline(s.first_upper_bound, color="C3", ls=":",
+               label=f"first upper bound {s.first_upper_bound:.4f}")
+    if rec.best is not None:
+        ax.axhline(rec.best.cost, color="C2", label=f"best cost {rec.best.cost:.4f}")
+    ax.axhline(s.stop_bound, color="C1", ls="--",
+               label=f"next bound (search stops) {s.stop_bound:.4f}")
     ax.set_xlabel("classes in the order of the search")
     ax.set_ylabel("cost G")
     ax.set_title(f"{task.name}: ordered search ({len(n)} classes taken, "
-                 f"{len(costs)} ranked)")
+                 f"{ranked} ranked)")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return _save(fig, out)
 
@@ -139,7 +129,7 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
                                                            phi)[:, 0, 0]) for t in ts])
     ax.imshow(feasible.T, origin="lower", aspect="auto", extent=(0, 1, -np.pi, np.pi),
               cmap="Greys", vmin=0, vmax=3, interpolation="nearest")
-    space = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")[1]
+    space = records.load(rd, "roadmap")[1]
 
     def wrapped_line(t, phi3, **kw):
         ph = np.angle(np.exp(1j * phi3))
@@ -149,17 +139,14 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
                                                            if k != "label"}))
 
     # coregular self-motions (the bb-nodes at crossing instants) and connection paths
-    for _, node in sorted(space["nodes"].items()):
-        if 0 < int(node["layer"]) < len(space["structure"]["crossing_t"]) + 1:
+    crossings = space.structure.crossing_t
+    for node in space.nodes.rows():
+        if 0 < int(node["layer"]) < len(crossings) + 1:
             ax.plot(np.full(len(node["q"]), float(node["t"])),
-                    np.angle(np.exp(1j * np.asarray(node["q"]).sum(axis=1))), ".", ms=1.5,
-                    color="C0")
-    first = True
-    for sub in space.get("connections", {}).values():
-        for sol in sub.values():
-            wrapped_line(np.asarray(sol["t"]), np.asarray(sol["q"]).sum(axis=1), color="C3",
-                         lw=1, label="connection paths" if first else None)
-            first = False
+                    np.angle(np.exp(1j * node["q"].sum(axis=1))), ".", ms=1.5, color="C0")
+    for i, sol in enumerate(space.connections.rows()):
+        wrapped_line(sol["t"], sol["q"].sum(axis=1), color="C3", lw=1,
+                     label="connection paths" if i == 0 else None)
     ms = _multistart_best(task, rd)
     if ms is not None:
         wrapped_line(ms["t"], ms["q"].sum(axis=1), color="C1", lw=1.5, ls="--",
@@ -169,7 +156,7 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
                  label=f"bb best path (G = {best['cost']:.4f})")
     ax.plot([], [], "s", color="0.75", label="reachable φ3 (two elbow solutions each)")
     ax.plot([], [], ".", color="C0", label="coregular self-motions (bb-nodes)")
-    for tc in space["structure"]["crossing_t"]:
+    for tc in crossings:
         ax.axvline(tc, color="0.5", lw=0.6)
     ax.set_xlabel("normalised time t (grey: coregular crossings)")
     ax.set_ylabel("absolute angle of link 3, φ3 [rad]")
@@ -207,23 +194,21 @@ def solution_space_3d(task: Task, rd: Path, out: Path, times: int = 80) -> list[
 def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
     """Figs. 5 and 8: the bb-roadmap, layers left to right, edges coloured by the sub-task
     homotopy optimal cost (Step 3), the best class drawn thick."""
-    _, data = artifacts.read_data(stages.stage_path(rd, "roadmap"), "roadmap")
-    e = data["bb_roadmap"]
-    _, best = stages.load_segments(rd)
+    e = records.load(rd, "roadmap")[1].bb_roadmap
+    best = stages.best_costs(records.load(rd, "deform")[1])
     best_class = None
-    if stages.stage_path(rd, "optimize").exists():
-        best_class = [int(x) for x in stages.load_optimal(rd)[1]["best"]["class"]]
-    K = int(e["subtask"].max()) + 1
-    us = np.asarray(e["u"]).reshape(len(e["subtask"]), -1)[:, -1]  # (layer, index) -> index
-    vs = np.asarray(e["v"]).reshape(len(e["subtask"]), -1)[:, -1]
+    if artifacts.stage_path(rd, "optimize").exists():
+        opt = records.load(rd, "optimize")[1].best
+        best_class = None if opt is None else [int(x) for x in opt.class_]
+    K = int(e.subtask.max()) + 1
+    us, vs = e.u[:, -1], e.v[:, -1]  # (layer, index) -> index
     n_nodes = {}
-    for k, u, v in zip(e["subtask"], us, vs, strict=True):
+    for k, u, v in zip(e.subtask, us, vs, strict=True):
         n_nodes[k] = max(n_nodes.get(k, 0), int(u) + 1)
         n_nodes[k + 1] = max(n_nodes.get(k + 1, 0), int(v) + 1)
     fig, ax = plt.subplots(figsize=(max(6, 1.1 * K), 4))
-    costs = np.array([best.get((int(k), int(n)), np.inf) for k, n in zip(e["subtask"],
-                                                                         e["number"],
-                                                                         strict=True)])
+    costs = np.array([best.get((int(k), int(n)), np.inf)
+                      for k, n in zip(e.subtask, e.number, strict=True)])
     finite = costs[np.isfinite(costs)]
     norm = matplotlib.colors.LogNorm(vmin=max(finite.min(), 1e-6), vmax=finite.max())
     cmap = plt.get_cmap("plasma")
@@ -232,7 +217,7 @@ def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
     def y(layer: int, i: int) -> float:
         return i - (n_nodes[layer] - 1) / 2
 
-    for k, n, u, v, c in zip(e["subtask"], e["number"], us, vs, costs, strict=True):
+    for k, n, u, v, c in zip(e.subtask, e.number, us, vs, costs, strict=True):
         key = (int(k), int(u), int(v))
         m = count.get(key, 0)
         count[key] = m + 1
@@ -258,15 +243,14 @@ def roadmap(task: Task, rd: Path, out: Path) -> list[Path]:
 def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
     """The certificate: the gap level by level, and the tube — where a path cheaper than the
     best one could still be — around the best path (absolute angle of link 3 over t)."""
-    info, data = artifacts.read_data(stages.stage_path(rd, "certify"), "certify")
-    s, lv, tube, grid = info.summary, data["levels"], data["tube"], data["grid"]
+    info, rec = records.load(rd, "certify")
+    s, lv, tube, grid = info.summary, rec.levels, rec.tube, rec.grid
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2), gridspec_kw={"width_ratios": [1, 2]})
-    gap = (s["best_cost"] - np.asarray(lv["certified"])) / s["best_cost"]
+    gap = (s["best_cost"] - lv.certified) / s["best_cost"]
     ok = gap > 0
-    ax.semilogy(np.asarray(lv["elapsed_s"])[ok], 100 * gap[ok], "o-")
-    for x, y, kind, steps in zip(np.asarray(lv["elapsed_s"])[ok], 100 * gap[ok],
-                                 np.asarray(lv["kind"])[ok], np.asarray(lv["steps"])[ok],
-                                 strict=True):
+    ax.semilogy(lv.elapsed_s[ok], 100 * gap[ok], "o-")
+    for x, y, kind, steps in zip(lv.elapsed_s[ok], 100 * gap[ok], np.asarray(lv.kind)[ok],
+                                 lv.steps[ok], strict=True):
         ax.annotate(f"{kind[0]}{steps}", (x, y), fontsize=7, xytext=(3, 3),
                     textcoords="offset points")
     ax.axhline(100 * s["gap_target"], color="C3", ls=":", label="target")
@@ -274,10 +258,9 @@ def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
     ax.set_ylabel("gap (best − bound)/best [%]")
     ax.set_title(f"bound {s['lower_bound']:.6g} ≤ G* ≤ {s['best_cost']:.6g}", fontsize=10)
     ax.legend(fontsize=8)
-    t = np.asarray(grid["t"])[np.asarray(tube["time_index"])]
-    centre = 0.5 * (np.asarray(tube["start"]) + np.asarray(tube["end"]))
-    through = (np.asarray(tube["come_m"]) + np.asarray(tube["go_m"])
-               - np.abs(np.asarray(tube["come_g"]) + np.asarray(tube["go_g"])))
+    t = grid.t[tube.time_index]
+    centre = 0.5 * (tube.start + tube.end)
+    through = tube.come_m + tube.go_m - np.abs(tube.come_g + tube.go_g)
     slack = np.clip((s["best_cost"] - through) / s["best_cost"], 0, None)
     sc = bx.scatter(t, np.angle(np.exp(1j * centre[:, 2])), c=100 * slack, s=2, cmap="viridis",
                     vmin=0, vmax=max(100 * s["gap"], 1e-3), rasterized=True)
@@ -307,10 +290,10 @@ def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list
         raise InputError("--figure", f"must be one of {', '.join(FIGURES)}, got {figure!r}")
     need = ("roadmap" if figure.startswith("solution-space") else "deform"
             if figure == "roadmap" else "certify" if figure == "certificate" else "optimize")
-    if not stages.stage_path(rd, need).exists():
-        raise InputError(str(stages.stage_path(rd, need)),
+    if not artifacts.stage_path(rd, need).exists():
+        raise InputError(str(artifacts.stage_path(rd, need)),
                          f"missing: the {figure} figure needs `bb {need}` first (or `bb run`)")
-    if figure.startswith("solution-space") and not stages.stage_path(rd, "optimize").exists():
-        raise InputError(str(stages.stage_path(rd, "optimize")),
+    if figure.startswith("solution-space") and not artifacts.stage_path(rd, "optimize").exists():
+        raise InputError(str(artifacts.stage_path(rd, "optimize")),
                          "missing: the solution-space figure draws the best path; run `bb run`")
     return fns[figure](task, rd, (out_dir or rd / "figures") / figure)

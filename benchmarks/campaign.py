@@ -214,7 +214,7 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
     multi-start, and judge the result."""
     import yaml
 
-    from pipeline import analysis, stages
+    from pipeline import analysis, runner, stages
     from pipeline.errors import InputError
 
     out = Outcome(family, seed)
@@ -228,13 +228,13 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
         task_file = rd.parent / f"{family}-{seed}.yaml"
         task_file.write_text(yaml.safe_dump(raw, sort_keys=False))
         task, rd = stages.resolve_target(task_file, rd)
-        for fn in stages.IMPLEMENTED.values():
-            res = fn(task, rd, jobs=1, executor="serial")
+        for name in runner.STAGES:
+            res = runner.run_stage(name, task, rd, jobs=1, executor="serial")
         opt = res.summary
         out.classes = int(opt["homotopy_classes"])
         road = stages.load_solution_space(task, rd)
         out.crossings = sum(1 for c in road.structure.crossings if c.direction != 0)
-        cert = analysis.run_certify(task, rd).summary
+        cert = runner.run_stage("certify", task, rd).summary
         out.best_cost, out.lower_bound, out.gap = (cert["best_cost"], cert["lower_bound"],
                                                    cert["gap"])
         out.repair_rounds = int(cert["repair_rounds"])
@@ -243,7 +243,7 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
             out.task_error = float(np.linalg.norm(p["x"] - task.path.x(p["t"]), axis=1).max())
             out.boundary_error = boundary_error(task, p["q"], p["qdot"])
         try:
-            analysis.run_multistart(task, rd, starts, jobs=1, executor="serial")
+            runner.run_stage("multistart", task, rd, starts=starts, jobs=1, executor="serial")
             out.multistart_best = polished_multistart_best(task, rd, starts)
         except Exception as exc:  # a refusal is information, not a failure of bb
             out.problems.append(f"multistart: {exc}")
@@ -262,27 +262,25 @@ def polished_multistart_best(task, rd: Path, starts: int) -> float:
     """The multi-start's cheapest optimum, deformed again with Step 3's node-doubling check
     (multi-start optima are not node-doubled, and a spline on too few nodes cuts corners:
     up to ~1e-4 cheaper than the converged path), so it compares with bb's polished best."""
-    from pipeline import artifacts, stages
+    from pipeline import records, stages
     from pipeline.deform import Problem
     from pipeline.optimize import deform_and_measure
     from pipeline.segments import deform_params
 
-    _, data = artifacts.read_data(rd / f"multistart-{starts}.h5", "multistart")
-    opt = data["optima"]
-    ok = [i for i in range(len(opt["cost"])) if opt["task_error"][i] <= 1e-9]
+    optima = records.load(rd, "multistart", starts=starts)[1].optima.paths.deformed()
+    ok = [o for o in optima.values() if o.task_error <= 1e-9]
     if not ok:
         return math.inf
-    i = min(ok, key=lambda j: opt["cost"][j])
-    a, n = int(opt["offset"][i]), int(opt["length"][i])
-    t, q = np.asarray(opt["t"][a:a + n]), np.asarray(opt["q"][a:a + n])
+    best = min(ok, key=lambda o: o.cost)
     space = stages.load_solution_space(task, rd)
     params = deform_params(task.params["deform"])
-    d = deform_and_measure(task, space, [(("check",), Problem(t, q, {}, task.boundary.kind),
-                                          float(opt["cost"][i]),
+    d = deform_and_measure(task, space, [(("check",), Problem(best.t, best.q, {},
+                                                              task.boundary.kind),
+                                          best.cost,
                                           list(range(len(space.structure.subtasks))))],
                            params)[0]
     polished = d.cost if d.task_error <= params.task_tol else math.inf
-    return float(polished if math.isfinite(polished) else opt["cost"][i])
+    return float(polished if math.isfinite(polished) else best.cost)
 
 
 def _judge(out: Outcome, cert: dict) -> None:

@@ -96,13 +96,13 @@ def main() -> None:
               "value would mean a better basin than bb's.", "",
               "| task | method | best cost | vs bb | time [s] | rank among bb's optima | "
               "detail |", "|---|---|---|---|---|---|---|"]
-    from pipeline import analysis
+    from pipeline import analysis, runner
     from pipeline.task import load_task
 
     for run in runs:
         if not (run / "optimal.h5").exists():
             continue
-        table = analysis.compare(load_task(run / "task.yaml"), run)
+        table = analysis.compare(load_task(run / "task.yaml"), run, runner.stage_times(run))
         for r in table["rows"]:
             rank, vs = analysis.compare_cells(r)
             lines.append(f"| {run.name} | {r['method']} | {r['best_cost']:.6f} | {vs} | "

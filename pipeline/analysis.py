@@ -1,56 +1,44 @@
-"""Work on top of the five stages: exporting a path, the baselines (multi-start, grid DP)
-and the certified lower bound as cached artifacts of their own, and the comparison table.
-Artifact I/O goes through :mod:`pipeline.artifacts`; the algorithms are in
-:mod:`pipeline.baselines` and :mod:`pipeline.certify`."""
+"""Work on top of the five steps: the certified lower bound and the baselines (multi-start,
+grid DP) as computations for :mod:`pipeline.runner`, exporting a path, and the comparison
+table.  The algorithms are in :mod:`pipeline.certify`, :mod:`pipeline.repair` and
+:mod:`pipeline.baselines`; what is stored is declared in :mod:`pipeline.records`."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.interpolate import PPoly
 
 from . import artifacts
+from . import records as R
 from .baselines import MultiStartResult, grid_dp, multistart, periodic_dp_work
 from .certify import Certificate, cheapest_path, chord_cost
 from .characterize import SolutionSpace
 from .errors import InputError
-from .params import params_dict
+from .params import CertifyParams, params_dict
 from .repair import Repaired, certify_with_repair
 from .segments import deform_params
-from .stages import (
-    Progress,
-    StageResult,
-    _deformed_data,
-    _executor,
-    _labels,
-    _read_deformed,
-    _require,
-    best_path_data,
-    load_optimal,
-    load_solution_space,
-    sampled_path,
-    stage_path,
-    stage_times,
-)
+from .stages import best_path_record, class_labels, load_solution_space, sampled_path
 from .task import Task
 
+if TYPE_CHECKING:
+    from .runner import Computed, Context
 
-def repaired_best(run_dir: Path) -> dict[str, Any] | None:
+
+def repaired_best(run_dir: Path) -> R.BestPath | None:
     """The best path found by certificate-guided repair (``certificate.h5``'s ``best/``),
     when the certificate exists, belongs to the current ``optimal.h5`` and holds one."""
-    cert_file = stage_path(run_dir, "certify")
-    if not cert_file.is_file():
+    if not artifacts.stage_path(run_dir, "certify").is_file():
         return None
-    info, data = artifacts.read_data(cert_file, "certify")
-    if info.upstream_hash != artifacts.open_info(stage_path(run_dir, "optimize"),
+    info, rec = R.load(run_dir, "certify")
+    if info.upstream_hash != artifacts.open_info(artifacts.stage_path(run_dir, "optimize"),
                                                  "optimize").input_hash:
         return None
-    return data.get("best")
+    return rec.best
 
 
 def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
@@ -62,27 +50,25 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
     cheaper than Step 5's, else Step 5's best; ranks 2… are Step 5's ranking."""
     from .deform import node_spline
 
-    info, data = load_optimal(run_dir)
-    ranking = data["ranking"]
+    _, rec = R.load(run_dir, "optimize")
+    ranking = rec.ranking
     fixed = repaired_best(run_dir) if rank == 1 else None
     if fixed is not None:
-        sp = PPoly(np.asarray(fixed["spline_c"]), np.asarray(fixed["spline_x"]))
-        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": float(fixed["cost"]),
-                "rank": 1, "class": [int(e) for e in fixed["class"]],
-                "labels": [str(x) for x in fixed["labels"]], "task": task.name,
-                "source": "repair"}
-    if not 1 <= rank <= len(ranking["cost"]):
-        raise InputError("--rank", f"must be between 1 and {len(ranking['cost'])} (the "
+        sp = PPoly(fixed.spline_c, fixed.spline_x)
+        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": fixed.cost,
+                "rank": 1, "class": [int(e) for e in fixed.class_], "labels": fixed.labels,
+                "task": task.name, "source": "repair"}
+    if not 1 <= rank <= len(ranking):
+        raise InputError("--rank", f"must be between 1 and {len(ranking)} (the "
                          f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
-    cls = [int(e) for e in ranking["class"][rank - 1]]
-    paths = {**_read_deformed(data["deformed"]),
-             **(_read_deformed(data["polished"]) if "polished" in data else {})}
+    cls = [int(e) for e in ranking.class_[rank - 1]]
+    paths = {**rec.deformed.deformed(), **rec.polished.deformed()}
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
     return {**sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
-            "cost": float(ranking["cost"][rank - 1]), "rank": rank, "class": cls,
-            "labels": str(ranking["labels"][rank - 1]).split(" "), "task": task.name,
+            "cost": float(ranking.cost[rank - 1]), "rank": rank, "class": cls,
+            "labels": ranking.labels[rank - 1].split(" "), "task": task.name,
             "source": "optimize"}
 
 
@@ -111,33 +97,31 @@ def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
     tmp.replace(out)
 
 
-def run_multistart(task: Task, run_dir: Path, starts: int, *, force: bool = False,
-                   jobs: int | None = None, executor: str = "processes",
-                   scheduler: str | None = None, progress: Progress | None = None
-                   ) -> StageResult:
-    """The multi-start method of Section 7.3 with ``starts`` starts -> ``multistart-N.h5``
-    (cached like a stage; needs roadmap.h5).  Fixed ends: one start, boundary.start."""
+# -- multi-start --------------------------------------------------------------------------------
+
+
+def check_multistart(ctx: Context) -> None:
+    starts = ctx.options["starts"]
     if starts < 1:
         raise InputError("--starts", f"must be a positive number of starts, got {starts}")
-    _require(task, run_dir, "roadmap")
-    path = Path(run_dir) / artifacts.STAGE_FILES["multistart"].format(starts=starts)
-    params = {"starts": starts, "deform": task.stage_params("deform"),
-              "optimize": task.stage_params("optimize")}
-    up = artifacts.open_info(stage_path(run_dir, "roadmap"), "roadmap").input_hash
-    prov = artifacts.provenance("multistart", task.hash(), params, up)
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "multistart")
-        return StageResult("multistart", path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    space = load_solution_space(task, run_dir)
-    with _executor(jobs, executor, scheduler) as ex:
-        res = multistart(task, space, starts, deform_params(task.params["deform"]),
-                         task.params["optimize"], executor=ex, progress=progress)
-    elapsed = time.perf_counter() - start
-    summary = multistart_summary(space, res, elapsed, task.boundary.kind)
-    artifacts.write_artifact(path, prov, params=params, summary=summary,
-                             data=_multistart_data(space, res), elapsed_s=elapsed)
-    return StageResult("multistart", path, {**summary, "cached": False}, False, elapsed)
+
+
+def multistart_params(ctx: Context) -> dict[str, Any]:
+    return {"starts": ctx.options["starts"], "deform": ctx.task.stage_params("deform"),
+            "optimize": ctx.task.stage_params("optimize")}
+
+
+def compute_multistart(ctx: Context) -> Computed:
+    """The multi-start method of Section 7.3 -> ``multistart-N.h5``.  Fixed ends: one start,
+    boundary.start."""
+    task = ctx.task
+    space = load_solution_space(task, ctx.run_dir)
+    with ctx.executor() as ex:
+        res = multistart(task, space, ctx.options["starts"],
+                         deform_params(task.params["deform"]), task.params["optimize"],
+                         executor=ex, progress=ctx.progress)
+    return (multistart_record(space, res),
+            lambda el: multistart_summary(space, res, el, task.boundary.kind))
 
 
 def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float,
@@ -154,7 +138,7 @@ def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: flo
                    for status in ("not-on-a-bb-node", "cannot-meet-boundary")},
         "distinct_optima": len(res.optima),
         "best_cost": res.best.cost if res.best else None,
-        "best_class": _labels(space, res.best.route) if res.best else None,
+        "best_class": class_labels(space, res.best.route) if res.best else None,
         "best_class_numbers": list(res.best.route) if res.best else None,
         "cost_range_before": [float(np.nanmin(before)), float(np.nanmax(before))],
         "cost_range_after": [min(after), max(after)] if after else None,
@@ -165,91 +149,66 @@ def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: flo
     }
 
 
-def _multistart_data(space: SolutionSpace, res: MultiStartResult) -> dict[str, Any]:
-    return {
-        "starts": {
-            "q0": np.array([s.q0 for s in res.starts]),
-            "initial_cost": np.array([s.initial_cost for s in res.starts]),
-            "initial_class": np.array([s.initial_class for s in res.starts], dtype=int),
-            "status": [s.status for s in res.starts],
-            "cost": np.array([np.nan if s.result is None else s.result.cost
-                              for s in res.starts]),
-            "units": "q0: start configurations [rad]; costs: G before / after deformation",
-        },
-        "optima": {
-            "starts": np.array([len(o.starts) for o in res.optima], dtype=int),
-            "labels": [" ".join(_labels(space, o.route)) for o in res.optima] or ["-"],
-            **_deformed_data([o.result for o in res.optima]),
-        },
-    }
+def multistart_record(space: SolutionSpace, res: MultiStartResult) -> R.MultistartFile:
+    return R.MultistartFile(
+        starts=R.StartTable.of([
+            {"q0": s.q0, "initial_cost": s.initial_cost, "initial_class": s.initial_class,
+             "status": s.status, "cost": np.nan if s.result is None else s.result.cost}
+            for s in res.starts]),
+        optima=R.OptimumTable.of(
+            [{"starts": len(o.starts), "labels": " ".join(class_labels(space, o.route))}
+             for o in res.optima],
+            paths=R.DeformedTable.of_deformed([o.result for o in res.optima])))
 
+
+# -- grid dynamic programming ----------------------------------------------------------------
 
 PERIODIC_DP_WORK = 2e10  # (2N)³·T operations the periodic grid DP may take (≲ a minute)
 
 
-def run_dp(task: Task, run_dir: Path, steps: int, phi: int, *, force: bool = False,
-           progress: Progress | None = None) -> StageResult:
-    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (cached; needs only the task).
-
-    Fixed ends: the first and last layers are boundary.start and boundary.end.  Periodic: the
-    best closed grid path, refused when its (2N)³·T work exceeds ``PERIODIC_DP_WORK``."""
+def check_dp(ctx: Context) -> None:
+    steps, phi = ctx.options["steps"], ctx.options["phi"]
     for name, v in (("--steps", steps), ("--phi", phi)):
         if v < 2:
             raise InputError(name, f"must be at least 2, got {v}")
+    task = ctx.task
     if task.robot.dof != 3 or len(task.robot.links) != 3:
         raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
-    kind = task.boundary.kind
-    if kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
+    if task.boundary.kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
         most = int((PERIODIC_DP_WORK / steps) ** (1 / 3) / 2)
         raise InputError("--phi", f"the periodic DP runs one DP per start state, (2N)³·T = "
                          f"{periodic_dp_work(steps, phi):.2g} operations here; with --steps "
                          f"{steps} use --phi {most} or less (or fewer --steps)")
-    path = Path(run_dir) / artifacts.STAGE_FILES["dp"].format(steps=steps, phi=phi)
-    params = {"steps": steps, "phi": phi}
-    prov = artifacts.provenance("dp", task.hash(), params, "")
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "dp")
-        return StageResult("dp", path, {**info.summary, "cached": True}, True, 0.0)
-    if progress:
-        progress(f"dynamic programming over {steps} steps × {2 * phi} states")
-    start = time.perf_counter()
+
+
+def compute_dp(ctx: Context) -> Computed:
+    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (needs only the task).
+
+    Fixed ends: the first and last layers are boundary.start and boundary.end.  Periodic: the
+    best closed grid path."""
+    task, steps, phi = ctx.task, ctx.options["steps"], ctx.options["phi"]
+    ctx.say(f"dynamic programming over {steps} steps × {2 * phi} states")
+    kind = task.boundary.kind
     fixed = kind == "fixed"
     res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
                   start=np.array(task.boundary.start) if fixed else None,
                   end=np.array(task.boundary.end) if fixed else None,
                   periodic=kind == "periodic")
-    elapsed = time.perf_counter() - start
-    summary = {"best_cost": res.cost, "boundary": res.boundary, "steps": steps,
-               "phi_samples": phi,
-               "states_per_step": res.states,
-               "min_feasible_states": int(res.feasible.min()),
-               "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(elapsed, 4)}
-    artifacts.write_artifact(path, prov, params=params, summary=summary,
-                             data={"path": {"t": res.t, "q": res.q,
-                                            "units": "the best grid path; q [rad]"}},
-                             elapsed_s=elapsed)
-    return StageResult("dp", path, {**summary, "cached": False}, False, elapsed)
+    summary = lambda el: {"best_cost": res.cost, "boundary": res.boundary,  # noqa: E731
+                          "steps": steps, "phi_samples": phi, "states_per_step": res.states,
+                          "min_feasible_states": int(res.feasible.min()),
+                          "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+    return R.DPFile(R.GridPath(res.t, res.q)), summary
 
 
-def best_path_function(run_dir: Path) -> tuple[float, PPoly | None]:
-    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline; (inf, None)
-    when Step 5 found no complete path."""
-    _, data = load_optimal(run_dir)
-    best = data.get("best")
-    if best is None:
-        return np.inf, None
-    return float(best["cost"]), PPoly(np.asarray(best["spline_c"]), np.asarray(best["spline_x"]))
+# -- the certificate ---------------------------------------------------------------------------
 
 
-def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
-                time_budget: float | None = None, max_levels: int | None = None,
-                force: bool = False, progress: Progress | None = None) -> StageResult:
-    """A certified lower bound on every joint path's cost, with certificate-guided repair
-    while the gap is open -> ``certificate.h5`` (cached; needs optimal.h5, whose best path is
-    the first upper bound and the pruning threshold)."""
-    if len(task.robot.links) != 3:
+def check_certify(ctx: Context) -> None:
+    if len(ctx.task.robot.links) != 3:
         raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
-    overrides = {"gap": gap, "time_budget_s": time_budget, "max_levels": max_levels}
+    o = ctx.options
+    gap, time_budget, max_levels = (o.get(k) for k in ("gap", "time_budget", "max_levels"))
     for name, v in (("--gap", gap), ("--time-budget", time_budget)):
         if v is not None and not v > 0:
             raise InputError(name, f"must be positive, got {v}")
@@ -257,35 +216,54 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
         raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
     if max_levels is not None and max_levels < 1:
         raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
-    params = dataclasses.replace(task.params["certify"],
-                                 **{k: v for k, v in overrides.items() if v is not None})
-    _require(task, run_dir, "optimize")
-    path = stage_path(run_dir, "certify")
-    up = artifacts.open_info(stage_path(run_dir, "optimize"), "optimize").input_hash
-    prov = artifacts.provenance("certify", task.hash(), params_dict(params), up)
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, "certify")
-        return StageResult("certify", path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    upper, best_q = best_path_function(run_dir)
+
+
+def _certify_params(ctx: Context) -> CertifyParams:
+    o = ctx.options
+    overrides = {"gap": o.get("gap"), "time_budget_s": o.get("time_budget"),
+                 "max_levels": o.get("max_levels")}
+    return dataclasses.replace(ctx.task.params["certify"],
+                               **{k: v for k, v in overrides.items() if v is not None})
+
+
+def certify_params(ctx: Context) -> dict[str, Any]:
+    """The certificate's parameters: the task's, with the command line's overrides."""
+    return params_dict(_certify_params(ctx))
+
+
+def best_path_function(run_dir: Path) -> tuple[float, PPoly | None]:
+    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline; (inf, None)
+    when Step 5 found no complete path."""
+    best = R.load(run_dir, "optimize")[1].best
+    if best is None:
+        return np.inf, None
+    return best.cost, PPoly(best.spline_c, best.spline_x)
+
+
+def compute_certify(ctx: Context) -> Computed:
+    """A certified lower bound on every joint path's cost, with certificate-guided repair
+    while the gap is open -> ``certificate.h5`` (Step 5's best path is the first upper bound
+    and the pruning threshold)."""
+    task = ctx.task
+    upper, best_q = best_path_function(ctx.run_dir)
     if not np.isfinite(upper):
         raise InputError("optimize", "Step 5 found no complete path that meets the task and "
                          "its boundary condition, so there is nothing to certify (bb optimize "
                          "--json lists why under unbuildable_reasons)")
-    space = load_solution_space(task, run_dir)
-    rep = certify_with_repair(task, space, upper, best_q, params,
-                              deform_params(task.params["deform"]), progress=progress)
-    elapsed = time.perf_counter() - start
-    summary = certificate_summary(task, space, rep, elapsed)
+    space = load_solution_space(task, ctx.run_dir)
+    rep = certify_with_repair(task, space, upper, best_q, _certify_params(ctx),
+                              deform_params(task.params["deform"]), progress=ctx.progress)
     seed = cheapest_path(rep.certificate, task.robot, task.path)
-    summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
-    data = _certificate_data(rep.certificate, seed, task.robot.W)
-    data["repair"] = _repair_data(rep)
+    record = certificate_record(rep, seed, task.robot.W)
     if rep.best is not None:
-        data["best"] = best_path_data(task, space, rep.best, task.params["optimize"].samples)
-    artifacts.write_artifact(path, prov, params=params_dict(params), summary=summary,
-                             data=data, elapsed_s=elapsed)
-    return StageResult("certify", path, {**summary, "cached": False}, False, elapsed)
+        record.best = best_path_record(task, space, rep.best, task.params["optimize"].samples)
+
+    def summarise(elapsed: float) -> dict[str, Any]:
+        summary = certificate_summary(task, space, rep, elapsed)
+        summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
+        return summary
+
+    return record, summarise
 
 
 def certified_statement(task: Task, rep: Repaired) -> str:
@@ -316,7 +294,7 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
         "gap_target": rep.target, "gap_met": rep.certified, "certified": rep.certified,
         "boundary": task.boundary.kind,
         "best_source": "repair" if repaired else "optimize",
-        "best_class": (_labels(space, rep.best.measured)
+        "best_class": (class_labels(space, rep.best.measured)
                        if repaired and min(rep.best.measured) >= 0 else None),
         "best_class_numbers": list(rep.best.measured) if repaired else None,
         "repair_rounds": len(rep.rounds) - 1,
@@ -335,79 +313,51 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
     }
 
 
-def _repair_data(rep: Repaired) -> dict[str, Any]:
-    rows = rep.rounds
-    return {name: np.array([getattr(r, name) for r in rows], dtype=float)
-            for name in ("upper", "lower", "gap", "certify_s", "seed_cost", "deformed_cost",
-                         "task_error")} | {
-        "improved": np.array([r.improved for r in rows], dtype=bool),
-        "reason": [r.reason or "-" for r in rows],
-        "units": "one row per certificate: the best cost it pruned with (upper), its bound, "
-                 "gap, time; the cheapest cell path's discrete cost, its deformed cost and "
-                 "task error, whether it became the best path"}
-
-
-def _certificate_data(cert: Certificate, seed: tuple[np.ndarray, np.ndarray],
-                      W: np.ndarray) -> dict[str, Any]:
-    lv = cert.levels
-    tube = {f: np.concatenate([getattr(L.cells.cells, f) for L in cert.layers])
+def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np.ndarray
+                       ) -> R.CertificateFile:
+    cert: Certificate = rep.certificate
+    layers = cert.layers
+    cells = [L.cells.cells for L in layers]
+    tube = {f: np.concatenate([getattr(c, f) for c in cells])
             for f in ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps")}
-    sizes = [len(L.cells.cells) for L in cert.layers]
-    tube["time_index"] = np.repeat(np.arange(len(cert.layers)), sizes)
+    sizes = [len(c) for c in cells]
     for name in ("come", "go"):
-        tube[f"{name}_m"] = np.concatenate([getattr(L, name)[0] for L in cert.layers])
-        tube[f"{name}_g"] = np.concatenate([getattr(L, name)[1] for L in cert.layers])
-    tube["units"] = ("cells at grid time time_index: j 0-2 = parameter cell (absolute angle of "
-                     "link j in [a, b], branch sigma), j 3 = box q2 in [a, b], q3 in [a2, b2]; "
-                     "enclosure = segment start-end (absolute link angles, rad) thickened by "
-                     "eps (W-norm); cost to come/go >= m + g*lambda along the segment "
-                     "(lambda in [-1, 1])")
-    return {
-        "levels": {"level": np.array([r.level for r in lv]),
-                   "kind": [r.kind for r in lv], "steps": np.array([r.steps for r in lv]),
-                   "cells": np.array([r.cells for r in lv]),
-                   "eps_target": np.array([r.eps_target for r in lv]),
-                   "raw_bound": np.array([r.raw_bound for r in lv]),
-                   "lower_bound": np.array([r.lower_bound for r in lv]),
-                   "certified": np.array([r.certified for r in lv]),
-                   "elapsed_s": np.array([r.elapsed_s for r in lv]),
-                   "survivors": np.array([r.survivors for r in lv]),
-                   "units": "per refinement level; certified = max of lower_bound so far; "
-                            "survivors = cells a path cheaper than the best may pass"},
-        "grid": {"t": np.array([L.t for L in cert.layers]),
-                 "cells": np.array(sizes),
-                 "components": cert.tube_components,
-                 "best_inside": cert.best_inside,
-                 "radius": cert.tube_radius,
-                 "units": "final time grid; per time: tube cells, connected pieces, whether the "
-                          "best path lies in the tube, farthest tube point from it (W-norm)"},
-        "tube": tube,
-        "cheapest": {"t": seed[0], "q": seed[1], "cost": chord_cost(*seed, W),
-                     "boundary": cert.boundary,
-                     "units": "the cheapest cell path (a seed for deformations, not a bound): "
-                              "final grid times t, joint angles q [rad] on the task, unwrapped; "
-                              "cost = sum of 1/2 dq^T W dq / dt"},
-    }
+        tube[f"{name}_m"] = np.concatenate([getattr(L, name)[0] for L in layers])
+        tube[f"{name}_g"] = np.concatenate([getattr(L, name)[1] for L in layers])
+    levels = R.LevelTable.of([dataclasses.asdict(r) for r in cert.levels])
+    return R.CertificateFile(
+        levels=levels,
+        grid=R.Grid(t=np.array([L.t for L in layers]), cells=np.array(sizes),
+                    components=cert.tube_components, best_inside=cert.best_inside,
+                    radius=cert.tube_radius),
+        tube=R.TubeTable(time_index=np.repeat(np.arange(len(layers)), sizes), **tube),
+        cheapest=R.Cheapest(cost=chord_cost(*seed, W), boundary=R.Boundary(cert.boundary),
+                            t=seed[0], q=seed[1]),
+        repair=R.RepairTable.of([{k: getattr(r, k) for k in (
+            "upper", "lower", "gap", "certify_s", "seed_cost", "deformed_cost", "task_error",
+            "improved", "reason")} for r in rep.rounds]))
 
 
-def compare(task: Task, run_dir: Path) -> dict[str, Any]:
-    """bb against the baselines found in the run directory: best cost, class, time, and the
-    rank of each multi-start best among bb's locally optimal complete paths."""
-    info, data = load_optimal(run_dir)
+# -- comparison --------------------------------------------------------------------------------
+
+
+def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any]:
+    """bb against the baselines found in the run directory: best cost, class, time (bb's:
+    the sum of the steps' ``times``), and the rank of each multi-start best among bb's
+    locally optimal complete paths."""
+    info, rec = R.load(run_dir, "optimize")
     s = info.summary
-    times = stage_times(run_dir)
-    d = data["deformed"]
-    bb_costs = sorted(float(c) for k, c in zip(d["key"], d["cost"], strict=True)
-                      if k.startswith('["class"'))
+    d = rec.deformed
+    bb_costs = sorted(float(c) for k, c in zip(d.kind, d.cost, strict=True) if k == "class")
     fixed = repaired_best(run_dir)
-    best_cost = float(fixed["cost"]) if fixed is not None else s["best_cost"]
+    best_cost = fixed.cost if fixed is not None else s["best_cost"]
     detail = f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"
     if fixed is not None:
         bb_costs = sorted([*bb_costs, best_cost])
         detail += f"; best path from certificate-guided repair (Step 5: {s['best_cost']:.6g})"
     rows = [{"method": "bb", "best_cost": best_cost,
-             "best_class": [str(x) for x in fixed["labels"]] if fixed is not None
-             else s["best_class"], "time_s": round(sum(times.values()), 3), "detail": detail}]
+             "best_class": fixed.labels if fixed is not None else s["best_class"],
+             "time_s": round(sum(times.values()), 3), "detail": detail}]
     for f in sorted(Path(run_dir).glob("multistart-*.h5"),
                     key=lambda p: int(p.stem.split("-")[1])):
         m = artifacts.open_info(f, "multistart").summary
@@ -432,7 +382,7 @@ def compare(task: Task, run_dir: Path) -> dict[str, Any]:
                      "bb_discrete": bb_discrete,
                      "detail": f"discrete cost on the grid; bb's path at the same "
                                f"{g['steps']} steps: {bb_discrete:.6f}"})
-    cert_file = stage_path(run_dir, "certify")
+    cert_file = artifacts.stage_path(run_dir, "certify")
     if cert_file.is_file():
         c = artifacts.open_info(cert_file, "certify").summary
         rows.append({"method": "certified lower bound", "best_cost": c["lower_bound"],

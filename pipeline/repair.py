@@ -10,7 +10,7 @@ lands in a new class, or in a new basin of a known one.  A cheaper result become
 upper bound and the task is certified again, with the tighter pruning that bound allows,
 until the gap closes or the rounds run out.
 
-No I/O: the stage wrapper (:func:`pipeline.analysis.run_certify`) stores what this returns.
+No I/O: the certify stage (:func:`pipeline.analysis.compute_certify`) stores what this returns.
 """
 
 from __future__ import annotations

@@ -1,58 +1,37 @@
-"""The five steps as cached stages: (task, params, upstream artifacts) -> artifact.
+"""The five steps as computations for the runner, and their results as stored records.
 
-This is the only module that knows the order of the steps and where their files live.  Each
-``run_<stage>`` returns a :class:`StageResult`; when the stage's artifact is fresh (same task,
-parameters, upstream hash and schema version) it is reused and nothing is recomputed.
+Each ``compute_<step>(ctx)`` reads its upstream records, runs the step's algorithm and
+returns (record, summarise); :mod:`pipeline.runner` decides whether to run it and writes the
+record through :mod:`pipeline.codec`.  The ``*_record`` functions map the algorithm's results
+to the layouts of :mod:`pipeline.records`; the loaders map stored records back to what the
+next step takes.  No HDF5 here, and no knowledge of the order of the steps.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import time
-from collections.abc import Callable
-from contextlib import contextmanager
-from dataclasses import dataclass
+from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
-from threadpoolctl import threadpool_limits
 
 from . import artifacts, homotopy, roadmap
+from . import records as R
 from .characterize import SolutionSpace, SubtaskLabels, characterize
-from .errors import InputError
-from .executors import make_executor
-from .initial_paths import plan_network
+from .errors import ArtifactError, InputError
+from .initial_paths import Network, plan_network
 from .optimize import Deformed, OptimizeResult, optimize
-from .params import params_dict
-from .refine import (
-    Join,
-    RefinedNetwork,
-    all_optima,
-    best_segments,
-    joined_classes,
-    refine_network,
-)
+from .refine import Join, RefinedNetwork, all_optima, best_segments, joined_classes, refine_network
 from .segments import PathRecord, SegmentSet, deform_params, deform_segments
 from .selfmotion import SelfMotionPath
 from .structure import analyse
 from .task import Task, load_task
 
-STAGES = ("roadmap", "plan", "deform", "refine", "optimize")
-UPSTREAM = {"plan": "roadmap", "deform": "plan", "refine": "deform", "optimize": "refine"}
-Progress = Callable[[str], None]
-
-
-@dataclass
-class StageResult:
-    stage: str
-    path: Path
-    summary: dict[str, Any]
-    cached: bool
-    elapsed_s: float
+if TYPE_CHECKING:
+    from .runner import Computed, Context
 
 
 def default_run_dir(task: Task) -> Path:
@@ -86,96 +65,19 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
     return task, out
 
 
-def stage_path(run_dir: Path, stage: str) -> Path:
-    return Path(run_dir) / artifacts.STAGE_FILES[stage]
-
-
-def stage_provenance(task: Task, run_dir: Path, stage: str) -> artifacts.Provenance:
-    """Provenance of ``stage`` given the task and the upstream artifact on disk (if any)."""
-    upstream = ""
-    if stage in UPSTREAM:
-        up = stage_path(run_dir, UPSTREAM[stage])
-        try:
-            upstream = artifacts.open_info(up, UPSTREAM[stage]).input_hash
-        except Exception:  # missing or broken upstream: stale by construction
-            upstream = "<missing>"
-    return artifacts.provenance(stage, task.hash(), task.stage_params(stage), upstream)
-
-
-def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
-    """(stage, state, reason) for every stage: state is fresh, stale or missing.
-
-    A stage downstream of a stale or missing one is stale too (it would be recomputed).
-    """
-    out = []
-    upstream_bad = None
-    for stage in STAGES:
-        path = stage_path(run_dir, stage)
-        if stage not in artifacts.SCHEMA_VERSIONS or stage not in IMPLEMENTED:
-            out.append((stage, "missing", "not implemented yet"))
-            continue
-        prov = stage_provenance(task, run_dir, stage)
-        reason = artifacts.staleness(path, prov)
-        if reason is None and upstream_bad:
-            reason = f"upstream {upstream_bad} is not fresh"
-        if reason is None:
-            out.append((stage, "fresh", ""))
-        elif reason == "missing":
-            out.append((stage, "missing", f"{path.name} does not exist"))
-            upstream_bad = upstream_bad or stage
-        else:
-            out.append((stage, "stale", reason))
-            upstream_bad = upstream_bad or stage
-    return out
-
-
-def _cached_or_run(task: Task, run_dir: Path, stage: str, force: bool,
-                   compute: Callable[[], tuple[Callable[[float], dict], dict]]) -> StageResult:
-    """Reuse a fresh artifact, or compute the stage and write its artifact atomically.
-
-    ``compute()`` returns a function elapsed -> summary and the data tree to store.
-    """
-    path = stage_path(run_dir, stage)
-    if stage in UPSTREAM:
-        _require(task, run_dir, UPSTREAM[stage])
-    prov = stage_provenance(task, run_dir, stage)
-    if not force and artifacts.staleness(path, prov) is None:
-        info = artifacts.open_info(path, stage)
-        return StageResult(stage, path, {**info.summary, "cached": True}, True, 0.0)
-    start = time.perf_counter()
-    summarise, data = compute()
-    elapsed = time.perf_counter() - start
-    summary = summarise(elapsed)
-    artifacts.write_artifact(path, prov, params=task.stage_params(stage), summary=summary,
-                             data=data, elapsed_s=elapsed)
-    return StageResult(stage, path, {**summary, "cached": False}, False, elapsed)
-
-
-@contextmanager
-def _executor(jobs: int | None, kind: str = "processes", scheduler: str | None = None):
-    """The executor for ``--executor``/``--jobs`` (this process single-threaded in BLAS, like
-    the workers)."""
-    ex = make_executor(kind, jobs, scheduler=scheduler)
-    try:
-        with threadpool_limits(1):
-            yield ex
-    finally:
-        ex.close()
+def class_labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
+    """The edge labels of a complete class (edge numbers per sub-task)."""
+    lab = {key: d["label"] for _, _, key, d in space.graph.edges(keys=True, data=True)}
+    return [lab[(k, e)] for k, e in enumerate(route)]
 
 
 # -- Step 1 ------------------------------------------------------------------------------------
 
 
-def run_roadmap(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
-                executor: str = "processes", scheduler: str | None = None,
-                progress: Progress | None = None) -> StageResult:
+def compute_roadmap(ctx: Context) -> Computed:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
-
-    def compute():
-        space = characterize(task, task.params["roadmap"], progress)
-        return (lambda el: roadmap_summary(space, el)), _roadmap_data(space)
-
-    return _cached_or_run(task, run_dir, "roadmap", force, compute)
+    space = characterize(ctx.task, ctx.task.params["roadmap"], ctx.progress)
+    return roadmap_record(space), lambda el: roadmap_summary(space, el)
 
 
 def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
@@ -195,84 +97,59 @@ def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
     }
 
 
-def _roadmap_data(space: SolutionSpace) -> dict[str, Any]:
+def roadmap_record(space: SolutionSpace) -> R.RoadmapFile:
     st = space.structure
-    subs = st.subtasks
-    nodes = {}
-    for (layer, i), p in sorted(space.nodes.items()):
-        nodes[f"L{layer:02d}_{i}"] = {
-            "layer": layer, "index": i, "kind": p.kind, "t": float(p.t),
-            "x": np.asarray(p.x, float), "shift": np.asarray(p.shift, float),
-            "psi": p.psi, "q": p.q, "tangent": p.tangent, "length": p.length,
-            "max_error": float(p.max_error),
-            "units": "psi: W-norm arc length; q: joint angles [rad], covering space",
-        }
-    connections = {
-        f"subtask_{k:02d}": {f"solution_{c.solution}": {"t": c.t, "q": c.q} for c in conns}
-        for k, conns in space.connections.items()
-    }
-    G = space.graph
-    edges = sorted(G.edges(keys=True, data=True), key=lambda e: e[2])
-    return {
-        "structure": {
-            "coregular_radii": np.array([c.radius for c in st.coregular]),
-            "crossing_t": np.array([c.t for c in st.crossings]),
-            "crossing_radius": np.array([c.radius for c in st.crossings]),
-            "crossing_direction": np.array([c.direction for c in st.crossings], dtype=int),
-            "sheet_r_lo": np.array([s.r_lo for s in st.sheets]),
-            "sheet_r_hi": np.array([s.r_hi for s in st.sheets]),
-            "sheet_manifolds": np.array([s.manifolds for s in st.sheets], dtype=int),
-        },
-        "subtasks": {
-            "t0": np.array([s.t0 for s in subs]), "t1": np.array([s.t1 for s in subs]),
-            "type": [s.type_name for s in subs],
-            "sheet": np.array([s.sheet for s in subs], dtype=int),
-            "constraint": [s.constraint.describe() if s.constraint else "" for s in subs],
-            "a_solution": np.array([space.labels[s.index].a_solution for s in subs], dtype=int),
-            "end_perm": np.array([space.labels[s.index].end_perm for s in subs], dtype=int),
-        },
-        "nodes": nodes,
-        "connections": connections,
-        "bb_roadmap": {
-            "subtask": np.array([e[3]["subtask"] for e in edges], dtype=int),
-            "number": np.array([e[3]["number"] for e in edges], dtype=int),
-            "u": np.array([e[0] for e in edges], dtype=int),
-            "v": np.array([e[1] for e in edges], dtype=int),
-            "label": [e[3]["label"] for e in edges],
-            "h_A": np.array([e[3]["h_A"] for e in edges], dtype=int),
-            "h_B": np.array([e[3]["h_B"] for e in edges], dtype=int),
-            "homotopy_classes": str(space.homotopy_classes),
-        },
-    }
+    edges = sorted(space.graph.edges(keys=True, data=True), key=lambda e: e[2])
+    return R.RoadmapFile(
+        structure=R.Structure(
+            coregular_radii=np.array([c.radius for c in st.coregular]),
+            crossing_t=np.array([c.t for c in st.crossings]),
+            crossing_radius=np.array([c.radius for c in st.crossings]),
+            crossing_direction=np.array([c.direction for c in st.crossings]),
+            sheet_r_lo=np.array([s.r_lo for s in st.sheets]),
+            sheet_r_hi=np.array([s.r_hi for s in st.sheets]),
+            sheet_manifolds=np.array([s.manifolds for s in st.sheets])),
+        subtasks=R.SubtaskTable.of([
+            {"t0": s.t0, "t1": s.t1, "type": s.type_name, "sheet": s.sheet,
+             "constraint": s.constraint.describe() if s.constraint else "",
+             "a_solution": space.labels[s.index].a_solution,
+             "end_perm": space.labels[s.index].end_perm} for s in st.subtasks]),
+        nodes=R.NodeTable.of([
+            {"layer": layer, "index": i, "kind": p.kind, "t": p.t, "x": p.x, "shift": p.shift,
+             "max_error": p.max_error, "psi": p.psi, "q": p.q, "tangent": p.tangent}
+            for (layer, i), p in sorted(space.nodes.items())]),
+        connections=R.ConnectionTable.of([
+            {"subtask": k, "solution": c.solution, "t": c.t, "q": c.q}
+            for k, conns in sorted(space.connections.items()) for c in conns]),
+        bb_roadmap=R.EdgeTable.of([
+            {"subtask": d["subtask"], "number": d["number"], "u": u, "v": v,
+             "label": d["label"], "h_A": d["h_A"], "h_B": d["h_B"]} for u, v, _, d in edges],
+            homotopy_classes=str(space.homotopy_classes)))
 
 
 def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     """Rebuild Step 1's result from ``roadmap.h5`` (the structure is recomputed: it is exact
     and cheap, and checked against the stored crossings)."""
-    path = stage_path(run_dir, "roadmap")
-    _, data = artifacts.read_data(path, "roadmap")
+    _, rec = R.load(run_dir, "roadmap")
     p = task.params["roadmap"]
     st = analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
                  tangency_tol=p.tangency_tol)
-    stored_t = np.asarray(data["structure"]["crossing_t"])
+    stored_t = rec.structure.crossing_t
     if len(stored_t) != len(st.crossings) or not np.allclose(
             stored_t, [c.t for c in st.crossings], atol=1e-12):
-        raise artifacts.ArtifactError(f"{path}: crossings differ from the task's; rerun roadmap")
-    nodes = {}
-    for rec in data["nodes"].values():
-        nodes[(int(rec["layer"]), int(rec["index"]))] = SelfMotionPath(
-            t=float(rec["t"]), x=np.asarray(rec["x"]), psi=np.asarray(rec["psi"]),
-            q=np.asarray(rec["q"]), tangent=np.asarray(rec["tangent"]), kind=str(rec["kind"]),
-            shift=np.asarray(rec["shift"]), max_error=float(rec["max_error"]))
-    connections = {}
-    for key, rec in data.get("connections", {}).items():
-        k = int(key.split("_")[1])
-        connections[k] = [homotopy.ConnectionPath(j, np.asarray(rec[f"solution_{j}"]["t"]),
-                                                  np.asarray(rec[f"solution_{j}"]["q"]))
-                          for j in (0, 1)]
-    subs = data["subtasks"]
-    labels = {i: SubtaskLabels(int(subs["a_solution"][i]), tuple(int(v) for v in
-                                                                 subs["end_perm"][i]))
+        raise ArtifactError(f"{artifacts.stage_path(run_dir, 'roadmap')}: crossings differ "
+                            "from the task's; rerun roadmap")
+    nodes = {(int(n["layer"]), int(n["index"])): SelfMotionPath(
+        t=float(n["t"]), x=n["x"], psi=n["psi"], q=n["q"], tangent=n["tangent"],
+        kind=n["kind"], shift=n["shift"], max_error=float(n["max_error"]))
+        for n in rec.nodes.rows()}
+    connections: dict[int, list[homotopy.ConnectionPath]] = {}
+    for c in rec.connections.rows():
+        connections.setdefault(int(c["subtask"]), []).append(
+            homotopy.ConnectionPath(int(c["solution"]), c["t"], c["q"]))
+    connections = {k: sorted(v, key=lambda c: c.solution) for k, v in connections.items()}
+    subs = rec.subtasks
+    labels = {i: SubtaskLabels(int(subs.a_solution[i]), tuple(int(v) for v in subs.end_perm[i]))
               for i in range(len(st.subtasks))}
     specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm)
              for s in st.subtasks]
@@ -286,35 +163,16 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
 # -- Step 2 ------------------------------------------------------------------------------------
 
 
-def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
-             executor: str = "processes", scheduler: str | None = None,
-             progress: Progress | None = None) -> StageResult:
+def compute_plan(ctx: Context) -> Computed:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
-
-    def compute():
-        space = load_solution_space(task, run_dir)
-        with _executor(jobs, executor, scheduler) as ex:
-            net = plan_network(task, space, task.params["plan"], executor=ex,
-                               progress=progress)
-        return (lambda el: plan_summary(space, net, el)), _plan_data(net)
-
-    return _cached_or_run(task, run_dir, "plan", force, compute)
-
-
-def _require(task: Task, run_dir: Path, stage: str) -> None:
-    """The upstream artifact must exist and be fresh before a downstream stage runs."""
-    path = stage_path(run_dir, stage)
-    reason = artifacts.staleness(path, stage_provenance(task, run_dir, stage))
-    if reason == "missing":
-        raise InputError(str(path), f"missing: run `bb {stage}` first (or `bb run`)")
-    if reason is not None:
-        raise InputError(str(path), f"is stale ({reason}): run `bb {stage}` first "
-                         "(or `bb run`, which reruns every stale stage)")
+    space = load_solution_space(ctx.task, ctx.run_dir)
+    with ctx.executor() as ex:
+        net = plan_network(ctx.task, space, ctx.task.params["plan"], executor=ex,
+                           progress=ctx.progress)
+    return network_record(net), lambda el: plan_summary(space, net, el)
 
 
 def plan_summary(space: SolutionSpace, net, elapsed: float) -> dict[str, Any]:
-    from collections import Counter
-
     valid = [p for p in net.paths if p.valid]
     covered = sum(c for c, _ in net.coverage.values())
     total = sum(t for _, t in net.coverage.values())
@@ -336,86 +194,47 @@ def plan_summary(space: SolutionSpace, net, elapsed: float) -> dict[str, Any]:
     }
 
 
-def _plan_data(net) -> dict[str, Any]:
-    samples = {f"L{layer:02d}_{i}": {"psi": psi, "q": q}
-               for (layer, i), (psi, q) in sorted(net.samples.items())}
-    ps = net.paths
-    offsets, ts, qs, vs = [], [], [], []
-    n = 0
-    for p in ps:
-        if p.t is None:
-            offsets.append(-1)
-            continue
-        offsets.append(n)
-        n += len(p.t)
-        ts.append(p.t)
-        qs.append(p.q)
-        vs.append(p.qdot)
-    lengths = [0 if p.t is None else len(p.t) for p in ps]
-    m = [p.measured for p in ps]
-    return {
-        "samples": samples,
-        "paths": {
-            "subtask": np.array([p.attempt.subtask for p in ps], dtype=int),
-            "start_node": np.array([p.attempt.start_node for p in ps], dtype=int),
-            "start_sample": np.array([p.attempt.start_sample for p in ps], dtype=int),
-            "end_node": np.array([p.attempt.end_node for p in ps], dtype=int),
-            "end_sample": np.array([p.attempt.end_sample for p in ps], dtype=int),
-            "kind": [p.attempt.kind for p in ps],
-            "planned_edge": np.array([-1 if p.attempt.planned_edge is None
-                                      else p.attempt.planned_edge for p in ps], dtype=int),
-            "edge": np.array([-1 if p.edge is None else p.edge for p in ps], dtype=int),
-            "label": [x.label if x else "" for x in m],
-            "h_A": np.array([x.h_A if x else 0 for x in m], dtype=int),
-            "h_B": np.array([x.h_B if x else 0 for x in m], dtype=int),
-            "status": [p.status for p in ps],
-            "reason": [p.reason or "-" for p in ps],
-            "cost": np.array([p.cost for p in ps]),
-            "task_error": np.array([p.task_error for p in ps]),
-            "gap_q": np.array([p.gap_q for p in ps]),
-            "gap_qdot": np.array([p.gap_qdot for p in ps]),
-            "offset": np.array(offsets, dtype=np.int64),
-            "length": np.array(lengths, dtype=np.int64),
-            "t": np.concatenate(ts) if ts else np.zeros(0),
-            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-            "qdot": np.concatenate(vs) if vs else np.zeros((0, 3)),
-            "units": "t: normalised time; q [rad]; qdot [rad per unit t]; cost: G",
-        },
-    }
+def network_record(net: Network) -> R.NetworkFile:
+    rows = []
+    for p in net.paths:
+        a, m = p.attempt, p.measured
+        rows.append({
+            "subtask": a.subtask, "start_node": a.start_node, "start_sample": a.start_sample,
+            "end_node": a.end_node, "end_sample": a.end_sample, "kind": a.kind,
+            "planned_edge": -1 if a.planned_edge is None else a.planned_edge,
+            "edge": -1 if p.edge is None else p.edge, "label": m.label if m else "",
+            "h_A": m.h_A if m else 0, "h_B": m.h_B if m else 0, "status": p.status,
+            "reason": p.reason, "cost": p.cost, "task_error": p.task_error,
+            "gap_q": p.gap_q, "gap_qdot": p.gap_qdot, "t": p.t, "q": p.q, "qdot": p.qdot})
+    return R.NetworkFile(
+        samples=R.SampleTable.of([{"layer": layer, "index": i, "psi": psi, "q": q}
+                                  for (layer, i), (psi, q) in sorted(net.samples.items())]),
+        paths=R.PathTable.of(rows))
 
 
-def load_network(run_dir: Path) -> list[PathRecord]:
-    """The valid initial paths of ``network.h5`` (Step 3's input)."""
-    _, data = artifacts.read_data(stage_path(run_dir, "plan"), "plan")
-    p = data["paths"]
-    out = []
-    for i, status in enumerate(p["status"]):
-        if status != "ok":
-            continue
-        a, n = int(p["offset"][i]), int(p["length"][i])
-        out.append(PathRecord(int(p["subtask"][i]), int(p["edge"][i]), int(p["start_node"][i]),
-                              int(p["end_node"][i]), float(p["cost"][i]), p["t"][a:a + n],
-                              p["q"][a:a + n], p["qdot"][a:a + n]))
-    return out
+def path_records(rec: R.NetworkFile) -> list[PathRecord]:
+    """The valid initial paths of a network record (Step 3's input)."""
+    return [PathRecord(int(p["subtask"]), int(p["edge"]), int(p["start_node"]),
+                       int(p["end_node"]), float(p["cost"]), p["t"], p["q"], p["qdot"])
+            for p in rec.paths.rows() if p["status"] == "ok"]
+
+
+def node_samples(rec: R.NetworkFile) -> dict[tuple[int, int], np.ndarray]:
+    """The node samples of a network record ((layer, node) -> configurations)."""
+    return {(int(s["layer"]), int(s["index"])): s["q"] for s in rec.samples.rows()}
 
 
 # -- Step 3 ------------------------------------------------------------------------------------
 
 
-def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
-               executor: str = "processes", scheduler: str | None = None,
-               progress: Progress | None = None) -> StageResult:
+def compute_deform(ctx: Context) -> Computed:
     """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
-
-    def compute():
-        space = load_solution_space(task, run_dir)
-        records = load_network(run_dir)
-        with _executor(jobs, executor, scheduler) as ex:
-            segs = deform_segments(task, space, records, task.params["deform"], executor=ex,
-                                   progress=progress)
-        return (lambda el: deform_summary(space, segs, el)), _deform_data(space, segs)
-
-    return _cached_or_run(task, run_dir, "deform", force, compute)
+    space = load_solution_space(ctx.task, ctx.run_dir)
+    paths = path_records(R.load(ctx.run_dir, "plan")[1])
+    with ctx.executor() as ex:
+        segs = deform_segments(ctx.task, space, paths, ctx.task.params["deform"], executor=ex,
+                               progress=ctx.progress)
+    return segments_record(segs), lambda el: deform_summary(space, segs, el)
 
 
 def deform_summary(space: SolutionSpace, segs: SegmentSet, elapsed: float) -> dict[str, Any]:
@@ -465,96 +284,52 @@ def _classes_with_several_optima(space: SolutionSpace, segs: SegmentSet) -> list
     return sorted(out, key=lambda r: -r["spread"])
 
 
-def _deform_data(space: SolutionSpace, segs: SegmentSet) -> dict[str, Any]:
-    gs = segs.segments
-    offsets, ts, qs = [], [], []
-    n = 0
-    for g in gs:
-        offsets.append(n)
-        n += len(g.result.t)
-        ts.append(g.result.t)
-        qs.append(g.result.q)
+def segments_record(segs: SegmentSet) -> R.SegmentsFile:
     keys = sorted(segs.best)
-    return {
-        "segments": {
-            "subtask": np.array([g.subtask for g in gs], dtype=int),
-            "edge": np.array([g.edge for g in gs], dtype=int),
-            "label": [g.label for g in gs] or ["-"],
-            "start_node": np.array([g.start_node for g in gs], dtype=int),
-            "end_node": np.array([g.end_node for g in gs], dtype=int),
-            "cost": np.array([g.cost for g in gs]),
-            "task_error": np.array([g.result.task_error for g in gs]),
-            "residual": np.array([g.result.residual for g in gs]),
-            "transversality": np.array([g.transversality for g in gs]),
-            "on_boundary": np.array([g.result.on_boundary for g in gs], dtype=bool),
-            "converged": np.array([g.result.converged for g in gs], dtype=bool),
-            "sources": np.array([len(g.sources) for g in gs], dtype=int),
-            "offset": np.array(offsets, dtype=np.int64),
-            "length": np.array([len(g.result.t) for g in gs], dtype=np.int64),
-            "t": np.concatenate(ts) if ts else np.zeros(0),
-            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-            "units": "t: node times; q: node configurations [rad]; the joint path is the "
-                     "not-a-knot cubic spline through them; cost: G",
-        },
-        "classes": {
-            "subtask": np.array([k[0] for k in keys], dtype=int),
-            "edge": np.array([k[1] for k in keys], dtype=int),
-            "best_cost": np.array([segs.best[k] for k in keys]),
-            "units": "best_cost: sub-task homotopy optimal cost (inf: no segment)",
-        },
-    }
+    return R.SegmentsFile(
+        segments=R.SegmentTable.of([
+            {"subtask": g.subtask, "edge": g.edge, "label": g.label, "start_node": g.start_node,
+             "end_node": g.end_node, "cost": g.cost, "task_error": g.result.task_error,
+             "residual": g.result.residual, "transversality": g.transversality,
+             "on_boundary": g.result.on_boundary, "converged": g.result.converged,
+             "sources": len(g.sources), "t": g.result.t, "q": g.result.q}
+            for g in segs.segments]),
+        classes=R.ClassTable.of([{"subtask": k, "edge": e, "best_cost": segs.best[(k, e)]}
+                                 for k, e in keys]))
 
 
-def load_segments(run_dir: Path) -> tuple[list[dict], dict[tuple[int, int], float]]:
-    """Segments (dicts with subtask, edge, nodes, cost, …) and per-class best costs."""
-    _, data = artifacts.read_data(stage_path(run_dir, "deform"), "deform")
-    s = data["segments"]
-    out = []
-    for i in range(len(s["cost"])):
-        a, n = int(s["offset"][i]), int(s["length"][i])
-        out.append({"subtask": int(s["subtask"][i]), "edge": int(s["edge"][i]),
-                    "label": s["label"][i], "start_node": int(s["start_node"][i]),
-                    "end_node": int(s["end_node"][i]), "cost": float(s["cost"][i]),
-                    "t": s["t"][a:a + n], "q": s["q"][a:a + n]})
-    c = data["classes"]
-    best = {(int(k), int(e)): float(v) for k, e, v in zip(c["subtask"], c["edge"],
-                                                         c["best_cost"], strict=True)}
-    return out, best
+def segment_dicts(rec: R.SegmentsFile) -> list[dict[str, Any]]:
+    """Step 3's segments as Step 4 takes them (subtask, edge, label, nodes, cost, t, q)."""
+    return [{"subtask": int(s["subtask"]), "edge": int(s["edge"]), "label": s["label"],
+             "start_node": int(s["start_node"]), "end_node": int(s["end_node"]),
+             "cost": float(s["cost"]), "t": s["t"], "q": s["q"]}
+            for s in rec.segments.rows()]
 
 
-def load_step2_samples(run_dir: Path) -> dict[tuple[int, int], np.ndarray]:
-    """The node samples of ``network.h5`` ((layer, node) -> configurations)."""
-    _, data = artifacts.read_data(stage_path(run_dir, "plan"), "plan")
-    out = {}
-    for name, rec in data["samples"].items():
-        layer, i = name[1:].split("_")
-        out[(int(layer), int(i))] = np.asarray(rec["q"])
-    return out
+def best_costs(rec: R.SegmentsFile) -> dict[tuple[int, int], float]:
+    """Each sub-task class's best cost (inf: no segment)."""
+    c = rec.classes
+    return {(int(k), int(e)): float(v)
+            for k, e, v in zip(c.subtask, c.edge, c.best_cost, strict=True)}
 
 
 # -- Step 4 ------------------------------------------------------------------------------------
 
 
-def run_refine(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
-               executor: str = "processes", scheduler: str | None = None,
-               progress: Progress | None = None) -> StageResult:
+def compute_refine(ctx: Context) -> Computed:
     """Step 4: the refined path network -> ``refined.h5``."""
-
-    def compute():
-        space = load_solution_space(task, run_dir)
-        segments, best = load_segments(run_dir)
-        samples = load_step2_samples(run_dir)
-        with _executor(jobs, executor, scheduler) as ex:
-            net = refine_network(task, space, segments, best, samples, task.params["plan"],
-                                 task.params["refine"], executor=ex, progress=progress)
-        return (lambda el: refine_summary(space, net, el)), _refine_data(space, net)
-
-    return _cached_or_run(task, run_dir, "refine", force, compute)
+    task = ctx.task
+    space = load_solution_space(task, ctx.run_dir)
+    segs = R.load(ctx.run_dir, "deform")[1]
+    samples = node_samples(R.load(ctx.run_dir, "plan")[1])
+    with ctx.executor() as ex:
+        net = refine_network(task, space, segment_dicts(segs), best_costs(segs), samples,
+                             task.params["plan"], task.params["refine"], executor=ex,
+                             progress=ctx.progress)
+    return refined_record(net), lambda el: refine_summary(space, net, el)
 
 
 def refine_summary(space: SolutionSpace, net: RefinedNetwork, elapsed: float) -> dict[str, Any]:
-    from collections import Counter
-
     joins = list(net.joins.values())
     ok = [j for j in joins if j.ok]
     K = len(space.structure.subtasks)
@@ -580,77 +355,41 @@ def refine_summary(space: SolutionSpace, net: RefinedNetwork, elapsed: float) ->
     }
 
 
-def _refine_data(space: SolutionSpace, net: RefinedNetwork) -> dict[str, Any]:
+def refined_record(net: RefinedNetwork) -> R.RefinedFile:
     kept = [net.kept[k] for k in sorted(net.kept)]
     joins = [net.joins[k] for k in sorted(net.joins)]
-    offsets, ts, qs, vs, n = [], [], [], [], 0
-    for j in joins:
-        if not j.ok:
-            offsets.append(-1)
-            continue
-        offsets.append(n)
-        n += len(j.t)
-        ts.append(j.t)
-        qs.append(j.q)
-        vs.append(j.qdot)
-    return {
-        "kept": {
-            "subtask": np.array([g.subtask for g in kept], dtype=int),
-            "edge": np.array([g.edge for g in kept], dtype=int),
-            "cost": np.array([g.cost for g in kept]),
-            "units": "the best segment of each kept class, stored in segments.h5",
-        },
-        "joins": {
-            "subtask": np.array([j.subtask for j in joins], dtype=int),
-            "prev_edge": np.array([j.prev_edge for j in joins], dtype=int),
-            "edge": np.array([j.edge for j in joins], dtype=int),
-            "next_edge": np.array([j.next_edge for j in joins], dtype=int),
-            "status": [j.status for j in joins] or ["-"],
-            "reason": [j.reason or "-" for j in joins] or ["-"],
-            "kind": [j.kind or "-" for j in joins] or ["-"],
-            "cost": np.array([j.cost for j in joins]),
-            "task_error": np.array([j.task_error for j in joins]),
-            "gap_q": np.array([j.gap_q for j in joins]),
-            "gap_qdot": np.array([j.gap_qdot for j in joins]),
-            "offset": np.array(offsets, dtype=np.int64),
-            "length": np.array([0 if j.t is None else len(j.t) for j in joins], dtype=np.int64),
-            "t": np.concatenate(ts) if ts else np.zeros(0),
-            "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-            "qdot": np.concatenate(vs) if vs else np.zeros((0, 3)),
-            "units": "a join of sub-task j runs from the end of the best segment of class "
-                     "prev_edge (sub-task j-1) to the start of the best segment of next_edge "
-                     "(sub-task j+1); -1: a free task endpoint; t, q [rad], qdot",
-        },
-        "mapping": {
-            "parity": net.parity,
-            "rule": "complete class (e_0..e_K-1) -> refined route: kept k (k % 2 == parity): "
-                    "best segment of (k, e_k); joined j: the join (j, e_j-1, e_j, e_j+1)",
-        },
-    }
+    return R.RefinedFile(
+        kept=R.KeptTable.of([{"subtask": g.subtask, "edge": g.edge, "cost": g.cost}
+                             for g in kept]),
+        joins=R.JoinTable.of([
+            {"subtask": j.subtask, "prev_edge": j.prev_edge, "edge": j.edge,
+             "next_edge": j.next_edge, "status": R.JoinStatus(j.status), "reason": j.reason,
+             "kind": j.kind, "cost": j.cost, "task_error": j.task_error, "gap_q": j.gap_q,
+             "gap_qdot": j.gap_qdot, "t": j.t if j.ok else None, "q": j.q if j.ok else None,
+             "qdot": j.qdot if j.ok else None} for j in joins]),
+        mapping=R.Mapping(net.parity, net.triples[0], net.triples[1], net.attempts,
+                          net.velocity_tol))
 
 
-def load_refined(task: Task, space: SolutionSpace, run_dir: Path) -> RefinedNetwork:
-    """Rebuild Step 4's refined network from ``refined.h5`` and ``segments.h5``."""
-    info, data = artifacts.read_data(stage_path(run_dir, "refine"), "refine")
-    segments, best = load_segments(run_dir)
-    parity = int(data["mapping"]["parity"])
-    kept = best_segments(segments, best, parity)
-    J = data["joins"]
+def load_refined(run_dir: Path) -> tuple[RefinedNetwork, dict[tuple[int, int], float]]:
+    """Step 4's refined network (from ``refined.h5`` and ``segments.h5``) and Step 3's best
+    cost of every sub-task class."""
+    rec = R.load(run_dir, "refine")[1]
+    segs = R.load(run_dir, "deform")[1]
+    segments, best = segment_dicts(segs), best_costs(segs)
+    m = rec.mapping
     joins = {}
-    for i in range(len(J["cost"])):
-        a, n = int(J["offset"][i]), int(J["length"][i])
-        ok = J["status"][i] == "ok"
-        j = Join(int(J["subtask"][i]), int(J["prev_edge"][i]), int(J["edge"][i]),
-                 int(J["next_edge"][i]), J["status"][i],
-                 "" if J["reason"][i] == "-" else J["reason"][i], J["kind"][i],
-                 J["t"][a:a + n] if ok else None, J["q"][a:a + n] if ok else None,
-                 J["qdot"][a:a + n] if ok else None, float(J["cost"][i]),
-                 float(J["task_error"][i]), float(J["gap_q"][i]), float(J["gap_qdot"][i]))
+    for r in rec.joins.rows():
+        ok = r["status"] is R.JoinStatus.OK
+        j = Join(int(r["subtask"]), int(r["prev_edge"]), int(r["edge"]), int(r["next_edge"]),
+                 r["status"].value, r["reason"], r["kind"], r["t"] if ok else None,
+                 r["q"] if ok else None, r["qdot"] if ok else None, float(r["cost"]),
+                 float(r["task_error"]), float(r["gap_q"]), float(r["gap_qdot"]))
         joins[j.key] = j
-    s = info.summary
-    return RefinedNetwork(parity, kept, joins, {0: s["joins_needed"]["even"],
-                                                1: s["joins_needed"]["odd"]},
-                          s["planned_paths"], s["velocity_tol"], optima=all_optima(segments))
+    net = RefinedNetwork(m.parity, best_segments(segments, best, m.parity), joins,
+                         {0: m.joins_needed_even, 1: m.joins_needed_odd}, m.planned_paths,
+                         m.velocity_tol, optima=all_optima(segments))
+    return net, best
 
 
 # -- Step 5 ------------------------------------------------------------------------------------
@@ -660,127 +399,62 @@ def checkpoint_path(run_dir: Path) -> Path:
     return Path(run_dir) / "optimal.checkpoint.h5"
 
 
-def _deformed_data(items: list[Deformed]) -> dict[str, Any]:
-    """Deformed paths as flat arrays (nodes concatenated, offsets per path)."""
-    offsets, ts, qs, n = [], [], [], 0
-    for d in items:
-        offsets.append(n)
-        n += len(d.t)
-        ts.append(d.t)
-        qs.append(d.q)
-    return {
-        "key": [json.dumps(list(d.key)) for d in items] or ["-"],
-        "cost": np.array([d.cost for d in items]),
-        "initial_cost": np.array([d.initial_cost for d in items]),
-        "task_error": np.array([d.task_error for d in items]),
-        "residual": np.array([d.residual for d in items]),
-        "converged": np.array([d.converged for d in items], dtype=bool),
-        "measured": [json.dumps(list(d.measured)) for d in items] or ["-"],
-        "bc": [d.bc for d in items] or ["-"],
-        "offset": np.array(offsets, dtype=np.int64),
-        "length": np.array([len(d.t) for d in items], dtype=np.int64),
-        "t": np.concatenate(ts) if ts else np.zeros(0),
-        "q": np.concatenate(qs) if qs else np.zeros((0, 3)),
-        "units": "key: [\"class\", e_0..] complete class, [\"block\", start, k, e_k..] a "
-                 "start (0, 1, ..) of a block class, "
-                 "[\"polish\", ..] node-doubled re-deformation; t, q: spline nodes [rad]",
-    }
-
-
-def _read_deformed(g: dict[str, Any]) -> dict[tuple, Deformed]:
-    out = {}
-    for i in range(len(g["cost"])):
-        a, n = int(g["offset"][i]), int(g["length"][i])
-        key = tuple(json.loads(g["key"][i]))
-        out[key] = Deformed(key, np.asarray(g["t"][a:a + n]), np.asarray(g["q"][a:a + n]),
-                            float(g["cost"][i]), float(g["initial_cost"][i]),
-                            float(g["task_error"][i]), float(g["residual"][i]),
-                            bool(g["converged"][i]), tuple(json.loads(g["measured"][i])),
-                            str(g["bc"][i]))
-    return out
-
-
 def load_checkpoint(run_dir: Path, prov: artifacts.Provenance) -> dict[tuple, Deformed]:
-    """Deformations finished by an interrupted ``bb optimize`` with the same inputs."""
-    path = checkpoint_path(run_dir)
+    """Deformations finished by an interrupted ``bb optimize`` with the same inputs (none
+    when the checkpoint is missing, damaged, of another schema or of other inputs)."""
     try:
-        info, data = artifacts.read_data(path, "optimize")
-    except Exception:
+        info, rec = artifacts.read_artifact(checkpoint_path(run_dir), R.CheckpointFile,
+                                            "optimize")
+    except ArtifactError:
         return {}
     if info.input_hash != prov.input_hash:
         return {}
-    return _read_deformed(data["deformed"])
+    return rec.deformed.deformed()
 
 
-def run_optimize(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
-                 executor: str = "processes", scheduler: str | None = None,
-                 progress: Progress | None = None) -> StageResult:
+def compute_optimize(ctx: Context) -> Computed:
     """Step 5: bounds, ordered search and the globally optimal path -> ``optimal.h5``.
 
     Finished deformations are checkpointed to ``optimal.checkpoint.h5`` (atomically, at most
     every ``BB_CHECKPOINT_EVERY_S`` seconds, default 2); a rerun with the same inputs resumes
-    from it.  ``BB_EXIT_AFTER_CHECKPOINTS=N`` ends the process abruptly after the N-th
-    checkpoint (no clean-up, like a kill): the resume test uses it."""
-    say = progress or (lambda _m: None)
+    from it."""
+    task, run_dir, prov = ctx.task, ctx.run_dir, ctx.prov
+    if prov is None:
+        raise RuntimeError("compute_optimize runs under pipeline.runner, which sets ctx.prov")
     checkpoint_every_s = float(os.environ.get("BB_CHECKPOINT_EVERY_S", "2"))
-    exit_after = int(os.environ.get("BB_EXIT_AFTER_CHECKPOINTS", "0"))
-    written = [0]
+    space = load_solution_space(task, run_dir)
+    net, best = load_refined(run_dir)
+    done = {} if ctx.force else load_checkpoint(run_dir, prov)
+    if done:
+        ctx.say(f"resuming: {len(done)} deformations from {checkpoint_path(run_dir).name}")
+    last = [time.perf_counter()]
 
-    def compute():
-        space = load_solution_space(task, run_dir)
-        net = load_refined(task, space, run_dir)
-        _, best = load_segments(run_dir)
-        prov = stage_provenance(task, run_dir, "optimize")
-        done = {} if force else load_checkpoint(run_dir, prov)
-        if done:
-            say(f"resuming: {len(done)} deformations from {checkpoint_path(run_dir).name}")
-        last = [time.perf_counter()]
+    def save(items: dict, final: bool = False) -> None:
+        if not final and time.perf_counter() - last[0] < checkpoint_every_s:
+            return
+        artifacts.write_artifact(
+            checkpoint_path(run_dir), prov, params=task.stage_params("optimize"),
+            summary={"checkpoint": True, "deformations": len(items)},
+            record=R.CheckpointFile(R.DeformedTable.of_deformed(list(items.values()))),
+            elapsed_s=0.0)
+        last[0] = time.perf_counter()
 
-        def save(items: dict, final: bool = False) -> None:
-            if not final and time.perf_counter() - last[0] < checkpoint_every_s:
-                return
-            artifacts.write_artifact(checkpoint_path(run_dir), prov,
-                                     params=task.stage_params("optimize"),
-                                     summary={"checkpoint": True, "deformations": len(items)},
-                                     data={"deformed": _deformed_data(list(items.values()))},
-                                     elapsed_s=0.0)
-            last[0] = time.perf_counter()
-            written[0] += 1
-            if exit_after and written[0] >= exit_after:
-                os._exit(137)
-
-        with _executor(jobs, executor, scheduler) as ex:
-            res = optimize(task, space, net, best, deform_params(task.params["deform"]),
-                           task.params["optimize"], executor=ex, done=done, checkpoint=save,
-                           progress=progress)
-        summary = lambda el: optimize_summary(task, space, res, run_dir, el)  # noqa: E731
-        return summary, _optimize_data(task, space, res)
-
-    out = _cached_or_run(task, run_dir, "optimize", force, compute)
-    if not out.cached:
-        checkpoint_path(run_dir).unlink(missing_ok=True)
-    return out
+    with ctx.executor() as ex:
+        res = optimize(task, space, net, best, deform_params(task.params["deform"]),
+                       task.params["optimize"], executor=ex, done=done, checkpoint=save,
+                       progress=ctx.progress)
+    summarise = lambda el: optimize_summary(task, space, res, ctx.stage_times(), el)  # noqa: E731
+    return optimal_record(task, space, res), summarise
 
 
-def _labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
-    lab = {key: d["label"] for _, _, key, d in space.graph.edges(keys=True, data=True)}
-    return [lab[(k, e)] for k, e in enumerate(route)]
+def finish_optimize(ctx: Context) -> None:
+    """Once ``optimal.h5`` is written its checkpoint has served."""
+    checkpoint_path(ctx.run_dir).unlink(missing_ok=True)
 
 
-def stage_times(run_dir: Path) -> dict[str, float]:
-    """Compute time of every stage whose artifact exists (from its metadata)."""
-    out = {}
-    for stage in STAGES:
-        try:
-            out[stage] = round(artifacts.open_info(stage_path(run_dir, stage), stage).elapsed_s,
-                               3)
-        except Exception:
-            continue
-    return out
-
-
-def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_dir: Path,
-                     elapsed: float) -> dict[str, Any]:
+def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult,
+                     times: dict[str, float], elapsed: float) -> dict[str, Any]:
+    """Step 5's summary; ``times`` are the other steps' compute times."""
     complete = res.complete()
     blocks = sum(1 for k in res.deformed if k[0] == "block")
     deformed = sum(1 for k in res.deformed if k[0] == "class")
@@ -788,8 +462,7 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
     ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
                 "heuristic_exact": bool(d.cost <= res.stop_bound)}
                for i, d in enumerate(complete[:task.params["optimize"].ranking])]
-    times = stage_times(run_dir)
-    times["optimize"] = round(elapsed, 3)
+    times = {**times, "optimize": round(elapsed, 3)}
     several = res.blocks_with_several_optima()
     reasons: dict[str, list] = {}
     for route, why in sorted(res.unbuildable_reasons.items()):
@@ -813,7 +486,7 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
         "search_rounds": max(len(res.upper_bounds) - 1, 0),
         "stop_bound": res.stop_bound,
         "best_cost": best.cost if best else None,
-        "best_class": _labels(space, best.key[1:]) if best else None,
+        "best_class": class_labels(space, best.key[1:]) if best else None,
         "best_class_numbers": list(best.key[1:]) if best else None,
         "best_nodes": len(best.t) if best else 0,
         "left_class": sum(1 for d in complete if not d.in_class) + sum(
@@ -840,70 +513,43 @@ def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int
             "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
 
 
-def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
-                   ) -> dict[str, Any]:
+def best_path_record(task: Task, space: SolutionSpace, d: Deformed, samples: int
+                     ) -> R.BestPath:
     """A best path as stored in an artifact: its nodes, spline and dense samples."""
     sp = d.spline()
     classes = d.key[1:] if d.key[0] == "class" else d.measured
     known = len(classes) and min(classes) >= 0
-    return {
-        "class": np.array(classes, dtype=int),
-        "labels": _labels(space, tuple(classes)) if known else ["-"],
-        "cost": d.cost, "task_error": d.task_error,
-        "nodes_t": d.t, "nodes_q": d.q, "spline_x": sp.x, "spline_c": sp.c,
-        **sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
-        "units": "t normalised; q [rad] (covering space); qdot [rad per unit t]; x [m]; "
-                 "cost_rate = ½ q̇ᵀ W q̇; spline_c: scipy PPoly coefficients (4, k-1, 3) "
-                 "on breakpoints spline_x; class -1: a piece in no class of the roadmap",
-    }
+    s = sampled_path(task, sp, (d.t[0], d.t[-1]), samples)
+    return R.BestPath(cost=d.cost, task_error=d.task_error,
+                      labels=class_labels(space, tuple(classes)) if known else [],
+                      class_=np.array(classes, dtype=int), nodes_t=d.t, nodes_q=d.q,
+                      spline_x=sp.x, spline_c=sp.c, t=s["t"], q=s["q"], qdot=s["qdot"],
+                      x=s["x"], cost_rate=s["cost_rate"])
 
 
-def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
+def optimal_record(task: Task, space: SolutionSpace, res: OptimizeResult) -> R.OptimalFile:
     p = task.params["optimize"]
     K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
-    out: dict[str, Any] = {}
-    complete = res.complete()
-    if res.best is not None:
-        out["best"] = best_path_data(task, space, res.best, p.samples)
-    ranked = complete[:p.ranking]
-    out["ranking"] = {
-        "cost": np.array([d.cost for d in ranked]),
-        "class": np.array([d.key[1:] for d in ranked], dtype=int).reshape(len(ranked), K),
-        "labels": [" ".join(_labels(space, d.key[1:])) for d in ranked] or ["-"],
-        "initial_cost": np.array([d.initial_cost for d in ranked]),
-        "heuristic_exact": np.array([d.cost <= res.stop_bound for d in ranked], dtype=bool),
-        "units": "heuristic_exact: no undeformed class has a heuristic bound (a local optimum "
-                 "used as a lower bound) below this cost; a proof needs bb certify",
-    }
-    out["search"] = {
-        "lower_bound": np.array([o[0] for o in res.order]),
-        "subtask_lower_bound": np.array([o[1] for o in res.order]),
-        "class": np.array([o[2] for o in res.order], dtype=int).reshape(len(res.order), K),
-        "upper_bounds": np.array(res.upper_bounds),
-        "stop_bound": res.stop_bound, "first_upper_bound": res.first_upper_bound,
-        "units": "classes in the order the search took them (bound of the search, sub-task "
-                 "bound); upper_bounds after each round",
-    }
-    keys = sorted(res.block_bounds)
-    out["block_bounds"] = {
-        "key": [json.dumps(list(k)) for k in keys] or ["-"],
-        "cost": np.array([res.block_bounds[k] for k in keys]),
-        "units": "key: [first sub-task, edge numbers…]; cost: least free-boundary block "
-                 "optimum found (over the block class's starts)",
-    }
-    out["deformed"] = _deformed_data([d for k, d in sorted(res.deformed.items(),
-                                                            key=lambda e: str(e[0]))])
-    out["polished"] = _deformed_data([d for _, d in sorted(res.polished.items(),
-                                                            key=lambda e: str(e[0]))])
-    return out
-
-
-def load_optimal(run_dir: Path) -> tuple[artifacts.ArtifactInfo, dict[str, Any]]:
-    return artifacts.read_data(stage_path(run_dir, "optimize"), "optimize")
-
-
-IMPLEMENTED = {"roadmap": run_roadmap, "plan": run_plan, "deform": run_deform,
-               "refine": run_refine, "optimize": run_optimize}
+    ranked = res.complete()[:p.ranking]
+    by_key = lambda items: [d for _, d in sorted(items, key=lambda e: str(e[0]))]  # noqa: E731
+    return R.OptimalFile(
+        best=None if res.best is None else best_path_record(task, space, res.best, p.samples),
+        ranking=R.RankingTable.of([
+            {"cost": d.cost, "class_": d.key[1:], "labels": " ".join(class_labels(space,
+                                                                                 d.key[1:])),
+             "initial_cost": d.initial_cost, "heuristic_exact": d.cost <= res.stop_bound}
+            for d in ranked]),
+        search=R.Search(
+            stop_bound=res.stop_bound, first_upper_bound=res.first_upper_bound,
+            lower_bound=np.array([o[0] for o in res.order]),
+            subtask_lower_bound=np.array([o[1] for o in res.order]),
+            class_=np.array([o[2] for o in res.order], dtype=int).reshape(len(res.order), K),
+            upper_bounds=np.array(res.upper_bounds)),
+        block_bounds=R.BlockBoundTable.of([{"block": np.array(k, dtype=np.int64),
+                                            "cost": res.block_bounds[k]}
+                                           for k in sorted(res.block_bounds)]),
+        deformed=R.DeformedTable.of_deformed(by_key(res.deformed.items())),
+        polished=R.DeformedTable.of_deformed(by_key(res.polished.items())))
 
 
 def inspect_summary(path: Path) -> dict[str, Any]:
@@ -914,7 +560,3 @@ def inspect_summary(path: Path) -> dict[str, Any]:
         "bb_version": info.bb_version, "created": info.created, "elapsed_s": info.elapsed_s,
         "input_hash": info.input_hash, "params": info.params, "summary": info.summary,
     }
-
-
-def params_yaml(task: Task, stage: str) -> str:
-    return yaml.safe_dump(params_dict(task.params[stage]), sort_keys=True)

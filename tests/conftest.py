@@ -59,13 +59,11 @@ _SEGMENTS: dict[str, object] = {}
 def segments(name: str):
     """Step 3 of a shipped task (serial), computed once per test session."""
     if name not in _SEGMENTS:
-        from pipeline.segments import PathRecord, deform_segments
+        from pipeline.segments import deform_segments
+        from pipeline.stages import network_record, path_records
 
         task, space = solution_space(name)
-        net = network(name)
-        recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node,
-                           p.measured.end_node, p.cost, p.t, p.q, p.qdot)
-                for p in net.valid_paths()]
+        recs = path_records(network_record(network(name)))  # as Step 3 gets them
         _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params["deform"]))
     return _SEGMENTS[name]
 
@@ -77,13 +75,12 @@ def refined(name: str):
     """Step 4 of a shipped task (serial): (segment dicts, best costs, RefinedNetwork)."""
     if name not in _REFINED:
         from pipeline.refine import refine_network
+        from pipeline.stages import network_record, node_samples, segment_dicts, segments_record
 
         task, space = solution_space(name)
         _, segs = segments(name)
-        seg_dicts = [{"subtask": g.subtask, "edge": g.edge, "start_node": g.start_node,
-                      "end_node": g.end_node, "cost": g.cost, "t": g.result.t,
-                      "q": g.result.q} for g in segs.segments]
-        samples = {key: q for key, (_, q) in network(name).samples.items()}
+        seg_dicts = segment_dicts(segments_record(segs))  # as Step 4 gets them
+        samples = node_samples(network_record(network(name)))
         net = refine_network(task, space, seg_dicts, segs.best, samples, task.params["plan"],
                              task.params["refine"])
         _REFINED[name] = (seg_dicts, segs.best, net)

@@ -13,7 +13,7 @@ import yaml
 from typer.testing import CliRunner
 
 from bbcli.app import app
-from pipeline import analysis, stages
+from pipeline import analysis, runner, stages
 from pipeline.selfmotion import wrap
 
 LOOP = [[0.57, 0.1], [0.5349, 0.1849], [0.45, 0.22], [0.3651, 0.1849], [0.33, 0.1],
@@ -30,9 +30,9 @@ def _run(tmp_path: Path, raw: dict) -> tuple[dict, dict, dict, object]:
     f = tmp_path / f"{raw['name']}.yaml"
     f.write_text(yaml.safe_dump(raw))
     task, rd = stages.resolve_target(f, tmp_path / raw["name"])
-    for fn in stages.IMPLEMENTED.values():
-        opt = fn(task, rd, jobs=1, executor="serial").summary
-    cert = analysis.run_certify(task, rd).summary
+    for name in runner.STAGES:
+        opt = runner.run_stage(name, task, rd, jobs=1, executor="serial").summary
+    cert = runner.run_stage("certify", task, rd).summary
     return opt, cert, analysis.ranked_path(task, rd, 1, 4001), task
 
 

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from bbcli.app import app
 from pipeline import __version__
-from pipeline.stages import STAGES
+from pipeline.runner import STAGES
 
 TASKS = Path(__file__).resolve().parent.parent / "tasks"
 MINIMAL_YAML = """\
@@ -254,7 +254,7 @@ def test_inspect_json(work):
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     assert info["stage"] == "roadmap"
-    assert info["schema_version"] == 1
+    assert info["schema_version"] == 2  # the record layout of issue #13
     assert info["bb_version"] == __version__
     assert len(info["input_hash"]) == 64
     assert info["params"]["step"] == 0.005

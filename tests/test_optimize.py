@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from pipeline import artifacts, roadmap, stages
+from pipeline import artifacts, records, roadmap, runner, stages
 from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 from pipeline.optimize import (
     Deformed,
@@ -159,7 +159,7 @@ def test_block_bounds_are_the_least_optimum_found_and_further_starts_follow_the_
 def test_optimize_summary_reports_block_classes_with_several_optima(tmp_path):
     task, space = solution_space("task2")
     res = optimized("task2")
-    s = stages.optimize_summary(task, space, res, tmp_path, 1.0)
+    s = stages.optimize_summary(task, space, res, {}, 1.0)
     json.dumps(s)
     assert s["block_extra_starts"] == sum(1 for k in res.deformed
                                           if k[0] == "block" and k[1] > 0) > 0
@@ -185,7 +185,8 @@ def test_interrupted_optimize_resumes_in_process_to_the_same_result(stop_when):
     def checkpoint(done):
         keys = [k for k in done if k[0] == "block" and (stop_when == "first block" or k[1])]
         if keys:
-            saved.update(stages._read_deformed(stages._deformed_data(list(done.values()))))
+            table = records.DeformedTable.of_deformed(list(done.values()))
+            saved.update(table.deformed())
             raise Stop
 
     args = (task, space, net, best, deform_params(task.params["deform"]),
@@ -205,14 +206,36 @@ def _prepared_run_dir(tmp: Path) -> Path:
     """task2 through Step 4 in a fresh run directory."""
     task = load_task(ROOT / "tasks" / "task2.yaml")
     _, rd = stages.resolve_target(ROOT / "tasks" / "task2.yaml", tmp)
-    for stage in ("roadmap", "plan", "deform", "refine"):
-        stages.IMPLEMENTED[stage](task, rd, jobs=1)
+    for stage in runner.STAGES[:-1]:
+        runner.run_stage(stage, task, rd, jobs=1)
     return rd
 
 
-def _optimize(rd: Path, **env) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "bbcli", "optimize", str(rd), "--jobs", "1",
-                           "--json"], capture_output=True, text=True, cwd=ROOT,
+# Fault injection for the killed run, from the test side (the library has no hook): the
+# checkpoint writer is wrapped so the process ends abruptly, like a kill, right after its
+# N-th checkpoint is in place.
+KILL_AFTER_CHECKPOINTS = """
+import os, sys
+from pipeline import artifacts
+from bbcli.app import main
+write, written = artifacts.write_artifact, [0]
+def killing_write(path, *args, **kwargs):
+    write(path, *args, **kwargs)
+    if path.name.endswith(".checkpoint.h5"):
+        written[0] += 1
+        if written[0] >= int(sys.argv[1]):
+            os._exit(137)
+artifacts.write_artifact = killing_write
+sys.argv = ["bb", *sys.argv[2:]]
+main()
+"""
+
+
+def _optimize(rd: Path, kill_after: int = 0, **env) -> subprocess.CompletedProcess:
+    args = ["optimize", str(rd), "--jobs", "1", "--json"]
+    cmd = ([sys.executable, "-c", KILL_AFTER_CHECKPOINTS, str(kill_after), *args] if kill_after
+           else [sys.executable, "-m", "bbcli", *args])
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
                           env={**os.environ, "PYTHONPATH": str(ROOT), **env}, timeout=600)
 
 
@@ -222,17 +245,38 @@ def test_killed_optimize_resumes_to_the_uninterrupted_result(tmp_path):
     shutil.copytree(a, b)
     whole = _optimize(a)
     assert whole.returncode == 0, whole.stderr
-    killed = _optimize(b, BB_CHECKPOINT_EVERY_S="0", BB_EXIT_AFTER_CHECKPOINTS="3")
-    assert killed.returncode == 137  # ended abruptly after its third checkpoint
+    killed = _optimize(b, kill_after=3, BB_CHECKPOINT_EVERY_S="0")
+    assert killed.returncode == 137, killed.stderr  # ended abruptly after its third checkpoint
     assert not (b / "optimal.h5").exists()
     assert stages.checkpoint_path(b).exists()
     resumed = _optimize(b)
     assert resumed.returncode == 0, resumed.stderr
     assert not stages.checkpoint_path(b).exists()
-    _, da = artifacts.read_data(a / "optimal.h5", "optimize")
-    info, db = artifacts.read_data(b / "optimal.h5", "optimize")
+    _, da = records.load(a, "optimize")
+    info, db = records.load(b, "optimize")
     assert info.summary["resumed_deformations"] >= 3
     for key in ("nodes_t", "nodes_q", "q", "cost_rate"):
-        assert np.array_equal(da["best"][key], db["best"][key])
-    assert np.array_equal(da["ranking"]["cost"], db["ranking"]["cost"])
-    assert list(da["deformed"]["key"]) == list(db["deformed"]["key"])
+        assert np.array_equal(getattr(da.best, key), getattr(db.best, key))
+    assert np.array_equal(da.ranking.cost, db.ranking.cost)
+    keys = [da.deformed.key(i) for i in range(len(da.deformed))]
+    assert keys == [db.deformed.key(i) for i in range(len(db.deformed))]
+
+
+def test_damaged_checkpoint_is_ignored_not_fatal(tmp_path):
+    """A truncated or foreign checkpoint is no checkpoint (the run starts afresh); a
+    checkpoint of other inputs is not reused."""
+    task = load_task(ROOT / "tasks" / "task1.yaml")
+    prov = artifacts.provenance("optimize", task.hash(), task.stage_params("optimize"), "u")
+    path = stages.checkpoint_path(tmp_path)
+    assert stages.load_checkpoint(tmp_path, prov) == {}  # missing
+    path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"0" * 100)  # truncated
+    assert stages.load_checkpoint(tmp_path, prov) == {}
+    d = Deformed(("class", 0), np.linspace(0, 1, 3), np.zeros((3, 3)), 1.0, 2.0, 0.0, 0.0,
+                 True, (0,))
+    artifacts.write_artifact(path, prov, params={}, summary={},
+                             record=records.CheckpointFile(
+                                 records.DeformedTable.of_deformed([d])), elapsed_s=0.0)
+    got = stages.load_checkpoint(tmp_path, prov)
+    assert list(got) == [("class", 0)] and got[("class", 0)].cost == 1.0
+    other = artifacts.provenance("optimize", task.hash(), task.stage_params("optimize"), "v")
+    assert stages.load_checkpoint(tmp_path, other) == {}
