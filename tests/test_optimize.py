@@ -218,12 +218,12 @@ KILL_AFTER_CHECKPOINTS = """
 import os, sys
 from pipeline import artifacts
 from bbcli.app import main
-write, written = artifacts.write_artifact, [0]
+write, written, limit = artifacts.write_artifact, [0], int(sys.argv[1])
 def killing_write(path, *args, **kwargs):
     write(path, *args, **kwargs)
     if path.name.endswith(".checkpoint.h5"):
         written[0] += 1
-        if written[0] >= int(sys.argv[1]):
+        if written[0] >= limit:
             os._exit(137)
 artifacts.write_artifact = killing_write
 sys.argv = ["bb", *sys.argv[2:]]
