@@ -128,7 +128,8 @@ def test_code_changes_make_stages_stale_prose_does_not(tmp_path):
     assert before == {s: artifacts.code_hash(s) for s in artifacts.STAGE_ENTRY}
 
     # a docstring and a comment in the glue: every key unchanged
-    _edit(pkg / "stages.py", '"""Rebuild Step 1\'s result', '"""Rebuild (reworded) Step 1\'s result')
+    _edit(pkg / "stages.py", '"""Rebuild Step 1\'s result',
+          '"""Rebuild (reworded) Step 1\'s result')
     _edit(pkg / "stages.py", "# -- Step 2 ---", "# -- Step 2 (a comment) ---")
     artifacts.code_hash.cache_clear()
     assert {s: artifacts.code_hash(s, pkg) for s in artifacts.STAGE_ENTRY} == before
