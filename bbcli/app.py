@@ -95,8 +95,21 @@ def fmt_radius(r: float) -> str:
     return f"{f} ({r:.4f})" if abs(float(f) - r) < 1e-9 else f"{r:.6f}"
 
 
+def strict_json(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float as null: strict JSON has no NaN (JavaScript's
+    JSON.parse and many other readers refuse it)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    return obj
+
+
 def print_json(obj: Any) -> None:
-    typer.echo(json.dumps(obj, indent=2, default=str, ensure_ascii=False))
+    typer.echo(json.dumps(strict_json(obj), indent=2, default=str, ensure_ascii=False,
+                          allow_nan=False))
 
 
 def _headline(stage: str, path: Path, cached: bool, summary: dict) -> None:
@@ -580,7 +593,8 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
                f"{'rank among bb':>13}  detail")
     for r in table["rows"]:
         rank, vs = analysis.compare_cells(r)
-        typer.echo(f"{r['method']:<18} {r['best_cost']:>12.6f} {vs:>8} {r['time_s']:>9.1f}  "
+        cost = "none" if r["best_cost"] is None else f"{r['best_cost']:.6f}"
+        typer.echo(f"{r['method']:<18} {cost:>12} {vs:>8} {r['time_s']:>9.1f}  "
                    f"{rank:>13}  {r['detail']}")
 
 

@@ -2,7 +2,8 @@
 results of every shipped task against ``benchmarks/golden.json``.
 
 Each task runs from nothing through the command line (``bb run TASK --json``, serial, with
-the certificate), so the check does not depend on how ``pipeline/`` is laid out inside.
+the certificate and no wall-clock budget for it, so the result does not depend on the
+machine's load), so the check does not depend on how ``pipeline/`` is laid out inside.
 Everything numeric in the JSON is compared (best cost and class, bounds, class counts,
 pruning figures, the certificate's bound and gap) except what measures time; floats must
 agree to ``--rtol`` (default 1e-12), everything else exactly.
@@ -22,9 +23,12 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = Path(__file__).with_name("golden.json")
 TIMING = ("time", "elapsed", "seconds", "_s")  # key fragments of wall-clock figures
+UNLIMITED_S = 1e5  # the certificate's time budget in the golden runs (see ``pinned``)
 
 
 def _is_timing(key: str) -> bool:
@@ -62,10 +66,21 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
     return [] if old == new else [f"{where}: {old!r} -> {new!r}"]
 
 
+def pinned(task: Path, tmp: Path) -> Path:
+    """The task with the certificate's wall-clock budget lifted: where a certificate stops
+    then depends on its level limit alone, not on how loaded the machine is (under load a
+    60 s budget can stop a level early and change the repair rounds that follow)."""
+    raw = yaml.safe_load(task.read_text())
+    raw.setdefault("params", {}).setdefault("certify", {})["time_budget_s"] = UNLIMITED_S
+    out = tmp / task.name
+    out.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return out
+
+
 def run_task(task: Path) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "bbcli", "run", str(task), "--run-dir", tmp,
-               "--jobs", "1", "--json"]
+        cmd = [sys.executable, "-m", "bbcli", "run", str(pinned(task, Path(tmp))),
+               "--run-dir", str(Path(tmp) / "run"), "--jobs", "1", "--json"]
         out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
     return headline(json.loads(out.stdout))
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -361,6 +362,11 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
     for f in sorted(Path(run_dir).glob("multistart-*.h5"),
                     key=lambda p: int(p.stem.split("-")[1])):
         m = artifacts.open_info(f, "multistart").summary
+        if m["best_cost"] is None:  # no start reached an optimum (e.g. fixed ends unmet)
+            rows.append({"method": f"multi-start {m['starts']}", "best_cost": None,
+                         "best_class": None, "time_s": m["elapsed_s"],
+                         "detail": "no optimum: " + _no_optimum_reason(m)})
+            continue
         cheaper = sum(1 for c in bb_costs if c < m["best_cost"] * (1 - 1e-9))
         # exact only as far as Step 5's heuristic bounds hold
         heuristic_exact = m["best_cost"] <= s["stop_bound"]
@@ -389,8 +395,18 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
                      "best_class": None, "time_s": c["elapsed_s"],
                      "detail": f"no path costs less; gap {100 * c['gap']:.3f} %"})
     for r in rows:
-        r["vs_bb"] = (r["best_cost"] / best_cost - 1) if best_cost else None
+        ok = r["best_cost"] is not None and best_cost and math.isfinite(best_cost)
+        r["vs_bb"] = (r["best_cost"] / best_cost - 1) if ok else None
     return {"task": task.name, "rows": rows}
+
+
+def _no_optimum_reason(m: dict[str, Any]) -> str:
+    """Why a multi-start found no optimum, from its summary's failure counts."""
+    failed = m.get("failed", {})
+    why = [f"{n} of {m['starts']} starts {what}" for key, what in
+           (("cannot-meet-boundary", "cannot meet the boundary condition"),
+            ("not-on-a-bb-node", "crossed a layer off its bb-nodes")) if (n := failed.get(key))]
+    return "; ".join(why) or "no deformation converged on the task"
 
 
 def compare_cells(row: dict[str, Any]) -> tuple[str, str]:

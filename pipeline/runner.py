@@ -221,13 +221,14 @@ def run_all(task: Task, run_dir: Path, *, certify: bool = True, force: bool = Fa
 
 
 def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
-    """(stage, state, reason) for every step: state is fresh, stale or missing.
+    """(stage, state, reason) for every step and the certificate (with the task's own
+    certify parameters, as ``bb run`` makes it): state is fresh, stale or missing.
 
-    A step downstream of a stale or missing one is stale too (it would be recomputed)."""
+    A stage downstream of a stale or missing one is stale too (it would be recomputed)."""
     ctx = Context(task, Path(run_dir))
     out = []
     upstream_bad = None
-    for stage in STEPS:
+    for stage in (*STEPS, REGISTRY["certify"]):
         path = stage.path(ctx)
         reason = artifacts.staleness(path, provenance(stage, ctx))
         if reason is None and upstream_bad:

@@ -192,9 +192,9 @@ def test_status_lists_every_stage(work):
     assert res.exit_code == 1
     out = json.loads(res.stdout)
     states = {row["stage"]: row["state"] for row in out["stages"]}
-    assert list(states) == list(STAGES)
+    assert list(states) == [*STAGES, "certify"]  # the certificate too: bb run makes it
     assert states["roadmap"] == "fresh"
-    assert all(states[s] in ("stale", "missing") for s in STAGES[1:])
+    assert all(states[s] in ("stale", "missing") for s in [*STAGES[1:], "certify"])
 
 
 def test_status_missing_roadmap(work):
@@ -464,3 +464,13 @@ def test_a_path_refused_for_its_geometry_writes_nothing(tmp_path, waypoints):
     assert res.exit_code == 2 and res.output.startswith("error: path")
     assert len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "rd").exists()
+
+
+def test_json_output_is_strict_json(capsys):
+    """NaN (a repair round that deformed nothing) and inf (no path) print as null."""
+    from bbcli.app import print_json
+
+    print_json({"a": float("nan"), "b": [1.5, float("inf")], "c": {"d": -float("inf")}})
+    out = capsys.readouterr().out
+    assert json.loads(out, parse_constant=lambda c: pytest.fail(f"non-JSON {c}")) == {
+        "a": None, "b": [1.5, None], "c": {"d": None}}
