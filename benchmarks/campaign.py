@@ -139,7 +139,7 @@ def _draw(family: str, rng: np.random.Generator, seed: int) -> dict[str, Any]:
         links, weights = _random_links(rng), _random_weights(rng)
         robot = {"links": [float(v) for v in links], "weights": weights}
     lo, hi = _annulus(links)
-    raw: dict[str, Any] = {"name": f"{family}-{seed}", "robot": robot, "seed": seed}
+    raw: dict[str, Any] = {"name": f"{family}-{seed}", "robot": robot}
     if family.startswith("closed"):
         raw["path"] = {"waypoints": _closed_waypoints(rng, lo, hi), "spline": "periodic"}
         raw["boundary"] = "periodic" if family == "closed-periodic" else "free"
@@ -276,7 +276,7 @@ def polished_multistart_best(task, rd: Path, starts: int) -> float:
     a, n = int(opt["offset"][i]), int(opt["length"][i])
     t, q = np.asarray(opt["t"][a:a + n]), np.asarray(opt["q"][a:a + n])
     space = stages.load_solution_space(task, rd)
-    params = deform_params(task.params["deform"])
+    params = deform_params(task.params.deform)
     d = deform_and_measure(task, space, [(("check",), Problem(t, q, {}, task.boundary.kind),
                                           float(opt["cost"][i]),
                                           list(range(len(space.structure.subtasks))))],

@@ -22,7 +22,7 @@ from pipeline.task import load_task
 
 def run(task_file: str = "tasks/general.yaml", nodes: int = 241) -> dict:
     task = load_task(task_file)
-    space = characterize(task, task.params["roadmap"])
+    space = characterize(task, task.params.roadmap)
     robot, path = task.robot, task.path
     q0 = analytic_configurations(robot.links, path.x(0.0), np.array([0.5]))[0, 0]
     t0 = time.perf_counter()

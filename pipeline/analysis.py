@@ -131,8 +131,8 @@ def run_multistart(task: Task, run_dir: Path, starts: int, *, force: bool = Fals
     start = time.perf_counter()
     space = load_solution_space(task, run_dir)
     with _executor(jobs, executor, scheduler) as ex:
-        res = multistart(task, space, starts, deform_params(task.params["deform"]),
-                         task.params["optimize"], executor=ex, progress=progress)
+        res = multistart(task, space, starts, deform_params(task.params.deform),
+                         task.params.optimize, executor=ex, progress=progress)
     elapsed = time.perf_counter() - start
     summary = multistart_summary(space, res, elapsed, task.boundary.kind)
     artifacts.write_artifact(path, prov, params=params, summary=summary,
@@ -257,7 +257,7 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
         raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
     if max_levels is not None and max_levels < 1:
         raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
-    params = dataclasses.replace(task.params["certify"],
+    params = dataclasses.replace(task.params.certify,
                                  **{k: v for k, v in overrides.items() if v is not None})
     _require(task, run_dir, "optimize")
     path = stage_path(run_dir, "certify")
@@ -274,7 +274,7 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
                          "--json lists why under unbuildable_reasons)")
     space = load_solution_space(task, run_dir)
     rep = certify_with_repair(task, space, upper, best_q, params,
-                              deform_params(task.params["deform"]), progress=progress)
+                              deform_params(task.params.deform), progress=progress)
     elapsed = time.perf_counter() - start
     summary = certificate_summary(task, space, rep, elapsed)
     seed = cheapest_path(rep.certificate, task.robot, task.path)
@@ -282,7 +282,7 @@ def run_certify(task: Task, run_dir: Path, *, gap: float | None = None,
     data = _certificate_data(rep.certificate, seed, task.robot.W)
     data["repair"] = _repair_data(rep)
     if rep.best is not None:
-        data["best"] = best_path_data(task, space, rep.best, task.params["optimize"].samples)
+        data["best"] = best_path_data(task, space, rep.best, task.params.optimize.samples)
     artifacts.write_artifact(path, prov, params=params_dict(params), summary=summary,
                              data=data, elapsed_s=elapsed)
     return StageResult("certify", path, {**summary, "cached": False}, False, elapsed)

@@ -40,6 +40,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
 
+from .params import DeformSettings
 from .robots import PlanarArm
 from .selfmotion import TWO_PI, SelfMotionPath, nearest_on, newton_project, trace_fixed
 from .task import TaskPath
@@ -48,27 +49,19 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
 
 
 @dataclass(frozen=True)
-class DeformParams:
-    """Numerical settings of one deformation (the stage's parameters map onto these)."""
+class DeformParams(DeformSettings):
+    """Numerical settings of one deformation: the task's (:class:`DeformSettings`, from
+    ``params.deform``) and internal ones no task file sets."""
 
-    span: float = 2.0  # largest arc-length excursion of a node per round, each way (W-norm)
-    trace_step: float = 0.04  # arc-length step of the node self-motion tracer
-    frame_tol: float = 1e-10  # Newton tolerance of those self-motions (final nodes: 1e-12)
-    task_tol: float = 1e-9  # eq. (14): ∫ |x − f(q)|² dt allowed
-    mesh_factor: int = 20  # eq. (14) mesh density relative to the nodes
-    max_rounds: int = 30  # rebuilds (active bounds) plus refinements (task error)
+    frame_tol: float = 1e-10  # Newton tolerance of the node self-motions (final nodes: 1e-12)
     max_nodes: int = 600  # refinement stops here (the result is then not converged)
     stall_tol: float = 1e-8  # relative cost decrease per round below which a bound-limited
     # optimisation has converged (to an optimum on the boundary of its class)
-    branch_margin: float = 1e-3  # closest approach to a bifurcation point, fraction of branch
-    cost_tol: float = 1e-6  # relative cost change allowed when the nodes are doubled
     max_doublings: int = 2  # doubling checks (each after graded refinement)
     fine_trace_samples: int = 12  # with cost_tol > 0: least trace samples each way of a node
     estimate_tol: float = 0.25  # graded refinement goes on while the estimated doubling
     # change exceeds this fraction of cost_tol
-    gtol: float = 1e-9  # projected-gradient tolerance of the NLP solver
     max_iter: int = 500
-    solver: str = "newton"  # "newton" (projected Newton, exact Hessian) or "lbfgsb"
     bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
 
 

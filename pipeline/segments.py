@@ -12,7 +12,7 @@ sub-task homotopy optimal path; its cost is the lower-bound ingredient of Step 5
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from .deform import (
     node_spline,
 )
 from .executors import Executor, SerialExecutor
-from .params import DeformStageParams
+from .params import DeformSettings, DeformStageParams
 from .robots import PlanarArm
 from .task import Task
 
@@ -97,11 +97,9 @@ def _problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: floa
 
 
 def deform_params(sp: DeformStageParams) -> DeformParams:
-    """The stage's parameters as the settings of one deformation."""
-    return DeformParams(span=sp.span, trace_step=sp.trace_step, task_tol=sp.task_tol,
-                        mesh_factor=sp.mesh_factor, max_rounds=sp.max_rounds, gtol=sp.gtol,
-                        solver=sp.solver, branch_margin=sp.branch_margin,
-                        cost_tol=sp.cost_tol)
+    """The stage's parameters as the settings of one deformation (the fields they share,
+    :class:`~pipeline.params.DeformSettings`; the rest keep their defaults)."""
+    return DeformParams(**{f.name: getattr(sp, f.name) for f in fields(DeformSettings)})
 
 
 @dataclass

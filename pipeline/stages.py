@@ -73,7 +73,7 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
         return load_task(task_file), Path(run_dir) if run_dir else target
     task = load_task(target)
     # the path's geometry (reach, tangencies) is checked before anything is written
-    rp = task.params["roadmap"]
+    rp = task.params.roadmap
     analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
             tangency_tol=rp.tangency_tol)
     out = Path(run_dir) if run_dir else default_run_dir(task)
@@ -172,7 +172,7 @@ def run_roadmap(task: Task, run_dir: Path, *, force: bool = False, jobs: int | N
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
 
     def compute():
-        space = characterize(task, task.params["roadmap"], progress)
+        space = characterize(task, task.params.roadmap, progress)
         return (lambda el: roadmap_summary(space, el)), _roadmap_data(space)
 
     return _cached_or_run(task, run_dir, "roadmap", force, compute)
@@ -251,7 +251,7 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     and cheap, and checked against the stored crossings)."""
     path = stage_path(run_dir, "roadmap")
     _, data = artifacts.read_data(path, "roadmap")
-    p = task.params["roadmap"]
+    p = task.params.roadmap
     st = analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
                  tangency_tol=p.tangency_tol)
     stored_t = np.asarray(data["structure"]["crossing_t"])
@@ -294,7 +294,7 @@ def run_plan(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None
     def compute():
         space = load_solution_space(task, run_dir)
         with _executor(jobs, executor, scheduler) as ex:
-            net = plan_network(task, space, task.params["plan"], executor=ex,
+            net = plan_network(task, space, task.params.plan, executor=ex,
                                progress=progress)
         return (lambda el: plan_summary(space, net, el)), _plan_data(net)
 
@@ -411,7 +411,7 @@ def run_deform(task: Task, run_dir: Path, *, force: bool = False, jobs: int | No
         space = load_solution_space(task, run_dir)
         records = load_network(run_dir)
         with _executor(jobs, executor, scheduler) as ex:
-            segs = deform_segments(task, space, records, task.params["deform"], executor=ex,
+            segs = deform_segments(task, space, records, task.params.deform, executor=ex,
                                    progress=progress)
         return (lambda el: deform_summary(space, segs, el)), _deform_data(space, segs)
 
@@ -545,8 +545,8 @@ def run_refine(task: Task, run_dir: Path, *, force: bool = False, jobs: int | No
         segments, best = load_segments(run_dir)
         samples = load_step2_samples(run_dir)
         with _executor(jobs, executor, scheduler) as ex:
-            net = refine_network(task, space, segments, best, samples, task.params["plan"],
-                                 task.params["refine"], executor=ex, progress=progress)
+            net = refine_network(task, space, segments, best, samples, task.params.plan,
+                                 task.params.refine, executor=ex, progress=progress)
         return (lambda el: refine_summary(space, net, el)), _refine_data(space, net)
 
     return _cached_or_run(task, run_dir, "refine", force, compute)
@@ -750,8 +750,8 @@ def run_optimize(task: Task, run_dir: Path, *, force: bool = False, jobs: int | 
                 os._exit(137)
 
         with _executor(jobs, executor, scheduler) as ex:
-            res = optimize(task, space, net, best, deform_params(task.params["deform"]),
-                           task.params["optimize"], executor=ex, done=done, checkpoint=save,
+            res = optimize(task, space, net, best, deform_params(task.params.deform),
+                           task.params.optimize, executor=ex, done=done, checkpoint=save,
                            progress=progress)
         summary = lambda el: optimize_summary(task, space, res, run_dir, el)  # noqa: E731
         return summary, _optimize_data(task, space, res)
@@ -787,7 +787,7 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult, run_
     best = res.best
     ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
                 "heuristic_exact": bool(d.cost <= res.stop_bound)}
-               for i, d in enumerate(complete[:task.params["optimize"].ranking])]
+               for i, d in enumerate(complete[:task.params.optimize.ranking])]
     times = stage_times(run_dir)
     times["optimize"] = round(elapsed, 3)
     several = res.blocks_with_several_optima()
@@ -859,7 +859,7 @@ def best_path_data(task: Task, space: SolutionSpace, d: Deformed, samples: int
 
 
 def _optimize_data(task: Task, space: SolutionSpace, res: OptimizeResult) -> dict[str, Any]:
-    p = task.params["optimize"]
+    p = task.params.optimize
     K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
     out: dict[str, Any] = {}
     complete = res.complete()
@@ -917,4 +917,4 @@ def inspect_summary(path: Path) -> dict[str, Any]:
 
 
 def params_yaml(task: Task, stage: str) -> str:
-    return yaml.safe_dump(params_dict(task.params[stage]), sort_keys=True)
+    return yaml.safe_dump(params_dict(task.params.of(stage)), sort_keys=True)

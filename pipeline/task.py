@@ -1,7 +1,7 @@
 """Task model: the end-effector path x(t) and the task file that defines it.
 
 A task file (YAML) names the robot, the waypoints of a cubic-spline task path over normalised
-time t ∈ [0, 1], the boundary conditions, per-stage parameters and a seed.  Only ``name``,
+time t ∈ [0, 1], the boundary conditions and per-stage parameters.  Only ``name``,
 ``robot`` and ``path.waypoints`` are required.  Parsing reports the first problem as an
 :class:`~pipeline.errors.InputError` naming the field.  Geometric checks that need the robot's
 structure (reachability, tangency to coregular circles) live in :mod:`pipeline.structure`.
@@ -21,11 +21,11 @@ import yaml
 from scipy.interpolate import CubicSpline
 
 from .errors import InputError
-from .params import params_dict, parse_params
+from .params import TaskParams, params_dict, parse_params
 from .robots import BUILTIN_ROBOTS, PlanarArm, parse_number, transmission_weights
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
-TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params", "seed"}
+TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
 PATH_KEYS = {"waypoints", "times", "spline"}
 ROBOT_KEYS = {"links", "weights", "name"}
 
@@ -102,8 +102,7 @@ class Task:
     robot: PlanarArm
     path: TaskPath
     boundary: Boundary
-    params: dict[str, Any]
-    seed: int
+    params: TaskParams
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
 
@@ -118,11 +117,11 @@ class Task:
             "boundary": {"kind": self.boundary.kind,
                          "start": list(self.boundary.start) if self.boundary.start else None,
                          "end": list(self.boundary.end) if self.boundary.end else None},
-            "seed": self.seed,
         }
 
     def stage_params(self, stage: str) -> dict[str, Any]:
-        return params_dict(self.params[stage])
+        """The parameters of ``stage`` as plain data (for hashing and for the artifact)."""
+        return params_dict(self.params.of(stage))
 
     def hash(self) -> str:
         """sha256 of the canonical task (without parameters; stages add theirs)."""
@@ -260,6 +259,9 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     """Validate a task mapping (as loaded from YAML) and fill in every default."""
     if not isinstance(raw, dict):
         raise InputError(source, "must be a YAML mapping with name, robot and path")
+    if "seed" in raw:
+        raise InputError("seed", "bb makes no random choice, so a seed changes nothing; "
+                         "delete the key")
     _unknown("", raw, TOP_KEYS)
     for key in ("name", "robot", "path"):
         if key not in raw:
@@ -271,9 +273,6 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise InputError("description", "must be text")
-    seed = raw.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
     robot = _parse_robot(raw["robot"])
     path = _parse_path(raw["path"])
     boundary = _parse_boundary(raw.get("boundary"))
@@ -287,7 +286,7 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
                 raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
                                  "task path's endpoint; it must satisfy f(q) = x")
     params = parse_params(raw.get("params"))
-    return Task(name, robot, path, boundary, params, seed, description, dict(raw))
+    return Task(name, robot, path, boundary, params, description, dict(raw))
 
 
 def load_task(path: str | Path) -> Task:

@@ -5,4 +5,3 @@ description: one crossing from a 1-manifold sheet into a 2-manifold sheet
 robot: paper-3r
 path:
   waypoints: [[0.62, 0.05], [0.52, 0.22], [0.36, 0.28]]
-seed: 1

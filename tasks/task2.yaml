@@ -5,4 +5,3 @@ description: two crossings with two self-motion manifolds between them
 robot: paper-3r
 path:
   waypoints: [[0.62, -0.10], [0.42, 0.10], [0.25, 0.32], [0.05, 0.60]]
-seed: 2

@@ -5,4 +5,3 @@ description: one C1 sub-task between two points on the coregular circle r = 7/15
 robot: paper-3r
 path:
   waypoints: [["7/15", 0], [0.50, 0.42], [0, "7/15"]]
-seed: 3

@@ -36,7 +36,7 @@ def solution_space(name: str):
     """Step 1 of a shipped task, computed once per test session."""
     if name not in _SPACES:
         task = load_task(task_file(name))
-        _SPACES[name] = (task, characterize(task, task.params["roadmap"]))
+        _SPACES[name] = (task, characterize(task, task.params.roadmap))
     return _SPACES[name]
 
 
@@ -49,7 +49,7 @@ def network(name: str):
         from pipeline.initial_paths import plan_network
 
         task, space = solution_space(name)
-        _NETWORKS[name] = plan_network(task, space, task.params["plan"])
+        _NETWORKS[name] = plan_network(task, space, task.params.plan)
     return _NETWORKS[name]
 
 
@@ -66,7 +66,7 @@ def segments(name: str):
         recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node,
                            p.measured.end_node, p.cost, p.t, p.q, p.qdot)
                 for p in net.valid_paths()]
-        _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params["deform"]))
+        _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params.deform))
     return _SEGMENTS[name]
 
 
@@ -84,8 +84,8 @@ def refined(name: str):
                       "end_node": g.end_node, "cost": g.cost, "t": g.result.t,
                       "q": g.result.q} for g in segs.segments]
         samples = {key: q for key, (_, q) in network(name).samples.items()}
-        net = refine_network(task, space, seg_dicts, segs.best, samples, task.params["plan"],
-                             task.params["refine"])
+        net = refine_network(task, space, seg_dicts, segs.best, samples, task.params.plan,
+                             task.params.refine)
         _REFINED[name] = (seg_dicts, segs.best, net)
     return _REFINED[name]
 
@@ -102,6 +102,6 @@ def optimized(name: str):
         task, space = solution_space(name)
         _, best, net = refined(name)
         _OPTIMIZED[name] = optimize(task, space, net, best,
-                                    deform_params(task.params["deform"]),
-                                    task.params["optimize"])
+                                    deform_params(task.params.deform),
+                                    task.params.optimize)
     return _OPTIMIZED[name]

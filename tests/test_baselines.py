@@ -29,8 +29,8 @@ def test_starts_are_equally_spaced_on_the_start_manifolds():
 def task2_multistart():
     task, space = solution_space("task2")
     with threadpool_limits(1):
-        return multistart(task, space, 8, deform_params(task.params["deform"]),
-                          task.params["optimize"])
+        return multistart(task, space, 8, deform_params(task.params.deform),
+                          task.params.optimize)
 
 
 def test_multistart_optima_are_local_optima_no_cheaper_than_bb(task2_multistart):
@@ -40,7 +40,7 @@ def test_multistart_optima_are_local_optima_no_cheaper_than_bb(task2_multistart)
     for s in res.starts:
         assert s.status == "ok" and s.result is not None
         assert s.result.cost <= s.initial_cost * (1 + 1e-9)  # deformation only lowers G
-        assert s.result.task_error <= task.params["deform"].task_tol
+        assert s.result.task_error <= task.params.deform.task_tol
     costs = [o.cost for o in res.optima]
     assert costs == sorted(costs)
     assert sum(len(o.starts) for o in res.optima) == 8

@@ -58,7 +58,7 @@ def test_pinning_fixed_ends_keeps_the_nodes_on_the_task_and_meets_the_condition(
     task, space = _fixed2()
     _, _, net = refined("task2")
     _, route = route_dp(space, piece_cost(net))
-    built = class_problems(task, space, net, tuple(route), task.params["optimize"])
+    built = class_problems(task, space, net, tuple(route), task.params.optimize)
     assert built.reason == "" and len(built.problems) == 4  # each way round, at both ends
     for pr in built.problems:
         assert pr.bc == "fixed"
@@ -74,7 +74,7 @@ def test_a_node_moves_at_most_its_share_of_the_arc_and_only_inside_the_window():
     task, space = _fixed2()
     _, _, net = refined("task2")
     _, route = route_dp(space, piece_cost(net))
-    built = class_problems(task, space, net, tuple(route), task.params["optimize"])
+    built = class_problems(task, space, net, tuple(route), task.params.optimize)
     from pipeline.boundary import blend_weight, blend_windows, pin_fixed
     from pipeline.optimize import _nodes_of, _problem
 
@@ -83,7 +83,7 @@ def test_a_node_moves_at_most_its_share_of_the_arc_and_only_inside_the_window():
     start_set = space.nodes[(0, nodes[0][route[0]][0])]
     end_set = space.nodes[(K, nodes[K - 1][route[-1]][1])]
     pr = _problem(task, space, net.pieces(list(route)), list(range(K)), list(route),
-                  task.params["optimize"], "fixed")
+                  task.params.optimize, "fixed")
     w0, w1 = blend_windows(space.structure.subtasks)
     cands = pin_fixed(task.robot, task.path, pr.t, pr.q, start_set, end_set, FIXED2_START,
                       FIXED2_END, w0, w1)
@@ -119,7 +119,7 @@ def test_a_fixed_end_on_another_manifold_cannot_be_met():
     reasons = {}
     for r in enumerate_routes(space.graph):
         route = tuple(e[2][1] for e in r)
-        reasons[route] = class_problems(ftask, space, net, route, task.params["optimize"]).reason
+        reasons[route] = class_problems(ftask, space, net, route, task.params.optimize).reason
     assert any("cannot meet" in why for why in reasons.values())
     assert any(why == "" for why in reasons.values())
 
@@ -129,8 +129,8 @@ def test_fixed_ends_at_the_free_optimum_give_the_free_optimum():
     configurations (mod 2π) and costs what the free optimum costs."""
     task, space = _fixed2()
     _, best, net = refined("task2")
-    res = optimize(task, space, net, best, deform_params(task.params["deform"]),
-                   task.params["optimize"])
+    res = optimize(task, space, net, best, deform_params(task.params.deform),
+                   task.params.optimize)
     b = res.best
     assert b.bc == "fixed" and res.feasible_classes == space.homotopy_classes
     sp = b.spline()
@@ -179,24 +179,24 @@ def small_loop():
     task = parse_task({"name": "loop", "robot": "paper-3r",
                        "path": {"waypoints": _circle(0.04, (0.55, 0.1)), "spline": "periodic"},
                        "boundary": "periodic"})
-    space = characterize(task, task.params["roadmap"])
-    net = plan_network(task, space, task.params["plan"])
+    space = characterize(task, task.params.roadmap)
+    net = plan_network(task, space, task.params.plan)
     recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,
                        p.cost, p.t, p.q, p.qdot) for p in net.valid_paths()]
-    segs = deform_segments(task, space, recs, task.params["deform"])
+    segs = deform_segments(task, space, recs, task.params.deform)
     seg_dicts = [{"subtask": g.subtask, "edge": g.edge, "start_node": g.start_node,
                   "end_node": g.end_node, "cost": g.cost, "t": g.result.t, "q": g.result.q}
                  for g in segs.segments]
     samples = {key: q for key, (_, q) in net.samples.items()}
-    rnet = refine_network(task, space, seg_dicts, segs.best, samples, task.params["plan"],
-                          task.params["refine"])
+    rnet = refine_network(task, space, seg_dicts, segs.best, samples, task.params.plan,
+                          task.params.refine)
     return task, space, segs.best, rnet
 
 
 def test_periodic_class_problems_close_on_an_image_of_the_start(small_loop):
     task, space, _, net = small_loop
     _, route = route_dp(space, piece_cost(net))
-    built = class_problems(task, space, net, tuple(route), task.params["optimize"])
+    built = class_problems(task, space, net, tuple(route), task.params.optimize)
     assert built.reason == "" and len(built.problems) == 2  # each way round the manifold
     for pr in built.problems:
         assert pr.bc == "periodic" and _on_task(task, pr.t, pr.q) < 1e-12
@@ -206,8 +206,8 @@ def test_periodic_class_problems_close_on_an_image_of_the_start(small_loop):
 
 def test_periodic_step5_returns_a_closed_smooth_path(small_loop):
     task, space, best, net = small_loop
-    res = optimize(task, space, net, best, deform_params(task.params["deform"]),
-                   task.params["optimize"])
+    res = optimize(task, space, net, best, deform_params(task.params.deform),
+                   task.params.optimize)
     b = res.best
     assert b is not None and b.bc == "periodic" and b.in_class
     sp = b.spline()
@@ -215,15 +215,15 @@ def test_periodic_step5_returns_a_closed_smooth_path(small_loop):
     assert np.abs(wrap(gap)).max() < 1e-9 and np.allclose(gap, b.shift, atol=1e-12)
     v = sp.derivative()
     assert np.abs(v(1.0) - v(0.0)).max() < 1e-9
-    assert b.task_error <= task.params["deform"].task_tol
+    assert b.task_error <= task.params.deform.task_tol
     for d in res.polished.values():  # the polish kept the boundary condition and the shift
         assert d.bc == "periodic" and np.abs(wrap(d.q[-1] - d.q[0])).max() < 1e-12
 
 
 def test_multistart_with_fixed_ends_has_one_start_at_the_given_configuration():
     task, space = _fixed2()
-    res = multistart(task, space, 5, deform_params(task.params["deform"]),
-                     task.params["optimize"])
+    res = multistart(task, space, 5, deform_params(task.params.deform),
+                     task.params.optimize)
     assert len(res.starts) == 1 and "one start" in res.note
     assert np.array_equal(res.starts[0].q0, FIXED2_START)
     d = res.starts[0].result
@@ -235,8 +235,8 @@ def test_multistart_with_fixed_ends_has_one_start_at_the_given_configuration():
 
 def test_multistart_periodic_paths_close(small_loop):
     task, space, _, _ = small_loop
-    res = multistart(task, space, 2, deform_params(task.params["deform"]),
-                     task.params["optimize"])
+    res = multistart(task, space, 2, deform_params(task.params.deform),
+                     task.params.optimize)
     assert res.optima and all(s.status == "ok" for s in res.starts)
     for s in res.starts:
         sp = s.result.spline()

@@ -39,8 +39,8 @@ COARSE = CertifyParams(max_levels=3, time_budget_s=1e9)
 
 def _multistart_paths(name: str, n: int):
     task, space = solution_space(name)
-    res = multistart(task, space, n, deform_params(task.params["deform"]),
-                     task.params["optimize"])
+    res = multistart(task, space, n, deform_params(task.params.deform),
+                     task.params.optimize)
     return [(o.cost, o.result.spline()) for o in res.optima]
 
 

@@ -181,7 +181,7 @@ def test_segments_do_not_depend_on_the_executor():
     task, space = solution_space("task1")
     recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,
                        p.cost, p.t, p.q, p.qdot) for p in network("task1").valid_paths()]
-    sp = dc_replace(task.params["deform"], batch=8)  # several work items
+    sp = dc_replace(task.params.deform, batch=8)  # several work items
     serial = deform_segments(task, space, recs, sp)
     ex = make_executor("processes", 2)
     try:

@@ -82,7 +82,7 @@ def test_results_do_not_depend_on_the_executor():
     serial = network("task2")
     ex = make_executor("processes", 2)
     try:
-        par = plan_network(task, space, task.params["plan"], executor=ex)
+        par = plan_network(task, space, task.params.plan, executor=ex)
     finally:
         ex.close()
     assert len(par.paths) == len(serial.paths)

@@ -42,7 +42,7 @@ def test_every_bound_is_below_every_deformed_path_it_bounds(name):
     lbs = {o[2]: o for o in res.order}
     for d in complete:
         route = d.key[1:]
-        assert d.in_class and d.task_error <= task.params["deform"].task_tol
+        assert d.in_class and d.task_error <= task.params.deform.task_tol
         # the sub-task bound: each restriction costs at least its class optimum
         for k, e in enumerate(route):
             assert restricted_cost(d, lt[k], lt[k + 1], W) >= best[(k, e)] * (1 - 1e-6)
@@ -79,8 +79,8 @@ def _run(executor):
     _, best, net = refined("task2")
     try:
         with threadpool_limits(1):  # as the stages run (a multi-threaded BLAS rounds apart)
-            return optimize(task, space, net, best, deform_params(task.params["deform"]),
-                            task.params["optimize"], executor=executor)
+            return optimize(task, space, net, best, deform_params(task.params.deform),
+                            task.params.optimize, executor=executor)
     finally:
         executor.close()
 
@@ -153,7 +153,7 @@ def test_block_bounds_are_the_least_optimum_found_and_further_starts_follow_the_
         assert ("block", 0, *k[2:]) in res.deformed  # only after the first start
         first = res.deformed[("block", 0, *k[2:])]
         assert first.in_class  # and only where the first one found an optimum of the class
-    assert max(starts.values()) < task.params["optimize"].block_starts
+    assert max(starts.values()) < task.params.optimize.block_starts
 
 
 def test_optimize_summary_reports_block_classes_with_several_optima(tmp_path):
@@ -188,8 +188,8 @@ def test_interrupted_optimize_resumes_in_process_to_the_same_result(stop_when):
             saved.update(stages._read_deformed(stages._deformed_data(list(done.values()))))
             raise Stop
 
-    args = (task, space, net, best, deform_params(task.params["deform"]),
-            task.params["optimize"])
+    args = (task, space, net, best, deform_params(task.params.deform),
+            task.params.optimize)
     with pytest.raises(Stop):
         optimize(*args, checkpoint=checkpoint)
     res = optimize(*args, done=saved)

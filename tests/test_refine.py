@@ -25,7 +25,7 @@ def test_joins_are_continuous_smooth_on_task_and_in_their_class():
     for j in net.joins.values():
         assert j.gap_q < 1e-9  # position gap at both joints (modulo 2π)
         assert j.gap_qdot <= net.velocity_tol
-        assert j.task_error <= task.params["plan"].task_tol
+        assert j.task_error <= task.params.plan.task_tol
         m = classify(task.robot, space, j.subtask, j.t, j.q)
         assert m.edge == j.edge
 

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.errors import InputError
-from pipeline.params import STAGE_PARAMS, RoadmapParams
+from pipeline.params import STAGE_PARAMS, RoadmapParams, TaskParams
 from pipeline.robots import paper_arm, transmission_weights
 from pipeline.structure import analyse
 from pipeline.task import TaskPath, load_task, parse_task
@@ -66,16 +66,15 @@ def test_minimal_task_takes_every_default():
     task = parse_task(copy.deepcopy(MINIMAL))
     assert task.name == "minimal"
     assert task.description == ""
-    assert task.seed == 0
     assert task.boundary.kind == "free"
     assert task.boundary.start is None and task.boundary.end is None
     assert task.path.spline_kind == "not-a-knot"
     np.testing.assert_array_equal(task.path.times, [0.0, 0.5, 1.0])
     np.testing.assert_array_equal(task.path.waypoints, MINIMAL["path"]["waypoints"])
-    assert set(task.params) == set(STAGE_PARAMS) and "roadmap" in task.params
+    assert task.params == TaskParams()
     for stage, cls in STAGE_PARAMS.items():
-        assert task.params[stage] == cls()
-    assert task.params["roadmap"] == RoadmapParams()
+        assert task.params.of(stage) == cls() and type(getattr(task.params, stage)) is cls
+    assert task.params.roadmap == RoadmapParams()
     assert task.stage_params("roadmap")["step"] == RoadmapParams.step
     arm = paper_arm()
     assert task.robot.name == "paper-3r"
@@ -90,7 +89,6 @@ def test_hash_depends_on_task_not_description_or_params():
     base = parse_task(copy.deepcopy(MINIMAL)).hash()
     assert parse_task(task_with(description="words")).hash() == base
     assert parse_task(task_with(params={"roadmap": {"step": 0.006}})).hash() == base
-    assert parse_task(task_with(seed=1)).hash() != base
     assert parse_task(path_with(spline="natural")).hash() != base
 
 
@@ -155,12 +153,12 @@ def test_boundary_fixed_with_matching_configurations():
 
 
 def test_other_options():
-    task = parse_task(task_with(seed=7, description="x", boundary={"type": "free"},
+    task = parse_task(task_with(description="x", boundary={"type": "free"},
                                 params={"roadmap": {"step": 0.01, "connection_samples": 101}}))
-    assert task.seed == 7 and task.description == "x" and task.boundary.kind == "free"
-    assert task.params["roadmap"].step == 0.01
-    assert task.params["roadmap"].connection_samples == 101
-    assert task.params["roadmap"].newton_tol == RoadmapParams.newton_tol
+    assert task.description == "x" and task.boundary.kind == "free"
+    assert task.params.roadmap.step == 0.01
+    assert task.params.roadmap.connection_samples == 101
+    assert task.params.roadmap.newton_tol == RoadmapParams.newton_tol
     task = parse_task(path_with(times=[0, "1/4", 1], spline="natural"))
     np.testing.assert_allclose(task.path.times, [0, 0.25, 1])
     assert task.path.spline_kind == "natural"
@@ -168,8 +166,8 @@ def test_other_options():
     task = parse_task(task_with(path={"waypoints": closed, "spline": "periodic"},
                                 boundary="periodic"))
     assert task.boundary.kind == "periodic"
-    assert parse_task(task_with(params={"roadmap": None})).params["roadmap"] == RoadmapParams()
-    assert parse_task(task_with(params={})).params["roadmap"] == RoadmapParams()
+    assert parse_task(task_with(params={"roadmap": None})).params.roadmap == RoadmapParams()
+    assert parse_task(task_with(params={})).params.roadmap == RoadmapParams()
 
 
 # -- bad tasks -------------------------------------------------------------------------------
@@ -223,9 +221,7 @@ def test_wrong_types():
     fails(task_with(robot={"links": [0.4, "long", 0.2]}), "robot.links[1]", "expected a number")
     fails(task_with(name=3), "name", "must be a word")
     fails(task_with(name="two words"), "name", "must be a word")
-    fails(task_with(seed=-1), "seed", "non-negative integer")
-    fails(task_with(seed=1.5), "seed", "non-negative integer")
-    fails(task_with(seed=True), "seed", "non-negative integer")
+    fails(task_with(seed=0), "seed", "no random choice", "delete")  # bb is deterministic
     fails(task_with(description=3), "description", "text")
     fails(task_with(robot={"links": [1, 1, 1], "name": 4}), "robot.name", "string")
 
