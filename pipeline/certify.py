@@ -360,16 +360,22 @@ def _beyond_neighbours(metric: Metric, ext: float, eps: float) -> float:
     return metric.sqrt_lmin * (3 * np.pi - 2 * ext) - 2 * eps
 
 
-def _check_images(layers: list[Layer], metric: Metric, upper: float) -> None:
+def _check_images(layers: list[Layer], metric: Metric, upper: float,
+                  params: CertifyParams) -> None:
     """:func:`relax` takes the nearest 2π image and its 26 neighbours; any image beyond is
-    ≥ 3π − 2e away in a coordinate.  Make sure that alone costs more than ``upper``."""
+    ≥ 3π − 2e away in a coordinate.  Make sure that alone costs more than ``upper``; an
+    :class:`~pipeline.errors.InputError` naming the parameter to raise otherwise."""
     ext = max(float(L.cells.extent.max(initial=0.0)) for L in layers)
     eps = max(float(L.cells.cells.eps.max(initial=0.0)) for L in layers)
     dt = float(np.diff([L.t for L in layers]).max())
     far = _beyond_neighbours(metric, ext, eps)
     if far <= 0 or 0.5 * far**2 / dt <= upper:
-        raise ValueError(f"time steps too coarse for the best known cost {upper:.6g}: "
-                         "raise params.certify.steps")
+        steps = len(layers) - 1
+        field = "max_steps" if steps >= params.max_steps else "steps"
+        raise InputError(f"params.certify.{field}",
+                         f"{steps} time steps are too coarse for the best known cost "
+                         f"{upper:.6g} (one step to a far 2π image could cost less): raise "
+                         f"it (now {getattr(params, field)})")
 
 
 def _first_steps(metric: Metric, upper: float, params: CertifyParams) -> int:
@@ -787,7 +793,7 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     bound).  ``upper`` must then be the cost of a path meeting the boundary.
     """
     if len(robot.links) != 3:
-        raise ValueError("certify covers the self-motions of planar 3R arms only")
+        raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
     bc, ends = boundary_ends(boundary, robot, path)
     start = time.perf_counter()
     links = np.asarray(robot.links, float)
@@ -807,7 +813,7 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     kind = "initial"
     stop = "max_levels"
     for level in range(params.max_levels):
-        _check_images(layers, metric, upper)
+        _check_images(layers, metric, upper, params)
         raw = _program(layers, metric, upper, bc, params, momentum)
         bound = min(raw, upper)
         improvement = bound - certified

@@ -300,7 +300,7 @@ def boundary_graph(G: nx.MultiDiGraph, ends: tuple[list[int], list[int]] | None
 def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: tuple[int, ...],
                   numbers: tuple[int, ...], p: OptimizeParams) -> tuple[Problem, float] | None:
     """A path of the block class ``numbers`` (edge numbers of sub-tasks ``block``) from the
-    refined network, free at both ends.
+    refined network, free at both ends; None when no neighbour option has a refined path.
 
     A joined sub-task's path depends on its neighbours' classes; outside the block the
     cheapest available neighbours are taken (any path of the block class is a valid start).
@@ -310,7 +310,8 @@ def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: 
         return None
     c, a, b = options[0]
     pieces = net.block_pieces(list(block), [a, *numbers, b])
-    assert pieces is not None  # every piece of the chosen option has a finite cost
+    if pieces is None:  # not expected: an option of finite cost has every piece
+        return None
     return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
 
 
@@ -425,7 +426,8 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
         if len(out) >= n:
             break
         pieces = net.block_pieces(list(block), [a, *numbers, b])
-        assert pieces is not None
+        if pieces is None:  # not expected: an option of finite cost has every piece
+            continue
         out.append((_problem(task, space, pieces, list(block), list(numbers), p, "free"), c))
     return out
 

@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from . import artifacts, homotopy, roadmap
 from .characterize import SolutionSpace, SubtaskLabels, characterize
-from .errors import InputError
+from .errors import ArtifactError, InputError
 from .executors import make_executor
 from .initial_paths import plan_network
 from .optimize import Deformed, OptimizeResult, optimize
@@ -97,7 +97,7 @@ def stage_provenance(task: Task, run_dir: Path, stage: str) -> artifacts.Provena
         up = stage_path(run_dir, UPSTREAM[stage])
         try:
             upstream = artifacts.open_info(up, UPSTREAM[stage]).input_hash
-        except Exception:  # missing or broken upstream: stale by construction
+        except ArtifactError:  # missing or broken upstream: stale by construction
             upstream = "<missing>"
     return artifacts.provenance(stage, task.hash(), task.stage_params(stage), upstream)
 
@@ -774,7 +774,7 @@ def stage_times(run_dir: Path) -> dict[str, float]:
         try:
             out[stage] = round(artifacts.open_info(stage_path(run_dir, stage), stage).elapsed_s,
                                3)
-        except Exception:
+        except ArtifactError:  # a stage not run (or interrupted) has no time
             continue
     return out
 

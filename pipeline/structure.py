@@ -133,8 +133,8 @@ class TaskStructure:
 def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[CoregularValue, ...]:
     """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius.
 
-    Raises ValueError for non-generic links (two coinciding radii or a singular origin),
-    where the sheet structure degenerates.
+    Raises :class:`~pipeline.errors.InputError` (``robot.links``) for non-generic links (two
+    coinciding radii or a singular origin), where the sheet structure degenerates.
     """
     links = np.asarray(links, dtype=float)
     total = links.sum()
@@ -148,15 +148,16 @@ def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[Coregular
             signs = np.sign(value) * np.array([1, s2, s3])
             r = abs(value)
             if r < tol:
-                raise ValueError("links with l1 ± l2 ± l3 = 0 make the origin a coregular point; "
-                                 "perturb a link length")
+                raise InputError("robot.links", "links with l1 ± l2 ± l3 = 0 make the origin a "
+                                 "coregular point; perturb a link length")
             if r <= inner + tol:
                 continue  # inner workspace boundary: a critical value, not coregular
             found.append(CoregularValue(float(r), tuple(int(s) for s in signs)))
     found.sort(key=lambda c: c.radius)
     radii = [c.radius for c in found] + [float(total)]
     if np.any(np.diff(radii) < tol):
-        raise ValueError("two coregular radii coincide for these links; perturb a link length")
+        raise InputError("robot.links", "two coregular radii coincide for these links; perturb a "
+                         "link length")
     return tuple(found)
 
 
@@ -202,7 +203,9 @@ def connection_constraint(
     must keep one relative orientation in the singular configurations of all of them, so the
     same constraint serves every sub-task of the sheet, whichever circles it starts and ends on.
     Candidates are tried in the order base, joint 2, joint 3, end effector (the paper's choices
-    come out of this order); the first valid over the whole sheet wins.
+    come out of this order); the first valid over the whole sheet wins.  Raises
+    :class:`~pipeline.errors.InputError` (``robot.links``) when none is: bb cannot label the
+    sheet's homotopy classes.
     """
     lengths = np.asarray(links, dtype=float)
     for vertex in range(4):
@@ -213,10 +216,10 @@ def connection_constraint(
         (orientation,) = orientations
         if _triangle_valid(lengths, vertex, orientation, sheet):
             return ConnectionConstraint(vertex, int(orientation))
-    raise ValueError(
-        f"no reduced mechanism gives connection paths on the W-sheet {sheet.r_lo:.4g} < r < "
-        f"{sheet.r_hi:.4g} for links {lengths.tolist()}"
-    )
+    raise InputError(
+        "robot.links", f"no reduced mechanism gives connection paths on the W-sheet "
+        f"{sheet.r_lo:.4g} < r < {sheet.r_hi:.4g} for links {lengths.tolist()}: bb cannot label "
+        "this sheet's homotopy classes; the path must stay out of it")
 
 
 def bounding_values(sheet: Sheet, coregular: tuple[CoregularValue, ...], *,
@@ -338,10 +341,7 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
             tangency_tol: float = 1e-6) -> TaskStructure:
     """Crossings, W-sheets and sub-tasks of a task path (Step 1, first sub-step)."""
     links = np.asarray(links, dtype=float)
-    try:
-        coreg = coregular_values(links)
-    except ValueError as exc:
-        raise InputError("robot.links", str(exc)) from None
+    coreg = coregular_values(links)
     all_sheets = sheets(links)
     inner, outer = all_sheets[0].r_lo, all_sheets[-1].r_hi
     check_reachable(path, inner, outer, margin=tangency_tol)
@@ -359,11 +359,7 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
             (c0 is not None, c1 is not None)]
         constraint = None
         if kind == "C":
-            try:
-                constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
-            except ValueError as exc:  # a link set whose sheet has no connection paths
-                raise InputError("robot.links", f"{exc}: bb cannot label this sheet's "
-                                 "homotopy classes; the path must stay out of it") from None
+            constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
         subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
                                 constraint))
     return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))

@@ -24,6 +24,7 @@ from pipeline.certify import (
     certify,
     path_in_tube,
 )
+from pipeline.errors import InputError
 from pipeline.jointpath import cost as hermite_cost
 from pipeline.params import CertifyParams
 from pipeline.planner import SingularityError, qdot, resolve
@@ -189,6 +190,11 @@ def test_bound_is_below_random_planner_paths(r0, a0, hops, phi3, branch):
 
 
 def test_too_coarse_a_time_grid_is_refused():
+    """An input error naming the parameter to raise (one line, exit 2), not a ValueError."""
     task = load_task(task_file("general"))
-    with pytest.raises(ValueError, match="too coarse"):
+    with pytest.raises(InputError) as info:
         certify(task.robot, task.path, 1e4, CertifyParams(steps=2, max_steps=4, max_levels=1))
+    err = info.value
+    assert err.field == "params.certify.max_steps" and err.exit_code == 2
+    assert "too coarse" in err.message and "raise it (now 4)" in err.message
+    assert "\n" not in str(err)

@@ -302,6 +302,22 @@ def test_out_of_reach_fails_cleanly(work):
     assert artifacts_in(work.dir / "runs" / "far") == []
 
 
+def test_a_sheet_without_connection_paths_is_a_one_line_error(work):
+    """Links whose W-sheet 0.7 < r < 0.82 has no reduced mechanism: the task crosses it."""
+    (work.dir / "nomech.yaml").write_text(
+        "name: nomech\nrobot: {links: [0.65, 0.76, 0.59]}\npath:\n"
+        "  waypoints: [[0.6, 0.05], [0.95, 0.1]]\n")
+    res = bb("roadmap", "nomech.yaml", "--run-dir", "nomech_run")
+    one_line_error(res, "error: robot.links:", "no reduced mechanism", "0.7 < r < 0.82")
+    assert artifacts_in(work.dir / "nomech_run") == []
+
+
+def test_a_task_seed_is_refused(work):
+    """bb makes no random choice: a seed key would suggest otherwise."""
+    (work.dir / "seeded.yaml").write_text(MINIMAL_YAML + "seed: 3\n")
+    one_line_error(bb("status", "seeded.yaml"), "error: seed:", "no random choice")
+
+
 def test_error_text_is_not_eaten_as_markup(work):
     """Messages with [brackets] (field indices, '[x, y]') are printed verbatim."""
     (work.dir / "nowp.yaml").write_text("name: nowp\nrobot: paper-3r\npath: {spline: natural}\n")

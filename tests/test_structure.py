@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.errors import InputError
 from pipeline.robots import PAPER_LINKS, PlanarArm
 from pipeline.selfmotion import numeric_manifolds
 from pipeline.structure import (
@@ -90,10 +91,20 @@ def test_general_rule_finds_a_constraint_for_every_sheet(links):
             connection_constraint(links, s, bounding_values(s, cv))
 
 
+def test_a_sheet_without_connection_paths_is_an_input_error():
+    links = np.array([0.65, 0.76, 0.59])  # its sheet 0.7 < r < 0.82 has no reduced mechanism
+    cv = coregular_values(links)
+    sheet = next(s for s in sheets(links) if abs(s.r_lo - 0.7) < 1e-9)
+    with pytest.raises(InputError) as info:
+        connection_constraint(links, sheet, bounding_values(sheet, cv))
+    assert info.value.field == "robot.links" and "no reduced mechanism" in info.value.message
+    assert "0.7 < r < 0.82" in info.value.message
+
+
 def test_non_generic_links_are_rejected():
-    with pytest.raises(ValueError, match="coincide|origin"):
+    with pytest.raises(InputError, match="coincide|origin"):
         coregular_values(np.array([0.5, 0.3, 0.2]))  # l1 − l2 − l3 = 0
-    with pytest.raises(ValueError, match="coincide"):
+    with pytest.raises(InputError, match="robot.links: two coregular radii coincide"):
         coregular_values(np.array([0.4, 0.3, 0.3]))  # l1 − l2 + l3 = l1 + l2 − l3
 
 
