@@ -524,7 +524,8 @@ def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
 
 def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
               p: DeformParams) -> None:
-    """One round: L-BFGS-B on the current self-motions, then decide what comes next."""
+    """One round: the NLP solver (``p.solver``: projected Newton or L-BFGS-B) on the current
+    self-motions, then decide what comes next."""
     cost = _cost(robot, st)
     var = np.flatnonzero(st.movable)
     periodic = st.bc == "periodic"

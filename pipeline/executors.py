@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
@@ -204,16 +204,3 @@ def make_executor(kind: str = "processes", jobs: int | None = None, *,
     if kind == "serial" or jobs == 1:
         return SerialExecutor()
     return ProcessExecutor(jobs)
-
-
-def chunks(items: Iterable[Any], n: int) -> list[list[Any]]:
-    """Split items into at most n contiguous chunks of nearly equal size (order kept)."""
-    items = list(items)
-    n = max(1, min(n, len(items)))
-    size, extra = divmod(len(items), n)
-    out, start = [], 0
-    for i in range(n):
-        end = start + size + (1 if i < extra else 0)
-        out.append(items[start:end])
-        start = end
-    return [c for c in out if c]

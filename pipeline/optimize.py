@@ -75,7 +75,8 @@ Key = tuple  # ("class", e_0, …, e_{K−1}), ("block", start, k, e_k, …) or 
 
 @dataclass
 class Deformed:
-    """One deformed path (a complete class or a pair class) and what was measured on it."""
+    """One deformed path (a complete class, a block class or a polished optimum) and what was
+    measured on it."""
 
     key: Key
     t: np.ndarray
@@ -111,8 +112,8 @@ class OptimizeResult:
     first_upper_bound: float
     promising: int  # classes with sub-task bound ≤ first UB
     promising_exact: bool  # False when counting stopped at count_limit
-    deformed: dict[Key, Deformed]  # every deformation, pair and complete
-    order: list[tuple[float, float, tuple[int, ...]]]  # (pair-tightened lb, sub-task lb, class)
+    deformed: dict[Key, Deformed]  # every deformation, block and complete
+    order: list[tuple[float, float, tuple[int, ...]]]  # (block-tightened lb, sub-task lb, class)
     best: Deformed | None
     polished: dict[Key, Deformed]
     needed_with_subtask_bounds: int  # classes with sub-task bound ≤ best cost
@@ -259,14 +260,6 @@ def class_problems(task: Task, space: SolutionSpace, net: RefinedNetwork,
         return ClassBuild(pinned_problems(task, space, tuple(route), pr), c0)
     except Unpinnable as exc:
         return ClassBuild([], c0, str(exc))
-
-
-def class_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, route: tuple[int, ...],
-                  p: OptimizeParams) -> tuple[Problem, float] | None:
-    """The refined route of a complete class as a deformation problem, with its cost (fixed
-    or periodic ends: pinned by the shortest moves); None when it cannot be built."""
-    built = class_problems(task, space, net, route, p)
-    return (built.problems[0], built.cost) if built.problems else None
 
 
 def fixed_end_nodes(task: Task, space: SolutionSpace) -> tuple[list[int], list[int]] | None:

@@ -18,7 +18,7 @@ classes of the whole task (eq. 6 counts them).
 
 Besides building and counting, the module enumerates routes lazily in nondecreasing cost
 (:func:`best_first_routes`, A* with the exact cost-to-go), which is what the upper/lower bound
-pruning of Step 3 needs without ever materialising millions of routes.
+pruning of Step 5 needs without ever materialising millions of routes.
 """
 
 from __future__ import annotations

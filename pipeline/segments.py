@@ -78,10 +78,6 @@ class SegmentSet:
     jumped: list[dict]  # results that left their class (never expected; reported if seen)
     unconverged: int
 
-    def of_class(self, k: int, edge: int) -> list[Segment]:
-        return sorted((s for s in self.segments if s.subtask == k and s.edge == edge),
-                      key=lambda s: s.cost)
-
 
 def _problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: float,
              min_nodes: int, max_step: float) -> Problem:
