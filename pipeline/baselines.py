@@ -29,7 +29,7 @@ from . import jointpath
 from .boundary import Unpinnable, blend_windows, pin_fixed, pin_periodic
 from .characterize import SolutionSpace
 from .classify import classify, locate
-from .deform import DeformParams, NodeBranch, Problem, initial_nodes
+from .deform import DeformParams, Problem, chained_problem, initial_nodes
 from .executors import Executor, SerialExecutor
 from .optimize import Deformed, deform_and_measure
 from .params import OptimizeParams
@@ -156,29 +156,27 @@ def _run_starts(w: _StartWork) -> list[Start]:
             c = classify(robot, space, k, tk, qk, node_tol=1e-5)
             classes.append(-1 if c.edge is None else c.edge)
         st.initial_class = tuple(classes)
-        ts, qs, branches = [], [], {}
-        count = 0
+        sets, ends = [], [None]
         for k, s in enumerate(subs):
             tk, qk = initial_nodes(t, q, v, robot.W, s.t0, s.t1,
                                    density=w.params.nodes_per_unit_time,
                                    min_nodes=w.params.min_nodes, max_step=w.params.max_node_step)
-            if k > 0:
-                tk, qk = tk[1:], qk[1:]
-            ts.append(tk)
-            qs.append(qk)
-            count += len(tk)
-            qk[[0, -1]], _ = newton_project(robot, task.path.x(tk[[0, -1]]), qk[[0, -1]])
+            # the first node of a later sub-task is the previous one's last (dropped by
+            # chained_problem): project the ends of what remains
+            ends_of = [1, -1] if k > 0 else [0, -1]
+            qk[ends_of], _ = newton_project(robot, task.path.x(tk[ends_of]), qk[ends_of])
+            sets.append((tk, qk))
             if k + 1 < K:
                 node, _, dist = locate(robot, space, k + 1, qk[-1], 1e-5)
                 if node < 0:
                     st.reason = f"{dist:.1e} from the nearest bb-node of layer {k + 1}"
                     st.status = "not-on-a-bb-node"
                     break
-                branches[count - 1] = NodeBranch(space.nodes[(k + 1, node)])
+                ends.append(space.nodes[(k + 1, node)])
         out.append(st)
         if st.status != "ok":
             continue
-        pr = Problem(np.concatenate(ts), np.concatenate(qs), branches, task.boundary.kind)
+        pr = chained_problem(sets, ends + [None], task.boundary.kind)
         try:
             pr = pinned_start_problem(task, space, pr)
         except Unpinnable as exc:

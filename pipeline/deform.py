@@ -34,6 +34,7 @@ No I/O; every function takes arrays and returns a small result object.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -298,6 +299,35 @@ class Problem:
     branches: dict[int, NodeBranch] = field(default_factory=dict)
     bc: str = "free"
     shift: np.ndarray | None = None  # periodic: q_last − q_first (default: from the nodes)
+
+
+def chained_problem(node_sets: Sequence[tuple[np.ndarray, np.ndarray]],
+                    ends: Sequence[SelfMotionPath | None], bc: str = "free",
+                    shift: np.ndarray | None = None) -> Problem:
+    """The deformation problem of a path over consecutive sub-tasks (eq. 12).
+
+    ``node_sets`` holds each sub-task's nodes (t, q), e.g. from :func:`initial_nodes`; each
+    set after the first starts on the previous one's last node (the coregular instant between
+    them), which is dropped.  ``ends`` (one more than the sets) holds the bifurcation branch
+    each sub-task boundary's node is constrained to: ``ends[0]`` at the first node,
+    ``ends[i]`` between sets i − 1 and i, ``ends[-1]`` at the last node; None for none (a
+    regular instant, or an end left free)."""
+    if len(ends) != len(node_sets) + 1:
+        raise ValueError(f"need {len(node_sets) + 1} ends for {len(node_sets)} node sets, "
+                         f"got {len(ends)}")
+    ts, qs, branches = [], [], {}
+    n = 0
+    for i, (tk, qk) in enumerate(node_sets):
+        if i > 0:
+            tk, qk = tk[1:], qk[1:]
+        if ends[i] is not None:
+            branches[n - 1 if i > 0 else 0] = NodeBranch(ends[i])
+        ts.append(tk)
+        qs.append(qk)
+        n += len(tk)
+    if ends[-1] is not None:
+        branches[n - 1] = NodeBranch(ends[-1])
+    return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc, shift)
 
 
 def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],

@@ -313,6 +313,21 @@ def _plan_and_measure(w: _Work) -> list[InitialPath]:
     return out
 
 
+def plan_attempts(task: Task, space: SolutionSpace, params: PlanParams, attempts: list[Attempt],
+                  executor: Executor, *,
+                  on_done: Callable[[int, int], None] | None = None) -> list[InitialPath]:
+    """Plan and measure ``attempts`` on ``executor`` in batches of ``params.batch``, in order.
+
+    Fixed-size batches whatever the executor: numpy's vectorised kernels may round the last
+    bit differently with the batch layout, so the same batches everywhere keep every
+    executor's results bit-for-bit identical."""
+    size = params.batch
+    items = [_Work(task, space, params, attempts[i:i + size])
+             for i in range(0, len(attempts), size)]
+    return [p for part in executor.map(_plan_and_measure, items, on_done=on_done)
+            for p in part]
+
+
 def plan_network(task: Task, space: SolutionSpace, params: PlanParams, *,
                  executor: Executor | None = None, progress: Progress | None = None) -> Network:
     """Run Step 2 on a characterised task.
@@ -325,17 +340,12 @@ def plan_network(task: Task, space: SolutionSpace, params: PlanParams, *,
     samples = sample_nodes(space, params.samples_per_node, params.bound_margin)
     say("placing guide configurations")
     attempts = build_attempts(task, space, samples, params)
-    # Fixed-size chunks whatever the executor: numpy's vectorised kernels may round the last
-    # bit differently with the batch layout, so the same batches everywhere keep every
-    # executor's results bit-for-bit identical.
-    size = params.batch
     say(f"planning and measuring {len(attempts)} paths")
-    items = [_Work(task, space, params, attempts[i:i + size])
-             for i in range(0, len(attempts), size)]
+
     def done(n: int, total: int) -> None:
         say(f"planning and measuring {len(attempts)} paths: batch {n}/{total}")
 
-    out = [p for part in executor.map(_plan_and_measure, items, on_done=done) for p in part]
+    out = plan_attempts(task, space, params, attempts, executor, on_done=done)
     net = Network(samples, out)
     _coverage(space, net)
     return net

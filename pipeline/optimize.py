@@ -57,6 +57,7 @@ from .deform import (
     DeformParams,
     NodeBranch,
     Problem,
+    chained_problem,
     deform_many,
     initial_nodes,
     node_spline,
@@ -155,13 +156,14 @@ class OptimizeResult:
 # -- building the paths to deform ----------------------------------------------------------
 
 
-def _nodes_of(space: SolutionSpace) -> list[dict[int, tuple[int, int]]]:
+def edge_nodes(space: SolutionSpace) -> list[dict[int, tuple[int, int]]]:
+    """Per sub-task: edge number -> (start bb-node, end bb-node) of that class."""
     return [{e: (u, v) for u, v, e in subtask_edges(space, k)}
             for k in range(len(space.structure.subtasks))]
 
 
-def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], route: list[int],
-             p: OptimizeParams, bc: str, pin: bool = False) -> Problem:
+def route_problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int],
+                  route: list[int], p: OptimizeParams, bc: str, pin: bool = False) -> Problem:
     """Nodes (eq. 12) over the given sub-task pieces, with bifurcation-branch constraints at
     every interior coregular instant (the bb-node the class passes there).
 
@@ -171,18 +173,18 @@ def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], rout
     smoothly decaying share (:func:`~pipeline.boundary.blended_moves`); raises
     :class:`~pipeline.boundary.Unpinnable` when a node is not on its branch."""
     subs = space.structure.subtasks
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     robot = task.robot
     W = robot.W
-    ts, qs, branches = [], [], {}
-    n = 0
+    sets: list[tuple[np.ndarray, np.ndarray]] = []
+    ends: list = []
     for i, (k, (t, q, v)) in enumerate(zip(ks, pieces, strict=True)):
         s = subs[k]
         tk, qk = initial_nodes(t, q, v, W, s.t0, s.t1, density=p.nodes_per_unit_time,
                                min_nodes=p.min_nodes, max_step=p.max_node_step)
         if pin and i > 0:
             qk, _ = newton_project(robot, task.path.x(tk), qk)
-            prev = qs[-1][-1]
+            prev = sets[-1][1][-1]
             qk = qk + TWO_PI * np.round((prev - qk[0]) / TWO_PI)
             branch = space.nodes[(k, nodes[k][route[i]][0])]
             moves = end_moves(robot, branch, qk[0], prev)[:1]
@@ -190,18 +192,13 @@ def _problem(task: Task, space: SolutionSpace, pieces: list, ks: list[int], rout
                                           BLEND * (s.t1 - s.t0))
             qk = qk.copy()
             qk[idx] = new
-        if i > 0:
-            tk, qk = tk[1:], qk[1:]
-        if k > 0:  # the coregular instant at the start of sub-task k
-            branches[n - 1 if i > 0 else 0] = NodeBranch(
-                space.nodes[(k, nodes[k][route[i]][0])])
-        ts.append(tk)
-        qs.append(qk)
-        n += len(tk)
+        sets.append((tk, qk))
+        # the coregular instant at the start of sub-task k (none at the task's start)
+        ends.append(space.nodes[(k, nodes[k][route[i]][0])] if k > 0 else None)
     last = ks[-1]
-    if last + 1 < len(subs):
-        branches[n - 1] = NodeBranch(space.nodes[(last + 1, nodes[last][route[-1]][1])])
-    return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc)
+    ends.append(space.nodes[(last + 1, nodes[last][route[-1]][1])] if last + 1 < len(subs)
+                else None)
+    return chained_problem(sets, ends, bc)
 
 
 @dataclass
@@ -229,7 +226,7 @@ def pinned_problems(task: Task, space: SolutionSpace, route: tuple[int, ...], pr
         return [pr]
     subs = space.structure.subtasks
     K = len(subs)
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     start_set = space.nodes[(0, nodes[0][route[0]][0])]
     end_set = space.nodes[(K, nodes[K - 1][route[-1]][1])]
     w0, w1 = blend_windows(subs)
@@ -255,7 +252,7 @@ def class_problems(task: Task, space: SolutionSpace, net: RefinedNetwork,
     c0 = sum(cost(k, route[k - 1] if k else -1, route[k], route[k + 1] if k + 1 < K else -1)
              for k in range(K))
     bc = task.boundary.kind
-    pr = _problem(task, space, pieces, list(range(K)), list(route), p, bc)
+    pr = route_problem(task, space, pieces, list(range(K)), list(route), p, bc)
     try:
         return ClassBuild(pinned_problems(task, space, tuple(route), pr), c0)
     except Unpinnable as exc:
@@ -305,7 +302,7 @@ def block_problem(task: Task, space: SolutionSpace, net: RefinedNetwork, block: 
     pieces = net.block_pieces(list(block), [a, *numbers, b])
     if pieces is None:  # not expected: an option of finite cost has every piece
         return None
-    return _problem(task, space, pieces, list(block), list(numbers), p, "free"), c
+    return route_problem(task, space, pieces, list(block), list(numbers), p, "free"), c
 
 
 def _neighbour_options(space: SolutionSpace, net: RefinedNetwork, block: tuple[int, ...],
@@ -314,7 +311,7 @@ def _neighbour_options(space: SolutionSpace, net: RefinedNetwork, block: tuple[i
     refined path, cheapest first (``block_problem`` takes the first)."""
     K = len(space.structure.subtasks)
     cost = piece_cost(net)
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     k0, k1 = block[0], block[-1]
     before = [-1] if k0 == 0 else [e for e, (_, v) in nodes[k0 - 1].items()
                                    if v == nodes[k0][numbers[0]][0]]
@@ -370,7 +367,7 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
     in a fixed order (free ends; each with its initial cost):
 
     1. chains of Step 3's distinct optima of the block's sub-tasks (one optimum each, the
-       next one's start pinned onto the previous one's end, see :func:`_problem`), only
+       next one's start pinned onto the previous one's end, see :func:`route_problem`), only
        where each joint moves at most ``CHAIN_ARC`` along its branch — the cheapest
        combinations other than the all-best one first (the refined network already starts
        from the best segments; a sub-task's other optima lie in other regions of its class,
@@ -380,7 +377,7 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
     if n <= 0:
         return []
     robot = task.robot
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     out: list[tuple[Problem, float]] = []
     lists = [net.optima.get((k, e), []) for k, e in zip(block, numbers, strict=True)]
     ranks = cheapest_rank_vectors([[g.cost for g in lst] for lst in lists], CHAIN_CANDIDATES)
@@ -411,7 +408,8 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
                 piece = (piece[0], piece[1] + shift, piece[2])
             pieces.append(piece)
         try:
-            pr = _problem(task, space, pieces, list(block), list(numbers), p, "free", pin=True)
+            pr = route_problem(task, space, pieces, list(block), list(numbers), p, "free",
+                               pin=True)
         except Unpinnable:
             continue
         out.append((pr, piecewise_cost(node_spline(pr.t, pr.q).derivative(), pr.t, robot.W)))
@@ -421,7 +419,8 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
         pieces = net.block_pieces(list(block), [a, *numbers, b])
         if pieces is None:  # not expected: an option of finite cost has every piece
             continue
-        out.append((_problem(task, space, pieces, list(block), list(numbers), p, "free"), c))
+        out.append((route_problem(task, space, pieces, list(block), list(numbers), p, "free"),
+                    c))
     return out
 
 
@@ -645,7 +644,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     # 4. polish the best few
     complete = sorted((d for k, d in done.items() if k[0] == "class" and d.in_class
                        and np.isfinite(ok_cost(d))), key=lambda d: (d.cost, d.key))
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     items = []
     for d in complete[:p.polish]:
         route = d.key[1:]
@@ -705,7 +704,7 @@ def _feasible_pieces(space: SolutionSpace, value: Callable[[int, int, int, int],
     if ends is None:
         return value
     K = len(space.structure.subtasks)
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     start_ok, end_ok = ends
 
     def feasible(k: int, e_prev: int, e: int, e_next: int) -> float:

@@ -29,7 +29,7 @@ import numpy as np
 from .characterize import SolutionSpace
 from .deform import node_spline
 from .executors import Executor, SerialExecutor
-from .initial_paths import _plan_and_measure, _Work, build_attempts
+from .initial_paths import build_attempts, plan_attempts
 from .params import PlanParams, RefineParams
 from .task import Task
 
@@ -255,15 +255,10 @@ def refine_network(task: Task, space: SolutionSpace, segments: list[dict],
         net.attempts += len(attempts)
         say(f"joining (round {round_}): {len(attempts)} planned paths across sub-tasks "
             f"{joined}")
-        size = pp.batch
-        items = [_Work(task, space, pp, attempts[i:i + size])
-                 for i in range(0, len(attempts), size)]
-
         def done(n: int, total: int, r: int = round_, m: int = len(attempts)) -> None:
             say(f"joining (round {r}): {m} planned paths, batch {n}/{total}")
 
-        planned = [p for part in executor.map(_plan_and_measure, items, on_done=done)
-                   for p in part]
+        planned = plan_attempts(task, space, pp, attempts, executor, on_done=done)
         for p in planned:
             if not p.valid:
                 continue

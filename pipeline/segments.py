@@ -21,8 +21,8 @@ from .classify import classify
 from .deform import (
     DeformParams,
     DeformResult,
-    NodeBranch,
     Problem,
+    chained_problem,
     deform_many,
     initial_nodes,
     node_spline,
@@ -79,17 +79,21 @@ class SegmentSet:
     unconverged: int
 
 
-def _problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: float,
-             min_nodes: int, max_step: float) -> Problem:
+def segment_problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: float,
+                    min_nodes: int, max_step: float) -> Problem:
+    """The initial path ``rec`` as a deformation problem (eq. 12), free ends, each end at a
+    coregular instant constrained to its bifurcation branch."""
     s = space.structure.subtasks[rec.subtask]
     ts, qs = initial_nodes(rec.t, rec.q, rec.qdot, W, s.t0, s.t1, density=density,
                            min_nodes=min_nodes, max_step=max_step)
-    branches = {}
-    if s.start is not None:
-        branches[0] = NodeBranch(space.nodes[(s.index, rec.start_node)])
-    if s.end is not None:
-        branches[len(ts) - 1] = NodeBranch(space.nodes[(s.index + 1, rec.end_node)])
-    return Problem(ts, qs, branches, "free")
+    return chained_problem([(ts, qs)], _branch_ends(space, rec), "free")
+
+
+def _branch_ends(space: SolutionSpace, rec: PathRecord) -> list:
+    """The bifurcation branches of the sub-task's ends (None at a regular end)."""
+    s = space.structure.subtasks[rec.subtask]
+    return [space.nodes[(s.index, rec.start_node)] if s.start is not None else None,
+            space.nodes[(s.index + 1, rec.end_node)] if s.end is not None else None]
 
 
 def deform_params(sp: DeformStageParams) -> DeformParams:
@@ -111,7 +115,7 @@ class _Batch:
 
 def _deform_batch(b: _Batch) -> list[DeformResult]:
     W = b.task.robot.W
-    problems = [_problem(b.space, rec, W, b.density, b.min_nodes, b.max_step)
+    problems = [segment_problem(b.space, rec, W, b.density, b.min_nodes, b.max_step)
                 for rec in b.records]
     return deform_many(b.task.robot, b.task.path, problems, b.params)
 
@@ -229,13 +233,6 @@ class _Polish:
 
 
 def _polish_batch(b: _Polish) -> list[DeformResult]:
-    problems = []
-    for rec, res in b.items:
-        s = b.space.structure.subtasks[rec.subtask]
-        branches = {}
-        if s.start is not None:
-            branches[0] = NodeBranch(b.space.nodes[(s.index, rec.start_node)])
-        if s.end is not None:
-            branches[len(res.t) - 1] = NodeBranch(b.space.nodes[(s.index + 1, rec.end_node)])
-        problems.append(Problem(res.t, res.q, branches, "free"))
+    problems = [chained_problem([(res.t, res.q)], _branch_ends(b.space, rec), "free")
+                for rec, res in b.items]
     return deform_many(b.task.robot, b.task.path, problems, b.params)

@@ -76,14 +76,14 @@ def test_a_node_moves_at_most_its_share_of_the_arc_and_only_inside_the_window():
     _, route = route_dp(space, piece_cost(net))
     built = class_problems(task, space, net, tuple(route), task.params.optimize)
     from pipeline.boundary import blend_weight, blend_windows, pin_fixed
-    from pipeline.optimize import _nodes_of, _problem
+    from pipeline.optimize import edge_nodes, route_problem
 
-    nodes = _nodes_of(space)
+    nodes = edge_nodes(space)
     K = len(space.structure.subtasks)
     start_set = space.nodes[(0, nodes[0][route[0]][0])]
     end_set = space.nodes[(K, nodes[K - 1][route[-1]][1])]
-    pr = _problem(task, space, net.pieces(list(route)), list(range(K)), list(route),
-                  task.params.optimize, "fixed")
+    pr = route_problem(task, space, net.pieces(list(route)), list(range(K)), list(route),
+                       task.params.optimize, "fixed")
     w0, w1 = blend_windows(space.structure.subtasks)
     cands = pin_fixed(task.robot, task.path, pr.t, pr.q, start_set, end_set, FIXED2_START,
                       FIXED2_END, w0, w1)

@@ -16,7 +16,7 @@ from pipeline.deform import (
     deform_many,
     node_spline,
 )
-from pipeline.segments import _measure, _problem
+from pipeline.segments import _measure, segment_problem
 
 from .conftest import segments, solution_space
 
@@ -55,7 +55,7 @@ def c2_problem():
     task, space = solution_space("task2")
     recs, _ = segments("task2")
     rec = next(r for r in recs if r.subtask == 1)
-    pr = _problem(space, rec, task.robot.W, 60, 12, 0.2)
+    pr = segment_problem(space, rec, task.robot.W, 60, 12, 0.2)
     return task, space, rec, pr
 
 
