@@ -54,7 +54,7 @@ def test_closed_path_free_ends_finds_the_class_step5_pruned(tmp_path):
 def test_fixed_ends_are_met_and_the_optimum_is_the_free_one(tmp_path):
     """The free optimum's own ends as fixed ends: the fixed optimum is the free one."""
     raw = {"name": "fixed2", "robot": "paper-3r", "path": {"waypoints": TASK2},
-           "boundary": FIXED_ENDS, "seed": 2}
+           "boundary": FIXED_ENDS}
     _, cert, best, _ = _run(tmp_path, raw)
     assert cert["certified"] and cert["boundary"] == "fixed"
     assert best["cost"] == pytest.approx(0.494458, abs=2e-6)
