@@ -57,6 +57,8 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
         if isinstance(old, (int, float)) and isinstance(new, (int, float)):
             if math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new:
                 return []
+            if math.isnan(old) and math.isnan(new):  # "not measured" both times
+                return []
         return [f"{where}: {old!r} -> {new!r}"]
     return [] if old == new else [f"{where}: {old!r} -> {new!r}"]
 
