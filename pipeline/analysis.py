@@ -119,7 +119,7 @@ def compute_multistart(ctx: Context) -> Computed:
     space = load_solution_space(task, ctx.run_dir)
     with ctx.executor() as ex:
         res = multistart(task, space, ctx.options["starts"],
-                         deform_params(task.params["deform"]), task.params["optimize"],
+                         deform_params(task.params.deform), task.params.optimize,
                          executor=ex, progress=ctx.progress)
     return (multistart_record(space, res),
             lambda el: multistart_summary(space, res, el, task.boundary.kind))
@@ -223,7 +223,7 @@ def _certify_params(ctx: Context) -> CertifyParams:
     o = ctx.options
     overrides = {"gap": o.get("gap"), "time_budget_s": o.get("time_budget"),
                  "max_levels": o.get("max_levels")}
-    return dataclasses.replace(ctx.task.params["certify"],
+    return dataclasses.replace(ctx.task.params.certify,
                                **{k: v for k, v in overrides.items() if v is not None})
 
 
@@ -253,11 +253,11 @@ def compute_certify(ctx: Context) -> Computed:
                          "--json lists why under unbuildable_reasons)")
     space = load_solution_space(task, ctx.run_dir)
     rep = certify_with_repair(task, space, upper, best_q, _certify_params(ctx),
-                              deform_params(task.params["deform"]), progress=ctx.progress)
+                              deform_params(task.params.deform), progress=ctx.progress)
     seed = cheapest_path(rep.certificate, task.robot, task.path)
     record = certificate_record(rep, seed, task.robot.W)
     if rep.best is not None:
-        record.best = best_path_record(task, space, rep.best, task.params["optimize"].samples)
+        record.best = best_path_record(task, space, rep.best, task.params.optimize.samples)
 
     def summarise(elapsed: float) -> dict[str, Any]:
         summary = certificate_summary(task, space, rep, elapsed)

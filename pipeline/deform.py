@@ -34,12 +34,14 @@ No I/O; every function takes arrays and returns a small result object.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize
 
+from .params import DeformSettings
 from .robots import PlanarArm
 from .selfmotion import TWO_PI, SelfMotionPath, nearest_on, newton_project, trace_fixed
 from .task import TaskPath
@@ -48,27 +50,19 @@ _GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
 
 
 @dataclass(frozen=True)
-class DeformParams:
-    """Numerical settings of one deformation (the stage's parameters map onto these)."""
+class DeformParams(DeformSettings):
+    """Numerical settings of one deformation: the task's (:class:`DeformSettings`, from
+    ``params.deform``) and internal ones no task file sets."""
 
-    span: float = 2.0  # largest arc-length excursion of a node per round, each way (W-norm)
-    trace_step: float = 0.04  # arc-length step of the node self-motion tracer
-    frame_tol: float = 1e-10  # Newton tolerance of those self-motions (final nodes: 1e-12)
-    task_tol: float = 1e-9  # eq. (14): ∫ |x − f(q)|² dt allowed
-    mesh_factor: int = 20  # eq. (14) mesh density relative to the nodes
-    max_rounds: int = 30  # rebuilds (active bounds) plus refinements (task error)
+    frame_tol: float = 1e-10  # Newton tolerance of the node self-motions (final nodes: 1e-12)
     max_nodes: int = 600  # refinement stops here (the result is then not converged)
     stall_tol: float = 1e-8  # relative cost decrease per round below which a bound-limited
     # optimisation has converged (to an optimum on the boundary of its class)
-    branch_margin: float = 1e-3  # closest approach to a bifurcation point, fraction of branch
-    cost_tol: float = 1e-6  # relative cost change allowed when the nodes are doubled
     max_doublings: int = 2  # doubling checks (each after graded refinement)
     fine_trace_samples: int = 12  # with cost_tol > 0: least trace samples each way of a node
     estimate_tol: float = 0.25  # graded refinement goes on while the estimated doubling
     # change exceeds this fraction of cost_tol
-    gtol: float = 1e-9  # projected-gradient tolerance of the NLP solver
     max_iter: int = 500
-    solver: str = "newton"  # "newton" (projected Newton, exact Hessian) or "lbfgsb"
     bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
 
 
@@ -307,6 +301,35 @@ class Problem:
     shift: np.ndarray | None = None  # periodic: q_last − q_first (default: from the nodes)
 
 
+def chained_problem(node_sets: Sequence[tuple[np.ndarray, np.ndarray]],
+                    ends: Sequence[SelfMotionPath | None], bc: str = "free",
+                    shift: np.ndarray | None = None) -> Problem:
+    """The deformation problem of a path over consecutive sub-tasks (eq. 12).
+
+    ``node_sets`` holds each sub-task's nodes (t, q), e.g. from :func:`initial_nodes`; each
+    set after the first starts on the previous one's last node (the coregular instant between
+    them), which is dropped.  ``ends`` (one more than the sets) holds the bifurcation branch
+    each sub-task boundary's node is constrained to: ``ends[0]`` at the first node,
+    ``ends[i]`` between sets i − 1 and i, ``ends[-1]`` at the last node; None for none (a
+    regular instant, or an end left free)."""
+    if len(ends) != len(node_sets) + 1:
+        raise ValueError(f"need {len(node_sets) + 1} ends for {len(node_sets)} node sets, "
+                         f"got {len(ends)}")
+    ts, qs, branches = [], [], {}
+    n = 0
+    for i, (tk, qk) in enumerate(node_sets):
+        if i > 0:
+            tk, qk = tk[1:], qk[1:]
+        if ends[i] is not None:
+            branches[n - 1 if i > 0 else 0] = NodeBranch(ends[i])
+        ts.append(tk)
+        qs.append(qk)
+        n += len(tk)
+    if ends[-1] is not None:
+        branches[n - 1] = NodeBranch(ends[-1])
+    return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc, shift)
+
+
 def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
                   p: DeformParams) -> list[_Frame]:
     """Self-motion of every node of every problem around its current configuration.
@@ -531,7 +554,8 @@ def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
 
 def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
               p: DeformParams) -> None:
-    """One round: L-BFGS-B on the current self-motions, then decide what comes next."""
+    """One round: the NLP solver (``p.solver``: projected Newton or L-BFGS-B) on the current
+    self-motions, then decide what comes next."""
     cost = _cost(robot, st)
     var = np.flatnonzero(st.movable)
     periodic = st.bc == "periodic"

@@ -104,8 +104,9 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     repairs = 0
     while True:
         t0 = time.perf_counter()
-        # one wall-clock budget for the whole repair loop, not one per certificate
-        left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 0.0))
+        # one wall-clock budget for the whole repair loop, not one per certificate (with none
+        # left, a certificate still makes its first level)
+        left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 1e-6))
         cert = certify(robot, path, upper, left, best_q=best_q, progress=say,
                        boundary=task.boundary, stop_on_stall=early)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)

@@ -12,7 +12,7 @@ sub-task homotopy optimal path; its cost is the lower-bound ingredient of Step 5
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -21,14 +21,14 @@ from .classify import classify
 from .deform import (
     DeformParams,
     DeformResult,
-    NodeBranch,
     Problem,
+    chained_problem,
     deform_many,
     initial_nodes,
     node_spline,
 )
 from .executors import Executor, SerialExecutor
-from .params import DeformStageParams
+from .params import DeformSettings, DeformStageParams
 from .robots import PlanarArm
 from .task import Task
 
@@ -78,30 +78,28 @@ class SegmentSet:
     jumped: list[dict]  # results that left their class (never expected; reported if seen)
     unconverged: int
 
-    def of_class(self, k: int, edge: int) -> list[Segment]:
-        return sorted((s for s in self.segments if s.subtask == k and s.edge == edge),
-                      key=lambda s: s.cost)
 
-
-def _problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: float,
-             min_nodes: int, max_step: float) -> Problem:
+def segment_problem(space: SolutionSpace, rec: PathRecord, W: np.ndarray, density: float,
+                    min_nodes: int, max_step: float) -> Problem:
+    """The initial path ``rec`` as a deformation problem (eq. 12), free ends, each end at a
+    coregular instant constrained to its bifurcation branch."""
     s = space.structure.subtasks[rec.subtask]
     ts, qs = initial_nodes(rec.t, rec.q, rec.qdot, W, s.t0, s.t1, density=density,
                            min_nodes=min_nodes, max_step=max_step)
-    branches = {}
-    if s.start is not None:
-        branches[0] = NodeBranch(space.nodes[(s.index, rec.start_node)])
-    if s.end is not None:
-        branches[len(ts) - 1] = NodeBranch(space.nodes[(s.index + 1, rec.end_node)])
-    return Problem(ts, qs, branches, "free")
+    return chained_problem([(ts, qs)], _branch_ends(space, rec), "free")
+
+
+def _branch_ends(space: SolutionSpace, rec: PathRecord) -> list:
+    """The bifurcation branches of the sub-task's ends (None at a regular end)."""
+    s = space.structure.subtasks[rec.subtask]
+    return [space.nodes[(s.index, rec.start_node)] if s.start is not None else None,
+            space.nodes[(s.index + 1, rec.end_node)] if s.end is not None else None]
 
 
 def deform_params(sp: DeformStageParams) -> DeformParams:
-    """The stage's parameters as the settings of one deformation."""
-    return DeformParams(span=sp.span, trace_step=sp.trace_step, task_tol=sp.task_tol,
-                        mesh_factor=sp.mesh_factor, max_rounds=sp.max_rounds, gtol=sp.gtol,
-                        solver=sp.solver, branch_margin=sp.branch_margin,
-                        cost_tol=sp.cost_tol)
+    """The stage's parameters as the settings of one deformation (the fields they share,
+    :class:`~pipeline.params.DeformSettings`; the rest keep their defaults)."""
+    return DeformParams(**{f.name: getattr(sp, f.name) for f in fields(DeformSettings)})
 
 
 @dataclass
@@ -117,7 +115,7 @@ class _Batch:
 
 def _deform_batch(b: _Batch) -> list[DeformResult]:
     W = b.task.robot.W
-    problems = [_problem(b.space, rec, W, b.density, b.min_nodes, b.max_step)
+    problems = [segment_problem(b.space, rec, W, b.density, b.min_nodes, b.max_step)
                 for rec in b.records]
     return deform_many(b.task.robot, b.task.path, problems, b.params)
 
@@ -235,13 +233,6 @@ class _Polish:
 
 
 def _polish_batch(b: _Polish) -> list[DeformResult]:
-    problems = []
-    for rec, res in b.items:
-        s = b.space.structure.subtasks[rec.subtask]
-        branches = {}
-        if s.start is not None:
-            branches[0] = NodeBranch(b.space.nodes[(s.index, rec.start_node)])
-        if s.end is not None:
-            branches[len(res.t) - 1] = NodeBranch(b.space.nodes[(s.index + 1, rec.end_node)])
-        problems.append(Problem(res.t, res.q, branches, "free"))
+    problems = [chained_problem([(res.t, res.q)], _branch_ends(b.space, rec), "free")
+                for rec, res in b.items]
     return deform_many(b.task.robot, b.task.path, problems, b.params)

@@ -52,7 +52,7 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
         return load_task(task_file), Path(run_dir) if run_dir else target
     task = load_task(target)
     # the path's geometry (reach, tangencies) is checked before anything is written
-    rp = task.params["roadmap"]
+    rp = task.params.roadmap
     analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
             tangency_tol=rp.tangency_tol)
     out = Path(run_dir) if run_dir else default_run_dir(task)
@@ -76,7 +76,7 @@ def class_labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
 
 def compute_roadmap(ctx: Context) -> Computed:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
-    space = characterize(ctx.task, ctx.task.params["roadmap"], ctx.progress)
+    space = characterize(ctx.task, ctx.task.params.roadmap, ctx.progress)
     return roadmap_record(space), lambda el: roadmap_summary(space, el)
 
 
@@ -131,7 +131,7 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     """Rebuild Step 1's result from ``roadmap.h5`` (the structure is recomputed: it is exact
     and cheap, and checked against the stored crossings)."""
     _, rec = R.load(run_dir, "roadmap")
-    p = task.params["roadmap"]
+    p = task.params.roadmap
     st = analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
                  tangency_tol=p.tangency_tol)
     stored_t = rec.structure.crossing_t
@@ -167,7 +167,7 @@ def compute_plan(ctx: Context) -> Computed:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
     space = load_solution_space(ctx.task, ctx.run_dir)
     with ctx.executor() as ex:
-        net = plan_network(ctx.task, space, ctx.task.params["plan"], executor=ex,
+        net = plan_network(ctx.task, space, ctx.task.params.plan, executor=ex,
                            progress=ctx.progress)
     return network_record(net), lambda el: plan_summary(space, net, el)
 
@@ -232,7 +232,7 @@ def compute_deform(ctx: Context) -> Computed:
     space = load_solution_space(ctx.task, ctx.run_dir)
     paths = path_records(R.load(ctx.run_dir, "plan")[1])
     with ctx.executor() as ex:
-        segs = deform_segments(ctx.task, space, paths, ctx.task.params["deform"], executor=ex,
+        segs = deform_segments(ctx.task, space, paths, ctx.task.params.deform, executor=ex,
                                progress=ctx.progress)
     return segments_record(segs), lambda el: deform_summary(space, segs, el)
 
@@ -324,7 +324,7 @@ def compute_refine(ctx: Context) -> Computed:
     samples = node_samples(R.load(ctx.run_dir, "plan")[1])
     with ctx.executor() as ex:
         net = refine_network(task, space, segment_dicts(segs), best_costs(segs), samples,
-                             task.params["plan"], task.params["refine"], executor=ex,
+                             task.params.plan, task.params.refine, executor=ex,
                              progress=ctx.progress)
     return refined_record(net), lambda el: refine_summary(space, net, el)
 
@@ -440,8 +440,8 @@ def compute_optimize(ctx: Context) -> Computed:
         last[0] = time.perf_counter()
 
     with ctx.executor() as ex:
-        res = optimize(task, space, net, best, deform_params(task.params["deform"]),
-                       task.params["optimize"], executor=ex, done=done, checkpoint=save,
+        res = optimize(task, space, net, best, deform_params(task.params.deform),
+                       task.params.optimize, executor=ex, done=done, checkpoint=save,
                        progress=ctx.progress)
     summarise = lambda el: optimize_summary(task, space, res, ctx.stage_times(), el)  # noqa: E731
     return optimal_record(task, space, res), summarise
@@ -461,7 +461,7 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult,
     best = res.best
     ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
                 "heuristic_exact": bool(d.cost <= res.stop_bound)}
-               for i, d in enumerate(complete[:task.params["optimize"].ranking])]
+               for i, d in enumerate(complete[:task.params.optimize.ranking])]
     times = {**times, "optimize": round(elapsed, 3)}
     several = res.blocks_with_several_optima()
     reasons: dict[str, list] = {}
@@ -528,7 +528,7 @@ def best_path_record(task: Task, space: SolutionSpace, d: Deformed, samples: int
 
 
 def optimal_record(task: Task, space: SolutionSpace, res: OptimizeResult) -> R.OptimalFile:
-    p = task.params["optimize"]
+    p = task.params.optimize
     K = len(space.structure.subtasks)  # edges per class (explicit: lists may be empty)
     ranked = res.complete()[:p.ranking]
     by_key = lambda items: [d for _, d in sorted(items, key=lambda e: str(e[0]))]  # noqa: E731

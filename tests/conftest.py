@@ -36,7 +36,7 @@ def solution_space(name: str):
     """Step 1 of a shipped task, computed once per test session."""
     if name not in _SPACES:
         task = load_task(task_file(name))
-        _SPACES[name] = (task, characterize(task, task.params["roadmap"]))
+        _SPACES[name] = (task, characterize(task, task.params.roadmap))
     return _SPACES[name]
 
 
@@ -49,7 +49,7 @@ def network(name: str):
         from pipeline.initial_paths import plan_network
 
         task, space = solution_space(name)
-        _NETWORKS[name] = plan_network(task, space, task.params["plan"])
+        _NETWORKS[name] = plan_network(task, space, task.params.plan)
     return _NETWORKS[name]
 
 
@@ -64,7 +64,7 @@ def segments(name: str):
 
         task, space = solution_space(name)
         recs = path_records(network_record(network(name)))  # as Step 3 gets them
-        _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params["deform"]))
+        _SEGMENTS[name] = (recs, deform_segments(task, space, recs, task.params.deform))
     return _SEGMENTS[name]
 
 
@@ -81,8 +81,8 @@ def refined(name: str):
         _, segs = segments(name)
         seg_dicts = segment_dicts(segments_record(segs))  # as Step 4 gets them
         samples = node_samples(network_record(network(name)))
-        net = refine_network(task, space, seg_dicts, segs.best, samples, task.params["plan"],
-                             task.params["refine"])
+        net = refine_network(task, space, seg_dicts, segs.best, samples, task.params.plan,
+                             task.params.refine)
         _REFINED[name] = (seg_dicts, segs.best, net)
     return _REFINED[name]
 
@@ -99,6 +99,6 @@ def optimized(name: str):
         task, space = solution_space(name)
         _, best, net = refined(name)
         _OPTIMIZED[name] = optimize(task, space, net, best,
-                                    deform_params(task.params["deform"]),
-                                    task.params["optimize"])
+                                    deform_params(task.params.deform),
+                                    task.params.optimize)
     return _OPTIMIZED[name]

@@ -16,7 +16,7 @@ from pipeline.deform import (
     deform_many,
     node_spline,
 )
-from pipeline.segments import _measure, _problem
+from pipeline.segments import _measure, segment_problem
 
 from .conftest import segments, solution_space
 
@@ -55,7 +55,7 @@ def c2_problem():
     task, space = solution_space("task2")
     recs, _ = segments("task2")
     rec = next(r for r in recs if r.subtask == 1)
-    pr = _problem(space, rec, task.robot.W, 60, 12, 0.2)
+    pr = segment_problem(space, rec, task.robot.W, 60, 12, 0.2)
     return task, space, rec, pr
 
 
@@ -181,7 +181,7 @@ def test_segments_do_not_depend_on_the_executor():
     task, space = solution_space("task1")
     recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,
                        p.cost, p.t, p.q, p.qdot) for p in network("task1").valid_paths()]
-    sp = dc_replace(task.params["deform"], batch=8)  # several work items
+    sp = dc_replace(task.params.deform, batch=8)  # several work items
     serial = deform_segments(task, space, recs, sp)
     ex = make_executor("processes", 2)
     try:
