@@ -1,1 +1,1 @@
-"""The ``bb`` command line: a thin typer layer over :mod:`pipeline.stages`."""
+"""The ``bb`` command line: a thin typer layer over :mod:`pipeline.store.stages`."""

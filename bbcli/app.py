@@ -15,8 +15,9 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from pipeline import __version__, analysis, artifacts, runner, stages
-from pipeline.errors import BBError
+from pipeline import __version__
+from pipeline.model.errors import BBError
+from pipeline.store import analysis, artifacts, runner, stages
 
 app = typer.Typer(
     name="bb",
@@ -133,8 +134,8 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
 
 
 def _check_executor(executor: str, scheduler: str | None) -> None:
-    from pipeline.errors import InputError
-    from pipeline.executors import EXECUTORS
+    from pipeline.model.errors import InputError
+    from pipeline.store.executors import EXECUTORS
 
     if executor not in EXECUTORS:
         fail(InputError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}"))
@@ -578,7 +579,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
 
     Example:  bb compare runs/general
     """
-    from pipeline.errors import InputError
+    from pipeline.model.errors import InputError
 
     with handled():
         task, rd = stages.resolve_target(target, run_dir)
@@ -615,7 +616,7 @@ def export_cmd(target: TargetArg,
 
     Example:  bb export runs/general --format csv --samples 5000
     """
-    from pipeline.errors import InputError
+    from pipeline.model.errors import InputError
 
     if fmt not in ("csv", "json", "npz"):
         fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))

@@ -10,10 +10,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipeline import analysis, artifacts, records, stages  # noqa: E402
-from pipeline.errors import InputError  # noqa: E402
-from pipeline.selfmotion import analytic_configurations  # noqa: E402
-from pipeline.task import Task  # noqa: E402
+from pipeline.kinematics.selfmotion import analytic_configurations  # noqa: E402
+from pipeline.model.errors import InputError  # noqa: E402
+from pipeline.model.task import Task  # noqa: E402
+from pipeline.store import (
+    analysis,  # noqa: E402
+    artifacts,
+    records,
+    stages,
+)
 
 FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d", "roadmap",
            "certificate")

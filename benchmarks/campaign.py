@@ -35,14 +35,14 @@ PAPER_LINKS = np.array([6, 5, 4]) / 15
 
 
 def _annulus(links: np.ndarray) -> tuple[float, float]:
-    from pipeline.structure import sheets
+    from pipeline.roadmap.structure import sheets
 
     s = sheets(links)
     return s[0].r_lo, s[-1].r_hi
 
 
 def _coregular_radii(links: np.ndarray) -> list[float]:
-    from pipeline.structure import coregular_values
+    from pipeline.roadmap.structure import coregular_values
 
     return [c.radius for c in coregular_values(links)]
 
@@ -92,8 +92,8 @@ def _closed_waypoints(rng: np.random.Generator, lo: float, hi: float) -> list[li
 def _random_ik(links: np.ndarray, W: Any, x: np.ndarray, rng: np.random.Generator
                ) -> list[float]:
     """A configuration reaching x (Newton from a random start), rounded then re-projected."""
-    from pipeline.robots import PlanarArm, transmission_weights
-    from pipeline.selfmotion import newton_project
+    from pipeline.kinematics.selfmotion import newton_project
+    from pipeline.model.robots import PlanarArm, transmission_weights
 
     Wm = (transmission_weights(links) if W == "transmission"
           else np.diag(W) if np.ndim(W) == 1 else np.array(W))
@@ -109,9 +109,9 @@ def _random_ik(links: np.ndarray, W: Any, x: np.ndarray, rng: np.random.Generato
 def generate(family: str, seed: int, max_crossings: int = MAX_CROSSINGS) -> dict[str, Any]:
     """The task (as a YAML-ready dict) of ``family`` number ``seed``: redrawn with the next
     sub-seed until it loads and crosses at most ``max_crossings`` coregular circles."""
-    from pipeline.errors import InputError
-    from pipeline.structure import analyse
-    from pipeline.task import parse_task
+    from pipeline.model.errors import InputError
+    from pipeline.model.task import parse_task
+    from pipeline.roadmap.structure import analyse
 
     if family not in FAMILIES:
         raise ValueError(f"unknown family {family!r}; known: {', '.join(FAMILIES)}")
@@ -214,8 +214,8 @@ def run_one(family: str, seed: int, workdir: Path, *, starts: int = 20,
     multi-start, and judge the result."""
     import yaml
 
-    from pipeline import analysis, runner, stages
-    from pipeline.errors import InputError
+    from pipeline.model.errors import InputError
+    from pipeline.store import analysis, runner, stages
 
     out = Outcome(family, seed)
     t0 = time.perf_counter()
@@ -262,10 +262,10 @@ def polished_multistart_best(task, rd: Path, starts: int) -> float:
     """The multi-start's cheapest optimum, deformed again with Step 3's node-doubling check
     (multi-start optima are not node-doubled, and a spline on too few nodes cuts corners:
     up to ~1e-4 cheaper than the converged path), so it compares with bb's polished best."""
-    from pipeline import records, stages
-    from pipeline.deform import Problem
-    from pipeline.optimize import deform_and_measure
-    from pipeline.segments import deform_params
+    from pipeline.deform.segments import deform_params
+    from pipeline.deform.spline import Problem
+    from pipeline.search.optimize import deform_and_measure
+    from pipeline.store import records, stages
 
     optima = records.load(rd, "multistart", starts=starts)[1].optima.paths.deformed()
     ok = [o for o in optima.values() if o.task_error <= 1e-9]

@@ -11,13 +11,13 @@ import time
 
 import numpy as np
 
-from pipeline.characterize import characterize
-from pipeline.classify import locate
-from pipeline.deform import DeformParams, NodeBranch, deform
-from pipeline.jointpath import hermite
-from pipeline.planner import qdot, resolve
-from pipeline.selfmotion import analytic_configurations
-from pipeline.task import load_task
+from pipeline.deform.spline import DeformParams, NodeBranch, deform
+from pipeline.kinematics.jointpath import hermite
+from pipeline.kinematics.planner import qdot, resolve
+from pipeline.kinematics.selfmotion import analytic_configurations
+from pipeline.model.task import load_task
+from pipeline.roadmap.characterize import characterize
+from pipeline.roadmap.classify import locate
 
 
 def run(task_file: str = "tasks/general.yaml", nodes: int = 241) -> dict:

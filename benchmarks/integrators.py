@@ -12,9 +12,9 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from pipeline.planner import qdot, resolve
-from pipeline.selfmotion import analytic_configurations, newton_project
-from pipeline.task import load_task
+from pipeline.kinematics.planner import qdot, resolve
+from pipeline.kinematics.selfmotion import analytic_configurations, newton_project
+from pipeline.model.task import load_task
 
 
 def compare(task_file: str = "tasks/general.yaml", starts: int = 8, steps: int = 2000) -> dict:

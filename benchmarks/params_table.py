@@ -1,4 +1,4 @@
-"""The README's parameter tables, generated from the stage dataclasses of ``pipeline/params.py``.
+"""The README's parameter tables, generated from the stage dataclasses of ``pipeline/model/params.py``.
 
 Each table sits between ``<!-- params:STAGE -->`` and ``<!-- /params:STAGE -->`` in README.md;
 the defaults and the meanings (first paragraph of each attribute docstring) come from the
@@ -15,7 +15,7 @@ import re
 import sys
 from pathlib import Path
 
-from pipeline.params import STAGE_PARAMS, markdown_table
+from pipeline.model.params import STAGE_PARAMS, markdown_table
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     new = with_tables(text)
     if a.check:
         if new != text:
-            print("README.md parameter tables differ from pipeline/params.py: run "
+            print("README.md parameter tables differ from pipeline/model/params.py: run "
                   "python -m benchmarks.params_table", file=sys.stderr)
             return 1
         return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline import artifacts
+from pipeline.store import artifacts
 
 
 def summaries(runs: list[Path], stage: str):
@@ -96,8 +96,8 @@ def main() -> None:
               "value would mean a better basin than bb's.", "",
               "| task | method | best cost | vs bb | time [s] | rank among bb's optima | "
               "detail |", "|---|---|---|---|---|---|---|"]
-    from pipeline import analysis, runner
-    from pipeline.task import load_task
+    from pipeline.model.task import load_task
+    from pipeline.store import analysis, runner
 
     for run in runs:
         if not (run / "optimal.h5").exists():

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.characterize import characterize
-from pipeline.robots import paper_arm
-from pipeline.task import load_task
+from pipeline.model.robots import paper_arm
+from pipeline.model.task import load_task
+from pipeline.roadmap.characterize import characterize
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ROOT / "tasks"
@@ -46,7 +46,7 @@ _NETWORKS: dict[str, object] = {}
 def network(name: str):
     """Step 2 of a shipped task (serial), computed once per test session."""
     if name not in _NETWORKS:
-        from pipeline.initial_paths import plan_network
+        from pipeline.plan.initial_paths import plan_network
 
         task, space = solution_space(name)
         _NETWORKS[name] = plan_network(task, space, task.params.plan)
@@ -59,8 +59,8 @@ _SEGMENTS: dict[str, object] = {}
 def segments(name: str):
     """Step 3 of a shipped task (serial), computed once per test session."""
     if name not in _SEGMENTS:
-        from pipeline.segments import deform_segments
-        from pipeline.stages import network_record, path_records
+        from pipeline.deform.segments import deform_segments
+        from pipeline.store.stages import network_record, path_records
 
         task, space = solution_space(name)
         recs = path_records(network_record(network(name)))  # as Step 3 gets them
@@ -74,8 +74,13 @@ _REFINED: dict[str, object] = {}
 def refined(name: str):
     """Step 4 of a shipped task (serial): (segment dicts, best costs, RefinedNetwork)."""
     if name not in _REFINED:
-        from pipeline.refine import refine_network
-        from pipeline.stages import network_record, node_samples, segment_dicts, segments_record
+        from pipeline.refine.network import refine_network
+        from pipeline.store.stages import (
+            network_record,
+            node_samples,
+            segment_dicts,
+            segments_record,
+        )
 
         task, space = solution_space(name)
         _, segs = segments(name)
@@ -93,8 +98,8 @@ _OPTIMIZED: dict[str, object] = {}
 def optimized(name: str):
     """Step 5 of a shipped task (serial)."""
     if name not in _OPTIMIZED:
-        from pipeline.optimize import optimize
-        from pipeline.segments import deform_params
+        from pipeline.deform.segments import deform_params
+        from pipeline.search.optimize import optimize
 
         task, space = solution_space(name)
         _, best, net = refined(name)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from benchmarks.campaign import FAMILIES, generate, run_one
-from pipeline.task import parse_task
+from pipeline.model.task import parse_task
 
 
 @pytest.mark.parametrize("family", FAMILIES)

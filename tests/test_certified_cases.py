@@ -13,8 +13,8 @@ import yaml
 from typer.testing import CliRunner
 
 from bbcli.app import app
-from pipeline import analysis, runner, stages
-from pipeline.selfmotion import wrap
+from pipeline.kinematics.selfmotion import wrap
+from pipeline.store import analysis, runner, stages
 
 LOOP = [[0.57, 0.1], [0.5349, 0.1849], [0.45, 0.22], [0.3651, 0.1849], [0.33, 0.1],
         [0.3651, 0.0151], [0.45, -0.02], [0.5349, 0.0151], [0.57, 0.1]]

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from bbcli.app import app
 from pipeline import __version__
-from pipeline.runner import STAGES
+from pipeline.store.runner import STAGES
 
 TASKS = Path(__file__).resolve().parent.parent / "tasks"
 MINIMAL_YAML = """\
@@ -384,7 +384,7 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     assert status.exit_code == 0, status.stdout
     assert "roadmap   fresh" in status.stdout and "optimize  fresh" in status.stdout
     # export: the sampled best path integrates to the best cost and lies on the task
-    from pipeline.task import load_task
+    from pipeline.model.task import load_task
 
     for fmt in ("csv", "json", "npz"):
         res = runner.invoke(app, ["export", str(tmp_path), "--format", fmt, "--samples", "4001"])

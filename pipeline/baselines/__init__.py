@@ -1,0 +1,10 @@
+"""Reference solvers: the multi-start method of Section 7.3 and the grid DP.
+
+Public API below (imported on first use, see :mod:`pipeline.lazy`)."""
+
+from pipeline.lazy import attach
+
+__getattr__, __dir__, __all__ = attach(__name__, {
+    "multistart": ["MultiStartResult", "grid_dp", "multistart", "periodic_dp_work",
+        "start_configurations"],
+})

@@ -1,0 +1,367 @@
+"""Reference solvers to compare bb with: the multi-start method of Section 7.3.
+
+Multi-start: N configurations equally spaced (in arc length) along the start self-motion
+manifold(s); from each, instantaneous resolution with q̇_N = 0 over the whole task (eq. 2);
+each path deformed into a locally optimal one (free ends, nodes at the coregular instants held
+on the bifurcation branch the path crosses there, exactly as in Step 5); duplicates merged.
+It finds the optima whose basins the instantaneous paths happen to start in — the paper's
+point is that the global one is often not among them.
+
+Boundary conditions: ``fixed`` has one start, boundary.start itself (the instantaneous
+resolution from a given configuration is unique, so more starts would repeat it); its
+resolved path's end is pinned to boundary.end (:mod:`pipeline.kinematics.boundary`, the shortest way
+along the end self-motion) and the path deformed with fixed ends.  ``periodic`` keeps the
+equally spaced starts; each path's end is pinned to the nearest image of its start and the
+path deformed periodic.
+
+Grid DP (:func:`grid_dp`): fixed ends make the first and last layers single states; periodic
+takes the best closed grid path (start and end on the same state, modulo 2π).  No I/O here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from pipeline.deform.segments import same_path
+from pipeline.deform.spline import DeformParams, Problem, chained_problem, initial_nodes
+from pipeline.kinematics import jointpath
+from pipeline.kinematics.boundary import Unpinnable, blend_windows, pin_fixed, pin_periodic
+from pipeline.kinematics.planner import qdot, resolve
+from pipeline.kinematics.selfmotion import newton_project
+from pipeline.model.params import OptimizeParams
+from pipeline.model.task import Task
+from pipeline.roadmap.characterize import SolutionSpace
+from pipeline.roadmap.classify import classify, locate
+from pipeline.search.optimize import Deformed, deform_and_measure
+from pipeline.store.executors import Executor, SerialExecutor
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Start:
+    """One start of the multi-start method and what became of it."""
+
+    index: int
+    q0: np.ndarray
+    initial_cost: float = np.nan
+    initial_class: tuple[int, ...] = ()
+    # ok | not-on-a-bb-node (the path crossed a layer away from its nodes) | cannot-meet-boundary
+    # (its end self-motion set does not hold the fixed end, or its start's image)
+    status: str = "ok"
+    reason: str = ""
+    result: Deformed | None = None
+
+
+@dataclass
+class Optimum:
+    """A distinct local optimum and the starts that reached it."""
+
+    result: Deformed
+    starts: list[int] = field(default_factory=list)
+
+    @property
+    def cost(self) -> float:
+        return self.result.cost
+
+    @property
+    def route(self) -> tuple[int, ...]:
+        return tuple(self.result.measured)
+
+
+@dataclass
+class MultiStartResult:
+    starts: list[Start]
+    optima: list[Optimum]  # cheapest first
+    note: str = ""  # how the boundary condition shaped the starts
+    @property
+    def best(self) -> Optimum | None:
+        return self.optima[0] if self.optima else None
+
+
+def pinned_start_problem(task: Task, space: SolutionSpace, pr: Problem) -> Problem:
+    """A multi-start path's problem with its ends pinned to the task's boundary condition
+    (the shortest way along its end self-motion set; free ends: unchanged).  Raises
+    :class:`~pipeline.kinematics.boundary.Unpinnable` when the path's end set cannot meet it."""
+    kind = task.boundary.kind
+    if kind == "free":
+        return pr
+    robot, path = task.robot, task.path
+    K = len(space.structure.subtasks)
+    sets = []
+    for layer, q in ((0, pr.q[0]), (K, pr.q[-1])):
+        node, _, dist = locate(robot, space, layer, q, 1e-5)
+        if node < 0:
+            raise Unpinnable(f"the path's end is {dist:.1e} from the nearest bb-node of layer "
+                             f"{layer}")
+        sets.append(space.nodes[(layer, node)])
+    w0, w1 = blend_windows(space.structure.subtasks)
+    if kind == "fixed":
+        pinned = pin_fixed(robot, path, pr.t, pr.q, sets[0], sets[1],
+                           np.array(task.boundary.start), np.array(task.boundary.end), w0, w1,
+                           both_ways=False)[0]
+    else:
+        pinned = pin_periodic(robot, path, pr.t, pr.q, sets[1], w1, both_ways=False)[0]
+    return Problem(pinned.t, pinned.q, pr.branches, kind, pinned.shift)
+
+
+def start_configurations(space: SolutionSpace, n: int) -> np.ndarray:
+    """n configurations equally spaced in arc length over the start self-motion manifolds
+    (at (j + ½)·L/n of their total length L: never on the end of a bifurcation branch)."""
+    manifolds = space.layer_nodes(0)
+    lengths = np.array([m.length for m in manifolds])
+    edges = np.concatenate([[0.0], np.cumsum(lengths)])
+    s = (np.arange(n) + 0.5) * edges[-1] / n
+    which = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, len(manifolds) - 1)
+    out = np.empty((n, 3))
+    for m, node in enumerate(manifolds):
+        rows = which == m
+        if np.any(rows):
+            out[rows] = node.at(s[rows] - edges[m])
+    return out
+
+
+@dataclass
+class _StartWork:
+    task: Task
+    space: SolutionSpace
+    deform: DeformParams
+    params: OptimizeParams
+    starts: list[tuple[int, np.ndarray]]
+    steps: int
+
+
+def _run_starts(w: _StartWork) -> list[Start]:
+    """Resolve, discretise, deform and measure a chunk of starts."""
+    task, space, robot = w.task, w.space, w.task.robot
+    subs = space.structure.subtasks
+    K = len(subs)
+    q0 = np.array([q for _, q in w.starts])
+    res = resolve(robot, task.path, q0, 0.0, 1.0, steps=w.steps, singular_threshold=0.0,
+                  grading=2.0)
+    out, items = [], []
+    for n, (i, q_start) in enumerate(w.starts):
+        t, q = res.t[n], res.q[n]
+        v = qdot(robot, task.path, q, t)
+        st = Start(i, q_start, jointpath.cost(t, q, v, robot.W))
+        sp = jointpath.hermite(t, q, v)
+        classes = []
+        for k in range(K):  # samples of the sub-task, its exact end instants included
+            a, b = space.layer_times[k], space.layer_times[k + 1]
+            tk = np.concatenate([[a], t[(t > a) & (t < b)], [b]])
+            qk, _ = newton_project(robot, task.path.x(tk), sp(tk))  # fast near bifurcations
+            c = classify(robot, space, k, tk, qk, node_tol=1e-5)
+            classes.append(-1 if c.edge is None else c.edge)
+        st.initial_class = tuple(classes)
+        sets, ends = [], [None]
+        for k, s in enumerate(subs):
+            tk, qk = initial_nodes(t, q, v, robot.W, s.t0, s.t1,
+                                   density=w.params.nodes_per_unit_time,
+                                   min_nodes=w.params.min_nodes, max_step=w.params.max_node_step)
+            # the first node of a later sub-task is the previous one's last (dropped by
+            # chained_problem): project the ends of what remains
+            ends_of = [1, -1] if k > 0 else [0, -1]
+            qk[ends_of], _ = newton_project(robot, task.path.x(tk[ends_of]), qk[ends_of])
+            sets.append((tk, qk))
+            if k + 1 < K:
+                node, _, dist = locate(robot, space, k + 1, qk[-1], 1e-5)
+                if node < 0:
+                    st.reason = f"{dist:.1e} from the nearest bb-node of layer {k + 1}"
+                    st.status = "not-on-a-bb-node"
+                    break
+                ends.append(space.nodes[(k + 1, node)])
+        out.append(st)
+        if st.status != "ok":
+            continue
+        pr = chained_problem(sets, ends + [None], task.boundary.kind)
+        try:
+            pr = pinned_start_problem(task, space, pr)
+        except Unpinnable as exc:
+            st.status, st.reason = "cannot-meet-boundary", str(exc)
+            continue
+        items.append((("start", i), pr, st.initial_cost, list(range(K))))
+    deformed = deform_and_measure(task, space, items, w.deform) if items else []
+    by_key = {d.key: d for d in deformed}
+    for st in out:
+        st.result = by_key.get(("start", st.index))
+    return out
+
+
+def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
+               params: OptimizeParams, *, steps: int = 2000, chunk: int = 8,
+               same_cost: float = 1e-3, same_path_tol: float = 1e-2,
+               executor: Executor | None = None,
+               progress: Progress | None = None) -> MultiStartResult:
+    """Section 7.3's multi-start method with ``n`` starts (work in fixed chunks, so the result
+    does not depend on the executor).
+
+    Optima are compared as deformed (without the node-doubling polish, which would cost as
+    much again): results of one class within ``same_cost`` (relative) and ``same_path_tol``
+    (rad) of each other are one optimum — the tolerances of Step 3's first merge.
+
+    Fixed ends: one start, boundary.start (``n`` is ignored; see the module docstring).
+    """
+    say = progress or (lambda _m: None)
+    executor = executor or SerialExecutor()
+    note = ""
+    if task.boundary.kind == "fixed":
+        q0 = np.array([task.boundary.start], dtype=float)
+        note = (f"boundary fixed: one start, boundary.start ({n} requested): the resolution "
+                "from a given configuration is unique, more starts would repeat it")
+    else:
+        q0 = start_configurations(space, n)
+        if task.boundary.kind == "periodic":
+            note = ("boundary periodic: each path's end pinned to the nearest image of its "
+                    "start, deformed periodic")
+    coarse = replace(deform, cost_tol=0.0,
+                     max_nodes=max(deform.max_nodes, 200 * len(space.structure.subtasks)))
+    works = [_StartWork(task, space, coarse, params, [(i, q0[i]) for i in range(a, min(a + chunk,
+                                                                                  len(q0)))],
+                        steps) for a in range(0, len(q0), chunk)]
+
+    def done(k: int, total: int) -> None:
+        say(f"multi-start: {min(k * chunk, len(q0))}/{len(q0)} starts resolved and deformed")
+
+    starts = [s for part in executor.map(_run_starts, works, on_done=done) for s in part]
+    optima: list[Optimum] = []
+    for st in sorted(starts, key=lambda s: (np.inf if s.result is None else s.result.cost,
+                                             s.index)):
+        d = st.result
+        if d is None or d.task_error > deform.task_tol or -1 in d.measured:
+            continue
+        for o in optima:
+            if (o.route == tuple(d.measured)
+                    and abs(o.cost - d.cost) <= same_cost * max(abs(o.cost), 1e-300)
+                    and same_path(o.result, d, same_path_tol)):
+                o.starts.append(st.index)
+                break
+        else:
+            optima.append(Optimum(d, [st.index]))
+    optima.sort(key=lambda o: (o.cost, o.route))
+    return MultiStartResult(starts, optima, note)
+
+
+@dataclass
+class GridDP:
+    """Dynamic programming over a (time × self-motion) grid: an independent reference."""
+
+    cost: float  # Σ ½ Δqᵀ W Δq / Δt of the best grid path (its discrete cost)
+    t: np.ndarray  # (T+1,)
+    q: np.ndarray  # (T+1, 3) the best grid path, unwrapped into the covering space
+    states: int  # grid states per time step (2 elbow branches × φ3 samples)
+    feasible: np.ndarray  # (T+1,) feasible states per time
+    boundary: str = "free"  # free | fixed | periodic
+
+
+def periodic_dp_work(steps: int, phi_samples: int) -> float:
+    """Elementary operations of the periodic grid DP: every start state's own DP, (2N)³·T."""
+    return float(2 * phi_samples) ** 3 * steps
+
+
+def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256,
+            start: np.ndarray | None = None, end: np.ndarray | None = None,
+            periodic: bool = False) -> GridDP:
+    """Ferrentino–Chiacchio style DP: at each of ``steps`` + 1 times, the self-motion set
+    sampled by the absolute angle φ3 of link 3 (``phi_samples`` values) and the elbow branch of
+    links 1–2 (analytic inverse kinematics of the planar 3R arm); transition cost
+    ½ Δqᵀ W Δq / Δt with joint differences to the nearest 2π image.
+
+    Ends: free by default; ``start``/``end`` make the first/last layer that single state
+    (fixed ends; they need not lie on the φ3 grid); ``periodic`` (a closed task path) takes
+    the cheapest grid path that ends on the state it starts from (mod 2π): the minimum over
+    start states of their own DP, (2N)³·T operations (:func:`periodic_dp_work`).
+
+    It shares nothing with Steps 2–5 beyond the kinematics.  On a fixed grid a path moves in
+    whole grid steps, so its cost depends on the ratio of time to angle resolution.
+    """
+    from pipeline.kinematics.selfmotion import analytic_configurations, wrap
+
+    t = np.linspace(0.0, 1.0, steps + 1)
+    phi = 2 * np.pi * np.arange(phi_samples) / phi_samples
+    Q = np.stack([analytic_configurations(robot.links, path.x(tk), phi).reshape(-1, 3)
+                  for tk in t])  # (T+1, S, 3), NaN where infeasible
+    S = Q.shape[1]
+    ok = ~np.isnan(Q[..., 0])
+    for layer, q in ((0, start), (steps, end)):
+        if q is not None:  # that layer is the one given state
+            Q[layer] = np.asarray(q, dtype=float)
+            ok[layer] = np.arange(S) == 0
+    W = robot.W
+    diagonal = bool(np.all(W == np.diag(np.diag(W))))
+    if periodic:
+        closed = _closed_costs(Q, ok, t, W, diagonal, chunk)
+        s = int(np.flatnonzero(ok[0])[np.argmin(closed)])
+        ok[0] = ok[steps] = np.arange(S) == s  # recover the path: the DP from s back to s
+    cost, idx = _layered_dp(Q, ok, t, W, diagonal, chunk)
+    q = Q[np.arange(steps + 1), idx]
+    q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
+    kind = "periodic" if periodic else ("fixed" if start is not None or end is not None
+                                        else "free")
+    return GridDP(cost, t, q, S, ok.sum(axis=1), kind)
+
+
+def _transitions(qa: np.ndarray, qb: np.ndarray, W: np.ndarray, dt: float,
+                 diagonal: bool) -> np.ndarray:
+    """½ Δqᵀ W Δq / Δt from every state qa (Sa, 3) to every state qb (Sb, 3), with the joint
+    differences taken to the nearest 2π image: (Sa, Sb)."""
+    d = qb[None, :, :] - qa[:, None, :]
+    d -= 2 * np.pi * np.round(d / (2 * np.pi))
+    if diagonal:
+        return (d * d) @ (0.5 * np.diag(W) / dt)
+    return 0.5 * np.einsum("ijk,kl,ijl->ij", d, W, d) / dt
+
+
+def _layered_dp(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray, diagonal: bool,
+                chunk: int) -> tuple[float, list[int]]:
+    """The cheapest path through the layered grid (states Q, feasibility ok) from any feasible
+    first-layer state to any feasible last-layer state: its cost and state per layer."""
+    steps, S = len(t) - 1, Q.shape[1]
+    V = np.where(ok[0], 0.0, np.inf)
+    back = np.zeros((steps, S), dtype=np.int32)
+    for k in range(steps):
+        dt = t[k + 1] - t[k]
+        new = np.full(S, np.inf)
+        arg = np.zeros(S, dtype=np.int32)
+        qa = np.nan_to_num(Q[k])
+        for j0 in range(0, S, chunk):
+            qb = np.nan_to_num(Q[k + 1, j0:j0 + chunk])
+            c = _transitions(qa, qb, W, dt, diagonal) + V[:, None]
+            i = np.argmin(c, axis=0)
+            new[j0:j0 + chunk] = c[i, np.arange(c.shape[1])]
+            arg[j0:j0 + chunk] = i
+        V = np.where(ok[k + 1], new, np.inf)
+        back[k] = arg
+    j = int(np.argmin(V))
+    cost = float(V[j])
+    idx = [j]
+    for k in range(steps - 1, -1, -1):
+        idx.append(int(back[k, idx[-1]]))
+    return cost, idx[::-1]
+
+
+def _closed_costs(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray,
+                  diagonal: bool, chunk: int, batch: int = 32) -> np.ndarray:
+    """For every feasible first-layer state s, the cost of the cheapest grid path from s back
+    to state s of the last layer (a closed task path: the same states).  All start states
+    advance together, a (min, +) product per step; no back-pointers (the caller reruns the
+    DP of the best one)."""
+    steps, S = len(t) - 1, Q.shape[1]
+    starts = np.flatnonzero(ok[0])
+    V = np.full((len(starts), S), np.inf)
+    V[np.arange(len(starts)), starts] = 0.0
+    for k in range(steps):
+        C = np.empty((S, S))
+        qa = np.nan_to_num(Q[k])
+        for j0 in range(0, S, chunk):
+            C[:, j0:j0 + chunk] = _transitions(qa, np.nan_to_num(Q[k + 1, j0:j0 + chunk]), W,
+                                               t[k + 1] - t[k], diagonal)
+        new = np.empty_like(V)
+        for b0 in range(0, len(starts), batch):
+            for j0 in range(0, S, chunk):
+                new[b0:b0 + batch, j0:j0 + chunk] = np.min(
+                    V[b0:b0 + batch, :, None] + C[None, :, j0:j0 + chunk], axis=1)
+        V = np.where(ok[k + 1][None, :], new, np.inf)
+    return V[np.arange(len(starts)), starts]

@@ -1,0 +1,739 @@
+"""Path deformation on self-motion parameters (Section 6, eqs. 12–14).
+
+The joint path is a cubic spline through k node configurations at fixed times t_i (eq. 12).
+Node i may only move along the self-motion path through it, so its configuration is q_i(u_i)
+with u_i its arc-length offset on that path: the task holds exactly at every node, and the
+optimisation has one variable per node with simple bounds (eq. 13).
+
+* The spline is linear in the node values, Q ↦ q(t) = Σ_i B_i(t) Q_i, so the cost
+  G = ∫ ½ q̇ᵀ W q̇ dt = ½ Σ_ab M_ab Q_aᵀ W Q_b with M_ab = ∫ B_a' B_b' dt, computed once per
+  node set *exactly* (3-point Gauss–Legendre on every interval integrates the quartic
+  integrand exactly).  The gradient is ∂G/∂u_i = (M Q W)_i · dq_i/du_i.
+* Self-motion paths of regular nodes are traced both ways from the node (Section 4.4), up to
+  ``span`` of arc length; a node at a coregular instant moves on its bifurcation branch, at
+  most half way to the branch's end (the bifurcation point) per round, so the path can come
+  arbitrarily close to the singularity but never cross it: no jump to another class.
+* Periodic boundary (``bc="periodic"``): the last node is an image of the first,
+  Q_last = Q_first + c with c ∈ 2πℤⁿ fixed per problem (the class decides it), and the end
+  slopes agree.  The spline is q(t) = p(t) + c·s(t), s = (t − t0)/(t1 − t0), with p the
+  periodic spline through P_i = Q_i − c·s_i; since ∫ ṗ = 0, G(Q) = G_per(P) + ½ cᵀWc/(t1 − t0)
+  and the derivatives in Q are those in P.  c = 0 is the plain periodic spline.
+* Bounded projected Newton with the exact Hessian (scipy's L-BFGS-B as an option).  After
+  each round the task error of eq. (14) is checked on a mesh 20× denser than the nodes and
+  nodes are added where it is largest, before anything else; when the optimum touches a
+  bound, the self-motion paths are rebuilt around the new nodes and the optimisation goes
+  on.
+* Discretisation (``cost_tol`` > 0): graded refinement by an a-posteriori estimate — each
+  interval's change of cost when a node is added in its middle (:func:`doubling_estimate`)
+  — halving the worst intervals (boundary layers next to near-singular ends) until the
+  estimated doubling change is below ``estimate_tol`` × ``cost_tol``; then the check: all
+  nodes doubled and optimised again, the cost must move by less than ``cost_tol``.
+
+No I/O; every function takes arrays and returns a small result object.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.optimize import minimize
+
+from pipeline.kinematics.selfmotion import (
+    TWO_PI,
+    SelfMotionPath,
+    nearest_on,
+    newton_project,
+    trace_fixed,
+)
+from pipeline.model.params import DeformSettings
+from pipeline.model.robots import PlanarArm
+from pipeline.model.task import TaskPath
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
+
+
+@dataclass(frozen=True)
+class DeformParams(DeformSettings):
+    """Numerical settings of one deformation: the task's (:class:`DeformSettings`, from
+    ``params.deform``) and internal ones no task file sets."""
+
+    frame_tol: float = 1e-10  # Newton tolerance of the node self-motions (final nodes: 1e-12)
+    max_nodes: int = 600  # refinement stops here (the result is then not converged)
+    stall_tol: float = 1e-8  # relative cost decrease per round below which a bound-limited
+    # optimisation has converged (to an optimum on the boundary of its class)
+    max_doublings: int = 2  # doubling checks (each after graded refinement)
+    fine_trace_samples: int = 12  # with cost_tol > 0: least trace samples each way of a node
+    estimate_tol: float = 0.25  # graded refinement goes on while the estimated doubling
+    # change exceeds this fraction of cost_tol
+    max_iter: int = 500
+    bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
+
+
+@dataclass
+class DeformResult:
+    """A deformed (locally optimal) path and the evidence for it."""
+
+    t: np.ndarray  # node times (k,)
+    q: np.ndarray  # node configurations (k, n), on the task to Newton tolerance
+    cost: float  # G of the spline through the nodes (exact)
+    task_error: float  # eq. (14) on the dense mesh
+    max_point_error: float  # max |x − f(q)| on the same mesh
+    residual: float  # largest |∂G/∂u_i| over nodes strictly inside their bounds
+    rounds: int
+    iterations: int
+    cost_history: list[float] = field(default_factory=list)  # start cost, then per round
+    refinements: int = 0
+    converged: bool = True
+    message: str = ""
+    bc: str = "free"
+    on_boundary: bool = False  # converged with a node pressing on its bound (class boundary)
+    cost_change: float = np.nan  # relative change of G when the nodes were last doubled
+    shift: np.ndarray | None = None  # periodic: q_last − q_first ∈ 2πℤⁿ (zeros otherwise)
+
+    def spline(self) -> CubicSpline:
+        return node_spline(self.t, self.q, self.bc, self.shift)
+
+
+def periodic_shift(q: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """The 2π shift c = q_last − q_first of periodic nodes (rounded to 2πℤⁿ).
+
+    Raises ValueError when the last node is not within ``tol`` of an image of the first: such
+    nodes do not describe a periodic path."""
+    q = np.asarray(q, dtype=float)
+    c = TWO_PI * np.round((q[-1] - q[0]) / TWO_PI)
+    gap = float(np.abs(q[-1] - q[0] - c).max())
+    if gap > tol:
+        raise ValueError(f"periodic nodes must end on a 2π image of the first node; the last "
+                         f"node is {gap:.3g} rad away from the nearest one")
+    return c
+
+
+def _ramp(t: np.ndarray, tt: np.ndarray | float) -> np.ndarray:
+    """s(tt) = (tt − t0)/(t1 − t0): the share of the 2π shift a periodic path has made."""
+    return (np.asarray(tt, dtype=float) - t[0]) / (t[-1] - t[0])
+
+
+def node_spline(t: np.ndarray, q: np.ndarray, bc: str = "free",
+                shift: np.ndarray | None = None) -> CubicSpline:
+    """The cubic spline through the nodes (not-a-knot ends; periodic for periodic BCs).
+
+    Periodic: q(t) = p(t) + c·s(t) with p periodic through Q_i − c·s_i (see the module
+    docstring); ``shift`` c defaults to :func:`periodic_shift` of the nodes.  With c ≠ 0 the
+    spline extrapolates polynomially (it is no longer periodic in q)."""
+    if bc != "periodic":
+        return CubicSpline(t, q, axis=0, bc_type=_bc_type(len(t), bc))
+    c = periodic_shift(q) if shift is None else np.asarray(shift, dtype=float)
+    s = _ramp(t, t)
+    P = np.asarray(q, dtype=float) - c * s[:, None]
+    P[-1] = P[0]
+    sp = CubicSpline(t, P, axis=0, bc_type="periodic")
+    if np.any(c != 0):
+        sp.c[2] += c / (t[-1] - t[0])  # the linear term c·s(t) on every interval
+        sp.c[3] += c * s[:-1, None]
+        sp.extrapolate = True
+    return sp
+
+
+def _bc_type(k: int, bc: str) -> str:
+    if bc == "periodic":
+        return "periodic"
+    return "not-a-knot" if k >= 4 else "natural"
+
+
+class SplineCost:
+    """Exact spline cost and its gradient for fixed node times (the matrix M of the docstring)."""
+
+    def __init__(self, t: np.ndarray, W: np.ndarray, bc: str = "free",
+                 shift: np.ndarray | None = None) -> None:
+        k = len(t)
+        self.t, self.W, self.bc = t, W, bc
+        # periodic 2π shift c (Q_last = Q_first + c); zero for free and fixed ends
+        self.shift = np.zeros(len(W)) if shift is None else np.asarray(shift, dtype=float)
+        self._shifted = bc == "periodic" and bool(np.any(self.shift != 0))
+        basis = np.eye(k)
+        if bc == "periodic":
+            basis = np.vstack([np.eye(k - 1), np.eye(k - 1)[:1]])  # Q_last = Q_first
+        sp = CubicSpline(t, basis, axis=0, bc_type=_bc_type(k, bc))
+        a, b = t[:-1], t[1:]
+        mid, half = 0.5 * (a + b), 0.5 * (b - a)
+        gp = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
+        w = (half[:, None] * _GL_W[None, :]).ravel()
+        D = sp.derivative()(gp)  # (3(k−1), k or k−1)
+        self.M = D.T @ (w[:, None] * D)
+        self._basis = sp
+        # M over all k nodes (periodic: the duplicated last node carries no weight of its own)
+        self.M_full = self.M if bc != "periodic" else np.pad(self.M, ((0, 1), (0, 1)))
+
+    def free(self, Q: np.ndarray) -> np.ndarray:
+        """Node values the basis acts on (periodic: drop the duplicated last node, and
+        take off the 2π shift's ramp, P_i = Q_i − c·s_i)."""
+        if self.bc != "periodic":
+            return Q
+        if self._shifted:
+            return (Q - self.shift * _ramp(self.t, self.t)[:, None])[:-1]
+        return Q[:-1]
+
+    def value_and_grad(self, Q: np.ndarray) -> tuple[float, np.ndarray]:
+        """G and ∂G/∂Q (k, n) for node values Q (periodic with shift c: G_per(P) + the
+        constant ½ cᵀWc/(t1 − t0); the derivatives are those in P)."""
+        F = self.free(Q)
+        MF = self.M @ F @ self.W
+        G = 0.5 * float(np.sum(F * MF))
+        if self._shifted:
+            G += 0.5 * float(self.shift @ self.W @ self.shift) / (self.t[-1] - self.t[0])
+        if self.bc == "periodic":
+            MF = np.vstack([MF, np.zeros((1, MF.shape[1]))])
+        return G, MF
+
+    def values(self, Q: np.ndarray, tt: np.ndarray) -> np.ndarray:
+        """The spline at times tt."""
+        out = self._basis(tt) @ self.free(Q)
+        if self._shifted:
+            out = out + _ramp(self.t, tt)[..., None] * self.shift
+        return out
+
+
+@dataclass
+class _Frame:
+    """Self-motions of all nodes as Hermite data on per-node grids u (k, S), for vectorised
+    evaluation: u is the signed arc length from the node's current configuration."""
+
+    u: np.ndarray  # (k, S) increasing
+    q: np.ndarray  # (k, S, n)
+    d: np.ndarray  # (k, S, n) dq/du
+    lo: np.ndarray  # (k,) bounds on u
+    hi: np.ndarray
+
+    def eval(self, u: np.ndarray, curvature: bool = False):
+        """Node configurations q_i(u_i) and tangents dq_i/du_i (and d²q_i/du_i²)."""
+        k, S = self.u.shape
+        r = np.arange(k)
+        # grids are nearly uniform: guess the cell from the mean spacing, then fix it up
+        h_mean = (self.u[:, -1] - self.u[:, 0]) / (S - 1)
+        j = np.clip(((u - self.u[:, 0]) / h_mean).astype(int), 0, S - 2)
+        for _ in range(2):
+            j = np.where(self.u[r, j] > u, np.maximum(j - 1, 0), j)
+            j = np.where(self.u[r, j + 1] < u, np.minimum(j + 1, S - 2), j)
+        u0, u1 = self.u[r, j], self.u[r, j + 1]
+        h = (u1 - u0)[:, None]
+        s = ((u - u0) / (u1 - u0))[:, None]
+        p0, p1 = self.q[r, j], self.q[r, j + 1]
+        m0, m1 = h * self.d[r, j], h * self.d[r, j + 1]
+        s2, s3 = s * s, s * s * s
+        q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (
+            s3 - s2) * m1
+        dq = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1
+              + (3 * s2 - 2 * s) * m1) / h
+        if not curvature:
+            return q, dq
+        ddq = ((12 * s - 6) * p0 + (6 * s - 4) * m0 + (6 - 12 * s) * p1
+               + (6 * s - 2) * m1) / (h * h)
+        return q, dq, ddq
+
+
+def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gtol: float,
+                     max_iter: int = 200) -> tuple[np.ndarray, int, str]:
+    """Minimise a smooth function on a box by projected Newton steps (Bertsekas 1982).
+
+    ``fgh(x)`` returns value, gradient and Hessian.  Variables at a bound whose gradient
+    pushes outwards are held; the others take a Newton step (the Hessian shifted until
+    Cholesky succeeds where it is not positive definite), followed by an Armijo line search
+    along the projected path.  Stops when the projected gradient is below ``gtol``.
+    """
+    x = np.clip(x0, lo, hi)
+    f, g, H = fgh(x)
+    message = "iteration limit"
+    for it in range(1, max_iter + 1):
+        at_lo, at_hi = x <= lo + 1e-12, x >= hi - 1e-12
+        held = (at_lo & (g > 0)) | (at_hi & (g < 0))
+        free = ~held
+        if not np.any(free) or np.abs(g[free]).max() <= gtol:
+            return x, it - 1, "projected gradient below tolerance"
+        Hf = H[np.ix_(free, free)]
+        shift = 0.0
+        scale = max(float(np.abs(np.diag(Hf)).max()), 1e-12)
+        if not (np.all(np.isfinite(Hf)) and np.all(np.isfinite(g))):
+            return x, it - 1, "non-finite derivatives"
+        while True:
+            try:
+                L = np.linalg.cholesky(Hf + shift * np.eye(len(Hf)))
+                break
+            except np.linalg.LinAlgError:
+                shift = max(2 * shift, 1e-8 * scale)
+        d = np.zeros_like(x)
+        d[free] = -np.linalg.solve(L.T, np.linalg.solve(L, g[free]))
+        alpha = 1.0
+        while True:
+            step = x + alpha * d
+            xn = np.clip(step, lo, hi)
+            fn, gn, Hn = fgh(xn)
+            slope = float(g @ (xn - x))
+            if fn <= f + 1e-4 * slope:
+                flat = False
+                break
+            # once an unclipped step's first-order decrease is below the rounding of the cost,
+            # shorter steps (whose decrease shrinks with them) cannot show a decrease either
+            flat = alpha < 1e-12 or (-slope <= 1e-15 * abs(f) and bool(np.all(xn == step)))
+            if flat:
+                break
+            alpha *= 0.5
+        if alpha < 1e-12 or flat or f - fn <= 1e-16 * max(abs(f), 1.0):
+            message = "no further decrease (at the precision of the cost)"
+            if fn <= f:
+                x, f, g, H = xn, fn, gn, Hn
+            return x, it, message
+        x, f, g, H = xn, fn, gn, Hn
+    return x, max_iter, message
+
+
+@dataclass
+class NodeBranch:
+    """A node constrained to a bifurcation branch (a coregular instant)."""
+
+    path: SelfMotionPath  # the branch, ψ ∈ [0, L]; both ends are the singularity
+
+
+@dataclass
+class Problem:
+    """One path to deform: nodes (t, q), branch constraints and boundary condition."""
+
+    t: np.ndarray
+    q: np.ndarray
+    branches: dict[int, NodeBranch] = field(default_factory=dict)
+    bc: str = "free"
+    shift: np.ndarray | None = None  # periodic: q_last − q_first (default: from the nodes)
+
+
+def chained_problem(node_sets: Sequence[tuple[np.ndarray, np.ndarray]],
+                    ends: Sequence[SelfMotionPath | None], bc: str = "free",
+                    shift: np.ndarray | None = None) -> Problem:
+    """The deformation problem of a path over consecutive sub-tasks (eq. 12).
+
+    ``node_sets`` holds each sub-task's nodes (t, q), e.g. from :func:`initial_nodes`; each
+    set after the first starts on the previous one's last node (the coregular instant between
+    them), which is dropped.  ``ends`` (one more than the sets) holds the bifurcation branch
+    each sub-task boundary's node is constrained to: ``ends[0]`` at the first node,
+    ``ends[i]`` between sets i − 1 and i, ``ends[-1]`` at the last node; None for none (a
+    regular instant, or an end left free)."""
+    if len(ends) != len(node_sets) + 1:
+        raise ValueError(f"need {len(node_sets) + 1} ends for {len(node_sets)} node sets, "
+                         f"got {len(ends)}")
+    ts, qs, branches = [], [], {}
+    n = 0
+    for i, (tk, qk) in enumerate(node_sets):
+        if i > 0:
+            tk, qk = tk[1:], qk[1:]
+        if ends[i] is not None:
+            branches[n - 1 if i > 0 else 0] = NodeBranch(ends[i])
+        ts.append(tk)
+        qs.append(qk)
+        n += len(tk)
+    if ends[-1] is not None:
+        branches[n - 1] = NodeBranch(ends[-1])
+    return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc, shift)
+
+
+def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
+                  p: DeformParams) -> list[_Frame]:
+    """Self-motion of every node of every problem around its current configuration.
+
+    All regular nodes of all problems are traced both ways in one batch; nodes at coregular
+    instants use their bifurcation branch from Step 1.
+    """
+    def samples(span: float) -> int:
+        # samples each way: trace_step apart, or (discretisation check on) at least
+        # fine_trace_samples: near-singular self-motions turn sharply, and when the nodes
+        # only move a little, a finer Hermite self-motion keeps the optimum on the task
+        side = int(np.ceil((span + 2 * p.trace_step) / p.trace_step - 1e-9))
+        return 2 * max(side, p.fine_trace_samples if p.cost_tol > 0 else 0) + 1
+
+    frames, rows = [], []  # rows: (state index, node index)
+    for si, st in enumerate(states):
+        k, n = st.Q.shape
+        S = samples(st.span)
+        reach = st.span + 2 * p.trace_step
+        u = np.tile(np.linspace(-reach, reach, S), (k, 1))
+        frames.append(_Frame(u, np.repeat(st.Q[:, None, :], S, axis=1),
+                             np.zeros((k, S, n)), np.zeros(k), np.zeros(k)))
+        rows.extend((si, i) for i in range(k) if st.movable[i] and i not in st.branches)
+    # Rows are traced in groups of equal reach (a problem's span shrinks once its regular
+    # nodes stop moving far), each group in one batch of S samples per row.
+    for reach_key in sorted({states[si].span for si, _ in rows}):
+        group = [(si, i) for si, i in rows if states[si].span == reach_key]
+        reach = reach_key + 2 * p.trace_step
+        step = reach / ((samples(reach_key) - 1) // 2)
+        q0 = np.array([states[si].Q[i] for si, i in group])
+        x0 = np.array([states[si].x[i] for si, i in group])
+        n0 = robot.null_vector(q0)
+        m = len(group)
+        ps, qs, ts = trace_fixed(robot, np.concatenate([x0, x0]), np.concatenate([q0, q0]),
+                                 np.concatenate([n0, -n0]), step=step, length=reach,
+                                 tol=p.frame_tol)
+        for r, (si, i) in enumerate(group):
+            fr = frames[si]
+            fr.u[i] = np.concatenate([-ps[r + m, ::-1], ps[r, 1:]])
+            fr.q[i] = np.concatenate([qs[r + m, ::-1], qs[r, 1:]])
+            fr.d[i] = np.concatenate([-ts[r + m, ::-1], ts[r, 1:]])  # tangents along +u
+            fr.lo[i], fr.hi[i] = -reach_key, reach_key
+    for st, fr in zip(states, frames, strict=True):
+        for i, br in st.branches.items():
+            if not st.movable[i]:
+                continue
+            L = br.path.length
+            psi_c, _ = nearest_on(robot, br.path, st.Q[i])
+            # at most half way to either end of the branch (the bifurcation point) in a round,
+            # then 3/4, 7/8, … of the way while the node keeps pressing towards that end, and
+            # never closer to it than branch_margin of the branch's length
+            gap = p.branch_margin * L
+            f_lo = 1.0 - 0.5 ** (1 + st.press.get((i, -1), 0))
+            f_hi = 1.0 - 0.5 ** (1 + st.press.get((i, 1), 0))
+            fr.lo[i] = -min(st.span, max(0.0, f_lo * (psi_c - gap)))
+            fr.hi[i] = min(st.span, max(0.0, f_hi * (L - gap - psi_c)))
+            s = np.linspace(max(0.0, psi_c + fr.lo[i] - p.trace_step),
+                            min(L, psi_c + fr.hi[i] + p.trace_step), fr.u.shape[1])
+            shift = st.Q[i] - br.path.at(psi_c)  # keep the node's 2π image
+            fr.u[i] = s - psi_c
+            fr.q[i] = br.path.at(s) + shift
+            fr.d[i] = br.path.derivative(s)
+    return frames
+
+
+def task_error(robot: PlanarArm, path: TaskPath, cost: SplineCost, Q: np.ndarray,
+               factor: int) -> tuple[float, float, np.ndarray]:
+    """Eq. (14) on a mesh ``factor``× denser than the nodes; also the largest pointwise error
+    and each interval's share of the integral (to decide where nodes are missing)."""
+    t = cost.t
+    m = factor * (len(t) - 1)
+    tt = np.linspace(t[0], t[-1], m + 1)
+    e2 = np.sum((path.x(tt) - robot.fk(cost.values(Q, tt))) ** 2, axis=1)
+    w = np.full(m + 1, (t[-1] - t[0]) / m)
+    w[[0, -1]] *= 0.5
+    per_interval = np.bincount(np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2),
+                               weights=w * e2, minlength=len(t) - 1)
+    return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval
+
+
+@dataclass
+class _Res:
+    x: np.ndarray
+    nit: int
+    message: str
+
+
+@dataclass
+class _State:
+    """A problem while it is being deformed."""
+
+    t: np.ndarray
+    Q: np.ndarray
+    branches: dict[int, NodeBranch]
+    bc: str
+    # periodic: Q_last = Q_first + shift (zeros otherwise)
+    shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    history: list[float] = field(default_factory=list)
+    rounds: int = 0
+    iterations: int = 0
+    refinements: int = 0
+    residual: float = np.inf
+    message: str = ""
+    done: bool = False
+    converged: bool = False
+    node_limit: bool = False
+    limit: bool = False  # optimum on the class boundary (see _optimise)
+    last_gain: float = np.inf
+    press: dict = field(default_factory=dict)  # (branch node, side) -> rounds pressed in a row
+    doublings: int = 0
+    g_before_doubling: float | None = None
+    cost_change: float = np.nan  # relative cost change of the last doubling
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    def reset(self, path: TaskPath) -> None:
+        self._x = path.x(self.t)
+
+    span: float = 2.0
+
+    @property
+    def movable(self) -> np.ndarray:
+        m = np.ones(len(self.t), dtype=bool)
+        if self.bc == "fixed":
+            m[[0, -1]] = False
+        if self.bc == "periodic":
+            m[-1] = False
+        return m
+
+
+def deform(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
+           branches: dict[int, NodeBranch] | None = None, bc: str = "free",
+           params: DeformParams | None = None,
+           shift: np.ndarray | None = None) -> DeformResult:
+    """Deform the path through nodes (t, q) into a locally optimal one (Section 6).
+
+    ``branches`` maps node indices at coregular instants to the bifurcation branch the node
+    must stay on.  ``bc``: ``free`` (end nodes move on their self-motions), ``fixed`` (end
+    nodes stay), ``periodic`` (last node = first node + ``shift`` ∈ 2πℤⁿ, equal end slopes;
+    the first node moves, the last follows it; ``shift`` defaults to the nodes' own).
+    """
+    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc, shift)],
+                       params)[0]
+
+
+def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
+                params: DeformParams | None = None) -> list[DeformResult]:
+    """:func:`deform` for many paths at once: their self-motions are traced in one batch per
+    round (the expensive part), each optimisation runs on its own."""
+    p = params or DeformParams()
+    states = []
+    for pr in problems:
+        t = np.asarray(pr.t, dtype=float)
+        Q, _ = newton_project(robot, path.x(t), np.asarray(pr.q, dtype=float))
+        shift = np.zeros(Q.shape[1])
+        if pr.bc == "periodic":
+            shift = periodic_shift(Q) if pr.shift is None else np.asarray(pr.shift, float)
+            Q[-1] = Q[0] + shift
+        st = _State(t, Q, dict(pr.branches), pr.bc, shift)
+        st.span = p.span
+        st.reset(path)
+        # the initial spline must already hold the task to the tolerance
+        for _ in range(p.max_rounds):
+            cost = _cost(robot, st)
+            err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
+            if err <= p.task_tol or st.node_limit:
+                break
+            _refine(robot, path, st, cost, per, p)
+        st.history = [_cost(robot, st).value_and_grad(st.Q)[0]]
+        states.append(st)
+    while True:
+        active = [st for st in states if not st.done]
+        if not active:
+            break
+        frames = _build_frames(robot, path, active, p)
+        for st, fr in zip(active, frames, strict=True):
+            _optimise(robot, path, st, fr, p)
+    out = []
+    for st in states:
+        cost = _cost(robot, st)
+        err, worst, _ = task_error(robot, path, cost, st.Q, p.mesh_factor)
+        out.append(DeformResult(st.t, st.Q, cost.value_and_grad(st.Q)[0], err, worst,
+                                st.residual, st.rounds, st.iterations, st.history,
+                                st.refinements, st.converged, st.message, st.bc, st.limit,
+                                st.cost_change, st.shift))
+    return out
+
+
+def _cost(robot: PlanarArm, st: _State) -> SplineCost:
+    """The exact cost of a state's current nodes (its times, boundary condition and shift)."""
+    return SplineCost(st.t, robot.W, st.bc, st.shift)
+
+
+def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+            per_interval: np.ndarray, p: DeformParams) -> None:
+    """Add a node in the middle of the intervals that carry most of eq. (14) (at least a
+    quarter of the worst interval's share), on the task (the spline there, projected)."""
+    worst = np.flatnonzero(per_interval >= 0.25 * per_interval.max())
+    room = p.max_nodes - len(st.t)
+    if room <= 0:
+        st.node_limit = True
+        return
+    worst = worst[np.argsort(-per_interval[worst])][:room]
+    _split(robot, path, st, cost, np.sort(worst))
+
+
+def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+           intervals: np.ndarray) -> None:
+    """Insert a node in the middle of each of the given (sorted) intervals, on the task."""
+    tm = 0.5 * (st.t[intervals] + st.t[intervals + 1])
+    qm, _ = newton_project(robot, path.x(tm), cost.values(st.Q, tm))
+    st.branches = {i + int(np.sum(intervals < i)): b for i, b in st.branches.items()}
+    st.press = {(i + int(np.sum(intervals < i)), side): n for (i, side), n in st.press.items()}
+    st.t = np.insert(st.t, intervals + 1, tm)
+    st.Q = np.insert(st.Q, intervals + 1, qm, axis=0)
+    st.reset(path)
+    st.refinements += 1
+    st.history.append(_cost(robot, st).value_and_grad(st.Q)[0])
+
+
+def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
+              p: DeformParams) -> None:
+    """One round: the NLP solver (``p.solver``: projected Newton or L-BFGS-B) on the current
+    self-motions, then decide what comes next."""
+    cost = _cost(robot, st)
+    var = np.flatnonzero(st.movable)
+    periodic = st.bc == "periodic"
+
+    def fun(uv: np.ndarray) -> tuple[float, np.ndarray]:
+        u = np.zeros(len(frame.lo))
+        u[var] = uv
+        Qu, T = frame.eval(u)
+        if periodic:
+            Qu[-1] = Qu[0] + st.shift
+        G, dQ = cost.value_and_grad(Qu)
+        return G, np.einsum("ij,ij->i", dQ, T)[var]
+
+    def fgh(uv: np.ndarray):
+        """Value, gradient and exact Hessian in u:
+        ∂²G/∂u_a∂u_b = M_ab T_aᵀ W T_b + δ_ab (M Q W)_a · d²q_a/du_a²."""
+        u = np.zeros(len(frame.lo))
+        u[var] = uv
+        Qu, T, C = frame.eval(u, curvature=True)
+        if periodic:
+            Qu[-1], T[-1], C[-1] = Qu[0] + st.shift, 0.0, 0.0
+        G, dQ = cost.value_and_grad(Qu)
+        Mfull = cost.M_full
+        H = Mfull * (T @ robot.W @ T.T)
+        H[np.diag_indices_from(H)] += np.einsum("ij,ij->i", dQ, C)
+        g = np.einsum("ij,ij->i", dQ, T)
+        return G, g[var], H[np.ix_(var, var)]
+
+    if p.solver == "newton":
+        x_opt, nit, msg = projected_newton(fgh, np.zeros(len(var)), frame.lo[var],
+                                           frame.hi[var], gtol=p.gtol, max_iter=p.max_iter)
+        res = _Res(x_opt, nit, msg)
+    else:
+        res = minimize(fun, np.zeros(len(var)), jac=True, method="L-BFGS-B",
+                       bounds=list(zip(frame.lo[var], frame.hi[var], strict=True)),
+                       options={"maxiter": p.max_iter, "gtol": p.gtol, "ftol": 1e-16,
+                                "maxcor": 20})
+    st.iterations += int(res.nit)
+    st.rounds += 1
+    st.message = str(res.message)
+    u = np.zeros(len(st.t))
+    u[var] = res.x
+    Qn, _ = frame.eval(u)
+    if periodic:
+        Qn[-1] = Qn[0] + st.shift
+    st.Q, _ = newton_project(robot, st.x, Qn)
+    if periodic:
+        st.Q[-1] = st.Q[0] + st.shift  # exactly the image (projection rounds differently)
+    st.history.append(cost.value_and_grad(st.Q)[0])
+    st.last_gain = st.history[-2] - st.history[-1]  # this round's decrease (same nodes)
+    low = res.x <= frame.lo[var] + p.bound_margin
+    high = res.x >= frame.hi[var] - p.bound_margin
+    at_bound = low | high
+    regular = np.array([i not in st.branches for i in var])
+    if np.any(at_bound):
+        st.span = p.span
+    elif np.any(regular):
+        # nodes moved little: the next round's self-motions need not reach as far
+        # (quantised to span / 2^j so that few trace batches of equal reach remain)
+        moved = float(np.abs(res.x[regular]).max())
+        level = np.clip(np.floor(np.log2(p.span / max(4 * moved, 1e-300))), 0, 3)
+        st.span = float(p.span / 2**level)
+    for j, i in enumerate(var):
+        if i in st.branches:
+            for side, hit in ((-1, low[j]), (1, high[j])):
+                st.press[(i, side)] = st.press.get((i, side), 0) + 1 if hit else 0
+    g = fun(res.x)[1]
+    st.residual = float(np.abs(g[~at_bound]).max()) if np.any(~at_bound) else 0.0
+    # First the discretisation: a spline that strays from the task lets the optimiser cut
+    # corners (and, across a hole of the solution surface, even change class), so nodes are
+    # added wherever eq. (14) is exceeded before anything else.
+    err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
+    if err > p.task_tol and st.rounds < p.max_rounds and not st.node_limit:
+        _refine(robot, path, st, cost, per, p)
+        if not st.node_limit:
+            return
+    stalled = st.last_gain <= p.stall_tol * abs(st.history[-1])
+    if np.any(at_bound) and st.rounds < p.max_rounds and not stalled:
+        return  # rebuild the self-motions around the new nodes and go on
+    if np.any(at_bound) and stalled:
+        # The optimum of this class lies on its boundary (typically a node pressing towards a
+        # bifurcation point, which it may approach but never reach): the cost has stopped
+        # moving, so this is the class's infimum to within stall_tol.
+        st.limit = True
+    st.converged = (not np.any(at_bound) or st.limit) and err <= p.task_tol
+    if st.node_limit and err > p.task_tol:
+        st.message = f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e}"
+    # Discretisation (cost_tol > 0).  Graded refinement first: every interval's share of the
+    # cost change that doubling would cause is estimated (doubling_estimate) and the largest
+    # shares are halved until the estimated total is below estimate_tol × cost_tol.  Then the
+    # check: all nodes doubled, optimised again, accepted when G moves by less than cost_tol
+    # (relative); otherwise graded again from the doubled nodes, at most max_doublings
+    # checks.  The last check's (finer) result is returned.
+    G = st.history[-1]
+    if st.g_before_doubling is not None:  # this round optimised a doubled node set
+        st.cost_change = abs(G - st.g_before_doubling) / max(abs(G), 1e-300)
+        st.g_before_doubling = None
+    passed = bool(st.cost_change <= p.cost_tol)  # False while unchecked (NaN)
+    if st.converged and p.cost_tol > 0 and st.rounds < p.max_rounds and not passed:
+        est = doubling_estimate(robot, path, st.t, st.Q, st.bc, st.shift)
+        room = max(0, (p.max_nodes + 1) // 2 - len(st.t))  # the check must still fit
+        marked = _mark(est, p.estimate_tol * p.cost_tol * abs(G))[:room]
+        if marked.size:
+            _split(robot, path, st, cost, np.sort(marked))
+            return
+        if st.doublings < p.max_doublings and 2 * len(st.t) - 1 <= p.max_nodes:
+            st.g_before_doubling = G
+            st.doublings += 1
+            _split(robot, path, st, cost, np.arange(len(st.t) - 1))
+            return
+    st.done = True
+
+
+def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free",
+                   shift: np.ndarray | None = None) -> np.ndarray:
+    """Each interval's share of G for the spline through the nodes (exact, 3-point Gauss)."""
+    v = node_spline(t, Q, bc, shift).derivative()
+    mid, half = 0.5 * (t[1:] + t[:-1]), 0.5 * np.diff(t)
+    d = v((mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()).reshape(len(mid), 3, -1)
+    return 0.5 * np.einsum("kgi,ij,kgj,g->k", d, W, d, _GL_W) * half
+
+
+def doubling_estimate(robot: PlanarArm, path: TaskPath, t: np.ndarray, Q: np.ndarray,
+                      bc: str = "free", shift: np.ndarray | None = None) -> np.ndarray:
+    """A posteriori error of G per interval: how much its share of G changes when a node is
+    added in its middle (the spline there projected onto the task, the other nodes fixed).
+    The sum estimates the cost change of doubling all nodes; near-singular stretches, where
+    the spline gains most by leaving the task between nodes, stand out."""
+    tm = 0.5 * (t[1:] + t[:-1])
+    qm, _ = newton_project(robot, path.x(tm), node_spline(t, Q, bc, shift)(tm))
+    t2 = np.empty(2 * len(t) - 1)
+    t2[0::2], t2[1::2] = t, tm
+    Q2 = np.empty((len(t2), Q.shape[1]))
+    Q2[0::2], Q2[1::2] = Q, qm
+    fine = interval_costs(t2, Q2, robot.W, bc, shift)
+    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc, shift)
+
+
+def _mark(est: np.ndarray, budget: float) -> np.ndarray:
+    """Intervals to halve, largest |estimate| first: the fewest whose removal leaves at most
+    half the budget (none when the whole estimate is within it)."""
+    a = np.abs(est)
+    if a.sum() <= budget:
+        return np.zeros(0, dtype=int)
+    order = np.argsort(-a, kind="stable")
+    rest = a.sum() - np.cumsum(a[order])
+    n = int(np.argmax(rest <= 0.5 * budget)) + 1 if np.any(rest <= 0.5 * budget) else len(a)
+    return order[:n]
+
+
+def initial_nodes(t_path: np.ndarray, q_path: np.ndarray, qdot_path: np.ndarray,
+                  W: np.ndarray, t0: float, t1: float, *, density: float, min_nodes: int,
+                  max_step: float, max_nodes: int = 600) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (12): node times on [t0, t1] and the initial path's configurations there.
+
+    Nodes are equidistributed in the monitor s(t) = ∫ sqrt(1 + (‖q̇‖_W / v)²) dt, with v the
+    path's mean speed: evenly spaced in time where the path moves steadily, denser where it
+    moves fast (near bifurcation points initial paths can turn very quickly).  Their number
+    is the largest of ``min_nodes``, density × duration and W-arc length / ``max_step``.
+    """
+    from pipeline.kinematics.jointpath import hermite
+
+    sp = hermite(t_path, q_path, qdot_path)
+    tt = np.linspace(t0, t1, 2001)
+    speed = np.sqrt(np.einsum("ni,ij,nj->n", sp.derivative()(tt), W, sp.derivative()(tt)))
+    dt = np.diff(tt)
+    arc = float(np.sum(0.5 * (speed[1:] + speed[:-1]) * dt))
+    v = max(arc / (t1 - t0), 1e-12)
+    mon = np.sqrt(1.0 + (speed / v) ** 2)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (mon[1:] + mon[:-1]) * dt)])
+    k = max(min_nodes, int(np.ceil(density * (t1 - t0))) + 1, int(np.ceil(arc / max_step)) + 1)
+    k = min(k, max_nodes)
+    ts = np.interp(np.linspace(0.0, s[-1], k), s, tt)
+    ts[0], ts[-1] = t0, t1
+    return ts, sp(ts)

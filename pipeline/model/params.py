@@ -1,0 +1,404 @@
+"""Per-stage parameters with documented defaults (the ``params:`` section of a task file).
+
+Each stage has a frozen dataclass, the one source of truth for its parameters: the defaults,
+the rules a value must satisfy (checked whenever an instance is built, so a task file, a
+``dataclasses.replace`` made by a CLI option and a direct call are all validated alike), and
+the meaning — the attribute docstrings, whose first paragraph is the README's parameter table
+(:func:`markdown_table`; ``python -m benchmarks.params_table`` rewrites the README from it).
+Unknown stages or keys are input errors, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import re
+import textwrap
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+from pipeline.model.errors import InputError
+
+Rule = Callable[[Any], str | None]  # a value -> what is wrong with it (None: fine)
+
+
+def positive(v: Any) -> str | None:
+    return None if v > 0 else "must be positive"
+
+
+def non_negative(v: Any) -> str | None:
+    return None if v >= 0 else "must be zero or positive"
+
+
+def at_least(n: int) -> Rule:
+    def rule(v: Any) -> str | None:
+        return None if v >= n else f"must be at least {n}"
+    return rule
+
+
+def fraction(v: Any) -> str | None:
+    return None if 0 < v < 1 else "must lie strictly between 0 and 1"
+
+
+def one_of(*choices: str) -> Rule:
+    def rule(v: Any) -> str | None:
+        return None if v in choices else f"must be {', '.join(choices[:-1])} or {choices[-1]}"
+    return rule
+
+
+def param(default: Any, *rules: Rule) -> Any:
+    """A parameter field: its default and the rules a value must satisfy."""
+    return field(default=default, metadata={"rules": rules})
+
+
+def _typed(where: str, default: Any, value: Any) -> Any:
+    """``value`` checked against the type of ``default`` (ints are accepted for floats)."""
+    kind = type(default)
+    if kind is bool:
+        ok = isinstance(value, bool)
+    elif kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif kind is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    else:
+        ok = isinstance(value, kind)
+    if not ok:
+        raise InputError(where, f"must be {kind.__name__}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class StageParams:
+    """Base of the per-stage parameter records: types and rules checked on construction."""
+
+    STAGE: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            where = f"params.{self.STAGE}.{f.name}"
+            value = _typed(where, f.default, getattr(self, f.name))
+            object.__setattr__(self, f.name, value)
+            for rule in f.metadata.get("rules", ()):
+                problem = rule(value)
+                if problem:
+                    raise InputError(where, f"{problem}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RoadmapParams(StageParams):
+    """Step 1: structure, self-motion paths and connection paths."""
+
+    STAGE: ClassVar[str] = "roadmap"
+
+    step: float = param(0.005, positive)
+    """Arc-length step Δψ_d of the self-motion tracer (eq. 7), W-norm."""
+    newton_tol: float = param(1e-12, positive)
+    """Task error of every traced sample after Newton–Raphson."""
+    singular_step: float = param(2e-3, positive)
+    """First step off a singular configuration (along a feasible direction, Section 4.4)."""
+    connection_samples: int = param(401, positive)
+    """Samples over t of each connection path."""
+    endpoint_tol: float = param(1e-9, positive)
+    """An endpoint this close to a coregular radius lies on it."""
+    tangency_tol: float = param(1e-6, positive)
+    """A radius extremum this close to a coregular radius is a tangency (error)."""
+
+
+@dataclass(frozen=True)
+class PlanParams(StageParams):
+    """Step 2: the bi-directional planner and the configuration roadmap."""
+
+    STAGE: ClassVar[str] = "plan"
+
+    samples_per_node: int = param(3, at_least(3))
+    """Configurations sampled along every bb-node self-motion (≥ 3)."""
+    bound_margin: float = param(0.01, positive)
+    """Fraction of a branch's length between its ends and the outer samples."""
+    steps: int = param(200, positive)
+    """RK4 steps per half of a direct bi-directional plan (×2 when the ends are far apart)."""
+    meet_tol: float = param(1e-3, positive)
+    """Largest raw meeting gap (W-norm); halves that cannot meet end O(1) apart.
+
+    Met halves end O(h³) apart and are joined exactly."""
+    velocity_tol: float = param(1e-3, positive)
+    """Largest velocity mismatch at the meeting point, relative to the speed."""
+    singular_threshold: float = param(1e-5, positive)
+    """σ_min(J W^-1/2) below which a path is reported singular."""
+    guides: int = param(12, positive)
+    """Guide times per C sub-task for steering paths into a class.
+
+    Section 5.3's intermediate points, made systematic."""
+    guide_steps: int = param(50, positive)
+    """RK4 steps per half of a piece between guides (up to ×8 for long pieces)."""
+    guide_step: float = param(0.02, positive)
+    """Arc-length step of the self-motion loops traced at guide times."""
+    batch: int = param(96, positive)
+    """Attempts planned together (one executor work item)."""
+    task_tol: float = param(1e-9, positive)
+    """Task error allowed anywhere along a path; samples are added where needed.
+
+    Measured on the path's Hermite interpolant."""
+
+
+@dataclass(frozen=True)
+class DeformSettings(StageParams):
+    """The settings of one deformation a task file may set (``params.deform``).
+
+    Shared by the stage's record (:class:`DeformStageParams`) and the algorithm's
+    (:class:`pipeline.deform.spline.DeformParams`, which adds internal settings), so each default
+    is written once."""
+
+    STAGE: ClassVar[str] = "deform"
+
+    span: float = param(2.0, positive)
+    """Largest excursion of a node along its self-motion per round (W-norm)."""
+    trace_step: float = param(0.04, positive)
+    """Arc-length step of the node self-motions."""
+    task_tol: float = param(1e-9, positive)
+    """Eq. (14) tolerance ∫ ‖x − f(q)‖² dt; nodes are added until it holds."""
+    mesh_factor: int = param(20, at_least(20))
+    """Eq. (14) mesh density relative to the nodes (≥ 20)."""
+    max_rounds: int = param(30, positive)
+    """Rebuilds (a node at its bound) plus refinements (eq. 14 exceeded) per deformation."""
+    gtol: float = param(1e-9, positive)
+    """Projected-gradient tolerance of the NLP solver."""
+    solver: str = param("newton", one_of("newton", "lbfgsb"))
+    """`newton` (projected Newton, exact Hessian) or `lbfgsb` (scipy)."""
+    branch_margin: float = param(1e-3, positive)
+    """Closest approach to a bifurcation point (fraction of the branch)."""
+    cost_tol: float = param(1e-6, non_negative)
+    """Each distinct optimum is refined on graded nodes, then re-optimised with them doubled:
+    its cost must move less than this (relative; 0: no such check).
+
+    The graded refinement halves the intervals where an a-posteriori estimate says the cost
+    is not resolved; the doubling check shows the result is insensitive to the
+    discretisation."""
+
+
+@dataclass(frozen=True)
+class DeformStageParams(DeformSettings):
+    """Step 3: path deformation on self-motion parameters (Section 6)."""
+
+    nodes_per_unit_time: float = param(60.0, positive)
+    """Initial node density of eq. (12)."""
+    min_nodes: int = param(12, positive)
+    """Fewest nodes of a segment."""
+    max_node_step: float = param(0.2, positive)
+    """Largest W-arc length of the initial path between initial nodes."""
+    same_cost: float = param(1e-6, positive)
+    """Two optima of a class are one when their costs agree this well (relative) …"""
+    same_path: float = param(1e-3, positive)
+    """… and their joint paths stay this close (rad, max over the sub-task)."""
+    batch: int = param(64, positive)
+    """Deformations per vectorised batch (one executor work item)."""
+
+
+@dataclass(frozen=True)
+class RefineParams(StageParams):
+    """Step 4: joining the segments of every other sub-task into complete paths."""
+
+    STAGE: ClassVar[str] = "refine"
+
+    parity: str = param("auto", one_of("auto", "even", "odd"))
+    """Which sub-tasks keep their segments: `even`, `odd`, or `auto` (fewer joins)."""
+    direct: bool = True
+    """Also try the paper's direct plan between two segments besides the guided ones.
+
+    Whichever is cheaper is kept."""
+    velocity_tol: float = param(0.1, positive)
+    """Velocity gap at a joint (relative) above which it is reported.
+
+    Segments whose free end presses on a bifurcation point's margin are not exactly
+    transversal, so their end velocity differs from the planner's q̇_N = 0."""
+
+
+@dataclass(frozen=True)
+class OptimizeParams(StageParams):
+    """Step 5: bounds, ordered search and complete-path deformation."""
+
+    STAGE: ClassVar[str] = "optimize"
+
+    batch: int = param(16, positive)
+    """Largest search round (rounds grow 1, 2, 4, … up to this); UB is updated between
+    rounds.
+
+    Fixed (not tied to the number of workers) so results never depend on them."""
+    item_size: int = param(4, positive)
+    """Deformations per executor work item."""
+    block_levels: int = param(3, non_negative)
+    """Block bounds over 2, 4, 8 sub-tasks (up to 2^levels; 0: the paper's sub-task bounds
+    only).
+
+    Each block is computed only where it can still matter."""
+    block_starts: int = param(2, positive)
+    """Initial paths per block class, the bound being the least optimum found (1: one
+    start); further starts only where the first start's optimum raised the bound and may
+    thereby have pruned a route within UB.
+
+    The refined network's first, then chains of Step 3's other optima or other neighbour
+    classes (``optimize.block_alternatives``)."""
+    ranking: int = param(20, positive)
+    """Complete optima listed."""
+    polish: int = param(3, positive)
+    """The best this-many optima are re-deformed with doubled nodes.
+
+    The search uses the undoubled optimum, whose cost is already a valid upper bound: it is
+    a real path."""
+    count_limit: int = param(2_000_000, positive)
+    """Most classes enumerated when counting promising ones."""
+    nodes_per_unit_time: float = param(60.0, positive)
+    """Eq. (12) node density of complete and block paths."""
+    min_nodes: int = param(8, positive)
+    """Fewest nodes per sub-task of complete and block paths."""
+    max_node_step: float = param(0.2, positive)
+    """Largest W-arc length between two initial nodes of complete and block paths."""
+    samples: int = param(2001, positive)
+    """Dense samples of the best path in `optimal.h5`."""
+
+
+@dataclass(frozen=True)
+class CertifyParams(StageParams):
+    """``bb certify``: the certified lower bound (cells × time grid dynamic programming)."""
+
+    STAGE: ClassVar[str] = "certify"
+
+    gap: float = param(0.005, fraction)
+    """Stop once (best − bound)/best is at most this (`--gap`)."""
+    time_budget_s: float = param(60.0, positive)
+    """No level starts that is predicted to end later (`--time-budget`); one budget for the
+    whole of `bb certify`, repair rounds included."""
+    max_levels: int = param(14, positive)
+    """Refinement levels at most (`--max-levels`; a given number of levels gives the same
+    result on any machine, a time budget may not)."""
+    repair_rounds: int = param(4, non_negative)
+    """While the gap is above `gap`: deform the certificate's cheapest cell path and certify
+    again if it found a cheaper path, at most this many times (0: never)."""
+    stall_gap: float = param(0.02, positive)
+    """With repair rounds left, a certificate stops early ("stalled") when its gap is above
+    this and its last space level closed less than `stall_gain` of the gap: repair comes
+    first.
+
+    The bound is then converging below the best cost, so a cheaper path is likely."""
+    stall_gain: float = param(0.25, positive)
+    """See `stall_gap`."""
+    steps: int = param(32, positive)
+    """Time steps of the first level (uniform in t)."""
+    max_steps: int = param(4096, positive)
+    """Most time steps; beyond, only cells are refined."""
+    width: float = param(0.2, positive)
+    """Widest first-level cell in its parameter [rad]."""
+    eps_initial: float = param(2e-3, positive)
+    """Capsule thickness ε (W-norm) of first-level cells; /4 per space level, /2 per time
+    level."""
+    s_box: float = param(0.05, positive)
+    """Where μ(x) < s_box (the task point near a coregular value) the cover adds boxes
+    |sin q2|, |sin q3| ≤ s_box around the singular configurations.
+
+    Instead of parametrising ever closer to the folds."""
+    time_factor: float = param(2.0, positive)
+    """Refine the time grid once the gap is below this many times the best path's chord
+    deficit on it; split cells otherwise."""
+    space_gain: float = param(0.25, positive)
+    """Without a best path: keep splitting while a level closes this much of the gap."""
+    growth: float = param(2.5, positive)
+    """Predicted cost of the next level relative to the last, for the budget."""
+    groups: int = param(16, positive)
+    """Periodic boundary: start-cell groups per level, one dynamic program each.
+
+    More groups: a tighter bound for proportionally more time."""
+
+
+STAGE_PARAMS: dict[str, type[StageParams]] = {
+    "roadmap": RoadmapParams, "plan": PlanParams, "deform": DeformStageParams,
+    "refine": RefineParams, "optimize": OptimizeParams, "certify": CertifyParams}
+
+
+@dataclass(frozen=True)
+class TaskParams:
+    """Every stage's parameters of a task (``task.params.deform.task_tol``)."""
+
+    roadmap: RoadmapParams = field(default_factory=RoadmapParams)
+    plan: PlanParams = field(default_factory=PlanParams)
+    deform: DeformStageParams = field(default_factory=DeformStageParams)
+    refine: RefineParams = field(default_factory=RefineParams)
+    optimize: OptimizeParams = field(default_factory=OptimizeParams)
+    certify: CertifyParams = field(default_factory=CertifyParams)
+
+    def of(self, stage: str) -> StageParams:
+        """The parameters of ``stage`` (one of :data:`STAGE_PARAMS`)."""
+        return getattr(self, stage)
+
+
+def _coerce(stage: str, cls: type[StageParams], values: Any) -> StageParams:
+    if values is None:
+        return cls()
+    if not isinstance(values, dict):
+        raise InputError(f"params.{stage}", f"must be a mapping of parameter names, got {values!r}")
+    known = {f.name for f in fields(cls)}
+    for key in values:
+        if key not in known:
+            raise InputError(f"params.{stage}.{key}",
+                             f"unknown parameter; known ones are: {', '.join(sorted(known))}")
+    return cls(**values)
+
+
+def parse_params(raw: Any) -> TaskParams:
+    """Parse the ``params:`` mapping into one record per stage."""
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise InputError("params", f"must be a mapping of stage names, got {raw!r}")
+    for stage in raw:
+        if stage not in STAGE_PARAMS:
+            raise InputError(
+                f"params.{stage}", f"unknown stage; known ones are: {', '.join(STAGE_PARAMS)}"
+            )
+    return TaskParams(**{stage: _coerce(stage, cls, raw.get(stage))
+                         for stage, cls in STAGE_PARAMS.items()})
+
+
+def params_dict(p: Any) -> dict[str, Any]:
+    """A stage's parameters as a plain dict (for hashing and for the artifact)."""
+    return dataclasses.asdict(p)
+
+
+# -- documentation ---------------------------------------------------------------------------
+
+
+def attribute_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass and its bases (field name -> docstring)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or not dataclasses.is_dataclass(klass):
+            continue
+        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        for node, nxt in zip(body, body[1:], strict=False):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[node.target.id] = inspect.cleandoc(nxt.value.value)
+    return docs
+
+
+def _default_text(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f"`{v}`"
+    return re.sub(r"e([+-])0+(?=\d)", r"e\1", repr(v)).replace("e+", "e")  # 1e-09 -> 1e-9
+
+
+def markdown_table(cls: type[StageParams]) -> str:
+    """The README table of a stage's parameters: name, default, and the first paragraph of
+    each attribute docstring (the rest is detail for the code's reader)."""
+    docs = attribute_docs(cls)
+    rows = ["| name | default | meaning |", "|---|---|---|"]
+    for f in fields(cls):
+        if f.name not in docs:
+            raise ValueError(f"{cls.__name__}.{f.name} has no attribute docstring")
+        meaning = " ".join(docs[f.name].split("\n\n")[0].split()).replace("|", r"\|")
+        rows.append(f"| `{f.name}` | {_default_text(f.default)} | {meaning} |")
+    return "\n".join(rows)

@@ -1,0 +1,308 @@
+"""Task model: the end-effector path x(t) and the task file that defines it.
+
+A task file (YAML) names the robot, the waypoints of a cubic-spline task path over normalised
+time t ∈ [0, 1], the boundary conditions and per-stage parameters.  Only ``name``,
+``robot`` and ``path.waypoints`` are required.  Parsing reports the first problem as an
+:class:`~pipeline.model.errors.InputError` naming the field.  Geometric checks that need the robot's
+structure (reachability, tangency to coregular circles) live in :mod:`pipeline.roadmap.structure`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from scipy.interpolate import CubicSpline
+
+from pipeline.model.errors import InputError
+from pipeline.model.params import TaskParams, params_dict, parse_params
+from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, parse_number, transmission_weights
+
+SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
+TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
+PATH_KEYS = {"waypoints", "times", "spline"}
+ROBOT_KEYS = {"links", "weights", "name"}
+
+
+class TaskPath:
+    """Cubic-spline task path x(t) through waypoints, t ∈ [0, 1].
+
+    Parameters
+    ----------
+    waypoints : array_like of shape (N, 2)
+        Points the end effector passes, N ≥ 2.
+    times : array_like of shape (N,), optional
+        Strictly increasing, from 0 to 1; default uniform.
+    spline : str
+        End condition, one of scipy's ``CubicSpline`` ``bc_type`` names.
+    """
+
+    def __init__(self, waypoints: np.ndarray, times: np.ndarray | None = None,
+                 spline: str = "not-a-knot") -> None:
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        n = len(self.waypoints)
+        self.times = np.linspace(0.0, 1.0, n) if times is None else np.asarray(times, float)
+        self.spline_kind = spline
+        self._spline = CubicSpline(self.times, self.waypoints, bc_type=spline, axis=0)
+        self._d1 = self._spline.derivative(1)
+        self._d2 = self._spline.derivative(2)
+
+    def x(self, t: np.ndarray | float) -> np.ndarray:
+        """Task point(s) x(t), shape ``(..., 2)``."""
+        return self._spline(t)
+
+    def xdot(self, t: np.ndarray | float) -> np.ndarray:
+        """Task velocity ẋ(t)."""
+        return self._d1(t)
+
+    def xddot(self, t: np.ndarray | float) -> np.ndarray:
+        """Task acceleration ẍ(t)."""
+        return self._d2(t)
+
+    def radius(self, t: np.ndarray | float) -> np.ndarray:
+        """Distance |x(t)| of the end effector from the base."""
+        return np.linalg.norm(self._spline(t), axis=-1)
+
+    @property
+    def breaks(self) -> np.ndarray:
+        """Spline knots (the waypoint times)."""
+        return self._spline.x
+
+    def radius_squared_pieces(self) -> list[np.poly1d]:
+        """|x(t)|² on each spline interval as a polynomial in (t − t_i): degree ≤ 6."""
+        c = self._spline.c  # (4, pieces, 2), highest power first
+        polys = []
+        for i in range(c.shape[1]):
+            px = np.poly1d(c[:, i, 0])
+            py = np.poly1d(c[:, i, 1])
+            polys.append(px * px + py * py)
+        return polys
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Boundary conditions: ``free`` (default), ``fixed`` (given configurations), ``periodic``."""
+
+    kind: str = "free"
+    start: tuple[float, ...] | None = None
+    end: tuple[float, ...] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """A resolved task: everything defaulted, validated for types and shapes."""
+
+    name: str
+    robot: PlanarArm
+    path: TaskPath
+    boundary: Boundary
+    params: TaskParams
+    description: str = ""
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def canonical(self) -> dict[str, Any]:
+        """The resolved task as plain data: what stage hashes and artifacts record."""
+        return {
+            "name": self.name,
+            "robot": {"name": self.robot.name, "links": self.robot.links.tolist(),
+                      "W": self.robot.W.tolist()},
+            "path": {"waypoints": self.path.waypoints.tolist(), "times": self.path.times.tolist(),
+                     "spline": self.path.spline_kind},
+            "boundary": {"kind": self.boundary.kind,
+                         "start": list(self.boundary.start) if self.boundary.start else None,
+                         "end": list(self.boundary.end) if self.boundary.end else None},
+        }
+
+    def stage_params(self, stage: str) -> dict[str, Any]:
+        """The parameters of ``stage`` as plain data (for hashing and for the artifact)."""
+        return params_dict(self.params.of(stage))
+
+    def hash(self) -> str:
+        """sha256 of the canonical task (without parameters; stages add theirs)."""
+        return sha256_of(self.canonical())
+
+
+def sha256_of(obj: Any) -> str:
+    """Stable hash of JSON-able data (sorted keys, floats by repr)."""
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=float)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# -- parsing ---------------------------------------------------------------------------------
+
+
+def _unknown(where: str, mapping: dict, allowed: set[str]) -> None:
+    for key in mapping:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise InputError(f"{prefix}{key}",
+                             f"unknown key; allowed keys are: {', '.join(sorted(allowed))}")
+
+
+def _number(field_name: str, value: Any) -> float:
+    try:
+        out = parse_number(value)
+    except ValueError as exc:
+        raise InputError(field_name, str(exc)) from None
+    if not np.isfinite(out):
+        raise InputError(field_name, f"must be finite, got {value!r}")
+    return out
+
+
+def _vector(field_name: str, value: Any, length: int | None = None) -> np.ndarray:
+    if not isinstance(value, list | tuple):
+        raise InputError(field_name, f"must be a list of numbers, got {value!r}")
+    if length is not None and len(value) != length:
+        raise InputError(field_name, f"must have {length} entries, got {len(value)}")
+    return np.array([_number(f"{field_name}[{i}]", v) for i, v in enumerate(value)])
+
+
+def _parse_robot(raw: Any) -> PlanarArm:
+    if isinstance(raw, str):
+        if raw not in BUILTIN_ROBOTS:
+            raise InputError("robot", f"unknown built-in robot {raw!r}; known: "
+                             f"{', '.join(BUILTIN_ROBOTS)} (or give links and weights)")
+        return BUILTIN_ROBOTS[raw]()
+    if not isinstance(raw, dict):
+        raise InputError("robot", "must be a built-in name like paper-3r or a mapping with links")
+    _unknown("robot", raw, ROBOT_KEYS)
+    if "links" not in raw:
+        raise InputError("robot.links", "missing; give the link lengths, e.g. [6/15, 5/15, 4/15]")
+    links = _vector("robot.links", raw["links"])
+    if len(links) != 3:
+        raise InputError("robot.links", f"bb plans for one degree of redundancy: give 3 link "
+                         f"lengths of a planar arm, got {len(links)}")
+    if np.any(links <= 0):
+        raise InputError("robot.links", "link lengths must be positive")
+    weights = raw.get("weights", "transmission")
+    if weights == "transmission":
+        W = transmission_weights(links)
+    elif isinstance(weights, list) and weights and all(isinstance(r, list) for r in weights):
+        W = np.array([_vector(f"robot.weights[{i}]", r, 3) for i, r in enumerate(weights)])
+    elif isinstance(weights, list):
+        W = np.diag(_vector("robot.weights", weights, 3))
+    else:
+        raise InputError("robot.weights", "must be 'transmission', a list (the diagonal) or a 3x3 "
+                         f"matrix, got {weights!r}")
+    name = raw.get("name", "custom-3r")
+    if not isinstance(name, str):
+        raise InputError("robot.name", f"must be a string, got {name!r}")
+    try:
+        return PlanarArm(links, W, name=name)
+    except ValueError as exc:
+        raise InputError("robot.weights", str(exc)) from None
+
+
+def _parse_path(raw: Any) -> TaskPath:
+    if not isinstance(raw, dict):
+        raise InputError("path", "must be a mapping with waypoints: [[x, y], ...]")
+    _unknown("path", raw, PATH_KEYS)
+    if "waypoints" not in raw:
+        raise InputError("path.waypoints", "missing; give a list of [x, y] points")
+    wps = raw["waypoints"]
+    if not isinstance(wps, list):
+        raise InputError("path.waypoints", f"must be a list of [x, y] points, got {wps!r}")
+    if len(wps) < 2:
+        raise InputError("path.waypoints", f"needs at least 2 points, got {len(wps)}")
+    pts = np.array([_vector(f"path.waypoints[{i}]", p, 2) for i, p in enumerate(wps)])
+    if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) == 0):
+        i = int(np.argmin(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        raise InputError(f"path.waypoints[{i + 1}]", "repeats the previous point")
+    times = None
+    if raw.get("times") is not None:
+        times = _vector("path.times", raw["times"], len(pts))
+        if abs(times[0]) > 0 or abs(times[-1] - 1) > 0:
+            raise InputError("path.times", "must start at 0 and end at 1 (normalised time)")
+        if np.any(np.diff(times) <= 0):
+            raise InputError("path.times", "must be strictly increasing")
+    spline = raw.get("spline", "not-a-knot")
+    if spline not in SPLINE_ENDS:
+        raise InputError("path.spline", f"must be one of {', '.join(SPLINE_ENDS)}, got {spline!r}")
+    if spline == "periodic" and np.linalg.norm(pts[0] - pts[-1]) > 0:
+        raise InputError("path.spline", "periodic needs the last waypoint equal to the first")
+    return TaskPath(pts, times, spline)
+
+
+def _parse_boundary(raw: Any) -> Boundary:
+    if raw is None or raw == "free":
+        return Boundary("free")
+    if raw == "periodic":
+        return Boundary("periodic")
+    if raw == "fixed":
+        raise InputError("boundary", "fixed needs the configurations: "
+                         "{type: fixed, start: [q1, q2, q3], end: [q1, q2, q3]}")
+    if not isinstance(raw, dict):
+        raise InputError("boundary", f"must be free, periodic or a mapping, got {raw!r}")
+    _unknown("boundary", raw, {"type", "start", "end"})
+    kind = raw.get("type")
+    if kind not in ("free", "fixed", "periodic"):
+        raise InputError("boundary.type", f"must be free, fixed or periodic, got {kind!r}")
+    if kind != "fixed":
+        if "start" in raw or "end" in raw:
+            raise InputError("boundary", "start/end configurations only go with type: fixed")
+        return Boundary(kind)
+    for key in ("start", "end"):
+        if key not in raw:
+            raise InputError(f"boundary.{key}", "missing; fixed needs [q1, q2, q3] in radians")
+    start = tuple(_vector("boundary.start", raw["start"], 3))
+    end = tuple(_vector("boundary.end", raw["end"], 3))
+    return Boundary("fixed", start, end)
+
+
+def parse_task(raw: Any, *, source: str = "task") -> Task:
+    """Validate a task mapping (as loaded from YAML) and fill in every default."""
+    if not isinstance(raw, dict):
+        raise InputError(source, "must be a YAML mapping with name, robot and path")
+    if "seed" in raw:
+        raise InputError("seed", "bb makes no random choice, so a seed changes nothing; "
+                         "delete the key")
+    _unknown("", raw, TOP_KEYS)
+    for key in ("name", "robot", "path"):
+        if key not in raw:
+            raise InputError(key, "missing (required: name, robot, path)")
+    name = raw["name"]
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
+        raise InputError("name", f"must be a word of letters, digits, '-', '_' or '.', "
+                         f"got {name!r}")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise InputError("description", "must be text")
+    robot = _parse_robot(raw["robot"])
+    path = _parse_path(raw["path"])
+    boundary = _parse_boundary(raw.get("boundary"))
+    if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
+        raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
+    if boundary.kind == "periodic" and path.spline_kind != "periodic":
+        # a periodic joint path has q̇(1) = q̇(0), so J q̇ = ẋ needs ẋ(1) = ẋ(0): only a
+        # periodic spline guarantees that (any other one has a corner where the loop closes)
+        raise InputError("boundary", "periodic ends need a task path that closes smoothly: "
+                         "add `spline: periodic` under path")
+    if boundary.kind == "fixed":
+        for key, q in (("start", boundary.start), ("end", boundary.end)):
+            x = path.x(0.0 if key == "start" else 1.0)
+            err = float(np.linalg.norm(robot.fk(np.array(q)) - x))
+            if err > 1e-9:
+                raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
+                                 "task path's endpoint; it must satisfy f(q) = x")
+    params = parse_params(raw.get("params"))
+    return Task(name, robot, path, boundary, params, description, dict(raw))
+
+
+def load_task(path: str | Path) -> Task:
+    """Read and validate a task YAML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), "no such task file")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise InputError(str(path), f"is not valid YAML{where}") from None
+    return parse_task(raw, source=str(path))

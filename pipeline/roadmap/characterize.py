@@ -1,0 +1,259 @@
+"""Step 1 (Section 3.1): characterise the solution space of a task and build the bb-roadmap.
+
+1. Crossings, W-sheets and sub-tasks from the geometry (:mod:`pipeline.roadmap.structure`).
+2. Self-motion paths of every bb-node: the closed manifolds of regular task endpoints and the
+   two bifurcation branches at each coregular crossing (:mod:`pipeline.kinematics.selfmotion`).
+3. Connection paths of every sub-task between two coregular values
+(:mod:`pipeline.roadmap.homotopy`).
+4. The local names of each sub-task roadmap (S_a, T_a, A, B of Tables 1–2) are tied to the
+   physical branches by measurement: a probe path from the middle of start branch 0, resolved
+   instantaneously across the sub-task, shows which end branch is "direct" and which
+   connection path bounds which strip.
+5. Concatenate the sub-task roadmaps (:mod:`pipeline.roadmap.combinatorics`) and count routes.
+
+No I/O: the result is a :class:`SolutionSpace`; :mod:`pipeline.store.stages` stores it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import networkx as nx
+import numpy as np
+
+from pipeline.kinematics.planner import resolve
+from pipeline.kinematics.selfmotion import (
+    SelfMotionPath,
+    analytic_configurations,
+    nearest_on,
+    torus_distance,
+    trace_batch,
+    trace_branches,
+    trace_manifolds,
+)
+from pipeline.model.params import RoadmapParams
+from pipeline.model.robots import PlanarArm
+from pipeline.model.task import Task
+from pipeline.roadmap import combinatorics as roadmap
+from pipeline.roadmap import homotopy
+from pipeline.roadmap.structure import Subtask, TaskStructure, analyse, singular_configuration
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class SubtaskLabels:
+    """How a sub-task's local names map to physical objects.
+
+    ``a_solution`` is the connection-path solution (0/1) named A (B is the other);
+    ``end_perm`` maps local end names (a, b) to physical end-layer indices.
+    """
+
+    a_solution: int = 0
+    end_perm: tuple[int, int] = (0, 1)
+    probe_events: list[homotopy.CrossingEvent] = field(default_factory=list)
+
+
+@dataclass
+class SolutionSpace:
+    """Everything Step 1 knows about a task."""
+
+    structure: TaskStructure
+    nodes: dict[tuple[int, int], SelfMotionPath]  # (layer, physical index) -> self-motion path
+    layer_times: list[float]
+    connections: dict[int, list[homotopy.ConnectionPath]]  # sub-task index -> [sol 0, sol 1]
+    labels: dict[int, SubtaskLabels]
+    specs: list[roadmap.SubtaskSpec]
+    graph: nx.MultiDiGraph
+    homotopy_classes: int
+
+    def layer_nodes(self, layer: int) -> list[SelfMotionPath]:
+        out = []
+        i = 0
+        while (layer, i) in self.nodes:
+            out.append(self.nodes[(layer, i)])
+            i += 1
+        return out
+
+
+def regular_manifolds(robot: PlanarArm, x: np.ndarray, expected: int, *,
+                      step: float, tol: float) -> list[SelfMotionPath]:
+    """All self-motion manifolds at a regular task point, by tracing from analytic seeds.
+
+    Seeds cover the analytic parametrisation (φ3 grid, both elbows); each traced manifold claims
+    the seeds it passes, and an unclaimed seed starts the next one.
+    """
+    phi = np.linspace(-np.pi, np.pi, 73)[:-1]
+    seeds = analytic_configurations(robot.links, x, phi).reshape(-1, 3)
+    seeds = seeds[~np.isnan(seeds[:, 0])]
+    # Avoid seeds at the folds of the parametrisation (where the elbows meet).
+    seeds = seeds[np.abs(np.sin(seeds[:, 1])) > 1e-3]
+    found: list[SelfMotionPath] = []
+    unclaimed = np.ones(len(seeds), dtype=bool)
+    while np.any(unclaimed) and len(found) < 4:
+        seed = seeds[np.flatnonzero(unclaimed)[0]]
+        m = trace_manifolds(robot, x, seed[None], step=step, tol=tol)[0]
+        found.append(m)
+        for j in np.flatnonzero(unclaimed):
+            d = torus_distance(robot, m.q, seeds[j]).min()
+            if d < 2 * step:
+                unclaimed[j] = False
+    if len(found) != expected:
+        raise RuntimeError(f"traced {len(found)} self-motion manifolds at x={x.tolist()}, "
+                           f"but the W-sheet has {expected}")
+    return found
+
+
+def nearest_node(robot: PlanarArm, candidates: list[SelfMotionPath], q: np.ndarray) -> int:
+    """Index of the self-motion path (mod 2π) nearest to configuration q."""
+    d = [nearest_on(robot, c, q)[1] for c in candidates]
+    return int(np.argmin(d))
+
+
+def _branch_midpoint(b: SelfMotionPath) -> np.ndarray:
+    return b.at(0.5 * b.length)
+
+
+def characterize(task: Task, params: RoadmapParams, progress: Progress | None = None
+                 ) -> SolutionSpace:
+    """Run Step 1 on a task."""
+    say = progress or (lambda _msg: None)
+    robot, path = task.robot, task.path
+    st = analyse(path, robot.links, endpoint_tol=params.endpoint_tol,
+                 tangency_tol=params.tangency_tol)
+    subs = st.subtasks
+    K = len(subs)
+    layer_times = [subs[0].t0] + [s.t1 for s in subs]
+    say(f"{len([c for c in st.crossings if c.direction])} crossings, {K} sub-tasks: "
+        "tracing bb-node self-motions")
+
+    # -- bb-node self-motions: all bifurcation branches in one batch ---------------------------
+    nodes: dict[tuple[int, int], SelfMotionPath] = {}
+    coreg_layers, xs, q_s = [], [], []
+    for layer in range(K + 1):
+        t = layer_times[layer]
+        x = path.x(t)
+        crossing = subs[0].start if layer == 0 else subs[layer - 1].end
+        if crossing is None:
+            w = subs[0].w if layer == 0 else subs[-1].w
+            for i, p in enumerate(regular_manifolds(robot, x, w, step=params.step,
+                                                    tol=params.newton_tol)):
+                p.t = float(t)
+                nodes[(layer, i)] = p
+        else:
+            coreg_layers.append(layer)
+            xs.append(x)
+            q_s.append(singular_configuration(st.coregular[crossing.coregular],
+                                              float(np.arctan2(x[1], x[0]))))
+    if coreg_layers:
+        pairs = trace_branches(robot, np.array(xs), np.array(q_s), step=params.step,
+                               first_step=params.singular_step, tol=params.newton_tol)
+        for layer, pair in zip(coreg_layers, pairs, strict=True):
+            for i, p in enumerate(pair):
+                p.t = float(layer_times[layer])
+                nodes[(layer, i)] = p
+
+    # -- connection paths --------------------------------------------------------------------
+    say("connection paths")
+    connections = {
+        s.index: homotopy.connection_paths(robot, s.constraint, path.x, s.t0, s.t1,
+                                           params.connection_samples)
+        for s in subs if s.kind == "C"
+    }
+
+    # -- physical labelling by probe paths -----------------------------------------------------
+    say("labelling sub-task roadmaps")
+    _order_regular_endpoints(robot, task, subs, nodes, K)
+    labels = _label_subtasks(robot, task, subs, nodes, params)
+    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm) for s in subs]
+    periodic = task.boundary.kind == "periodic"
+    G = roadmap.build_bb_roadmap(specs, periodic=periodic)
+    n_classes = roadmap.count_routes(G, periodic=periodic)
+    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n_classes)
+
+
+PROBE_STEPS = 600
+
+
+def _probes(robot: PlanarArm, task: Task, q0: list[np.ndarray], t0: list[float],
+            t1: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Instantaneous resolutions (q̇_N = 0) of several probe paths in one batch."""
+    res = resolve(robot, task.path, np.array(q0), np.array(t0), np.array(t1),
+                  steps=PROBE_STEPS, singular_threshold=0.0)
+    return res.t, res.q
+
+
+def _order_regular_endpoints(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
+                             nodes: dict[tuple[int, int], SelfMotionPath], K: int) -> None:
+    """Number regular endpoint manifolds after the node they connect to (w = 2 only).
+
+    S2: start manifold k reaches branch k.  T2: branch k reaches end manifold k.  F2: start
+    manifold k reaches end manifold k.
+    """
+    for s in (subs[0], subs[-1]):
+        if s.w != 2 or s.kind == "C" or (s.kind == "F" and s is subs[-1] and K > 1):
+            continue
+        if s.kind in ("S", "F"):
+            starts = [nodes[(0, i)].q[0] for i in range(2)]
+        else:
+            starts = [_branch_midpoint(nodes[(s.index, i)]) for i in range(2)]
+        ends = [nodes[(s.index + 1, i)] for i in range(2)]
+        _, q = _probes(robot, task, starts, [s.t0] * 2, [s.t1] * 2)
+        reach = [nearest_node(robot, ends, q[i, -1]) for i in range(2)]
+        if sorted(reach) != [0, 1]:
+            raise RuntimeError(f"sub-task {s.index}: both probes reach the same bb-node")
+        if s.kind == "S":
+            first, second = nodes[(0, reach.index(0))], nodes[(0, reach.index(1))]
+            nodes[(0, 0)], nodes[(0, 1)] = first, second
+        else:
+            nodes[(K, 0)], nodes[(K, 1)] = ends[reach[0]], ends[reach[1]]
+
+
+def _label_subtasks(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
+                    nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams
+                    ) -> dict[int, SubtaskLabels]:
+    """Measure the A/B naming and the end permutation of every C sub-task.
+
+    A probe starts in the middle of start branch 0 (local S_a).  At mid-sub-task the
+    self-motion through the probe point is traced in the +n̂ direction: for C2 the connection
+    solution on that manifold is A (it lies on cylinder a); for C1 the first solution met
+    bounds the probe's strip on the + side, which is A when the probe has crossed an even
+    number of connection paths so far (it is still in strip a) and B otherwise.  The end
+    branch the probe reaches is T_a after an even number of crossings, T_b after an odd one.
+    """
+    labels = {s.index: SubtaskLabels() for s in subs}
+    cs = [s for s in subs if s.kind == "C"]
+    if not cs:
+        return labels
+    t, q = _probes(robot, task, [_branch_midpoint(nodes[(s.index, 0)]) for s in cs],
+                   [s.t0 for s in cs], [s.t1 for s in cs])
+    i_mid = PROBE_STEPS // 2
+    x_mid = task.path.x(t[:, i_mid])
+    q_mid = q[:, i_mid]
+    loops = trace_batch(robot, x_mid, q_mid, robot.null_vector(q_mid), step=params.step,
+                        close=True, tol=params.newton_tol)
+    for j, s in enumerate(cs):
+        events = homotopy.find_crossings(robot, s.constraint, t[j], q[j])
+        arrival = nearest_node(robot, [nodes[(s.index + 1, i)] for i in range(2)], q[j, -1])
+        loop = loops[j][1]
+        if s.w == 2:
+            sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[j][None], k)[0]
+                    for k in (0, 1)]
+            d = [torus_distance(robot, loop, sol).min() for sol in sols]
+            if min(d) > 2 * params.step or max(d) < 2 * params.step:
+                raise RuntimeError(f"sub-task {s.index}: connection paths do not separate the "
+                                   "two cylinders")
+            labels[s.index] = SubtaskLabels(int(np.argmin(d)), (arrival, 1 - arrival), events)
+            continue
+        parity_mid = sum(1 for e in events if e.t <= t[j, i_mid]) % 2
+        g = homotopy.constraint_value(robot, s.constraint, loop)
+        al = homotopy.constraint_alignment(robot, s.constraint, loop)
+        hits = np.flatnonzero((np.sign(g[:-1]) != np.sign(g[1:])) & (al[:-1] > 0) & (al[1:] > 0))
+        if hits.size == 0:
+            raise RuntimeError(f"sub-task {s.index}: self-motion misses both connection paths")
+        first = 0 if homotopy.triangle_orientation(robot, s.constraint, loop[hits[0]]) > 0 else 1
+        a_solution = first if parity_mid == 0 else 1 - first
+        t_a = arrival if len(events) % 2 == 0 else 1 - arrival
+        labels[s.index] = SubtaskLabels(a_solution, (t_a, 1 - t_a), events)
+    return labels

@@ -1,0 +1,365 @@
+"""Solution-space structure of a planar 3R arm on a task path (Sections 3.1, 4 and 7.1).
+
+With its end effector held at distance r from the base, a planar 3R arm is a four-bar linkage
+with sides (r, l1, l2, l3).  Everything structural follows from that:
+
+* Singular configurations have all links collinear; off the workspace boundary they sit at the
+  *coregular radii* |l1 ± l2 ± l3| (the paper arm: 1/5, 1/3, 7/15).
+* Between consecutive coregular radii lies a W-sheet.  Grashof's rule gives its number of
+  self-motion manifolds: two (the linkage's two circuits) when s + l < p + q for the shortest
+  s, longest l and other two sides p, q; one otherwise.  Equality s + l = p + q is exactly a
+  coregular radius, so the count alternates as the path crosses them.
+* A sub-task between two coregular crossings needs a *singularity connection path*: merge two
+  adjacent sides of the quadrilateral (base, joint 2, joint 3, end effector) into one straight
+  side, so the linkage becomes a rigid triangle with two mirror solutions.  The rule that works
+  for any link lengths: the two sides must have the same relative orientation (parallel or
+  folded) in the singular configurations of every coregular circle bounding the W-sheet (so
+  the path reaches the singularity at both ends of any sub-task in the sheet), and the triangle
+  must be non-degenerate for every radius inside the sheet.  For the paper arm this reproduces the
+  constraints of Section 7.2: q3 = π on (1/3, 7/15), q2 = π on (1/5, 1/3), and base, joint 2
+  and end effector collinear outside 7/15 and inside 1/5.
+
+Pure functions of numbers and arrays; no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from pipeline.model.errors import InputError
+from pipeline.model.task import TaskPath
+
+# Quadrilateral vertices, in order: base (0), joint 2 (1), joint 3 (2), end effector (3).
+# Side i runs from vertex i to vertex i+1 (side 3 closes back to the base):
+#   side 0 = link 1, side 1 = link 2, side 2 = link 3, side 3 = −x (end effector to base).
+VERTEX_NAMES = ("base", "joint 2", "joint 3", "end effector")
+# Merging vertex v makes its incoming side (v − 1) and outgoing side (v) collinear.
+VERTEX_SIDES = {0: (3, 0), 1: (0, 1), 2: (1, 2), 3: (2, 3)}
+
+
+@dataclass(frozen=True)
+class CoregularValue:
+    """A coregular radius and the link directions (±1 along x̂) of its singular configuration."""
+
+    radius: float
+    signs: tuple[int, int, int]
+
+    @property
+    def side_signs(self) -> tuple[int, int, int, int]:
+        """Directions of the four quadrilateral sides (links, then −x) along x̂."""
+        return (*self.signs, -1)
+
+    def describe(self) -> str:
+        terms = "".join(("+" if s > 0 else "−") + f"l{i + 1}" for i, s in enumerate(self.signs))
+        return f"|{terms.lstrip('+')}|"
+
+
+@dataclass(frozen=True)
+class Sheet:
+    """A W-sheet: radii strictly between two critical or coregular radii."""
+
+    index: int
+    r_lo: float
+    r_hi: float
+    manifolds: int
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Where the task path crosses (or starts/ends on) a coregular circle."""
+
+    t: float
+    coregular: int  # index into the coregular list
+    radius: float
+    direction: int  # +1 outwards, −1 inwards, 0 for an endpoint lying on the circle
+
+
+@dataclass(frozen=True)
+class ConnectionConstraint:
+    """Reduced mechanism of a connection path: sides around ``vertex`` kept collinear.
+
+    ``orientation`` is +1 when the two sides point the same way (e.g. q2 = 0) and −1 when folded
+    back (q2 = π).
+    """
+
+    vertex: int
+    orientation: int
+
+    def describe(self) -> str:
+        v = self.vertex
+        if v in (1, 2):
+            return f"q{v + 1} = {'0' if self.orientation > 0 else 'π'}"
+        other = "joint 2" if v == 0 else "joint 3"
+        middle = "base" if v == 0 else "end effector"
+        order = "between" if self.orientation > 0 else "beside"
+        return f"{other}, base and end effector collinear ({middle} {order})"
+
+
+@dataclass(frozen=True)
+class Subtask:
+    """A piece of the task between consecutive bb-node instants."""
+
+    index: int
+    t0: float
+    t1: float
+    kind: str  # 'S', 'C', 'T' or 'F'
+    sheet: int
+    w: int
+    start: Crossing | None  # coregular crossing at t0 (None for a regular task start)
+    end: Crossing | None
+    constraint: ConnectionConstraint | None  # for kind 'C' only
+
+    @property
+    def type_name(self) -> str:
+        return f"{self.kind}{self.w}"
+
+
+@dataclass(frozen=True)
+class TaskStructure:
+    """Step 1's geometric output: crossings, sheets and sub-tasks of one task path."""
+
+    coregular: tuple[CoregularValue, ...]
+    sheets: tuple[Sheet, ...]
+    crossings: tuple[Crossing, ...]  # interior crossings plus endpoints on coregular circles
+    subtasks: tuple[Subtask, ...]
+
+
+# -- arm geometry ----------------------------------------------------------------------------
+
+
+def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[CoregularValue, ...]:
+    """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius.
+
+    Raises :class:`~pipeline.model.errors.InputError` (``robot.links``) for non-generic links (two
+    coinciding radii or a singular origin), where the sheet structure degenerates.
+    """
+    links = np.asarray(links, dtype=float)
+    total = links.sum()
+    inner = max(0.0, 2 * links.max() - total)
+    found = []
+    for s2 in (1, -1):
+        for s3 in (1, -1):
+            if s2 == 1 and s3 == 1:
+                continue  # the fully stretched arm: outer boundary
+            value = links[0] + s2 * links[1] + s3 * links[2]
+            signs = np.sign(value) * np.array([1, s2, s3])
+            r = abs(value)
+            if r < tol:
+                raise InputError("robot.links", "links with l1 ± l2 ± l3 = 0 make the origin a "
+                                 "coregular point; perturb a link length")
+            if r <= inner + tol:
+                continue  # inner workspace boundary: a critical value, not coregular
+            found.append(CoregularValue(float(r), tuple(int(s) for s in signs)))
+    found.sort(key=lambda c: c.radius)
+    radii = [c.radius for c in found] + [float(total)]
+    if np.any(np.diff(radii) < tol):
+        raise InputError("robot.links", "two coregular radii coincide for these links; perturb a "
+                         "link length")
+    return tuple(found)
+
+
+def grashof_manifolds(r: float, links: np.ndarray) -> int:
+    """Number of self-motion manifolds at radius r: 2 for a Grashof four-bar, else 1."""
+    sides = np.sort(np.concatenate([[r], np.asarray(links, float)]))
+    return 2 if sides[0] + sides[3] < sides[1] + sides[2] else 1
+
+
+def sheets(links: np.ndarray) -> tuple[Sheet, ...]:
+    """The W-sheets of the workspace, from the inner to the outer boundary."""
+    links = np.asarray(links, dtype=float)
+    total = float(links.sum())
+    inner = max(0.0, 2 * float(links.max()) - total)
+    bounds = [inner] + [c.radius for c in coregular_values(links)] + [total]
+    return tuple(
+        Sheet(i, lo, hi, grashof_manifolds(0.5 * (lo + hi), links))
+        for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
+    )
+
+
+def sheet_of(radius: float, all_sheets: tuple[Sheet, ...]) -> Sheet:
+    for sh in all_sheets:
+        if sh.r_lo <= radius <= sh.r_hi:
+            return sh
+    raise ValueError(f"radius {radius} outside the workspace")
+
+
+def singular_configuration(c: CoregularValue, theta: float | np.ndarray) -> np.ndarray:
+    """Joint angles of the singular configuration at ``c`` with the end effector at angle θ."""
+    theta = np.asarray(theta, dtype=float)
+    phi = theta[..., None] + np.where(np.array(c.signs) > 0, 0.0, np.pi)
+    q = np.diff(phi, axis=-1, prepend=0.0)
+    return np.angle(np.exp(1j * q))
+
+
+def connection_constraint(
+    links: np.ndarray, sheet: Sheet, bounding: tuple[CoregularValue, ...]
+) -> ConnectionConstraint:
+    """The reduced mechanism whose two solutions are the connection paths of a W-sheet.
+
+    ``bounding`` are the coregular values on the sheet's boundary (one or two): the two sides
+    must keep one relative orientation in the singular configurations of all of them, so the
+    same constraint serves every sub-task of the sheet, whichever circles it starts and ends on.
+    Candidates are tried in the order base, joint 2, joint 3, end effector (the paper's choices
+    come out of this order); the first valid over the whole sheet wins.  Raises
+    :class:`~pipeline.model.errors.InputError` (``robot.links``) when none is: bb cannot label the
+    sheet's homotopy classes.
+    """
+    lengths = np.asarray(links, dtype=float)
+    for vertex in range(4):
+        a, b = VERTEX_SIDES[vertex]
+        orientations = {c.side_signs[a] * c.side_signs[b] for c in bounding}
+        if len(orientations) != 1:
+            continue
+        (orientation,) = orientations
+        if _triangle_valid(lengths, vertex, orientation, sheet):
+            return ConnectionConstraint(vertex, int(orientation))
+    raise InputError(
+        "robot.links", f"no reduced mechanism gives connection paths on the W-sheet "
+        f"{sheet.r_lo:.4g} < r < {sheet.r_hi:.4g} for links {lengths.tolist()}: bb cannot label "
+        "this sheet's homotopy classes; the path must stay out of it")
+
+
+def bounding_values(sheet: Sheet, coregular: tuple[CoregularValue, ...], *,
+                    tol: float = 1e-12) -> tuple[CoregularValue, ...]:
+    """The coregular values on the boundary of a W-sheet (one or two)."""
+    return tuple(c for c in coregular
+                 if abs(c.radius - sheet.r_lo) < tol or abs(c.radius - sheet.r_hi) < tol)
+
+
+def _triangle_sides(lengths: np.ndarray, vertex: int, orientation: int, r: np.ndarray):
+    """Side lengths of the rigid triangle left after merging the sides at ``vertex``."""
+    side = [lengths[0], lengths[1], lengths[2], r]
+    a, b = VERTEX_SIDES[vertex]
+    merged = np.abs(side[a] + orientation * side[b])
+    rest = [side[i] for i in range(4) if i not in (a, b)]
+    return merged, rest[0], rest[1]
+
+
+def _triangle_valid(lengths: np.ndarray, vertex: int, orientation: int, sheet: Sheet) -> bool:
+    r = np.linspace(sheet.r_lo, sheet.r_hi, 2001)[1:-1]
+    m, p, q = _triangle_sides(lengths, vertex, orientation, r)
+    p = np.broadcast_to(p, r.shape)
+    q = np.broadcast_to(q, r.shape)
+    return bool(np.all((m < p + q) & (p < m + q) & (q < m + p)))
+
+
+# -- the task path against the structure -------------------------------------------------------
+
+
+def _radius_extrema(path: TaskPath) -> tuple[np.ndarray, np.ndarray]:
+    """Times and radii of all local extrema of |x(t)| plus the endpoints, sorted in t.
+
+    |x(t)|² is a degree-6 polynomial on each spline interval, so its extrema are the real roots
+    of a degree-5 polynomial: exact brackets for every crossing.
+    """
+    times = [0.0, 1.0]
+    breaks = path.breaks
+    for i, poly in enumerate(path.radius_squared_pieces()):
+        h = breaks[i + 1] - breaks[i]
+        for root in poly.deriv().roots:
+            if abs(root.imag) < 1e-9 and -1e-12 <= root.real <= h + 1e-12:
+                times.append(float(np.clip(breaks[i] + root.real, 0.0, 1.0)))
+        times.append(float(breaks[i]))
+    t = np.unique(np.array(times))
+    return t, path.radius(t)
+
+
+def check_reachable(path: TaskPath, inner: float, outer: float, *, margin: float) -> None:
+    """Raise InputError when the path leaves the open workspace annulus (or touches it)."""
+    t, r = _radius_extrema(path)
+    i = int(np.argmax(r))
+    if r[i] >= outer - margin:
+        raise InputError("path.waypoints", f"the path leaves the reachable workspace at "
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≥ the arm's full reach {outer:.6g}")
+    i = int(np.argmin(r))
+    if inner > 0 and r[i] <= inner + margin:
+        raise InputError("path.waypoints", f"the path leaves the reachable workspace at "
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≤ the inner reach {inner:.6g}")
+    if r[i] < 1e-6:
+        raise InputError("path.waypoints", f"the path passes through the base at t={t[i]:.4f}; "
+                         "move it away from the origin")
+
+
+def find_crossings(
+    path: TaskPath, coregular: tuple[CoregularValue, ...], *, endpoint_tol: float,
+    tangency_tol: float,
+) -> tuple[Crossing, ...]:
+    """Every instant the path meets a coregular circle, by bracketing between radius extrema.
+
+    Endpoints lying on a circle (within ``endpoint_tol``) are returned with direction 0.
+    A tangential touch or a run along a circle raises InputError saying where.
+    """
+    t_ext, r_ext = _radius_extrema(path)
+    out: list[Crossing] = []
+    for k, c in enumerate(coregular):
+        d = c.radius
+        on_start = abs(path.radius(0.0) - d) <= endpoint_tol
+        on_end = abs(path.radius(1.0) - d) <= endpoint_tol
+        interior = (t_ext > 0) & (t_ext < 1)
+        near = interior & (np.abs(r_ext - d) <= tangency_tol)
+        if np.any(near):
+            i = int(np.flatnonzero(near)[0])
+            raise InputError("path.waypoints", f"the path touches the coregular circle r={d:.6g} "
+                             f"tangentially (or runs along it) near t={t_ext[i]:.4f} (radius "
+                             f"{r_ext[i]:.9g}); the structure is degenerate there: move the path "
+                             "across or away from the circle")
+        if on_start:
+            _check_leaves(path, d, 0.0, tangency_tol)
+            out.append(Crossing(0.0, k, d, 0))
+        if on_end:
+            _check_leaves(path, d, 1.0, tangency_tol)
+            out.append(Crossing(1.0, k, d, 0))
+        for a, b in zip(t_ext[:-1], t_ext[1:], strict=True):
+            lo = a + 1e-12 if (a == 0.0 and on_start) else a
+            hi = b - 1e-12 if (b == 1.0 and on_end) else b
+            fa, fb = path.radius(lo) - d, path.radius(hi) - d
+            if fa == 0.0 or fb == 0.0 or fa * fb > 0:
+                continue
+            t = brentq(lambda s, d=d: path.radius(s) - d, lo, hi, xtol=1e-15, rtol=1e-15,
+                       maxiter=200)
+            out.append(Crossing(float(t), k, d, 1 if fb > 0 else -1))
+    out.sort(key=lambda c: c.t)
+    for a, b in zip(out[:-1], out[1:], strict=True):
+        if b.t - a.t < 1e-9:
+            raise InputError("path.waypoints", f"two coregular crossings at t={a.t:.6f} coincide")
+    return tuple(out)
+
+
+def _check_leaves(path: TaskPath, d: float, t: float, tol: float) -> None:
+    """A task endpoint on a coregular circle must leave it transversally."""
+    x, v = path.x(t), path.xdot(t)
+    radial = float(np.dot(x, v) / np.linalg.norm(x))
+    if abs(radial) < tol * max(1.0, float(np.linalg.norm(v))):
+        raise InputError("path.waypoints", f"the path starts or ends on the coregular circle "
+                         f"r={d:.6g} at t={t:g} moving along it; it must leave it transversally")
+
+
+def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
+            tangency_tol: float = 1e-6) -> TaskStructure:
+    """Crossings, W-sheets and sub-tasks of a task path (Step 1, first sub-step)."""
+    links = np.asarray(links, dtype=float)
+    coreg = coregular_values(links)
+    all_sheets = sheets(links)
+    inner, outer = all_sheets[0].r_lo, all_sheets[-1].r_hi
+    check_reachable(path, inner, outer, margin=tangency_tol)
+    crossings = find_crossings(path, coreg, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
+    start_c = next((c for c in crossings if c.t == 0.0 and c.direction == 0), None)
+    end_c = next((c for c in crossings if c.t == 1.0 and c.direction == 0), None)
+    interior = [c for c in crossings if c.direction != 0]
+    bounds: list[tuple[float, Crossing | None]] = [(0.0, start_c)]
+    bounds += [(c.t, c) for c in interior]
+    bounds.append((1.0, end_c))
+    subtasks = []
+    for k, ((t0, c0), (t1, c1)) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        sheet = sheet_of(float(path.radius(0.5 * (t0 + t1))), all_sheets)
+        kind = {(False, True): "S", (True, True): "C", (True, False): "T", (False, False): "F"}[
+            (c0 is not None, c1 is not None)]
+        constraint = None
+        if kind == "C":
+            constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
+        subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
+                                constraint))
+    return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))

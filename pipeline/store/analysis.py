@@ -1,0 +1,419 @@
+"""Work on top of the five steps: the certified lower bound and the baselines (multi-start,
+grid DP) as computations for :mod:`pipeline.store.runner`, exporting a path, and the comparison
+table.  The algorithms are in :mod:`pipeline.certify.bound`, :mod:`pipeline.certify.repair` and
+:mod:`pipeline.baselines.multistart`; what is stored is declared in
+:mod:`pipeline.store.records`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.interpolate import PPoly
+
+from pipeline.baselines.multistart import MultiStartResult, grid_dp, multistart, periodic_dp_work
+from pipeline.certify.bound import Certificate, cheapest_path, chord_cost
+from pipeline.certify.repair import Repaired, certify_with_repair
+from pipeline.deform.segments import deform_params
+from pipeline.model.errors import InputError
+from pipeline.model.params import CertifyParams, params_dict
+from pipeline.model.task import Task
+from pipeline.roadmap.characterize import SolutionSpace
+from pipeline.store import artifacts
+from pipeline.store import records as R
+from pipeline.store.stages import best_path_record, class_labels, load_solution_space, sampled_path
+
+if TYPE_CHECKING:
+    from pipeline.store.runner import Computed, Context
+
+
+def repaired_best(run_dir: Path) -> R.BestPath | None:
+    """The best path found by certificate-guided repair (``certificate.h5``'s ``best/``),
+    when the certificate exists, belongs to the current ``optimal.h5`` and holds one."""
+    if not artifacts.stage_path(run_dir, "certify").is_file():
+        return None
+    info, rec = R.load(run_dir, "certify")
+    if info.upstream_hash != artifacts.open_info(artifacts.stage_path(run_dir, "optimize"),
+                                                 "optimize").input_hash:
+        return None
+    return rec.best
+
+
+def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
+                ) -> dict[str, Any]:
+    """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
+    ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools).
+
+    Rank 1 is the best path known: the certificate's repaired path when repair found one
+    cheaper than Step 5's, else Step 5's best; ranks 2… are Step 5's ranking."""
+    from pipeline.deform.spline import node_spline
+
+    _, rec = R.load(run_dir, "optimize")
+    ranking = rec.ranking
+    fixed = repaired_best(run_dir) if rank == 1 else None
+    if fixed is not None:
+        sp = PPoly(fixed.spline_c, fixed.spline_x)
+        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": fixed.cost,
+                "rank": 1, "class": [int(e) for e in fixed.class_], "labels": fixed.labels,
+                "task": task.name, "source": "repair"}
+    if not 1 <= rank <= len(ranking):
+        raise InputError("--rank", f"must be between 1 and {len(ranking)} (the "
+                         f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
+    cls = [int(e) for e in ranking.class_[rank - 1]]
+    paths = {**rec.deformed.deformed(), **rec.polished.deformed()}
+    key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
+    d = paths[key]
+    sp = node_spline(d.t, d.q, d.bc)
+    return {**sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
+            "cost": float(ranking.cost[rank - 1]), "rank": rank, "class": cls,
+            "labels": ranking.labels[rank - 1].split(" "), "task": task.name,
+            "source": "optimize"}
+
+
+def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
+    """Write a sampled path as csv (one row per sample), json or npz, atomically."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp")
+    n = path_data["q"].shape[1]
+    if fmt == "csv":
+        cols = (["t"] + [f"q{i + 1}" for i in range(n)] + [f"qdot{i + 1}" for i in range(n)]
+                + ["x", "y", "cost_rate"])
+        table = np.column_stack([path_data["t"], path_data["q"], path_data["qdot"],
+                                 path_data["x"], path_data["cost_rate"]])
+        header = (f"bb path of task {path_data['task']}, rank {path_data['rank']}, cost "
+                  f"{path_data['cost']!r}, class {' '.join(path_data['labels'])}; t normalised, "
+                  "q [rad], qdot [rad per unit t], x y [m]\n" + ",".join(cols))
+        np.savetxt(tmp, table, delimiter=",", header=header, comments="# ", fmt="%.17g")
+    elif fmt == "json":
+        tmp.write_text(json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                                   for k, v in path_data.items()}))
+    elif fmt == "npz":
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in path_data.items()})
+    else:
+        raise InputError("--format", f"must be csv, json or npz, got {fmt!r}")
+    tmp.replace(out)
+
+
+# -- multi-start --------------------------------------------------------------------------------
+
+
+def check_multistart(ctx: Context) -> None:
+    starts = ctx.options["starts"]
+    if starts < 1:
+        raise InputError("--starts", f"must be a positive number of starts, got {starts}")
+
+
+def multistart_params(ctx: Context) -> dict[str, Any]:
+    return {"starts": ctx.options["starts"], "deform": ctx.task.stage_params("deform"),
+            "optimize": ctx.task.stage_params("optimize")}
+
+
+def compute_multistart(ctx: Context) -> Computed:
+    """The multi-start method of Section 7.3 -> ``multistart-N.h5``.  Fixed ends: one start,
+    boundary.start."""
+    task = ctx.task
+    space = load_solution_space(task, ctx.run_dir)
+    with ctx.executor() as ex:
+        res = multistart(task, space, ctx.options["starts"],
+                         deform_params(task.params.deform), task.params.optimize,
+                         executor=ex, progress=ctx.progress)
+    return (multistart_record(space, res),
+            lambda el: multistart_summary(space, res, el, task.boundary.kind))
+
+
+def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float,
+                       boundary: str = "free") -> dict:
+    ok = [s for s in res.starts if s.result is not None]
+    before = [s.initial_cost for s in res.starts]
+    after = [o.cost for o in res.optima]
+    return {
+        "starts": len(res.starts),
+        "boundary": boundary,
+        "note": res.note,
+        "deformed": len(ok),
+        "failed": {status: sum(s.status == status for s in res.starts)
+                   for status in ("not-on-a-bb-node", "cannot-meet-boundary")},
+        "distinct_optima": len(res.optima),
+        "best_cost": res.best.cost if res.best else None,
+        "best_class": class_labels(space, res.best.route) if res.best else None,
+        "best_class_numbers": list(res.best.route) if res.best else None,
+        "cost_range_before": [float(np.nanmin(before)), float(np.nanmax(before))],
+        "cost_range_after": [min(after), max(after)] if after else None,
+        "left_initial_class": sum(1 for s in ok if tuple(s.result.measured) != s.initial_class),
+        "optima": [{"cost": o.cost, "class": list(o.route), "starts": len(o.starts)}
+                   for o in res.optima],
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def multistart_record(space: SolutionSpace, res: MultiStartResult) -> R.MultistartFile:
+    return R.MultistartFile(
+        starts=R.StartTable.of([
+            {"q0": s.q0, "initial_cost": s.initial_cost, "initial_class": s.initial_class,
+             "status": s.status, "cost": np.nan if s.result is None else s.result.cost}
+            for s in res.starts]),
+        optima=R.OptimumTable.of(
+            [{"starts": len(o.starts), "labels": " ".join(class_labels(space, o.route))}
+             for o in res.optima],
+            paths=R.DeformedTable.of_deformed([o.result for o in res.optima])))
+
+
+# -- grid dynamic programming ----------------------------------------------------------------
+
+PERIODIC_DP_WORK = 2e10  # (2N)³·T operations the periodic grid DP may take (≲ a minute)
+
+
+def check_dp(ctx: Context) -> None:
+    steps, phi = ctx.options["steps"], ctx.options["phi"]
+    for name, v in (("--steps", steps), ("--phi", phi)):
+        if v < 2:
+            raise InputError(name, f"must be at least 2, got {v}")
+    task = ctx.task
+    if task.robot.dof != 3 or len(task.robot.links) != 3:
+        raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
+    if task.boundary.kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
+        most = int((PERIODIC_DP_WORK / steps) ** (1 / 3) / 2)
+        raise InputError("--phi", f"the periodic DP runs one DP per start state, (2N)³·T = "
+                         f"{periodic_dp_work(steps, phi):.2g} operations here; with --steps "
+                         f"{steps} use --phi {most} or less (or fewer --steps)")
+
+
+def compute_dp(ctx: Context) -> Computed:
+    """The grid dynamic-programming reference -> ``dp-TxN.h5`` (needs only the task).
+
+    Fixed ends: the first and last layers are boundary.start and boundary.end.  Periodic: the
+    best closed grid path."""
+    task, steps, phi = ctx.task, ctx.options["steps"], ctx.options["phi"]
+    ctx.say(f"dynamic programming over {steps} steps × {2 * phi} states")
+    kind = task.boundary.kind
+    fixed = kind == "fixed"
+    res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
+                  start=np.array(task.boundary.start) if fixed else None,
+                  end=np.array(task.boundary.end) if fixed else None,
+                  periodic=kind == "periodic")
+    summary = lambda el: {"best_cost": res.cost, "boundary": res.boundary,  # noqa: E731
+                          "steps": steps, "phi_samples": phi, "states_per_step": res.states,
+                          "min_feasible_states": int(res.feasible.min()),
+                          "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+    return R.DPFile(R.GridPath(res.t, res.q)), summary
+
+
+# -- the certificate ---------------------------------------------------------------------------
+
+
+def check_certify(ctx: Context) -> None:
+    if len(ctx.task.robot.links) != 3:
+        raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
+    o = ctx.options
+    gap, time_budget, max_levels = (o.get(k) for k in ("gap", "time_budget", "max_levels"))
+    for name, v in (("--gap", gap), ("--time-budget", time_budget)):
+        if v is not None and not v > 0:
+            raise InputError(name, f"must be positive, got {v}")
+    if gap is not None and gap >= 1:
+        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+    if max_levels is not None and max_levels < 1:
+        raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
+
+
+def _certify_params(ctx: Context) -> CertifyParams:
+    o = ctx.options
+    overrides = {"gap": o.get("gap"), "time_budget_s": o.get("time_budget"),
+                 "max_levels": o.get("max_levels")}
+    return dataclasses.replace(ctx.task.params.certify,
+                               **{k: v for k, v in overrides.items() if v is not None})
+
+
+def certify_params(ctx: Context) -> dict[str, Any]:
+    """The certificate's parameters: the task's, with the command line's overrides."""
+    return params_dict(_certify_params(ctx))
+
+
+def best_path_function(run_dir: Path) -> tuple[float, PPoly | None]:
+    """The best path of ``optimal.h5`` as (cost, q(t)), its stored cubic spline; (inf, None)
+    when Step 5 found no complete path."""
+    best = R.load(run_dir, "optimize")[1].best
+    if best is None:
+        return np.inf, None
+    return best.cost, PPoly(best.spline_c, best.spline_x)
+
+
+def compute_certify(ctx: Context) -> Computed:
+    """A certified lower bound on every joint path's cost, with certificate-guided repair
+    while the gap is open -> ``certificate.h5`` (Step 5's best path is the first upper bound
+    and the pruning threshold)."""
+    task = ctx.task
+    upper, best_q = best_path_function(ctx.run_dir)
+    if not np.isfinite(upper):
+        raise InputError("optimize", "Step 5 found no complete path that meets the task and "
+                         "its boundary condition, so there is nothing to certify (bb optimize "
+                         "--json lists why under unbuildable_reasons)")
+    space = load_solution_space(task, ctx.run_dir)
+    rep = certify_with_repair(task, space, upper, best_q, _certify_params(ctx),
+                              deform_params(task.params.deform), progress=ctx.progress)
+    seed = cheapest_path(rep.certificate, task.robot, task.path)
+    record = certificate_record(rep, seed, task.robot.W)
+    if rep.best is not None:
+        record.best = best_path_record(task, space, rep.best, task.params.optimize.samples)
+
+    def summarise(elapsed: float) -> dict[str, Any]:
+        summary = certificate_summary(task, space, rep, elapsed)
+        summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
+        return summary
+
+    return record, summarise
+
+
+def certified_statement(task: Task, rep: Repaired) -> str:
+    """One sentence that claims exactly what the certificate backs."""
+    cert = rep.certificate
+    ends = {"free": "", "fixed": " with the given end configurations",
+            "periodic": " that is periodic"}[task.boundary.kind]
+    bound = (f"no joint path of this task{ends}, in any homotopy class, costs less than "
+             f"{cert.lower_bound:.8g}")
+    if not np.isfinite(cert.best_cost):
+        return f"not certified: no path was found; {bound}"
+    if rep.certified:
+        return (f"certified: the best path ({cert.best_cost:.8g}) is within "
+                f"{100 * cert.gap:.3g} % of the global optimum; {bound}")
+    return (f"NOT certified: the best path ({cert.best_cost:.8g}) may be up to "
+            f"{100 * cert.gap:.3g} % above the global optimum (target "
+            f"{100 * rep.target:.3g} %); {bound}")
+
+
+def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
+                        elapsed: float) -> dict[str, Any]:
+    cert = rep.certificate
+    last = cert.levels[-1]
+    comps = cert.tube_components
+    repaired = rep.best is not None
+    return {
+        "best_cost": cert.best_cost, "lower_bound": cert.lower_bound, "gap": cert.gap,
+        "gap_target": rep.target, "gap_met": rep.certified, "certified": rep.certified,
+        "boundary": task.boundary.kind,
+        "best_source": "repair" if repaired else "optimize",
+        "best_class": (class_labels(space, rep.best.measured)
+                       if repaired and min(rep.best.measured) >= 0 else None),
+        "best_class_numbers": list(rep.best.measured) if repaired else None,
+        "repair_rounds": len(rep.rounds) - 1,
+        "repair": [dataclasses.asdict(r) | {"measured": list(r.measured)} for r in rep.rounds],
+        "tube_contains_only_best": cert.tube_contains_only_best,
+        "best_path_in_tube": bool(np.all(cert.best_inside)) if cert.best_inside is not None
+        else None,
+        "max_tube_components": int(comps.max()) if comps is not None and comps.size else 0,
+        "tube_max_radius": float(cert.tube_radius.max()) if cert.tube_radius is not None
+        and cert.tube_radius.size else 0.0,
+        "levels": len(cert.levels), "steps": last.steps, "tube_cells": int(sum(
+            len(L.cells.cells) for L in cert.layers)),
+        "stop_reason": cert.stop_reason,
+        "statement": certified_statement(task, rep),
+        "elapsed_s": round(elapsed, 4),
+    }
+
+
+def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np.ndarray
+                       ) -> R.CertificateFile:
+    cert: Certificate = rep.certificate
+    layers = cert.layers
+    cells = [L.cells.cells for L in layers]
+    tube = {f: np.concatenate([getattr(c, f) for c in cells])
+            for f in ("j", "sigma", "a", "b", "a2", "b2", "start", "end", "eps")}
+    sizes = [len(c) for c in cells]
+    for name in ("come", "go"):
+        tube[f"{name}_m"] = np.concatenate([getattr(L, name)[0] for L in layers])
+        tube[f"{name}_g"] = np.concatenate([getattr(L, name)[1] for L in layers])
+    levels = R.LevelTable.of([dataclasses.asdict(r) for r in cert.levels])
+    return R.CertificateFile(
+        levels=levels,
+        grid=R.Grid(t=np.array([L.t for L in layers]), cells=np.array(sizes),
+                    components=cert.tube_components, best_inside=cert.best_inside,
+                    radius=cert.tube_radius),
+        tube=R.TubeTable(time_index=np.repeat(np.arange(len(layers)), sizes), **tube),
+        cheapest=R.Cheapest(cost=chord_cost(*seed, W), boundary=R.Boundary(cert.boundary),
+                            t=seed[0], q=seed[1]),
+        repair=R.RepairTable.of([{k: getattr(r, k) for k in (
+            "upper", "lower", "gap", "certify_s", "seed_cost", "deformed_cost", "task_error",
+            "improved", "reason")} for r in rep.rounds]))
+
+
+# -- comparison --------------------------------------------------------------------------------
+
+
+def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any]:
+    """bb against the baselines found in the run directory: best cost, class, time (bb's:
+    the sum of the steps' ``times``), and the rank of each multi-start best among bb's
+    locally optimal complete paths."""
+    info, rec = R.load(run_dir, "optimize")
+    s = info.summary
+    d = rec.deformed
+    bb_costs = sorted(float(c) for k, c in zip(d.kind, d.cost, strict=True) if k == "class")
+    fixed = repaired_best(run_dir)
+    best_cost = fixed.cost if fixed is not None else s["best_cost"]
+    detail = f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"
+    if fixed is not None:
+        bb_costs = sorted([*bb_costs, best_cost])
+        detail += f"; best path from certificate-guided repair (Step 5: {s['best_cost']:.6g})"
+    rows = [{"method": "bb", "best_cost": best_cost,
+             "best_class": fixed.labels if fixed is not None else s["best_class"],
+             "time_s": round(sum(times.values()), 3), "detail": detail}]
+    for f in sorted(Path(run_dir).glob("multistart-*.h5"),
+                    key=lambda p: int(p.stem.split("-")[1])):
+        m = artifacts.open_info(f, "multistart").summary
+        if m["best_cost"] is None:  # no start reached an optimum (e.g. fixed ends unmet)
+            rows.append({"method": f"multi-start {m['starts']}", "best_cost": None,
+                         "best_class": None, "time_s": m["elapsed_s"],
+                         "detail": "no optimum: " + _no_optimum_reason(m)})
+            continue
+        cheaper = sum(1 for c in bb_costs if c < m["best_cost"] * (1 - 1e-9))
+        # exact only as far as Step 5's heuristic bounds hold
+        heuristic_exact = m["best_cost"] <= s["stop_bound"]
+        rows.append({"method": f"multi-start {m['starts']}", "best_cost": m["best_cost"],
+                     "best_class": m["best_class"], "time_s": m["elapsed_s"],
+                     "rank_among_bb": cheaper + 1, "rank_exact": heuristic_exact,
+                     "detail": f"{m['distinct_optima']} distinct optima"})
+    for f in sorted(Path(run_dir).glob("dp-*.h5")):
+        g = artifacts.open_info(f, "dp").summary
+        # the DP's cost is discrete (Σ ½ Δqᵀ W Δq / Δt): compare it with bb's best path
+        # sampled at the same times, which no grid path through on-task points can beat by
+        # more than the angle grid's error
+        bb_path = ranked_path(task, run_dir, 1, g["steps"] + 1)
+        dq = np.diff(bb_path["q"], axis=0)
+        bb_discrete = float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, task.robot.W, dq))
+                            * g["steps"])
+        rows.append({"method": f"DP {g['steps']}×{g['phi_samples']}", "best_cost":
+                     g["best_cost"], "best_class": None, "time_s": g["elapsed_s"],
+                     "bb_discrete": bb_discrete,
+                     "detail": f"discrete cost on the grid; bb's path at the same "
+                               f"{g['steps']} steps: {bb_discrete:.6f}"})
+    cert_file = artifacts.stage_path(run_dir, "certify")
+    if cert_file.is_file():
+        c = artifacts.open_info(cert_file, "certify").summary
+        rows.append({"method": "certified lower bound", "best_cost": c["lower_bound"],
+                     "best_class": None, "time_s": c["elapsed_s"],
+                     "detail": f"no path costs less; gap {100 * c['gap']:.3f} %"})
+    for r in rows:
+        ok = r["best_cost"] is not None and best_cost and math.isfinite(best_cost)
+        r["vs_bb"] = (r["best_cost"] / best_cost - 1) if ok else None
+    return {"task": task.name, "rows": rows}
+
+
+def _no_optimum_reason(m: dict[str, Any]) -> str:
+    """Why a multi-start found no optimum, from its summary's failure counts."""
+    failed = m.get("failed", {})
+    why = [f"{n} of {m['starts']} starts {what}" for key, what in
+           (("cannot-meet-boundary", "cannot meet the boundary condition"),
+            ("not-on-a-bb-node", "crossed a layer off its bb-nodes")) if (n := failed.get(key))]
+    return "; ".join(why) or "no deformation converged on the task"
+
+
+def compare_cells(row: dict[str, Any]) -> tuple[str, str]:
+    """A comparison row's rank among bb's optima ("≥ n" when bb did not deform every class
+    that could be cheaper) and its cost relative to bb, as text."""
+    rank = "" if "rank_among_bb" not in row else (
+        f"{row['rank_among_bb']}" if row["rank_exact"] else f"≥ {row['rank_among_bb']}")
+    vs = "" if row["vs_bb"] is None else f"{100 * row['vs_bb']:+.1f} %"
+    return rank, vs

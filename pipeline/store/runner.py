@@ -1,0 +1,256 @@
+"""The cached-stage runner: the one place that knows the stages, their order and their
+upstreams, and reuses a fresh artifact instead of recomputing it.
+
+A stage is a :class:`Stage`: a ``compute(ctx)`` returning (record, summarise), the stage it
+needs, and how its parameters and file name come from the :class:`Context`.
+:func:`run_stage` runs any of them (the five steps, ``certify``, ``multistart``, ``dp``),
+:func:`run_all` the five steps in order and then the certificate, :func:`status` says what
+is fresh.  The computations are in :mod:`pipeline.store.stages` and :mod:`pipeline.store.analysis`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from threadpoolctl import threadpool_limits
+
+from pipeline.model.errors import ArtifactError, InputError
+from pipeline.model.task import Task
+from pipeline.store import analysis, artifacts, stages
+from pipeline.store.executors import Executor, make_executor
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class Context:
+    """What a stage's computation is given: the task, where its files are, how to run."""
+
+    task: Task
+    run_dir: Path
+    force: bool = False
+    progress: Progress | None = None
+    jobs: int | None = None
+    executor_kind: str = "processes"
+    scheduler: str | None = None
+    options: dict[str, Any] = field(default_factory=dict)  # starts, steps, phi, gap, …
+    prov: artifacts.Provenance | None = None  # set before compute
+
+    def say(self, msg: str) -> None:
+        if self.progress:
+            self.progress(msg)
+
+    @contextmanager
+    def executor(self) -> Iterator[Executor]:
+        """The executor for ``--executor``/``--jobs`` (this process single-threaded in BLAS,
+        like the workers)."""
+        ex = make_executor(self.executor_kind, self.jobs, scheduler=self.scheduler)
+        try:
+            with threadpool_limits(1):
+                yield ex
+        finally:
+            ex.close()
+
+    def stage_times(self) -> dict[str, float]:
+        return stage_times(self.run_dir)
+
+
+Computed = tuple[Any, Callable[[float], dict[str, Any]]]  # (record, elapsed -> summary)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One cached stage."""
+
+    name: str
+    compute: Callable[[Context], Computed]
+    upstream: str | None = None
+    params: Callable[[Context], dict[str, Any]] | None = None  # default: the task's own
+    file_name: Callable[[Context], dict[str, Any]] = lambda ctx: {}
+    check: Callable[[Context], None] | None = None  # refuse bad options before anything
+    finish: Callable[[Context], None] | None = None  # after a computed artifact is written
+
+    def stage_params(self, ctx: Context) -> dict[str, Any]:
+        return self.params(ctx) if self.params else ctx.task.stage_params(self.name)
+
+    def path(self, ctx: Context) -> Path:
+        return artifacts.stage_path(ctx.run_dir, self.name, **self.file_name(ctx))
+
+
+STEPS = (
+    Stage("roadmap", stages.compute_roadmap),
+    Stage("plan", stages.compute_plan, "roadmap"),
+    Stage("deform", stages.compute_deform, "plan"),
+    Stage("refine", stages.compute_refine, "deform"),
+    Stage("optimize", stages.compute_optimize, "refine", finish=stages.finish_optimize),
+)
+STAGES = tuple(s.name for s in STEPS)  # the five steps, in order
+EXTRAS = (
+    Stage("certify", analysis.compute_certify, "optimize", params=analysis.certify_params,
+          check=analysis.check_certify),
+    Stage("multistart", analysis.compute_multistart, "roadmap",
+          params=analysis.multistart_params,
+          file_name=lambda ctx: {"starts": ctx.options["starts"]},
+          check=analysis.check_multistart),
+    Stage("dp", analysis.compute_dp, params=lambda ctx: {k: ctx.options[k]
+                                                          for k in ("steps", "phi")},
+          file_name=lambda ctx: {k: ctx.options[k] for k in ("steps", "phi")},
+          check=analysis.check_dp),
+)
+REGISTRY = {s.name: s for s in (*STEPS, *EXTRAS)}
+
+
+@dataclass
+class StageResult:
+    stage: str
+    path: Path
+    summary: dict[str, Any]
+    cached: bool
+    elapsed_s: float
+
+
+def provenance(stage: Stage, ctx: Context) -> artifacts.Provenance:
+    """Provenance of ``stage`` given the task and the upstream artifact on disk (if any)."""
+    upstream = ""
+    if stage.upstream:
+        try:
+            up = REGISTRY[stage.upstream].path(ctx)
+            upstream = artifacts.open_info(up, stage.upstream).input_hash
+        except ArtifactError:  # missing or broken upstream: stale by construction
+            upstream = "<missing>"
+    return artifacts.provenance(stage.name, ctx.task.hash(), stage.stage_params(ctx),
+                                upstream)
+
+
+def _require(ctx: Context, name: str) -> None:
+    """The upstream artifact must exist and be fresh before a downstream stage runs."""
+    stage = REGISTRY[name]
+    path = stage.path(ctx)
+    reason = artifacts.staleness(path, provenance(stage, ctx))
+    if reason == "missing":
+        raise InputError(str(path), f"missing: run `bb {name}` first (or `bb run`)")
+    if reason is not None:
+        raise InputError(str(path), f"is stale ({reason}): run `bb {name}` first "
+                         "(or `bb run`, which reruns every stale stage)")
+
+
+def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
+              progress: Progress | None = None, jobs: int | None = None,
+              executor: str = "processes", scheduler: str | None = None,
+              **options: Any) -> StageResult:
+    """Reuse the stage's fresh artifact, or compute it and write it atomically.
+
+    ``options`` are the stage's own (``starts`` of multistart; ``steps``, ``phi`` of dp;
+    ``gap``, ``time_budget``, ``max_levels`` of certify)."""
+    stage = REGISTRY[name]
+    ctx = Context(task, Path(run_dir), force, progress, jobs, executor, scheduler, options)
+    if stage.check:
+        stage.check(ctx)
+    if stage.upstream:
+        _require(ctx, stage.upstream)
+    ctx.prov = provenance(stage, ctx)
+    path = stage.path(ctx)
+    if not force and artifacts.staleness(path, ctx.prov) is None:
+        info = artifacts.open_info(path, name)
+        return StageResult(name, path, {**info.summary, "cached": True}, True, 0.0)
+    start = time.perf_counter()
+    record, summarise = stage.compute(ctx)
+    elapsed = time.perf_counter() - start
+    summary = summarise(elapsed)
+    artifacts.write_artifact(path, ctx.prov, params=stage.stage_params(ctx), summary=summary,
+                             record=record, elapsed_s=elapsed)
+    if stage.finish:
+        stage.finish(ctx)
+    return StageResult(name, path, {**summary, "cached": False}, False, elapsed)
+
+
+@dataclass
+class RunReport:
+    """What ``bb run`` did: each step's result, the certificate's, one summary."""
+
+    results: dict[str, StageResult]
+    certificate: StageResult | None
+    summary: dict[str, Any]
+    elapsed_s: float
+
+
+HEADLINE = ("homotopy_classes", "promising_classes", "deformed_classes", "block_deformations",
+            "best_cost", "best_class", "max_task_error")
+
+
+def run_all(task: Task, run_dir: Path, *, certify: bool = True, force: bool = False,
+            jobs: int | None = None, executor: str = "processes",
+            scheduler: str | None = None, progress: Progress | None = None) -> RunReport:
+    """The five steps in order (fresh ones reused), then the certificate unless
+    ``certify`` is false, and one summary: the optimize headline, with the certificate the
+    best known path and the verdict, every stage's own summary under ``stages``."""
+    say = progress or (lambda _m: None)
+    start = time.perf_counter()
+    results = {}
+    for n, name in enumerate(STAGES, start=1):
+        def tagged(msg: str, n: int = n, name: str = name) -> None:
+            say(f"[{n}/{len(STAGES)} {name}] {msg}")
+
+        tagged("starting")
+        results[name] = run_stage(name, task, run_dir, force=force, jobs=jobs,
+                                  executor=executor, scheduler=scheduler, progress=tagged)
+    cert = run_stage("certify", task, run_dir, force=force,
+                     progress=lambda m: say(f"[certify] {m}")) if certify else None
+    elapsed = time.perf_counter() - start
+    opt = results["optimize"].summary
+    head: dict[str, Any] = {key: opt.get(key) for key in HEADLINE}
+    head.update(stage_times={n: (0.0 if r.cached else round(r.elapsed_s, 3))
+                             for n, r in results.items()},
+                cached=[n for n, r in results.items() if r.cached],
+                elapsed_s=round(elapsed, 3))
+    if cert:
+        c = cert.summary
+        head.update(best_cost=c["best_cost"], certified=c["certified"],
+                    statement=c["statement"])
+        if c["best_source"] == "repair":
+            head.update(best_class=c["best_class"])
+    head["stages"] = {n: r.summary for n, r in results.items()}
+    if cert:
+        head["certificate"] = cert.summary
+    return RunReport(results, cert, head, elapsed)
+
+
+def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
+    """(stage, state, reason) for every step and the certificate (with the task's own
+    certify parameters, as ``bb run`` makes it): state is fresh, stale or missing.
+
+    A stage downstream of a stale or missing one is stale too (it would be recomputed)."""
+    ctx = Context(task, Path(run_dir))
+    out = []
+    upstream_bad = None
+    for stage in (*STEPS, REGISTRY["certify"]):
+        path = stage.path(ctx)
+        reason = artifacts.staleness(path, provenance(stage, ctx))
+        if reason is None and upstream_bad:
+            reason = f"upstream {upstream_bad} is not fresh"
+        if reason is None:
+            out.append((stage.name, "fresh", ""))
+            continue
+        upstream_bad = upstream_bad or stage.name
+        if reason == "missing":
+            out.append((stage.name, "missing", f"{path.name} does not exist"))
+        else:
+            out.append((stage.name, "stale", reason))
+    return out
+
+
+def stage_times(run_dir: Path) -> dict[str, float]:
+    """Compute time of every step whose artifact exists (from its metadata)."""
+    out = {}
+    for stage in STAGES:
+        try:
+            info = artifacts.open_info(artifacts.stage_path(run_dir, stage), stage)
+        except ArtifactError:
+            continue
+        out[stage] = round(info.elapsed_s, 3)
+    return out

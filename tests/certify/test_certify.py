@@ -1,0 +1,200 @@
+"""The certified lower bound: below every path the project produces, every such path inside
+the tube, levels never lowering the bound, the compiled pair loop equal to a brute-force
+evaluation, and random planner paths never beating it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from scipy.interpolate import CubicHermiteSpline
+
+from pipeline.baselines.multistart import multistart
+from pipeline.certify.bound import (
+    DIST_SAFETY,
+    IMAGE_OFFSETS,
+    Metric,
+    Prepared,
+    _candidate_pairs,
+    _pair_tangents,
+    certify,
+    path_in_tube,
+)
+from pipeline.certify.cells import TWO_PI, cover
+from pipeline.deform.segments import deform_params
+from pipeline.kinematics.jointpath import cost as hermite_cost
+from pipeline.kinematics.planner import SingularityError, qdot, resolve
+from pipeline.kinematics.selfmotion import analytic_configurations
+from pipeline.model.errors import InputError
+from pipeline.model.params import CertifyParams
+from pipeline.model.robots import paper_arm
+from pipeline.model.task import TaskPath, load_task
+
+from .conftest import optimized, solution_space, task_file
+
+COARSE = CertifyParams(max_levels=3, time_budget_s=1e9)
+
+
+def _multistart_paths(name: str, n: int):
+    task, space = solution_space(name)
+    res = multistart(task, space, n, deform_params(task.params.deform),
+                     task.params.optimize)
+    return [(o.cost, o.result.spline()) for o in res.optima]
+
+
+def _check_paths(task, paths, params=COARSE, within=0.2):
+    """One certificate pruned at the costliest path within ``within`` of the cheapest: every
+    such path must lie in its tube at every grid time, and every path costs at least the
+    bound."""
+    cheapest = min(c for c, _ in paths)
+    near = [(c, q) for c, q in paths if c <= cheapest * (1 + within)]
+    upper = max(c for c, _ in near) * (1 + 1e-9)
+    cert = certify(task.robot, task.path, upper, params)
+    assert cert.lower_bound <= cheapest * (1 + 1e-9)
+    for c, q_of_t in near:
+        inside, _ = path_in_tube(cert, task.robot, task.path, q_of_t)
+        assert inside.all(), f"a path of cost {c:.6f} leaves the tube at " \
+                             f"t = {np.array([L.t for L in cert.layers])[~inside]}"
+    # the tube was pruned (else containment would be vacuous)
+    assert any(r.survivors < r.cells for r in cert.levels)
+    return cert
+
+
+@pytest.mark.parametrize("name", ["task1", "task2", "task3"])
+def test_bound_is_below_every_deformed_and_multistart_optimum(name):
+    task = load_task(task_file(name))
+    res = optimized(name)
+    paths = [(d.cost, d.spline()) for d in res.complete()]
+    paths += _multistart_paths(name, 12)
+    assert len(paths) >= 2
+    _check_paths(task, paths)
+
+
+def test_bound_is_below_every_multistart_optimum_of_the_general_task():
+    task = load_task(task_file("general"))
+    paths = _multistart_paths("general", 8)
+    assert paths
+    _check_paths(task, paths, replace(COARSE, max_levels=2))
+
+
+def test_certificate_of_task1_reaches_the_gap_and_encloses_only_the_best_basin():
+    task = load_task(task_file("task1"))
+    best = optimized("task1").best
+    cert = certify(task.robot, task.path, best.cost, CertifyParams(),
+                   best_q=best.spline())
+    assert cert.stop_reason == "gap" and cert.gap <= 0.005
+    assert 0 < cert.lower_bound <= best.cost
+    assert cert.best_inside.all()
+    assert cert.tube_contains_only_best is True
+
+
+@pytest.mark.parametrize("name", ["task1", "task3"])
+def test_refinement_never_lowers_the_bound(name):
+    """Space levels (cells split) and time levels (steps doubled) alike."""
+    task = load_task(task_file(name))
+    best = optimized(name).best
+    cert = certify(task.robot, task.path, best.cost,
+                   CertifyParams(gap=1e-5, max_levels=6, time_budget_s=1e9, time_factor=100.0),
+                   best_q=best.spline())
+    kinds = {r.kind for r in cert.levels}
+    assert {"space", "time"} <= kinds, kinds
+    raw = np.array([r.raw_bound for r in cert.levels])
+    assert np.all(np.diff(raw) >= -1e-12 * abs(raw).max()), raw
+    assert raw[-1] > raw[0]
+
+
+def test_pair_kernel_equals_brute_force_over_all_pairs_and_images():
+    arm = paper_arm()
+    task = load_task(task_file("task1"))
+    metric = Metric.of(arm.W)
+    a = Prepared.of(cover(arm.links, metric.W_phi, task.path.x(0.5), width=0.2,
+                          eps_target=2e-3), metric)
+    b = Prepared.of(cover(arm.links, metric.W_phi, task.path.x(0.53), width=0.2,
+                          eps_target=2e-3), metric)
+    rng = np.random.default_rng(0)
+    m = rng.uniform(0, 0.02, len(a.cells))
+    g = rng.uniform(-0.01, 0.01, len(a.cells))
+    dt, upper = 0.03, 0.044
+    floor = np.maximum(m - np.abs(g), 0)
+    rest = np.zeros(len(b.cells))
+    ai, bi = _candidate_pairs(a, b, np.ones(len(a.cells), bool), floor, rest, dt, upper, metric)
+    lo, hi = np.full(len(b.cells), np.inf), np.full(len(b.cells), np.inf)
+    _pair_tangents(ai, bi, a.centre, 0.5 * (a.p + a.q), 0.5 * (a.q - a.p), a.cells.eps,
+                   a.extent, m, g, floor, b.centre, 0.5 * (b.p + b.q), 0.5 * (b.q - b.p),
+                   b.cells.eps, b.extent, rest, metric.R, metric.sqrt_lmin, dt, upper,
+                   IMAGE_OFFSETS, lo, hi)
+    # brute force: every pair, the nearest image and its 26 neighbours
+    ua, ub = 0.5 * (a.q - a.p), 0.5 * (b.q - b.p)
+    oa, ob = 0.5 * (a.p + a.q), 0.5 * (b.p + b.q)
+    lb = np.linalg.norm(ub, axis=1)
+    lo2, hi2 = np.full(len(b.cells), np.inf), np.full(len(b.cells), np.inf)
+    for i in range(len(a.cells)):
+        k = np.round((b.centre - a.centre[i]) / TWO_PI)
+        la = np.linalg.norm(ua[i])
+        eps = a.cells.eps[i] + b.cells.eps
+        for off in np.vstack([np.zeros(3), IMAGE_OFFSETS]):
+            w = ob - oa[i] - (TWO_PI * (k + off)) @ metric.R.T
+            wn = np.linalg.norm(w, axis=1)
+            ok = floor[i] + 0.5 * np.maximum(wn - la - lb - eps - DIST_SAFETY, 0) ** 2 / dt \
+                < upper
+            lam = np.clip(((w * ua[i]).sum(1) - dt * g[i]) / max(la * la, 1e-300), -1, 1)
+            r = w - lam[:, None] * ua[i]
+            f0 = m[i] + g[i] * lam + (0.5 * (r * r).sum(1)
+                                      - (eps + DIST_SAFETY) * (wn + la + lb + DIST_SAFETY)) / dt
+            f1 = (r * ub).sum(1) / dt
+            lo2 = np.where(ok, np.minimum(lo2, f0 - f1), lo2)
+            hi2 = np.where(ok, np.minimum(hi2, f0 + f1), hi2)
+    assert np.isfinite(lo2).sum() > 10
+    assert np.array_equal(np.isfinite(lo), np.isfinite(lo2))
+    fin = np.isfinite(lo2)
+    assert np.allclose(lo[fin], lo2[fin], rtol=0, atol=1e-12)
+    assert np.allclose(hi[fin], hi2[fin], rtol=0, atol=1e-12)
+
+
+ARM = paper_arm()
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.floats(0.25, 0.8), st.floats(-np.pi, np.pi),
+       st.lists(st.tuples(st.floats(0.05, 0.25), st.floats(-np.pi, np.pi)), min_size=1,
+                max_size=2),
+       st.floats(-np.pi, np.pi), st.integers(0, 1))
+def test_bound_is_below_random_planner_paths(r0, a0, hops, phi3, branch):
+    """Random short tasks (a start point and one or two hops of 0.05–0.25): the weighted
+    minimum-norm path from a random start (the instantaneous planner, eq. 2) costs at least
+    the bound and stays in the tube."""
+    xy = [np.array([r0 * np.cos(a0), r0 * np.sin(a0)])]
+    for length, angle in hops:
+        xy.append(xy[-1] + length * np.array([np.cos(angle), np.sin(angle)]))
+    xy = np.array(xy)
+    assume(np.all(np.linalg.norm(xy, axis=1) < 0.95))
+    path = TaskPath(xy)
+    q0 = analytic_configurations(ARM.links, path.x(0.0), np.array([phi3]))[0, branch]
+    assume(not np.isnan(q0).any())
+    try:
+        res = resolve(ARM, path, q0[None], 0.0, 1.0, steps=300)
+    except SingularityError:
+        assume(False)
+    t, q = res.t[0], res.q[0]
+    v = qdot(ARM, path, q, t)
+    c = hermite_cost(t, q, v, ARM.W)
+    assume(c < 5.0)  # near-singular planner paths cost arbitrarily much; nothing to test
+    cert = certify(ARM, path, c * (1 + 1e-6), CertifyParams(max_levels=2, time_budget_s=1e9,
+                                                            steps=16))
+    assert cert.lower_bound <= c * (1 + 1e-6)
+    inside, _ = path_in_tube(cert, ARM, path, CubicHermiteSpline(t, q, v))
+    assert inside.all()
+
+
+def test_too_coarse_a_time_grid_is_refused():
+    """An input error naming the parameter to raise (one line, exit 2), not a ValueError."""
+    task = load_task(task_file("general"))
+    with pytest.raises(InputError) as info:
+        certify(task.robot, task.path, 1e4, CertifyParams(steps=2, max_steps=4, max_levels=1))
+    err = info.value
+    assert err.field == "params.certify.max_steps" and err.exit_code == 2
+    assert "too coarse" in err.message and "raise it (now 4)" in err.message
+    assert "\n" not in str(err)

@@ -1,0 +1,134 @@
+"""Self-motion tracing (Section 4.4): accuracy, closure, branches, analytic agreement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.kinematics.selfmotion import (
+    analytic_configurations,
+    singular_directions,
+    torus_distance,
+    trace_batch,
+    wrap,
+)
+from pipeline.model.robots import PAPER_LINKS, PlanarArm
+from pipeline.roadmap.structure import coregular_values
+
+from .conftest import solution_space
+
+STEP = 0.005
+
+
+def _dense(path, factor=10):
+    return np.linspace(0.0, path.length, factor * len(path.psi))
+
+
+@pytest.mark.parametrize("name", ["task1", "task2", "task3", "general"])
+def test_spline_task_error_on_a_10x_mesh(name):
+    task, space = solution_space(name)
+    for key, p in space.nodes.items():
+        q = p.at(_dense(p))
+        err = np.linalg.norm(task.robot.fk(q) - p.x, axis=-1).max()
+        assert err < 1e-8, (key, err)
+        assert p.max_error < 1e-12
+
+
+def test_closed_manifolds_close(arm):
+    _, space = solution_space("task1")
+    manifolds = [p for p in space.nodes.values() if p.kind == "manifold"]
+    assert len(manifolds) == 3  # 1 at the start (W-sheet 4), 2 at the end (W-sheet 3)
+    for m in manifolds:
+        # last sample is the start up to a whole number of turns, reached within one step
+        assert torus_distance(arm, m.q[-1], m.q[0]) < 1e-9
+        assert np.allclose(np.mod(m.shift + 1e-9, 2 * np.pi), 1e-9, atol=1e-8)
+        assert 0.3 * STEP <= arm.w_norm(m.q[-1] - m.q[-2]) <= 1.5 * STEP
+        # periodic continuation is continuous and smooth across the seam
+        eps = 1e-6
+        before, after = m.at(m.length - eps), m.at(m.length + eps)
+        assert arm.w_norm(after - before) < 3 * eps
+        assert arm.w_norm(m.derivative(0.0) - m.derivative(m.length - 1e-9)) < 1e-3
+
+
+def _analytic_length(links, x, n=400001):
+    """Length of the whole coregular self-motion from the φ3 parametrisation (chord sum)."""
+    arm = PlanarArm(links)
+    phi = np.linspace(-np.pi, np.pi, n)
+    sols = analytic_configurations(links, x, phi)
+    total = 0.0
+    for j in range(2):
+        q = sols[:, j]
+        ok = ~np.isnan(q[:, 0])
+        q = np.unwrap(q[ok], axis=0)
+        steps = arm.w_norm(np.diff(q, axis=0))
+        total += steps[steps < 0.1].sum()  # drop the jump where an elbow branch ends
+    return total
+
+
+def test_branch_lengths_add_up_to_the_coregular_self_motion(arm):
+    _, space = solution_space("general")
+    seen = set()
+    for layer in range(1, len(space.layer_times) - 1):
+        b0, b1 = space.nodes[(layer, 0)], space.nodes[(layer, 1)]
+        r = round(float(np.linalg.norm(b0.x)), 6)
+        if r in seen:
+            continue
+        seen.add(r)
+        ref = _analytic_length(arm.links, b0.x)
+        assert b0.length + b1.length == pytest.approx(ref, rel=2e-5)
+    assert len(seen) == 3
+
+
+def test_traced_samples_agree_with_the_analytic_parametrisation(arm):
+    _, space = solution_space("task2")
+    for p in space.nodes.values():
+        phi3 = p.q.sum(axis=1)
+        sols = analytic_configurations(arm.links, p.x, phi3)  # (k, 2, 3)
+        d = np.min(np.stack([arm.w_norm(wrap(sols[:, j] - p.q)) for j in range(2)]), axis=0)
+        # Away from the folds of the φ3 parametrisation (links 1 and 2 aligned), where its
+        # arccos loses half the digits, traced and analytic configurations coincide.
+        regular = np.abs(np.sin(p.q[:, 1])) > 1e-3
+        assert np.nanmax(d[regular]) < 1e-9
+        assert np.nanmax(d) < 1e-6
+
+
+def test_branches_start_and_end_at_the_singularity(arm):
+    _, space = solution_space("general")
+    for p in space.nodes.values():
+        if p.kind != "branch":
+            continue
+        assert arm.manipulability(p.q[0]) < 1e-12
+        assert torus_distance(arm, p.q[-1], p.q[0]) < 1e-12
+        assert np.allclose(np.mod(p.shift + 1e-9, 2 * np.pi), 1e-9, atol=1e-8)
+    # the two branches of a crossing are distinct lobes (mean elbow sign opposite for the
+    # paper arm, whose lobes are elbow up and elbow down)
+    for layer in range(1, len(space.layer_times) - 1):
+        s0 = np.mean(np.sin(space.nodes[(layer, 0)].q[:, 1]))
+        s1 = np.mean(np.sin(space.nodes[(layer, 1)].q[:, 1]))
+        assert s0 * s1 < 0
+
+
+def test_singular_directions_lie_on_the_second_order_cone():
+    arm = PlanarArm(np.array(PAPER_LINKS))
+    for c in coregular_values(arm.links):
+        from pipeline.roadmap.structure import singular_configuration
+        q_s = singular_configuration(c, 0.9)
+        x = arm.fk(q_s)
+        for d in singular_directions(arm, q_s):
+            for h in (1e-2, 5e-3):
+                err = np.linalg.norm(arm.fk(q_s + h * d) - x)
+                assert err < 3 * h**2 * 1e-1 + 1e-3 * h  # first and second order vanish
+            # and a generic null direction leaves the task at second order
+        d1, d2 = singular_directions(arm, q_s)
+        assert abs(np.dot(d1, arm.W @ d2)) < 0.999
+
+
+def test_trace_batch_stops_at_the_arc_length_budget(arm):
+    x = np.array([0.5, 0.2])
+    q0 = analytic_configurations(arm.links, x, np.array([0.3]))[0, 0]
+    out = trace_batch(arm, x[None], q0[None], arm.null_vector(q0)[None], step=0.01,
+                      max_length=0.237)
+    psi, q, tang, err = out[0]
+    assert psi[-1] == pytest.approx(0.237, abs=1e-6)
+    assert np.linalg.norm(arm.fk(q) - x, axis=1).max() < 1e-12
+    assert np.allclose(arm.w_norm(tang), 1.0)

@@ -1,0 +1,141 @@
+"""Coregular values, W-sheets, crossings and connection constraints (Sections 4, 7.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.kinematics.selfmotion import numeric_manifolds
+from pipeline.model.errors import InputError
+from pipeline.model.robots import PAPER_LINKS, PlanarArm
+from pipeline.model.task import TaskPath, load_task
+from pipeline.roadmap.structure import (
+    analyse,
+    bounding_values,
+    connection_constraint,
+    coregular_values,
+    grashof_manifolds,
+    sheets,
+    singular_configuration,
+)
+
+from .conftest import task_file
+
+PAPER = np.array(PAPER_LINKS)
+OTHER_LINKS = [np.array([0.45, 0.35, 0.20]), np.array([0.20, 0.35, 0.45]),
+               np.array([0.60, 0.25, 0.15])]
+
+
+def test_paper_coregular_radii_and_sheets():
+    radii = [c.radius for c in coregular_values(PAPER)]
+    assert np.allclose(radii, [1 / 5, 1 / 3, 7 / 15], atol=1e-15)
+    sh = sheets(PAPER)
+    assert [s.manifolds for s in sh] == [2, 1, 2, 1]  # W-sheets 1..4 of Fig. 10
+    assert sh[0].r_lo == 0.0 and sh[-1].r_hi == pytest.approx(1.0)
+
+
+def test_singular_configurations_are_singular_and_on_their_circle():
+    arm = PlanarArm(PAPER)
+    for c in coregular_values(PAPER):
+        for theta in (-2.0, 0.3, 1.7):
+            q = singular_configuration(c, theta)
+            x = arm.fk(q)
+            assert np.linalg.norm(x) == pytest.approx(c.radius, abs=1e-14)
+            assert np.arctan2(x[1], x[0]) == pytest.approx(theta, abs=1e-12)
+            assert arm.manipulability(q) < 1e-12
+
+
+def test_paper_singular_configurations_match_section_71():
+    # q = [q1, π, 0] at 1/5, [q1, π, π] at 1/3, [q1, 0, π] at 7/15 (mod 2π).
+    expected = [(np.pi, 0.0), (np.pi, np.pi), (0.0, np.pi)]
+    for c, (q2, q3) in zip(coregular_values(PAPER), expected, strict=True):
+        q = singular_configuration(c, 0.4)
+        assert np.allclose(np.cos(q[1:]), np.cos([q2, q3]), atol=1e-12)
+
+
+@pytest.mark.parametrize("links", [PAPER, *OTHER_LINKS], ids=["paper", "a", "b", "c"])
+def test_manifold_counts_agree_with_numerical_tracing(links):
+    """Grashof counts against sampling + Newton IK + tracing + component counting."""
+    arm = PlanarArm(links)
+    rng = np.random.default_rng(7)
+    for sh in sheets(links):
+        r = 0.5 * (sh.r_lo + sh.r_hi)
+        x = r * np.array([np.cos(0.7), np.sin(0.7)])
+        found = numeric_manifolds(arm, x, rng, samples=48)
+        assert len(found) == sh.manifolds == grashof_manifolds(r, links), (links, r)
+
+
+def test_counts_alternate_across_coregular_radii():
+    for links in [PAPER, *OTHER_LINKS]:
+        counts = [s.manifolds for s in sheets(links)]
+        assert all(a != b for a, b in zip(counts[:-1], counts[1:], strict=True)), counts
+
+
+def test_paper_connection_constraints_match_section_72():
+    sh = sheets(PAPER)
+    cv = coregular_values(PAPER)
+    text = [connection_constraint(PAPER, s, bounding_values(s, cv)) for s in sh]
+    # inside 1/5: base, joint 2 and end effector collinear (link 1 pointing away)
+    assert (text[0].vertex, text[0].orientation) == (0, 1)
+    assert (text[1].vertex, text[1].orientation) == (1, -1)  # 1/5..1/3: q2 = π
+    assert (text[2].vertex, text[2].orientation) == (2, -1)  # 1/3..7/15: q3 = π
+    assert (text[3].vertex, text[3].orientation) == (0, -1)  # outside 7/15: link 1 toward x
+    assert text[1].describe() == "q2 = π" and text[2].describe() == "q3 = π"
+
+
+@pytest.mark.parametrize("links", OTHER_LINKS, ids=["a", "b", "c"])
+def test_general_rule_finds_a_constraint_for_every_sheet(links):
+    cv = coregular_values(links)
+    for s in sheets(links):
+        if bounding_values(s, cv):
+            connection_constraint(links, s, bounding_values(s, cv))
+
+
+def test_a_sheet_without_connection_paths_is_an_input_error():
+    links = np.array([0.65, 0.76, 0.59])  # its sheet 0.7 < r < 0.82 has no reduced mechanism
+    cv = coregular_values(links)
+    sheet = next(s for s in sheets(links) if abs(s.r_lo - 0.7) < 1e-9)
+    with pytest.raises(InputError) as info:
+        connection_constraint(links, sheet, bounding_values(sheet, cv))
+    assert info.value.field == "robot.links" and "no reduced mechanism" in info.value.message
+    assert "0.7 < r < 0.82" in info.value.message
+
+
+def test_non_generic_links_are_rejected():
+    with pytest.raises(InputError, match="coincide|origin"):
+        coregular_values(np.array([0.5, 0.3, 0.2]))  # l1 − l2 − l3 = 0
+    with pytest.raises(InputError, match="robot.links: two coregular radii coincide"):
+        coregular_values(np.array([0.4, 0.3, 0.3]))  # l1 − l2 + l3 = l1 + l2 − l3
+
+
+def test_crossings_are_exact_roots_of_the_radius():
+    task = load_task(task_file("general"))
+    st = analyse(task.path, task.robot.links)
+    assert len(st.crossings) == 12
+    for c in st.crossings:
+        assert task.path.radius(c.t) == pytest.approx(c.radius, abs=1e-13)
+    assert [s.type_name for s in st.subtasks] == (
+        ["S1"] + ["C2", "C1"] * 5 + ["C2", "T1"])
+
+
+def test_crossings_found_between_dense_extrema():
+    """A wiggly path crossing the same circle many times: every crossing found, in order."""
+    t = np.linspace(0, 1, 15)
+    r = 7 / 15 + 0.05 * np.where(np.arange(15) % 2 == 0, 1, -1)
+    wp = np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+    path = TaskPath(wp)
+    st = analyse(path, PAPER)
+    dense = np.linspace(0, 1, 200001)
+    sign = np.sign(path.radius(dense) - 7 / 15)
+    expected = int(np.count_nonzero(sign[1:] != sign[:-1]))
+    assert len(st.crossings) == expected >= 14
+    assert all(a.t < b.t for a, b in zip(st.crossings[:-1], st.crossings[1:], strict=True))
+
+
+@pytest.mark.parametrize("name,types", [
+    ("task1", ["S1", "T2"]), ("task2", ["S1", "C2", "T1"]), ("task3", ["C1"]),
+])
+def test_shipped_task_structures(name, types):
+    task = load_task(task_file(name))
+    st = analyse(task.path, task.robot.links)
+    assert [s.type_name for s in st.subtasks] == types
