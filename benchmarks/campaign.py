@@ -32,6 +32,7 @@ FAMILIES = ("open-free", "open-fixed", "closed-free", "closed-periodic", "on-cir
             "other-arm")
 MAX_CROSSINGS = 8
 PAPER_LINKS = np.array([6, 5, 4]) / 15
+CERTIFY_BUDGET_S = 1e5  # no wall-clock limit in practice: params.certify.max_levels decides
 
 
 def _annulus(links: np.ndarray) -> tuple[float, float]:
@@ -127,6 +128,9 @@ def generate(family: str, seed: int, max_crossings: int = MAX_CROSSINGS) -> dict
         if crossings <= max_crossings:
             raw["description"] = f"generated: {family} seed {seed} (sub-seed {sub}), " \
                                  f"{crossings} crossings"
+            # the certificate stops at its level limit, not at a wall-clock budget, so a
+            # verdict depends on (family, seed) alone and not on how loaded the machine is
+            raw["params"] = {"certify": {"time_budget_s": CERTIFY_BUDGET_S}}
             return raw
     raise RuntimeError(f"no valid task for {family} seed {seed}")
 

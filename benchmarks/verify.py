@@ -24,7 +24,7 @@ from collections import Counter, defaultdict
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
-from .campaign import FAMILIES, Outcome, as_row, run_one
+from .campaign import FAMILIES, Outcome, as_row, generate, run_one
 
 ROOT = Path(__file__).resolve().parents[1]
 VERDICTS = ("optimal", "repaired", "within-gap", "gave-up", "beaten", "wrong", "error")
@@ -49,7 +49,11 @@ def _one_in_subprocess(family: str, seed: int, starts: int, timeout: float) -> d
     try:
         out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
+        raw = generate(family, seed)  # what the task was, for the report
+        b = raw.get("boundary", "free")
         return as_row(Outcome(family, seed, verdict="error",
+                              boundary=b if isinstance(b, str) else "fixed",
+                              crossings=int(raw["description"].split(", ")[-1].split()[0]),
                               reason=f"timed out after {timeout:.0f} s", seconds=timeout))
     try:
         return json.loads(out.stdout.strip().splitlines()[-1])

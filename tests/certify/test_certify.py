@@ -32,8 +32,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams
 from pipeline.model.robots import paper_arm
 from pipeline.model.task import TaskPath, load_task
-
-from .conftest import optimized, solution_space, task_file
+from tests.conftest import optimized, solution_space, task_file
 
 COARSE = CertifyParams(max_levels=3, time_budget_s=1e9)
 

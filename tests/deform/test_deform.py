@@ -17,8 +17,7 @@ from pipeline.deform.spline import (
     deform_many,
     node_spline,
 )
-
-from .conftest import segments, solution_space
+from tests.conftest import segments, solution_space
 
 
 def test_spline_cost_is_exact_against_dense_quadrature(rng):
@@ -175,8 +174,7 @@ def test_segments_do_not_depend_on_the_executor():
 
     from pipeline.deform.segments import PathRecord, deform_segments
     from pipeline.store.executors import make_executor
-
-    from .conftest import network
+    from tests.conftest import network
 
     task, space = solution_space("task1")
     recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,

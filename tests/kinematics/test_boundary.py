@@ -24,8 +24,7 @@ from pipeline.search.optimize import (
     fixed_end_nodes,
     optimize,
 )
-
-from .conftest import optimized, refined, solution_space
+from tests.conftest import optimized, refined, solution_space
 
 # issue #8, case 2 ("fixed2"): task 2 with fixed ends at its free optimum's own ends, so the fixed
 # optimum is the free optimum
@@ -297,8 +296,7 @@ def test_cli_refuses_an_unaffordable_periodic_dp_in_one_line_and_runs_an_afforda
     from typer.testing import CliRunner
 
     from bbcli.app import app
-
-    from .test_cli import one_line_error
+    from tests.test_cli import one_line_error
 
     task = tmp_path / "loop.yaml"
     task.write_text(yaml.safe_dump({

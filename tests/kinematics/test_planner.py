@@ -10,8 +10,7 @@ from pipeline.kinematics.planner import SingularityError, bidirectional, qdot, r
 from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 from pipeline.model.robots import paper_arm
 from pipeline.model.task import TaskPath
-
-from .conftest import solution_space
+from tests.conftest import solution_space
 
 
 def test_scaling_is_a_clamped_cubic():

@@ -10,8 +10,7 @@ import pytest
 from pipeline.refine.network import choose_parity, joined_classes, planning_need, route_dp
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap.classify import classify
-
-from .conftest import refined, solution_space
+from tests.conftest import refined, solution_space
 
 
 def _numbers(route):

@@ -5,8 +5,7 @@ from __future__ import annotations
 import pytest
 
 from pipeline.roadmap import combinatorics as roadmap
-
-from .conftest import solution_space
+from tests.conftest import solution_space
 
 
 @pytest.mark.parametrize("name,classes,nodes", [
@@ -39,7 +38,7 @@ def test_labels_agree_with_every_measured_path(name):
     """Independent check of the A/B naming and end permutations: every Step 2 path whose
     measured crossings (h_A, h_B) occur in Tables 1-2 lands on the end node the labelled
     table says, so only genuine self-motion cycles (|h| ≥ 2) stay unclassified."""
-    from .conftest import network
+    from tests.conftest import network
 
     net = network(name)
     assert net.valid_paths()

@@ -8,8 +8,7 @@ import pytest
 from pipeline.kinematics.selfmotion import torus_distance, trace_batch
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.structure import singular_configuration
-
-from .conftest import solution_space
+from tests.conftest import solution_space
 
 
 @pytest.mark.parametrize("name", ["task2", "task3", "general"])

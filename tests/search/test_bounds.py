@@ -9,8 +9,7 @@ import pytest
 
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.search import bounds
-
-from .conftest import solution_space
+from tests.conftest import solution_space
 
 
 def _weights(space, seed):
