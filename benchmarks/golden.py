@@ -44,6 +44,10 @@ def headline(obj: Any) -> Any:
     return obj
 
 
+def _missing(v: Any) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
 def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
     """Every place where ``new`` differs from ``old`` (floats to ``rtol``)."""
     if isinstance(old, dict) and isinstance(new, dict):
@@ -57,6 +61,8 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
             return [f"{where}: length {len(old)} -> {len(new)}"]
         return [d for i, (a, b) in enumerate(zip(old, new, strict=True))
                 for d in differences(a, b, rtol, f"{where}[{i}]")]
+    if _missing(old) and _missing(new):  # NaN (recorded before --json became strict) = null
+        return []
     if isinstance(old, float) or isinstance(new, float):
         if isinstance(old, (int, float)) and isinstance(new, (int, float)):
             if (math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new
