@@ -381,8 +381,10 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
         c = cert.summary
         if c["best_source"] == "repair":
             cls = " ".join(c["best_class"]) if c["best_class"] else "(no roadmap class)"
+            below = ("" if opt["best_cost"] is None else
+                     f", {100 * (1 - c['best_cost'] / opt['best_cost']):.2g} % below Step 5's")
             typer.echo(f"  best cost {c['best_cost']:.8g}   class {cls}   (certificate-guided "
-                       "repair)")
+                       f"repair{below})")
         typer.echo(f"  certified lower bound {c['lower_bound']:.8g}   gap "
                    f"{100 * c['gap']:.3f} %")
         typer.echo(f"  {c['statement']}")
