@@ -635,7 +635,8 @@ def export_cmd(target: TargetArg,
 
 @app.command("status")
 def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
-    """List every stage as fresh, stale (and why) or missing; exit 1 unless all are fresh.
+    """List the five steps and the certificate as fresh, stale (and why) or missing; exit 1
+    unless the five steps are fresh (a run made with --no-certify has no certificate).
 
     Example:  bb status runs/general
     """
@@ -649,7 +650,7 @@ def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = 
         typer.echo(f"run directory {rd}")
         for s, st, r in rows:
             typer.echo(f"  {s:<9} {st:<8} {r}")
-    raise typer.Exit(0 if all(st == "fresh" for _, st, _ in rows) else 1)
+    raise typer.Exit(0 if all(st == "fresh" for s, st, _ in rows if s in runner.STAGES) else 1)
 
 
 @app.command("inspect")

@@ -383,6 +383,7 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
     status = runner.invoke(app, ["status", str(tmp_path)])
     assert status.exit_code == 0, status.stdout
     assert "roadmap   fresh" in status.stdout and "optimize  fresh" in status.stdout
+    assert "certify   missing" in status.stdout  # listed, though --no-certify made none
     # export: the sampled best path integrates to the best cost and lies on the task
     from pipeline.model.task import load_task
 
