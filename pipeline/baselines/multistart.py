@@ -16,6 +16,11 @@ path deformed periodic.
 
 Grid DP (:func:`grid_dp`): fixed ends make the first and last layers single states; periodic
 takes the best closed grid path (start and end on the same state, modulo 2π).  No I/O here.
+
+The multi-start's kinematics are generic (:class:`~pipeline.model.robots.Manipulator`); it
+classifies its optima on Step 1's solution space, so it runs where Step 1 does.  The grid DP is
+planar 3R only (closed-form self-motions of links (l1, l2, l3)); :func:`grid_dp` checks the
+robot with :func:`~pipeline.model.robots.require_planar_3r`.
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from pipeline.kinematics.boundary import Unpinnable, blend_windows, pin_fixed, p
 from pipeline.kinematics.planner import qdot, resolve
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.params import OptimizeParams
-from pipeline.model.task import Task
+from pipeline.model.robots import Manipulator, require_planar_3r
+from pipeline.model.task import Task, TaskPath
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify, locate
 from pipeline.search.optimize import Deformed, deform_and_measure
@@ -256,12 +262,15 @@ class GridDP:
     boundary: str = "free"  # free | fixed | periodic
 
 
+GRID_DP = "bb dp (the grid DP's closed-form self-motions)"
+
+
 def periodic_dp_work(steps: int, phi_samples: int) -> float:
     """Elementary operations of the periodic grid DP: every start state's own DP, (2N)³·T."""
     return float(2 * phi_samples) ** 3 * steps
 
 
-def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256,
+def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int, chunk: int = 256,
             start: np.ndarray | None = None, end: np.ndarray | None = None,
             periodic: bool = False) -> GridDP:
     """Ferrentino–Chiacchio style DP: at each of ``steps`` + 1 times, the self-motion set
@@ -279,6 +288,7 @@ def grid_dp(robot, path, *, steps: int, phi_samples: int, chunk: int = 256,
     """
     from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 
+    robot = require_planar_3r(robot, GRID_DP)
     t = np.linspace(0.0, 1.0, steps + 1)
     phi = 2 * np.pi * np.arange(phi_samples) / phi_samples
     Q = np.stack([analytic_configurations(robot.links, path.x(tk), phi).reshape(-1, 3)

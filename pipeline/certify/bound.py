@@ -1,5 +1,8 @@
 """A certified lower bound on the global optimum (``bb certify``).
 
+Planar 3R only: the cover comes from :mod:`pipeline.certify.cells`; :func:`certify` checks the
+robot with :func:`~pipeline.model.robots.require_planar_3r`.
+
 For any joint path and times t_0 < … < t_T, Cauchy–Schwarz on each interval gives
 ``G ≥ Σ_k ½ ‖q(t_{k+1}) − q(t_k)‖²_W / Δt_k``.  Every q(t_k) lies in some cell of a cover of
 the self-motion set of x(t_k) (:mod:`pipeline.certify.cells`: a chord thickened by ε), so dynamic
@@ -51,6 +54,7 @@ from pipeline.certify.cells import (
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams
+from pipeline.model.robots import Manipulator, require_planar_3r
 
 Progress = Callable[[str], None]
 DIST_SAFETY = 1e-10  # subtracted from every computed distance (W-norm) against rounding
@@ -775,7 +779,10 @@ def _stalled(reports: list[LevelReport], upper: float, params: CertifyParams) ->
     return bool(gap > params.stall_gap and now - before < params.stall_gain * (upper - before))
 
 
-def certify(robot, path, upper: float, params: CertifyParams, *,
+CERTIFY = "bb certify (certified cells of the closed-form self-motions)"
+
+
+def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
             best_q: Callable[[np.ndarray], np.ndarray] | None = None,
             progress: Progress | None = None, boundary=None,
             stop_on_stall: bool = False) -> Certificate:
@@ -792,8 +799,7 @@ def certify(robot, path, upper: float, params: CertifyParams, *,
     (:func:`periodic_program`; the velocity condition is dropped, which only lowers the
     bound).  ``upper`` must then be the cost of a path meeting the boundary.
     """
-    if len(robot.links) != 3:
-        raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
+    robot = require_planar_3r(robot, CERTIFY)
     bc, ends = boundary_ends(boundary, robot, path)
     start = time.perf_counter()
     links = np.asarray(robot.links, float)

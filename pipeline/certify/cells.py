@@ -1,5 +1,8 @@
 """Certified cells of a planar 3R arm's self-motion set, for the lower bound of ``bb certify``.
 
+Planar 3R only: the parametrisations are the closed-form 2R sub-problems of links (l1, l2, l3)
+(:class:`~pipeline.model.robots.PlanarThreeR`; :func:`pipeline.certify.bound.certify` is the door).
+
 Work in absolute link angles ``φ = (q1, q1+q2, q1+q2+q3)`` (a unimodular linear map of ``q``,
 so 2π images of ``q`` are 2π images of ``φ``, and the cost metric is ``W_φ = Mᵀ W M`` with
 ``q = M φ``).  The self-motion set at a task point ``x`` is parametrised three ways: by the

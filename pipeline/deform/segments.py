@@ -26,7 +26,7 @@ from pipeline.deform.spline import (
     node_spline,
 )
 from pipeline.model.params import DeformSettings, DeformStageParams
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator, PlanarThreeR
 from pipeline.model.task import Task
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify
@@ -120,7 +120,7 @@ def _deform_batch(b: _Batch) -> list[DeformResult]:
     return deform_many(b.task.robot, b.task.path, problems, b.params)
 
 
-def transversality(robot: PlanarArm, res: DeformResult, ends: list[int]) -> float:
+def transversality(robot: Manipulator, res: DeformResult, ends: list[int]) -> float:
     """|q̇ᵀ W n̂| / ‖q̇‖_W at the given free end nodes (0 when the end is W-orthogonal to its
     self-motion: the transversality condition of free boundaries)."""
     sp = res.spline().derivative()
@@ -219,7 +219,7 @@ def deform_segments(task: Task, space: SolutionSpace, records: list[PathRecord],
     return SegmentSet(segments, best, len(records), jumped, unconverged)
 
 
-def _measure(robot: PlanarArm, space: SolutionSpace, k: int, res: DeformResult):
+def _measure(robot: PlanarThreeR, space: SolutionSpace, k: int, res: DeformResult):
     tt = np.linspace(res.t[0], res.t[-1], 20 * len(res.t))
     return classify(robot, space, k, tt, res.spline()(tt), node_tol=1e-5)
 

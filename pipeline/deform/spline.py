@@ -49,7 +49,7 @@ from pipeline.kinematics.selfmotion import (
     trace_fixed,
 )
 from pipeline.model.params import DeformSettings
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
@@ -336,7 +336,7 @@ def chained_problem(node_sets: Sequence[tuple[np.ndarray, np.ndarray]],
     return Problem(np.concatenate(ts), np.concatenate(qs), branches, bc, shift)
 
 
-def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
+def _build_frames(robot: Manipulator, path: TaskPath, states: list[_State],
                   p: DeformParams) -> list[_Frame]:
     """Self-motion of every node of every problem around its current configuration.
 
@@ -401,7 +401,7 @@ def _build_frames(robot: PlanarArm, path: TaskPath, states: list[_State],
     return frames
 
 
-def task_error(robot: PlanarArm, path: TaskPath, cost: SplineCost, Q: np.ndarray,
+def task_error(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.ndarray,
                factor: int) -> tuple[float, float, np.ndarray]:
     """Eq. (14) on a mesh ``factor``× denser than the nodes; also the largest pointwise error
     and each interval's share of the integral (to decide where nodes are missing)."""
@@ -468,7 +468,7 @@ class _State:
         return m
 
 
-def deform(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
+def deform(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
            branches: dict[int, NodeBranch] | None = None, bc: str = "free",
            params: DeformParams | None = None,
            shift: np.ndarray | None = None) -> DeformResult:
@@ -483,7 +483,7 @@ def deform(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
                        params)[0]
 
 
-def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
+def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
                 params: DeformParams | None = None) -> list[DeformResult]:
     """:func:`deform` for many paths at once: their self-motions are traced in one batch per
     round (the expensive part), each optimisation runs on its own."""
@@ -526,12 +526,12 @@ def deform_many(robot: PlanarArm, path: TaskPath, problems: list[Problem],
     return out
 
 
-def _cost(robot: PlanarArm, st: _State) -> SplineCost:
+def _cost(robot: Manipulator, st: _State) -> SplineCost:
     """The exact cost of a state's current nodes (its times, boundary condition and shift)."""
     return SplineCost(st.t, robot.W, st.bc, st.shift)
 
 
-def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+def _refine(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
             per_interval: np.ndarray, p: DeformParams) -> None:
     """Add a node in the middle of the intervals that carry most of eq. (14) (at least a
     quarter of the worst interval's share), on the task (the spline there, projected)."""
@@ -544,7 +544,7 @@ def _refine(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
     _split(robot, path, st, cost, np.sort(worst))
 
 
-def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
+def _split(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
            intervals: np.ndarray) -> None:
     """Insert a node in the middle of each of the given (sorted) intervals, on the task."""
     tm = 0.5 * (st.t[intervals] + st.t[intervals + 1])
@@ -558,7 +558,7 @@ def _split(robot: PlanarArm, path: TaskPath, st: _State, cost: SplineCost,
     st.history.append(_cost(robot, st).value_and_grad(st.Q)[0])
 
 
-def _optimise(robot: PlanarArm, path: TaskPath, st: _State, frame: _Frame,
+def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
               p: DeformParams) -> None:
     """One round: the NLP solver (``p.solver``: projected Newton or L-BFGS-B) on the current
     self-motions, then decide what comes next."""
@@ -684,7 +684,7 @@ def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free"
     return 0.5 * np.einsum("kgi,ij,kgj,g->k", d, W, d, _GL_W) * half
 
 
-def doubling_estimate(robot: PlanarArm, path: TaskPath, t: np.ndarray, Q: np.ndarray,
+def doubling_estimate(robot: Manipulator, path: TaskPath, t: np.ndarray, Q: np.ndarray,
                       bc: str = "free", shift: np.ndarray | None = None) -> np.ndarray:
     """A posteriori error of G per interval: how much its share of G changes when a node is
     added in its middle (the spline there projected onto the task, the other nodes fixed).

@@ -36,7 +36,7 @@ from pipeline.kinematics.selfmotion import (
     newton_project,
     trace_batch,
 )
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
 BLEND = 0.5  # blend window: this fraction of the first (last) sub-task's duration
@@ -72,7 +72,7 @@ def _image(q: np.ndarray, near: np.ndarray) -> np.ndarray:
     return q + TWO_PI * np.round((near - q) / TWO_PI)
 
 
-def containing_sets(robot: PlanarArm, sets: list[SelfMotionPath], q: np.ndarray,
+def containing_sets(robot: Manipulator, sets: list[SelfMotionPath], q: np.ndarray,
                     tol: float = NODE_TOL) -> list[int]:
     """Indices of the self-motion sets (of one task point) that q lies on, modulo 2π.
 
@@ -81,7 +81,7 @@ def containing_sets(robot: PlanarArm, sets: list[SelfMotionPath], q: np.ndarray,
     return [i for i, s in enumerate(sets) if nearest_on(robot, s, q)[1] <= tol]
 
 
-def end_moves(robot: PlanarArm, sm: SelfMotionPath, q_node: np.ndarray, q_target: np.ndarray,
+def end_moves(robot: Manipulator, sm: SelfMotionPath, q_node: np.ndarray, q_target: np.ndarray,
               *, tol: float = NODE_TOL) -> list[EndMove]:
     """The moves of an end node along its self-motion set ``sm`` to an image of ``q_target``.
 
@@ -122,7 +122,7 @@ def blend_weight(tau: np.ndarray) -> np.ndarray:
     return 1.0 - tau * tau * (3.0 - 2.0 * tau)
 
 
-def _aligned_directions(robot: PlanarArm, q: np.ndarray, first: np.ndarray) -> np.ndarray:
+def _aligned_directions(robot: Manipulator, q: np.ndarray, first: np.ndarray) -> np.ndarray:
     """Null vectors at the configurations q (ordered away from the end), each signed to agree
     with the previous one (the first with ``first``): one consistent direction of travel."""
     n = robot.null_vector(q)
@@ -132,7 +132,7 @@ def _aligned_directions(robot: PlanarArm, q: np.ndarray, first: np.ndarray) -> n
     return n * np.cumprod(s)[:, None]
 
 
-def blended_moves(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, end: int,
+def blended_moves(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray, end: int,
                   sm: SelfMotionPath, moves: list[EndMove], window: float, *,
                   step: float = 0.02, tol: float = 1e-12) -> list[tuple[np.ndarray, np.ndarray]]:
     """For every move of end node ``end`` (0 or −1), the node indices that change and their
@@ -184,7 +184,7 @@ def _windows(t: np.ndarray, start_window: float, end_window: float) -> None:
         raise ValueError("the blend windows of the two ends overlap")
 
 
-def pin_fixed(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray,
+def pin_fixed(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray,
               start_set: SelfMotionPath, end_set: SelfMotionPath, q_start: np.ndarray,
               q_end: np.ndarray, start_window: float, end_window: float, *,
               both_ways: bool = True, step: float = 0.02) -> list[Pinned]:
@@ -214,7 +214,7 @@ def pin_fixed(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray,
     return out
 
 
-def pin_periodic(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray,
+def pin_periodic(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray,
                  end_set: SelfMotionPath, end_window: float, *, both_ways: bool = True,
                  step: float = 0.02) -> list[Pinned]:
     """Candidates of the path (t, q) ending on an image q[0] + c of its start node (c ∈ 2πℤⁿ):

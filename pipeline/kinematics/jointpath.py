@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(3)
@@ -37,7 +37,7 @@ def piecewise_cost(velocity, t: np.ndarray, W: np.ndarray) -> float:
     return total
 
 
-def task_error(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray,
+def task_error(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray,
                qdot: np.ndarray, factor: int = 10) -> float:
     """Largest |x(t) − f(q(t))| of the Hermite interpolant on a mesh ``factor``× denser."""
     tt = np.linspace(t[0], t[-1], factor * (len(t) - 1) + 1)
@@ -56,7 +56,7 @@ def concatenate(pieces: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
     return np.concatenate(ts), np.concatenate(qs), np.concatenate(vs)
 
 
-def densify(robot: PlanarArm, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
+def densify(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray, qdot: np.ndarray,
             *, tol: float = 1e-10, max_rounds: int = 12, max_growth: int = 16
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Insert samples until the Hermite interpolant holds the task to ``tol`` between samples.

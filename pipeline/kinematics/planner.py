@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.kinematics.selfmotion import newton_project
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
 
@@ -35,7 +35,7 @@ class Resolution:
     task_error: np.ndarray  # (N,) largest |x(t) − f(q)| over each path's samples
 
 
-def qdot(robot: PlanarArm, path: TaskPath, q: np.ndarray, t: np.ndarray,
+def qdot(robot: Manipulator, path: TaskPath, q: np.ndarray, t: np.ndarray,
          preferred: np.ndarray | None = None, sign: np.ndarray | float = 1.0) -> np.ndarray:
     """Eq. (2) for rows of q at times t; ``sign`` = −1 integrates backwards in time."""
     J = robot.jacobian(q)
@@ -50,7 +50,7 @@ def qdot(robot: PlanarArm, path: TaskPath, q: np.ndarray, t: np.ndarray,
 
 
 def resolve(
-    robot: PlanarArm,
+    robot: Manipulator,
     path: TaskPath,
     q0: np.ndarray,
     t0: np.ndarray | float,
@@ -100,7 +100,7 @@ def resolve(
     return Resolution(ts, q, err_max)
 
 
-def _on_task(robot: PlanarArm, q: np.ndarray, v: np.ndarray, xdot: np.ndarray) -> np.ndarray:
+def _on_task(robot: Manipulator, q: np.ndarray, v: np.ndarray, xdot: np.ndarray) -> np.ndarray:
     """v corrected by J†(ẋ − J v): the nearest velocity (W-norm) with J v = ẋ."""
     J = robot.jacobian(q)
     r = xdot - np.einsum("...ij,...j->...i", J, v)
@@ -147,7 +147,7 @@ class Plan:
 
 
 def bidirectional(
-    robot: PlanarArm,
+    robot: Manipulator,
     path: TaskPath,
     q_A: np.ndarray,
     t_A: np.ndarray | float,

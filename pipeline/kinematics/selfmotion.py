@@ -12,6 +12,12 @@ condition (closed loop, singular end point reached, or arc-length budget spent).
 
 Joint angles live in the covering space (never wrapped): a manifold that closes only modulo
 2π records its ``shift`` q(L) − q(0), a multiple of 2π per joint.
+
+Generic (any :class:`~pipeline.model.robots.Manipulator`) except three planar-3R-only helpers
+of Step 1, the certificate and the grid DP: :func:`singular_directions` and
+:func:`trace_branches` (the second-order term of a planar arm's kinematics, a
+:class:`~pipeline.model.robots.PlanarThreeR`) and :func:`analytic_configurations` (closed-form
+inverse kinematics from the three link lengths).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator, PlanarThreeR
 
 TWO_PI = 2.0 * np.pi
 
@@ -31,19 +37,19 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - a, TWO_PI)
 
 
-def torus_distance(robot: PlanarArm, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def torus_distance(robot: Manipulator, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """W-norm distance between configurations modulo 2π in every joint."""
     return robot.w_norm(wrap(np.asarray(a) - np.asarray(b)))
 
 
-def newton_project(robot: PlanarArm, x: np.ndarray, q: np.ndarray, *, tol: float = 1e-12,
+def newton_project(robot: Manipulator, x: np.ndarray, q: np.ndarray, *, tol: float = 1e-12,
                    max_iter: int = 30) -> tuple[np.ndarray, np.ndarray]:
     """Pull configurations onto f(q) = x with weighted-minimum-norm Newton steps.
 
     Returns the projected configurations and their task errors |x − f(q)|.
     """
     q = np.array(q, dtype=float, copy=True)
-    x = np.broadcast_to(x, q.shape[:-1] + (2,))
+    x = np.broadcast_to(x, q.shape[:-1] + (robot.task_dim,))
     err = np.linalg.norm(x - robot.fk(q), axis=-1)
     for _ in range(max_iter):
         active = err > tol
@@ -104,7 +110,7 @@ class SelfMotionPath:
         return self.spline().derivative()(np.clip(psi, 0.0, self.length))
 
 
-def _null_aligned(robot: PlanarArm, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
+def _null_aligned(robot: Manipulator, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """W-unit null vectors at q, signed to agree (in the W inner product) with ``ref``."""
     n = robot.null_vector(q)
     s = np.sign(np.einsum("ni,ij,nj->n", n, robot.W, ref))
@@ -113,7 +119,7 @@ def _null_aligned(robot: PlanarArm, q: np.ndarray, ref: np.ndarray) -> np.ndarra
 
 
 def trace_batch(
-    robot: PlanarArm,
+    robot: Manipulator,
     x: np.ndarray,
     q0: np.ndarray,
     direction: np.ndarray,
@@ -204,7 +210,7 @@ def trace_batch(
     return results
 
 
-def trace_fixed(robot: PlanarArm, x: np.ndarray, q0: np.ndarray, direction: np.ndarray, *,
+def trace_fixed(robot: Manipulator, x: np.ndarray, q0: np.ndarray, direction: np.ndarray, *,
                 step: float, length: float, tol: float = 1e-12
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Trace N self-motions for exactly ``length`` of arc length each, as rectangular arrays.
@@ -239,7 +245,7 @@ def trace_fixed(robot: PlanarArm, x: np.ndarray, q0: np.ndarray, direction: np.n
     return ps, qs, tang
 
 
-def singular_directions(robot: PlanarArm, q_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def singular_directions(robot: PlanarThreeR, q_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The two tangent lines of the self-motion crossing at a singular configuration.
 
     At a kinematic singularity J has rank one; the self-motion through it is the zero set of the
@@ -279,7 +285,7 @@ def singular_directions(robot: PlanarArm, q_s: np.ndarray) -> tuple[np.ndarray, 
 
 
 def trace_branches(
-    robot: PlanarArm, x: np.ndarray, q_s: np.ndarray, *, step: float, first_step: float,
+    robot: PlanarThreeR, x: np.ndarray, q_s: np.ndarray, *, step: float, first_step: float,
     tol: float = 1e-12,
 ) -> list[list[SelfMotionPath]]:
     """The two bifurcation branches of the coregular self-motion through each singular q_s.
@@ -313,7 +319,7 @@ def trace_branches(
 
 
 def trace_manifolds(
-    robot: PlanarArm, x: np.ndarray, seeds: np.ndarray, *, step: float, tol: float = 1e-12,
+    robot: Manipulator, x: np.ndarray, seeds: np.ndarray, *, step: float, tol: float = 1e-12,
 ) -> list[SelfMotionPath]:
     """Closed self-motion manifolds through the given seed configurations (one per seed)."""
     seeds, _ = newton_project(robot, x, np.atleast_2d(seeds), tol=tol)
@@ -329,7 +335,7 @@ def trace_manifolds(
     return out
 
 
-def nearest_on(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray) -> tuple[float, float]:
+def nearest_on(robot: Manipulator, path: SelfMotionPath, q: np.ndarray) -> tuple[float, float]:
     """Arc length ψ of the point of ``path`` closest to ``q`` (mod 2π) and that distance.
 
     The nearest sample is refined on the spline by Newton steps on the squared W-distance
@@ -340,7 +346,7 @@ def nearest_on(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray) -> tuple[f
     return float(psi[0]), float(d[0])
 
 
-def nearest_on_many(robot: PlanarArm, path: SelfMotionPath, q: np.ndarray,
+def nearest_on_many(robot: Manipulator, path: SelfMotionPath, q: np.ndarray,
                     iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """:func:`nearest_on` for many configurations at once, shape (N, 3) -> (N,), (N,)."""
     d = torus_distance(robot, path.q[None, :, :], q[:, None, :])  # (N, K)
@@ -386,7 +392,7 @@ def analytic_configurations(links: np.ndarray, x: np.ndarray, phi3: np.ndarray) 
     return out
 
 
-def numeric_manifolds(robot: PlanarArm, x: np.ndarray, rng: np.random.Generator, *,
+def numeric_manifolds(robot: Manipulator, x: np.ndarray, rng: np.random.Generator, *,
                       samples: int = 64, step: float = 0.01) -> list[SelfMotionPath]:
     """All self-motion manifolds at x found without any analytic knowledge (Section 3.1, way 3).
 

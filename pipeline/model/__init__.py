@@ -10,7 +10,8 @@ __getattr__, __dir__, __all__ = attach(__name__, {
     "params": ["CertifyParams", "DeformSettings", "DeformStageParams", "OptimizeParams",
         "PlanParams", "RefineParams", "RoadmapParams", "STAGE_PARAMS", "TaskParams",
         "attribute_docs", "markdown_table", "params_dict", "parse_params"],
-    "robots": ["PAPER_LINKS", "PlanarArm", "check_weight_matrix", "paper_arm",
-        "transmission_weights", "wrist_reduction"],
+    "robots": ["Manipulator", "PAPER_LINKS", "PlanarArm", "PlanarThreeR", "check_weight_matrix",
+        "is_planar_3r", "paper_arm", "require_planar_3r", "transmission_weights",
+        "wrist_reduction"],
     "task": ["Boundary", "Task", "TaskPath", "load_task", "parse_task", "sha256_of"],
 })

@@ -1,30 +1,50 @@
 """Manipulator models: kinematics and weights, no algorithm knowledge.
 
 Shapes follow the spatialmath convention: configurations are ``(..., n)`` arrays, task points
-``(..., 2)``; every function is vectorised over the leading axes.
+``(..., task_dim)``; every function is vectorised over the leading axes.
 
-The algorithm only talks to a :class:`Manipulator`: forward kinematics ``fk``, ``jacobian``,
-the weight matrix ``W`` of the cost ``G = ∫ ½ q̇ᵀ W q̇ dt`` and the derived weighted
-pseudoinverse (eq. 3) and W-unit null-space vector (eq. 7).  A planar 4R arm with a
-fixed-orientation task plugs in as a 3R wrist-position task with the full weight matrix
-``Aᵀ W₄ A`` (see :func:`wrist_reduction`), so nothing downstream assumes a diagonal ``W``.
+The seam between robots and the algorithm has two levels:
+
+* :class:`Manipulator` is all the *generic* parts use (self-motion tracing and Newton
+  projection, the planner, joint paths, boundary pinning, Steps 2–5's deformations and
+  searches, the multi-start): forward kinematics ``fk``, ``jacobian``, the weighted
+  pseudoinverse (eq. 3), the W-unit null-space vector (eq. 7, one degree of redundancy), the
+  singularity measure, the weight matrix ``W`` of the cost ``G = ∫ ½ q̇ᵀ W q̇ dt`` and its
+  norm.  Nothing there assumes a diagonal ``W``, a planar arm or three joints.
+* :class:`PlanarThreeR` adds the link lengths and joint positions that the *planar 3R only*
+  parts rely on: Step 1's solution-space structure (four-bar / Grashof geometry, connection
+  paths), the analytic self-motions, the certificate's cells and the grid DP.  Those parts
+  enter through :func:`require_planar_3r`, which refuses any other robot with one line.
+
+A planar 4R arm with a fixed-orientation task plugs in as a 3R wrist-position task with the
+full weight matrix ``Aᵀ W₄ A`` (see :func:`wrist_reduction`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from fractions import Fraction
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from pipeline.model.errors import InputError
 
 PAPER_LINKS = (6 / 15, 5 / 15, 4 / 15)
 
 
+@runtime_checkable
 class Manipulator(Protocol):
-    """What the algorithm needs from a robot with one degree of redundancy."""
+    """What the generic parts of the algorithm need from a robot with one degree of redundancy.
 
-    links: np.ndarray
+    ``dof = task_dim + 1``.  Members and their users: ``fk``, ``pinv`` (Newton projection onto
+    the task, task errors, Step 3's node projection), ``jacobian`` and ``pinv_of`` (eq. 2 in
+    the planner, the velocity correction of joint paths), ``null_vector`` (self-motion
+    tracing, the deformations' self-motion coordinates, boundary moves, strips),
+    ``manipulability`` (the planner's singularity guard), ``W`` and ``w_norm`` (every cost and
+    arc length), ``dof`` and ``task_dim`` (array shapes).
+    """
+
     W: np.ndarray
 
     @property
@@ -39,7 +59,51 @@ class Manipulator(Protocol):
 
     def pinv(self, q: np.ndarray) -> np.ndarray: ...
 
+    def pinv_of(self, J: np.ndarray) -> np.ndarray: ...
+
     def null_vector(self, q: np.ndarray) -> np.ndarray: ...
+
+    def manipulability(self, q: np.ndarray) -> np.ndarray: ...
+
+    def w_norm(self, dq: np.ndarray) -> np.ndarray: ...
+
+
+@runtime_checkable
+class PlanarThreeR(Manipulator, Protocol):
+    """A planar 3R arm tracking a position: what the planar-3R-only parts need besides.
+
+    ``links`` (l1, l2, l3) fix the four-bar geometry of Step 1 and the closed-form
+    self-motions of the certificate and the grid DP; ``absolute_angles`` and
+    ``joint_positions`` give the links' directions and the quadrilateral (base, joint 2,
+    joint 3, end effector) of the connection paths.  Check with :func:`require_planar_3r`.
+    """
+
+    links: np.ndarray
+
+    def absolute_angles(self, q: np.ndarray) -> np.ndarray: ...
+
+    def joint_positions(self, q: np.ndarray) -> np.ndarray: ...
+
+
+def is_planar_3r(robot: object) -> bool:
+    """Whether ``robot`` is a planar 3R arm tracking a 2-D position (:class:`PlanarThreeR`)."""
+    return (isinstance(robot, PlanarThreeR) and robot.dof == 3 and robot.task_dim == 2
+            and np.shape(robot.links) == (3,))
+
+
+def require_planar_3r(robot: object, what: str) -> PlanarThreeR:
+    """The door of the planar-3R-only parts: return ``robot`` or raise a one-line InputError.
+
+    ``what`` names the part (e.g. "Step 1 (the solution-space structure)").
+    """
+    if is_planar_3r(robot):
+        return robot  # type: ignore[return-value]
+    if isinstance(robot, PlanarThreeR):
+        got = f"this robot has {np.size(robot.links)} links"
+    else:
+        got = f"this robot ({type(robot).__name__}) gives no planar link lengths"
+    raise InputError("robot", f"{what} works for planar 3R arms only (links [l1, l2, l3]); "
+                     f"{got}")
 
 
 def transmission_weights(links: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ from pipeline.kinematics import jointpath
 from pipeline.kinematics.planner import bidirectional, qdot, resolve
 from pipeline.kinematics.selfmotion import newton_project, wrap
 from pipeline.model.params import PlanParams
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator, PlanarThreeR
 from pipeline.model.task import Task
 from pipeline.plan.strips import StripFrame, build_frames
 from pipeline.roadmap.characterize import SolutionSpace
@@ -180,7 +180,7 @@ def build_attempts(task: Task, space: SolutionSpace,
     return attempts + guided
 
 
-def _net(robot: PlanarArm, c, piece: tuple[np.ndarray, np.ndarray, np.ndarray]) -> int:
+def _net(robot: PlanarThreeR, c, piece: tuple[np.ndarray, np.ndarray, np.ndarray]) -> int:
     """Net signed connection-path crossings of a (t, q, q̇) piece."""
     return sum(e.sign for e in find_crossings(robot, c, piece[0], piece[1]))
 
@@ -275,7 +275,7 @@ class _Work:
     attempts: list[Attempt]
 
 
-def _piece_steps(robot: PlanarArm, a: Attempt, q0: np.ndarray, q1: np.ndarray,
+def _piece_steps(robot: Manipulator, a: Attempt, q0: np.ndarray, q1: np.ndarray,
                  params: PlanParams) -> int:
     """RK4 steps of one bi-directional piece: long self-motion excursions need finer steps to
     meet accurately — up to 8× for the short guided pieces, 2× for direct attempts (which

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.kinematics.selfmotion import SelfMotionPath, nearest_on, newton_project, trace_batch
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import Manipulator, PlanarThreeR
 from pipeline.model.task import TaskPath
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.structure import Subtask
@@ -41,7 +41,7 @@ class StripFrame:
     loops: list[list[SelfMotionPath]]
     psi_other: np.ndarray | None
 
-    def to_u(self, robot: PlanarArm, i: int, c: int, q: np.ndarray) -> float:
+    def to_u(self, robot: Manipulator, i: int, c: int, q: np.ndarray) -> float:
         """u of configuration q (on the loop at times[i] of cylinder c), in [0, 2) or [0, 1)."""
         loop = self.loops[c][i]
         psi, _ = nearest_on(robot, loop, q)
@@ -66,7 +66,7 @@ class StripFrame:
         return loop.at(psi) + turns * loop.shift
 
 
-def build_frames(robot: PlanarArm, path: TaskPath, subtasks: list[Subtask],
+def build_frames(robot: PlanarThreeR, path: TaskPath, subtasks: list[Subtask],
                  a_solution: dict[int, int], n_times: int, step: float) -> dict[int, StripFrame]:
     """Strip frames of every C sub-task at ``n_times`` evenly spaced interior times."""
     rows = []  # (subtask, cylinder, time index, x, seed q, other q)

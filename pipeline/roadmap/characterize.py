@@ -11,6 +11,10 @@
    connection path bounds which strip.
 5. Concatenate the sub-task roadmaps (:mod:`pipeline.roadmap.combinatorics`) and count routes.
 
+Planar 3R only (:class:`~pipeline.model.robots.PlanarThreeR`): :func:`characterize` is the
+door, checked by :func:`~pipeline.model.robots.require_planar_3r`; everything downstream that
+classifies a path (Steps 2–5, the multi-start) works on the :class:`SolutionSpace` it returns.
+
 No I/O: the result is a :class:`SolutionSpace`; :mod:`pipeline.store.stages` stores it.
 """
 
@@ -33,13 +37,15 @@ from pipeline.kinematics.selfmotion import (
     trace_manifolds,
 )
 from pipeline.model.params import RoadmapParams
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import PlanarThreeR, require_planar_3r
 from pipeline.model.task import Task
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.structure import Subtask, TaskStructure, analyse, singular_configuration
 
 Progress = Callable[[str], None]
+
+STEP1 = "Step 1 (the solution-space structure that Steps 2-5 build on)"
 
 
 @dataclass
@@ -77,7 +83,7 @@ class SolutionSpace:
         return out
 
 
-def regular_manifolds(robot: PlanarArm, x: np.ndarray, expected: int, *,
+def regular_manifolds(robot: PlanarThreeR, x: np.ndarray, expected: int, *,
                       step: float, tol: float) -> list[SelfMotionPath]:
     """All self-motion manifolds at a regular task point, by tracing from analytic seeds.
 
@@ -105,7 +111,7 @@ def regular_manifolds(robot: PlanarArm, x: np.ndarray, expected: int, *,
     return found
 
 
-def nearest_node(robot: PlanarArm, candidates: list[SelfMotionPath], q: np.ndarray) -> int:
+def nearest_node(robot: PlanarThreeR, candidates: list[SelfMotionPath], q: np.ndarray) -> int:
     """Index of the self-motion path (mod 2π) nearest to configuration q."""
     d = [nearest_on(robot, c, q)[1] for c in candidates]
     return int(np.argmin(d))
@@ -119,7 +125,7 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
                  ) -> SolutionSpace:
     """Run Step 1 on a task."""
     say = progress or (lambda _msg: None)
-    robot, path = task.robot, task.path
+    robot, path = require_planar_3r(task.robot, STEP1), task.path
     st = analyse(path, robot.links, endpoint_tol=params.endpoint_tol,
                  tangency_tol=params.tangency_tol)
     subs = st.subtasks
@@ -176,7 +182,7 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
 PROBE_STEPS = 600
 
 
-def _probes(robot: PlanarArm, task: Task, q0: list[np.ndarray], t0: list[float],
+def _probes(robot: PlanarThreeR, task: Task, q0: list[np.ndarray], t0: list[float],
             t1: list[float]) -> tuple[np.ndarray, np.ndarray]:
     """Instantaneous resolutions (q̇_N = 0) of several probe paths in one batch."""
     res = resolve(robot, task.path, np.array(q0), np.array(t0), np.array(t1),
@@ -184,7 +190,7 @@ def _probes(robot: PlanarArm, task: Task, q0: list[np.ndarray], t0: list[float],
     return res.t, res.q
 
 
-def _order_regular_endpoints(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
+def _order_regular_endpoints(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
                              nodes: dict[tuple[int, int], SelfMotionPath], K: int) -> None:
     """Number regular endpoint manifolds after the node they connect to (w = 2 only).
 
@@ -210,7 +216,7 @@ def _order_regular_endpoints(robot: PlanarArm, task: Task, subs: tuple[Subtask, 
             nodes[(K, 0)], nodes[(K, 1)] = ends[reach[0]], ends[reach[1]]
 
 
-def _label_subtasks(robot: PlanarArm, task: Task, subs: tuple[Subtask, ...],
+def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
                     nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams
                     ) -> dict[int, SubtaskLabels]:
     """Measure the A/B naming and the end permutation of every C sub-task.

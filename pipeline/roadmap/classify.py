@@ -5,6 +5,9 @@ A path over sub-task k is classified by three measurements: the bb-node its star
 and its net signed crossings h_A, h_B of the sub-task's connection paths.  Together they
 select at most one edge of the bb-roadmap (Tables 1–2); a combination that is no edge (for
 instance a full self-motion cycle, |h| = 2) belongs to no class of the simplified roadmap.
+
+Planar 3R only (:class:`~pipeline.model.robots.PlanarThreeR`): the crossings are measured
+against Step 1's connection paths (:mod:`pipeline.roadmap.homotopy`).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.kinematics.selfmotion import nearest_on_many
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import PlanarThreeR
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.characterize import SolutionSpace
 
@@ -37,7 +40,7 @@ class SegmentClass:
     end_distance: float = 0.0
 
 
-def locate(robot: PlanarArm, space: SolutionSpace, layer: int, q: np.ndarray,
+def locate(robot: PlanarThreeR, space: SolutionSpace, layer: int, q: np.ndarray,
            tol: float) -> tuple[int, float, float]:
     """(node index, ψ on it, distance) of the bb-node of ``layer`` nearest to q, or index −1."""
     best = (-1, 0.0, np.inf)
@@ -48,7 +51,7 @@ def locate(robot: PlanarArm, space: SolutionSpace, layer: int, q: np.ndarray,
     return best if best[2] <= tol else (-1, best[1], best[2])
 
 
-def classify(robot: PlanarArm, space: SolutionSpace, k: int, t: np.ndarray, q: np.ndarray,
+def classify(robot: PlanarThreeR, space: SolutionSpace, k: int, t: np.ndarray, q: np.ndarray,
              *, q_of_t=None, node_tol: float = 1e-6) -> SegmentClass:
     """Classify the joint path (t, q) over sub-task k."""
     s = space.structure.subtasks[k]

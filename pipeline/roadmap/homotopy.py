@@ -1,5 +1,10 @@
 """Singularity connection paths and the measured homotopy class of a joint path (Section 4.2).
 
+Planar 3R only (:class:`~pipeline.model.robots.PlanarThreeR`): the reduced mechanism is the
+four-bar of a planar 3R arm; robots enter through Step 1's door
+(:func:`~pipeline.model.robots.require_planar_3r` in
+:func:`pipeline.roadmap.characterize.characterize`).
+
 A connection path joins the singular configurations at both ends of a sub-task between two
 coregular values.  It comes from the reduced mechanism of
 :func:`pipeline.roadmap.structure.connection_constraint`: two adjacent sides of the quadrilateral
@@ -10,8 +15,9 @@ A joint path *crosses* a connection path where the constraint function
 ``g(q) = sin(angle between the two sides)`` changes sign with the sides in the constrained
 orientation.  Which solution it crossed is the triangle's orientation there; the direction is
 positive when the path moves across it in the +n̂ direction of the self-motion (the global
-null-vector orientation of :meth:`PlanarArm.null_vector`).  Both g and n̂ are 2π-periodic, so
-crossings of every 2π image of a connection path count alike, as they must.
+null-vector orientation of :meth:`~pipeline.model.robots.Manipulator.null_vector`).  Both g
+and n̂ are 2π-periodic, so crossings of every 2π image of a connection path count alike, as
+they must.
 """
 
 from __future__ import annotations
@@ -22,11 +28,11 @@ import numpy as np
 from scipy.optimize import brentq
 
 from pipeline.kinematics.selfmotion import wrap
-from pipeline.model.robots import PlanarArm
+from pipeline.model.robots import PlanarThreeR
 from pipeline.roadmap.structure import VERTEX_SIDES, ConnectionConstraint
 
 
-def quadrilateral_sides(robot: PlanarArm, q: np.ndarray) -> np.ndarray:
+def quadrilateral_sides(robot: PlanarThreeR, q: np.ndarray) -> np.ndarray:
     """Side vectors (link 1, link 2, link 3, −x) of the closed linkage, shape (..., 4, 2)."""
     p = robot.joint_positions(q)  # base, j2, j3, EE
     links = np.diff(p, axis=-2)
@@ -37,7 +43,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _constrained_sides(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray):
+def _constrained_sides(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray):
     """The two sides the constraint keeps collinear, and the product of their lengths."""
     s = quadrilateral_sides(robot, q)
     a, b = VERTEX_SIDES[c.vertex]
@@ -45,20 +51,20 @@ def _constrained_sides(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray)
     return va, vb, np.linalg.norm(va, axis=-1) * np.linalg.norm(vb, axis=-1)
 
 
-def constraint_value(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
+def constraint_value(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """g(q): sine of the angle between the two constrained sides (zero on the constraint)."""
     va, vb, norms = _constrained_sides(robot, c, q)
     return _cross(va, vb) / norms
 
 
-def constraint_alignment(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
+def constraint_alignment(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """Cosine of the angle between the constrained sides times the wanted orientation (> 0 on
     the connection path; negative on the other collinear set, which is not a connection path)."""
     va, vb, norms = _constrained_sides(robot, c, q)
     return c.orientation * (va * vb).sum(-1) / norms
 
 
-def triangle_orientation(robot: PlanarArm, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
+def triangle_orientation(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """Sign (±1) of the triangle left by the reduced mechanism: which mirror solution."""
     p = robot.joint_positions(q)
     keep = [i for i in range(4) if i != c.vertex]
@@ -77,7 +83,7 @@ def _apex(P: np.ndarray, Q: np.ndarray, a: float, b: np.ndarray, sigma: float) -
     return P + a * (cos[..., None] * e + sigma * sin[..., None] * perp)
 
 
-def connection_configurations(robot: PlanarArm, c: ConnectionConstraint, x: np.ndarray,
+def connection_configurations(robot: PlanarThreeR, c: ConnectionConstraint, x: np.ndarray,
                               solution: int) -> np.ndarray:
     """Closed-form configurations (wrapped angles) of one connection solution at task points x.
 
@@ -92,7 +98,7 @@ def connection_configurations(robot: PlanarArm, c: ConnectionConstraint, x: np.n
     return np.where(pick_plus[:, None], q_plus, q_minus)
 
 
-def _mirror_configurations(robot: PlanarArm, c: ConnectionConstraint, x: np.ndarray,
+def _mirror_configurations(robot: PlanarThreeR, c: ConnectionConstraint, x: np.ndarray,
                            sigma: float) -> np.ndarray:
     """Configurations with the triangle apex left (σ = +1) or right of its base line."""
     l1, l2, l3 = robot.links
@@ -131,7 +137,7 @@ class ConnectionPath:
     q: np.ndarray
 
 
-def connection_paths(robot: PlanarArm, c: ConnectionConstraint, x_of_t, t0: float, t1: float,
+def connection_paths(robot: PlanarThreeR, c: ConnectionConstraint, x_of_t, t0: float, t1: float,
                      samples: int) -> list[ConnectionPath]:
     """Both connection paths of a sub-task, sampled at ``samples`` times from t0 to t1.
 
@@ -160,7 +166,7 @@ class CrossingEvent:
     sign: int  # +1 when moving across it along +n̂ of the self-motion
 
 
-def find_crossings(robot: PlanarArm, c: ConnectionConstraint, t: np.ndarray, q: np.ndarray,
+def find_crossings(robot: PlanarThreeR, c: ConnectionConstraint, t: np.ndarray, q: np.ndarray,
                    q_of_t=None) -> list[CrossingEvent]:
     """Signed crossings of the sub-task's connection paths by a joint path sampled (t, q).
 

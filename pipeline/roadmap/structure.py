@@ -19,7 +19,9 @@ with sides (r, l1, l2, l3).  Everything structural follows from that:
   constraints of Section 7.2: q3 = π on (1/3, 7/15), q2 = π on (1/5, 1/3), and base, joint 2
   and end effector collinear outside 7/15 and inside 1/5.
 
-Pure functions of numbers and arrays; no I/O.
+Planar 3R only: the functions take the link lengths (l1, l2, l3) of a
+:class:`~pipeline.model.robots.PlanarThreeR`, checked at Step 1's door
+(:func:`~pipeline.model.robots.require_planar_3r`).  Pure functions of numbers and arrays; no I/O.
 """
 
 from __future__ import annotations

@@ -15,12 +15,19 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.interpolate import PPoly
 
-from pipeline.baselines.multistart import MultiStartResult, grid_dp, multistart, periodic_dp_work
-from pipeline.certify.bound import Certificate, cheapest_path, chord_cost
+from pipeline.baselines.multistart import (
+    GRID_DP,
+    MultiStartResult,
+    grid_dp,
+    multistart,
+    periodic_dp_work,
+)
+from pipeline.certify.bound import CERTIFY, Certificate, cheapest_path, chord_cost
 from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
 from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams, params_dict
+from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.store import artifacts
@@ -174,8 +181,7 @@ def check_dp(ctx: Context) -> None:
         if v < 2:
             raise InputError(name, f"must be at least 2, got {v}")
     task = ctx.task
-    if task.robot.dof != 3 or len(task.robot.links) != 3:
-        raise InputError("robot", "bb dp samples the planar 3R arm's analytic self-motions")
+    require_planar_3r(task.robot, GRID_DP)
     if task.boundary.kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
         most = int((PERIODIC_DP_WORK / steps) ** (1 / 3) / 2)
         raise InputError("--phi", f"the periodic DP runs one DP per start state, (2N)³·T = "
@@ -207,8 +213,7 @@ def compute_dp(ctx: Context) -> Computed:
 
 
 def check_certify(ctx: Context) -> None:
-    if len(ctx.task.robot.links) != 3:
-        raise InputError("robot", "bb certify covers the self-motions of planar 3R arms only")
+    require_planar_3r(ctx.task.robot, CERTIFY)
     o = ctx.options
     gap, time_budget, max_levels = (o.get(k) for k in ("gap", "time_budget", "max_levels"))
     for name, v in (("--gap", gap), ("--time-budget", time_budget)):

@@ -21,6 +21,7 @@ import numpy as np
 from pipeline.deform.segments import PathRecord, SegmentSet, deform_params, deform_segments
 from pipeline.kinematics.selfmotion import SelfMotionPath
 from pipeline.model.errors import ArtifactError, InputError
+from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task, load_task
 from pipeline.plan.initial_paths import Network, plan_network
 from pipeline.refine.network import (
@@ -33,7 +34,7 @@ from pipeline.refine.network import (
 )
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
-from pipeline.roadmap.characterize import SolutionSpace, SubtaskLabels, characterize
+from pipeline.roadmap.characterize import STEP1, SolutionSpace, SubtaskLabels, characterize
 from pipeline.roadmap.structure import analyse
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts
@@ -60,7 +61,9 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
                              "or a run directory made by a bb stage")
         return load_task(task_file), Path(run_dir) if run_dir else target
     task = load_task(target)
-    # the path's geometry (reach, tangencies) is checked before anything is written
+    # the robot and the path's geometry (reach, tangencies) are checked before anything is
+    # written
+    require_planar_3r(task.robot, STEP1)
     rp = task.params.roadmap
     analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
             tangency_tol=rp.tangency_tol)
