@@ -1,4 +1,5 @@
-"""The README's parameter tables, generated from the stage dataclasses of ``pipeline/model/params.py``.
+"""The README's parameter tables, generated from the stage dataclasses of
+``pipeline/model/params.py``.
 
 Each table sits between ``<!-- params:STAGE -->`` and ``<!-- /params:STAGE -->`` in README.md;
 the defaults and the meanings (first paragraph of each attribute docstring) come from the
