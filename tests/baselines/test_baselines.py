@@ -10,7 +10,7 @@ from pipeline.baselines.multistart import multistart, start_configurations
 from pipeline.deform.segments import deform_params
 from pipeline.kinematics.selfmotion import nearest_on_many
 
-from .conftest import optimized, solution_space
+from ..conftest import optimized, solution_space
 
 
 def test_starts_are_equally_spaced_on_the_start_manifolds():

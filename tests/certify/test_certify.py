@@ -33,7 +33,7 @@ from pipeline.model.params import CertifyParams
 from pipeline.model.robots import paper_arm
 from pipeline.model.task import TaskPath, load_task
 
-from .conftest import optimized, solution_space, task_file
+from ..conftest import optimized, solution_space, task_file
 
 COARSE = CertifyParams(max_levels=3, time_budget_s=1e9)
 

@@ -19,7 +19,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Boundary, load_task
 
-from .conftest import task_file
+from ..conftest import task_file
 
 COARSE = CertifyParams(max_levels=4, time_budget_s=1e9, steps=16)
 CLOSED = {"name": "closed", "robot": "paper-3r", "boundary": "periodic",

@@ -18,7 +18,7 @@ from pipeline.deform.spline import (
     node_spline,
 )
 
-from .conftest import segments, solution_space
+from ..conftest import segments, solution_space
 
 
 def test_spline_cost_is_exact_against_dense_quadrature(rng):

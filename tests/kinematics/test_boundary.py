@@ -25,7 +25,7 @@ from pipeline.search.optimize import (
     optimize,
 )
 
-from .conftest import optimized, refined, solution_space
+from ..conftest import optimized, refined, solution_space
 
 # issue #8, case 2 ("fixed2"): task 2 with fixed ends at its free optimum's own ends, so the fixed
 # optimum is the free optimum

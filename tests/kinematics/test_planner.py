@@ -11,7 +11,7 @@ from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 from pipeline.model.robots import paper_arm
 from pipeline.model.task import TaskPath
 
-from .conftest import solution_space
+from ..conftest import solution_space
 
 
 def test_scaling_is_a_clamped_cubic():

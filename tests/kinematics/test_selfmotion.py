@@ -15,7 +15,7 @@ from pipeline.kinematics.selfmotion import (
 from pipeline.model.robots import PAPER_LINKS, PlanarArm
 from pipeline.roadmap.structure import coregular_values
 
-from .conftest import solution_space
+from ..conftest import solution_space
 
 STEP = 0.005
 

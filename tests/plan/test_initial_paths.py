@@ -9,7 +9,7 @@ from pipeline.plan.initial_paths import plan_network, sample_nodes
 from pipeline.roadmap.classify import classify
 from pipeline.store.executors import make_executor
 
-from .conftest import network, solution_space
+from ..conftest import network, solution_space
 
 
 def test_samples_span_each_node_with_two_near_the_bounds():

@@ -11,7 +11,7 @@ from pipeline.refine.network import choose_parity, joined_classes, planning_need
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap.classify import classify
 
-from .conftest import refined, solution_space
+from ..conftest import refined, solution_space
 
 
 def _numbers(route):

@@ -6,7 +6,7 @@ import pytest
 
 from pipeline.roadmap import combinatorics as roadmap
 
-from .conftest import solution_space
+from ..conftest import solution_space
 
 
 @pytest.mark.parametrize("name,classes,nodes", [

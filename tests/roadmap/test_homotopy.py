@@ -9,7 +9,7 @@ from pipeline.kinematics.selfmotion import torus_distance, trace_batch
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.structure import singular_configuration
 
-from .conftest import solution_space
+from ..conftest import solution_space
 
 
 @pytest.mark.parametrize("name", ["task2", "task3", "general"])

@@ -19,7 +19,7 @@ from pipeline.roadmap.structure import (
     singular_configuration,
 )
 
-from .conftest import task_file
+from ..conftest import task_file
 
 PAPER = np.array(PAPER_LINKS)
 OTHER_LINKS = [np.array([0.45, 0.35, 0.20]), np.array([0.20, 0.35, 0.45]),

@@ -10,7 +10,7 @@ import pytest
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.search import bounds
 
-from .conftest import solution_space
+from ..conftest import solution_space
 
 
 def _weights(space, seed):

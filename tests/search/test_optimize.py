@@ -29,7 +29,7 @@ from pipeline.search.optimize import (
 from pipeline.store import artifacts, records, runner, stages
 from pipeline.store.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 
-from .conftest import ROOT, optimized, refined, solution_space
+from ..conftest import ROOT, optimized, refined, solution_space
 
 
 @pytest.mark.parametrize("name", ["task1", "task2"])
