@@ -176,7 +176,7 @@ def test_segments_do_not_depend_on_the_executor():
     from pipeline.deform.segments import PathRecord, deform_segments
     from pipeline.store.executors import make_executor
 
-    from .conftest import network
+    from ..conftest import network
 
     task, space = solution_space("task1")
     recs = [PathRecord(p.attempt.subtask, p.edge, p.measured.start_node, p.measured.end_node,

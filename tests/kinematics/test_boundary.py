@@ -298,7 +298,7 @@ def test_cli_refuses_an_unaffordable_periodic_dp_in_one_line_and_runs_an_afforda
 
     from bbcli.app import app
 
-    from .test_cli import one_line_error
+    from ..test_cli import one_line_error
 
     task = tmp_path / "loop.yaml"
     task.write_text(yaml.safe_dump({

@@ -39,7 +39,7 @@ def test_labels_agree_with_every_measured_path(name):
     """Independent check of the A/B naming and end permutations: every Step 2 path whose
     measured crossings (h_A, h_B) occur in Tables 1-2 lands on the end node the labelled
     table says, so only genuine self-motion cycles (|h| ≥ 2) stay unclassified."""
-    from .conftest import network
+    from ..conftest import network
 
     net = network(name)
     assert net.valid_paths()
