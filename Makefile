@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TASKS   := $(wildcard tasks/*.yaml)
 
-.PHONY: all install test lint bench verify reproduce clean
+.PHONY: all install test lint bench verify golden reproduce clean
 
 all: test
 
@@ -34,6 +34,11 @@ bench: $(STAMP)
 VERIFY_ARGS ?=
 verify: $(STAMP)
 	$(BIN)/python -m benchmarks.verify --per-family 34 --out results $(VERIFY_ARGS)
+
+# did a code change change a result? every figure of the shipped tasks but the timings,
+# against benchmarks/golden.json (about 5 min)
+golden: $(STAMP)
+	$(BIN)/python -m benchmarks.golden
 
 reproduce: $(STAMP)
 	@mkdir -p results
