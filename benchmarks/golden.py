@@ -27,12 +27,13 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = Path(__file__).with_name("golden.json")
-TIMING = ("time", "elapsed", "seconds", "_s")  # key fragments of wall-clock figures
+TIMING_WORDS = ("time", "elapsed", "seconds")  # keys of wall-clock figures contain one,
+TIMING_SUFFIX = "_s"  # or end in this
 UNLIMITED_S = 1e5  # the certificate's time budget in the golden runs (see ``pinned``)
 
 
 def _is_timing(key: str) -> bool:
-    return any(f in key for f in TIMING[:3]) or key.endswith(TIMING[3])
+    return any(w in key for w in TIMING_WORDS) or key.endswith(TIMING_SUFFIX)
 
 
 def headline(obj: Any) -> Any:
@@ -65,10 +66,7 @@ def differences(old: Any, new: Any, rtol: float, where: str = "") -> list[str]:
         return []
     if isinstance(old, float) or isinstance(new, float):
         if isinstance(old, (int, float)) and isinstance(new, (int, float)):
-            if (math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new
-                    or (math.isnan(old) and math.isnan(new))):
-                return []
-            if math.isnan(old) and math.isnan(new):  # "not measured" both times
+            if math.isclose(old, new, rel_tol=rtol, abs_tol=rtol) or old == new:
                 return []
         return [f"{where}: {old!r} -> {new!r}"]
     return [] if old == new else [f"{where}: {old!r} -> {new!r}"]

@@ -147,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
     rows, before = _resumed(a.resume, jobs)
     planned = len(jobs)
-    jobs = [j for j in jobs if j not in {(r["family"], r["seed"]) for r in rows}]
+    judged = {(r["family"], r["seed"]) for r in rows}
+    jobs = [j for j in jobs if j not in judged]
     commit = _commit()
     start = time.perf_counter() - before
     a.out.mkdir(parents=True, exist_ok=True)
