@@ -53,11 +53,12 @@ class RepairRound:
 class Repaired:
     """The final certificate, the best path it certifies and the rounds that led there."""
 
-    certificate: Certificate
+    certificate: Certificate  # the last one, its bound raised to the best of all rounds
     best: Deformed | None  # a path cheaper than Step 5's, found by repair (None: none found)
     target: float  # the gap asked for
     rounds: list[RepairRound] = field(default_factory=list)
     elapsed_s: float = 0.0
+    bound_round: int = 0  # the round whose certificate proved the reported bound
 
     @property
     def certified(self) -> bool:
@@ -74,6 +75,25 @@ def _open_gap_reason(cert: Certificate, repair: str) -> str:
         return (f"the certificate stopped at {limit[cert.stop_reason]} with the gap at "
                 f"{100 * cert.gap:.3g} %; repair: {repair or 'none'}")
     return repair or "gap open"
+
+
+def _with_best_bound(cert: Certificate, rounds: list[RepairRound]) -> tuple[Certificate, int]:
+    """The last certificate with the best bound any round proved, and that round's index.
+
+    Every round's bound holds for every joint path of the task: a cell pruned against the
+    upper bound of its round costs more than that upper bound, which is at least the best
+    cost found, so min(upper, bound) = bound is a lower bound whatever the later rounds
+    found.  A later certificate can prove less (it ran out of budget sooner), and a proven
+    bound is not given up for it.  The tube stays the last certificate's: it is sound for the
+    last (lowest) upper bound."""
+    lowers = [r.lower for r in rounds]
+    k = len(lowers) - 1 - int(np.argmax(lowers[::-1]))  # the latest round on a tie
+    if rounds[k].lower <= cert.lower_bound:
+        return cert, k
+    lower = rounds[k].lower
+    gap = ((cert.best_cost - lower) / cert.best_cost
+           if np.isfinite(cert.best_cost) and cert.best_cost > 0 else np.inf)
+    return replace(cert, lower_bound=lower, gap=gap), k
 
 
 def _seed_problem(task: Task, t: np.ndarray, q: np.ndarray) -> Problem:
@@ -112,6 +132,7 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
                        boundary=task.boundary, stop_on_stall=early)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)
         rounds.append(rnd)
+        cert, _ = _with_best_bound(cert, rounds)
         if cert.gap <= params.gap:
             rnd.reason = "gap closed"
             break
@@ -152,4 +173,5 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
                       else "the cheapest cell path settled in a basin no cheaper than the "
                       "best path: the open gap is the bound's own slack")
         early = False  # certify again, to the full budget
-    return Repaired(cert, best, params.gap, rounds, time.perf_counter() - start)
+    cert, k = _with_best_bound(cert, rounds)
+    return Repaired(cert, best, params.gap, rounds, time.perf_counter() - start, k)

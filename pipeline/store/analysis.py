@@ -305,6 +305,7 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
                        if repaired and min(rep.best.measured) >= 0 else None),
         "best_class_numbers": list(rep.best.measured) if repaired else None,
         "repair_rounds": len(rep.rounds) - 1,
+        "bound_round": rep.bound_round,  # the round whose certificate proved lower_bound
         "repair": [dataclasses.asdict(r) | {"measured": list(r.measured)} for r in rep.rounds],
         "tube_contains_only_best": cert.tube_contains_only_best,
         "best_path_in_tube": bool(np.all(cert.best_inside)) if cert.best_inside is not None

@@ -73,3 +73,44 @@ def test_a_real_improvement_goes_on_repairing(monkeypatch):
                                      DeformParams())
     assert [r.improved for r in rep.rounds[:4]] == [True] * 4
     assert rep.best.cost == 1.05
+
+
+def test_a_bound_proved_in_an_earlier_round_is_kept(monkeypatch):
+    # round 1 proves 1.5 below Step 5's 2.0; the repair finds 1.7; round 2 runs out of budget
+    # (and the final full-budget one) at their first level and prove only 0: the result keeps
+    # 1.5 (it holds for every path)
+    from pipeline.certify.bound import Certificate
+    task, space, _ = _setup(monkeypatch, [1.7])
+    lowers = iter([1.5, 0.0, 0.0])
+
+    def fake_certify(robot, path, upper, params, **kw):
+        lo = next(lowers)
+        return Certificate(upper, lo, (upper - lo) / upper, [], [], "time_budget", 1.0)
+
+    monkeypatch.setattr(repair, "certify", fake_certify)
+    rep = repair.certify_with_repair(task, space, 2.0, None,
+                                     CertifyParams(gap=0.01, time_budget_s=1000.0,
+                                                   repair_rounds=1), DeformParams())
+    assert [r.lower for r in rep.rounds] == [1.5, 0.0, 0.0]
+    assert rep.certificate.best_cost == 1.7 and rep.certificate.lower_bound == 1.5
+    assert np.isclose(rep.certificate.gap, (1.7 - 1.5) / 1.7) and rep.bound_round == 0
+    assert not rep.certified
+
+
+def test_the_best_bound_can_close_the_gap_after_a_repair(monkeypatch):
+    # round 1 proves 1.69 (gap 15 % of 2.0); the repair finds 1.7: 1.69 is within 1 % of it,
+    # so the loop stops certified although round 2's own certificate proves less
+    from pipeline.certify.bound import Certificate
+    task, space, _ = _setup(monkeypatch, [1.7])
+    lowers = iter([1.69, 1.0])
+
+    def fake_certify(robot, path, upper, params, **kw):
+        lo = next(lowers)
+        return Certificate(upper, lo, (upper - lo) / upper, [], [], "max_levels", 1.0)
+
+    monkeypatch.setattr(repair, "certify", fake_certify)
+    rep = repair.certify_with_repair(task, space, 2.0, None,
+                                     CertifyParams(gap=0.01, time_budget_s=1000.0,
+                                                   repair_rounds=2), DeformParams())
+    assert rep.certified and rep.certificate.lower_bound == 1.69
+    assert rep.rounds[-1].reason == "gap closed" and len(rep.rounds) == 2
