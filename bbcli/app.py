@@ -607,8 +607,9 @@ def export_cmd(target: TargetArg,
                                                 help="csv, json or npz.")] = "csv",
                samples: Annotated[int, typer.Option("--samples", min=2, help="Samples in t "
                                                     "(evenly spaced over [0, 1]).")] = 1001,
-               rank: Annotated[int, typer.Option("--rank", min=1, help="1 = the best path, "
-                                                 "K = the K-th of the ranking.")] = 1,
+               rank: Annotated[int, typer.Option("--rank", min=1, help="1 = the best path "
+                                                 "known; K = the K-th of the ranking (after a "
+                                                 "repair, K = Step 5's (K-1)-th).")] = 1,
                out: Annotated[Path | None, typer.Option("--out", "-o", help="Output file "
                                                         "(default RUN_DIR/path-rank<K>.<fmt>)."
                                                         )] = None,

@@ -42,11 +42,15 @@ def test_closed_path_free_ends_finds_the_class_step5_pruned(tmp_path):
     multi-start); the certificate's gap exposes it and repair finds it."""
     raw = {"name": "loop", "robot": "paper-3r",
            "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "free"}
-    opt, cert, best, _ = _run(tmp_path, raw)
+    opt, cert, best, task = _run(tmp_path, raw)
     assert cert["certified"] and cert["statement"].startswith("certified: ")
     assert best["cost"] == pytest.approx(0.436568, abs=2e-6)
     assert cert["best_cost"] == best["cost"] <= opt["best_cost"]
     assert cert["best_class_numbers"] == [1, 1, 1]
+    # the repaired path is rank 1 and Step 5's ranking follows it: its best stays exportable
+    second = analysis.ranked_path(task, tmp_path / "loop", 2, 201)
+    assert second["source"] == "optimize" and second["optimize_rank"] == 1
+    assert second["cost"] == pytest.approx(opt["best_cost"], rel=1e-12)
     assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
 
 

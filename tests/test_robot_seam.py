@@ -16,7 +16,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.baselines.multistart import grid_dp
+from pipeline.baselines.grid_dp import grid_dp
 from pipeline.certify.bound import certify
 from pipeline.deform.spline import DeformParams, deform, initial_nodes
 from pipeline.kinematics import jointpath

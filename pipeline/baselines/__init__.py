@@ -5,6 +5,6 @@ Public API below (imported on first use, see :mod:`pipeline.lazy`)."""
 from pipeline.lazy import attach
 
 __getattr__, __dir__, __all__ = attach(__name__, {
-    "multistart": ["MultiStartResult", "grid_dp", "multistart", "periodic_dp_work",
-        "start_configurations"],
+    "multistart": ["MultiStartResult", "multistart", "start_configurations"],
+    "grid_dp": ["GridDP", "grid_dp", "periodic_dp_work"],
 })

@@ -230,7 +230,8 @@ class PlanarArm:
         """
         c = self.null_raw(q)
         norm = np.sqrt(np.einsum("...i,ij,...j->...", c, self.W, c))
-        return c / norm[..., None]
+        with np.errstate(invalid="ignore", divide="ignore"):  # NaN at a singularity, by design
+            return c / norm[..., None]
 
     def null_raw(self, q: np.ndarray) -> np.ndarray:
         """Unnormalised null vector J₁ × J₂ (vanishes exactly at singularities)."""

@@ -1,8 +1,8 @@
 """Work on top of the five steps: the certified lower bound and the baselines (multi-start,
 grid DP) as computations for :mod:`pipeline.store.runner`, exporting a path, and the comparison
-table.  The algorithms are in :mod:`pipeline.certify.bound`, :mod:`pipeline.certify.repair` and
-:mod:`pipeline.baselines.multistart`; what is stored is declared in
-:mod:`pipeline.store.records`."""
+table.  The algorithms are in :mod:`pipeline.certify.bound`, :mod:`pipeline.certify.repair`,
+:mod:`pipeline.baselines.multistart` and :mod:`pipeline.baselines.grid_dp`; what is stored is
+declared in :mod:`pipeline.store.records`."""
 
 from __future__ import annotations
 
@@ -15,13 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.interpolate import PPoly
 
-from pipeline.baselines.multistart import (
-    GRID_DP,
-    MultiStartResult,
-    grid_dp,
-    multistart,
-    periodic_dp_work,
-)
+from pipeline.baselines.grid_dp import GRID_DP, grid_dp, periodic_dp_work
+from pipeline.baselines.multistart import MultiStartResult, multistart
 from pipeline.certify.bound import CERTIFY, Certificate, cheapest_path, chord_cost
 from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
@@ -55,30 +50,34 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
     """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
     ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools).
 
-    Rank 1 is the best path known: the certificate's repaired path when repair found one
-    cheaper than Step 5's, else Step 5's best; ranks 2… are Step 5's ranking."""
+    Rank 1 is the best path known.  When the certificate's repair found a path cheaper than
+    Step 5's, that path is rank 1 and Step 5's ranking follows it (rank K + 1 is Step 5's
+    K-th, so every path stays exportable); otherwise the ranks are Step 5's."""
     from pipeline.deform.spline import node_spline
 
     _, rec = R.load(run_dir, "optimize")
     ranking = rec.ranking
-    fixed = repaired_best(run_dir) if rank == 1 else None
-    if fixed is not None:
+    fixed = repaired_best(run_dir)
+    shift = int(fixed is not None)
+    if fixed is not None and rank == 1:
         sp = PPoly(fixed.spline_c, fixed.spline_x)
         return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": fixed.cost,
                 "rank": 1, "class": [int(e) for e in fixed.class_], "labels": fixed.labels,
                 "task": task.name, "source": "repair"}
-    if not 1 <= rank <= len(ranking):
-        raise InputError("--rank", f"must be between 1 and {len(ranking)} (the "
-                         f"ranking of {run_dir / 'optimal.h5'}), got {rank}")
-    cls = [int(e) for e in ranking.class_[rank - 1]]
+    if not 1 <= rank - shift <= len(ranking):
+        raise InputError("--rank", f"must be between 1 and {len(ranking) + shift} (the "
+                         f"ranking of {run_dir / 'optimal.h5'}"
+                         f"{' after the repaired best path' if shift else ''}), got {rank}")
+    k = rank - shift  # Step 5's rank
+    cls = [int(e) for e in ranking.class_[k - 1]]
     paths = {**rec.deformed.deformed(), **rec.polished.deformed()}
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
     return {**sampled_path(task, sp, (d.t[0], d.t[-1]), samples),
-            "cost": float(ranking.cost[rank - 1]), "rank": rank, "class": cls,
-            "labels": ranking.labels[rank - 1].split(" "), "task": task.name,
-            "source": "optimize"}
+            "cost": float(ranking.cost[k - 1]), "rank": rank, "class": cls,
+            "labels": ranking.labels[k - 1].split(" "), "task": task.name,
+            "source": "optimize", "optimize_rank": k}
 
 
 def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:

@@ -75,7 +75,7 @@ class Provenance:
 STAGE_ENTRY = {"roadmap": ("roadmap.characterize",), "plan": ("plan.initial_paths",),
                "deform": ("deform.segments",), "refine": ("refine.network",),
                "optimize": ("search.optimize",), "multistart": ("baselines.multistart",),
-               "dp": ("baselines.multistart",), "certify": ("certify.repair", "certify.bound")}
+               "dp": ("baselines.grid_dp",), "certify": ("certify.repair", "certify.bound")}
 # Stage glue: the runner, the per-stage conversions and this store.  Their own code is part
 # of every stage's key; their imports are not followed (the glue imports every stage).
 GLUE = {"roadmap": "store.stages", "plan": "store.stages", "deform": "store.stages",

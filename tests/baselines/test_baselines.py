@@ -51,7 +51,7 @@ def test_grid_dp_is_the_exact_minimum_over_its_grid():
     """Brute force over every grid path of a tiny grid equals the DP."""
     import itertools
 
-    from pipeline.baselines.multistart import grid_dp
+    from pipeline.baselines.grid_dp import grid_dp
     from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 
     task, _ = solution_space("task1")
@@ -77,7 +77,7 @@ def test_grid_dp_is_the_exact_minimum_over_its_grid():
 def test_grid_dp_approaches_bb_from_above_as_angle_resolution_grows():
     """Staircasing: with Δφ/Δt large the DP overestimates; refining φ brings it down to bb's
     optimum, which no grid path beats (Task 1: bb 0.04406)."""
-    from pipeline.baselines.multistart import grid_dp
+    from pipeline.baselines.grid_dp import grid_dp
 
     task, _ = solution_space("task1")
     bb = optimized("task1").best.cost

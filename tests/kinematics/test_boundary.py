@@ -8,7 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.baselines.multistart import grid_dp, multistart
+from pipeline.baselines.grid_dp import grid_dp
+from pipeline.baselines.multistart import multistart
 from pipeline.deform.segments import deform_params
 from pipeline.deform.spline import DeformParams, deform, initial_nodes
 from pipeline.kinematics.boundary import Unpinnable, end_moves, pin_periodic
