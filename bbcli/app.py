@@ -564,7 +564,7 @@ def plot_cmd(target: TargetArg,
     from bbcli.plots import FIGURES, plot
 
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = stages.resolve_target(target, run_dir, create=False)
         names = figure if figure and "all" not in figure else [
             f for f in FIGURES
             if f != "certificate" or artifacts.stage_path(rd, "certify").exists()]
@@ -584,7 +584,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
     from pipeline.model.errors import InputError
 
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = stages.resolve_target(target, run_dir, create=False)
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb run` first")
@@ -623,7 +623,7 @@ def export_cmd(target: TargetArg,
     if fmt not in ("csv", "json", "npz"):
         fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = stages.resolve_target(target, run_dir, create=False)
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
@@ -641,7 +641,7 @@ def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = 
     Example:  bb status runs/general
     """
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = stages.resolve_target(target, run_dir, create=False)
         rows = runner.status(task, rd)
     if as_json:
         print_json({"run_dir": str(rd), "stages": [{"stage": s, "state": st, "reason": r}

@@ -23,7 +23,6 @@ full weight matrix ``Aᵀ W₄ A`` (see :func:`wrist_reduction`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from fractions import Fraction
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -120,6 +119,8 @@ def check_weight_matrix(W: np.ndarray, n: int) -> np.ndarray:
         W = np.diag(W)
     if W.shape != (n, n):
         raise ValueError(f"must be {n} diagonal entries or an {n}x{n} matrix, got shape {W.shape}")
+    if not np.all(np.isfinite(W)):
+        raise ValueError("must be finite (no NaN or infinity)")
     if not np.allclose(W, W.T, rtol=0, atol=1e-12 * max(1.0, np.abs(W).max())):
         raise ValueError("must be symmetric")
     if np.linalg.eigvalsh(W).min() <= 0:
@@ -286,16 +287,3 @@ def wrist_reduction(W4: np.ndarray) -> np.ndarray:
     A = np.vstack([np.eye(3), -np.ones((1, 3))])
     return A.T @ W4 @ A
 
-
-def parse_number(value: object) -> float:
-    """Accept numbers and fraction strings like ``"6/15"``; raise ValueError otherwise."""
-    if isinstance(value, bool):
-        raise ValueError(f"expected a number, got {value!r}")
-    if isinstance(value, int | float):
-        return float(value)
-    if isinstance(value, str):
-        try:
-            return float(Fraction(value.strip()))
-        except (ValueError, ZeroDivisionError):
-            pass
-    raise ValueError(f"expected a number or a fraction like 6/15, got {value!r}")

@@ -11,18 +11,20 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from scipy.interpolate import CubicSpline
 
 from pipeline.model.errors import InputError
 from pipeline.model.params import TaskParams, params_dict, parse_params
-from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, parse_number, transmission_weights
+from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, transmission_weights
+from pipeline.model.safe_yaml import read_task_yaml
+from pipeline.model.values import key_text, number_text, parse_number, shown
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
 TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
@@ -136,37 +138,75 @@ def sha256_of(obj: Any) -> str:
 
 # -- parsing ---------------------------------------------------------------------------------
 
+# Limits of a task (README, "Task files"): sizes that keep the door checks and Step 1 quick, and
+# number ranges far beyond any sensible arm but well inside what floats square and invert.
+MAX_WAYPOINTS = 1000
+MAX_COORDINATE = 1e4  # |x|, |y| of a waypoint
+MIN_TIME_STEP = 1e-6  # between consecutive waypoint times
+LINK_RANGE = (1e-3, 1e3)
+MAX_WEIGHT = 1e8  # |entry| of W
+MAX_CONDITION = 1e6  # of W
+MAX_ANGLE = 1e3  # |q_i| of a fixed boundary configuration [rad]
+MAX_NAME = 100  # characters of the task's and the robot's name
+
 
 def _unknown(where: str, mapping: dict, allowed: set[str]) -> None:
     for key in mapping:
         if key not in allowed:
             prefix = f"{where}." if where else ""
-            raise InputError(f"{prefix}{key}",
+            raise InputError(f"{prefix}{key_text(key)}",
                              f"unknown key; allowed keys are: {', '.join(sorted(allowed))}")
 
 
-def _number(field_name: str, value: Any) -> float:
+def _number(field_name: str, value: Any, lo: float = -math.inf, hi: float = math.inf) -> float:
+    """A finite number in [lo, hi], or an InputError naming the field and the range."""
     try:
         out = parse_number(value)
     except ValueError as exc:
         raise InputError(field_name, str(exc)) from None
-    if not np.isfinite(out):
-        raise InputError(field_name, f"must be finite, got {value!r}")
+    if not math.isfinite(out) or not lo <= out <= hi:
+        bounds = "" if lo == -math.inf and hi == math.inf else \
+            f">= {number_text(lo)} and <= {number_text(hi)}"
+        allowed = bounds if math.isfinite(out) else \
+            f"finite{f' ({bounds})' if bounds else ''}"
+        raise InputError(field_name, f"must be {allowed}, got {shown(value)}")
     return out
 
 
-def _vector(field_name: str, value: Any, length: int | None = None) -> np.ndarray:
+def _vector(field_name: str, value: Any, length: int | None = None, lo: float = -math.inf,
+            hi: float = math.inf) -> np.ndarray:
     if not isinstance(value, list | tuple):
-        raise InputError(field_name, f"must be a list of numbers, got {value!r}")
+        raise InputError(field_name, f"must be a list of numbers, got {shown(value)}")
     if length is not None and len(value) != length:
         raise InputError(field_name, f"must have {length} entries, got {len(value)}")
-    return np.array([_number(f"{field_name}[{i}]", v) for i, v in enumerate(value)])
+    return np.array([_number(f"{field_name}[{i}]", v, lo, hi) for i, v in enumerate(value)],
+                    dtype=float)
+
+
+def _name(field_name: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise InputError(field_name, f"must be a string, got {shown(value)}")
+    if len(value) > MAX_NAME:
+        raise InputError(field_name, f"must be at most {MAX_NAME} characters, got "
+                         f"{len(value)}")
+    return value
+
+
+def _check_conditioning(W: np.ndarray, given: bool) -> None:
+    """W (symmetric positive definite) must be well conditioned: the planner and the
+    deformations invert it and take its square root."""
+    eig = np.linalg.eigvalsh(W)
+    if eig.max() / eig.min() > MAX_CONDITION:
+        what = "" if given else "the transmission weights of these links: "
+        raise InputError("robot.weights", f"{what}the condition number of W must be at most "
+                         f"{number_text(MAX_CONDITION)}, got {number_text(eig.max() / eig.min())}"
+                         " (W is nearly singular)")
 
 
 def _parse_robot(raw: Any) -> PlanarArm:
     if isinstance(raw, str):
         if raw not in BUILTIN_ROBOTS:
-            raise InputError("robot", f"unknown built-in robot {raw!r}; known: "
+            raise InputError("robot", f"unknown built-in robot {shown(raw)}; known: "
                              f"{', '.join(BUILTIN_ROBOTS)} (or give links and weights)")
         return BUILTIN_ROBOTS[raw]()
     if not isinstance(raw, dict):
@@ -174,29 +214,36 @@ def _parse_robot(raw: Any) -> PlanarArm:
     _unknown("robot", raw, ROBOT_KEYS)
     if "links" not in raw:
         raise InputError("robot.links", "missing; give the link lengths, e.g. [6/15, 5/15, 4/15]")
-    links = _vector("robot.links", raw["links"])
-    if len(links) != 3:
+    if isinstance(raw["links"], list | tuple) and len(raw["links"]) != 3:
         raise InputError("robot.links", f"bb plans for one degree of redundancy: give 3 link "
-                         f"lengths of a planar arm, got {len(links)}")
+                         f"lengths of a planar arm, got {len(raw['links'])}")
+    links = _vector("robot.links", raw["links"], 3)
     if np.any(links <= 0):
         raise InputError("robot.links", "link lengths must be positive")
+    links = _vector("robot.links", raw["links"], 3, *LINK_RANGE)
     weights = raw.get("weights", "transmission")
-    if weights == "transmission":
+    if isinstance(weights, str) and weights == "transmission":
         W = transmission_weights(links)
     elif isinstance(weights, list) and weights and all(isinstance(r, list) for r in weights):
+        if len(weights) != 3:
+            raise InputError("robot.weights", f"must be a 3x3 matrix, got {len(weights)} rows")
         W = np.array([_vector(f"robot.weights[{i}]", r, 3) for i, r in enumerate(weights)])
     elif isinstance(weights, list):
         W = np.diag(_vector("robot.weights", weights, 3))
     else:
         raise InputError("robot.weights", "must be 'transmission', a list (the diagonal) or a 3x3 "
-                         f"matrix, got {weights!r}")
-    name = raw.get("name", "custom-3r")
-    if not isinstance(name, str):
-        raise InputError("robot.name", f"must be a string, got {name!r}")
+                         f"matrix, got {shown(weights)}")
+    given = weights != "transmission"
+    if given and np.abs(W).max() > MAX_WEIGHT:
+        raise InputError("robot.weights", f"entries must be at most {number_text(MAX_WEIGHT)} "
+                         f"in magnitude, got {number_text(float(np.abs(W).max()))}")
+    name = _name("robot.name", raw.get("name", "custom-3r"))
     try:
-        return PlanarArm(links, W, name=name)
+        arm = PlanarArm(links, W, name=name)
     except ValueError as exc:
         raise InputError("robot.weights", str(exc)) from None
+    _check_conditioning(arm.W, given)
+    return arm
 
 
 def _parse_path(raw: Any) -> TaskPath:
@@ -207,10 +254,14 @@ def _parse_path(raw: Any) -> TaskPath:
         raise InputError("path.waypoints", "missing; give a list of [x, y] points")
     wps = raw["waypoints"]
     if not isinstance(wps, list):
-        raise InputError("path.waypoints", f"must be a list of [x, y] points, got {wps!r}")
+        raise InputError("path.waypoints", f"must be a list of [x, y] points, got {shown(wps)}")
     if len(wps) < 2:
         raise InputError("path.waypoints", f"needs at least 2 points, got {len(wps)}")
-    pts = np.array([_vector(f"path.waypoints[{i}]", p, 2) for i, p in enumerate(wps)])
+    if len(wps) > MAX_WAYPOINTS:
+        raise InputError("path.waypoints", f"at most {MAX_WAYPOINTS} points, got {len(wps)}: "
+                         "resample the path")
+    pts = np.array([_vector(f"path.waypoints[{i}]", p, 2, -MAX_COORDINATE, MAX_COORDINATE)
+                    for i, p in enumerate(wps)])
     if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) == 0):
         i = int(np.argmin(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
         raise InputError(f"path.waypoints[{i + 1}]", "repeats the previous point")
@@ -219,11 +270,17 @@ def _parse_path(raw: Any) -> TaskPath:
         times = _vector("path.times", raw["times"], len(pts))
         if abs(times[0]) > 0 or abs(times[-1] - 1) > 0:
             raise InputError("path.times", "must start at 0 and end at 1 (normalised time)")
-        if np.any(np.diff(times) <= 0):
-            raise InputError("path.times", "must be strictly increasing")
+        gaps = np.diff(times)
+        if np.any(gaps < MIN_TIME_STEP):
+            i = int(np.argmin(gaps))
+            what = "must be strictly increasing" if gaps[i] <= 0 else \
+                f"must be at least {number_text(MIN_TIME_STEP)} apart"
+            raise InputError("path.times", f"{what}: times[{i + 1}] - times[{i}] = "
+                             f"{number_text(float(gaps[i]))}")
     spline = raw.get("spline", "not-a-knot")
-    if spline not in SPLINE_ENDS:
-        raise InputError("path.spline", f"must be one of {', '.join(SPLINE_ENDS)}, got {spline!r}")
+    if not isinstance(spline, str) or spline not in SPLINE_ENDS:
+        raise InputError("path.spline", f"must be one of {', '.join(SPLINE_ENDS)}, got "
+                         f"{shown(spline)}")
     if spline == "periodic" and np.linalg.norm(pts[0] - pts[-1]) > 0:
         raise InputError("path.spline", "periodic needs the last waypoint equal to the first")
     return TaskPath(pts, times, spline)
@@ -238,11 +295,11 @@ def _parse_boundary(raw: Any) -> Boundary:
         raise InputError("boundary", "fixed needs the configurations: "
                          "{type: fixed, start: [q1, q2, q3], end: [q1, q2, q3]}")
     if not isinstance(raw, dict):
-        raise InputError("boundary", f"must be free, periodic or a mapping, got {raw!r}")
+        raise InputError("boundary", f"must be free, periodic or a mapping, got {shown(raw)}")
     _unknown("boundary", raw, {"type", "start", "end"})
     kind = raw.get("type")
-    if kind not in ("free", "fixed", "periodic"):
-        raise InputError("boundary.type", f"must be free, fixed or periodic, got {kind!r}")
+    if not isinstance(kind, str) or kind not in ("free", "fixed", "periodic"):
+        raise InputError("boundary.type", f"must be free, fixed or periodic, got {shown(kind)}")
     if kind != "fixed":
         if "start" in raw or "end" in raw:
             raise InputError("boundary", "start/end configurations only go with type: fixed")
@@ -250,8 +307,8 @@ def _parse_boundary(raw: Any) -> Boundary:
     for key in ("start", "end"):
         if key not in raw:
             raise InputError(f"boundary.{key}", "missing; fixed needs [q1, q2, q3] in radians")
-    start = tuple(_vector("boundary.start", raw["start"], 3))
-    end = tuple(_vector("boundary.end", raw["end"], 3))
+    start = tuple(_vector("boundary.start", raw["start"], 3, -MAX_ANGLE, MAX_ANGLE))
+    end = tuple(_vector("boundary.end", raw["end"], 3, -MAX_ANGLE, MAX_ANGLE))
     return Boundary("fixed", start, end)
 
 
@@ -269,7 +326,8 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     name = raw["name"]
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise InputError("name", f"must be a word of letters, digits, '-', '_' or '.', "
-                         f"got {name!r}")
+                         f"got {shown(name)}")
+    _name("name", name)
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise InputError("description", "must be text")
@@ -295,14 +353,8 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
 
 
 def load_task(path: str | Path) -> Task:
-    """Read and validate a task YAML file."""
+    """Read and validate a task YAML file (read safely: :mod:`pipeline.model.safe_yaml`)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(str(path), "no such task file")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark else ""
-        raise InputError(str(path), f"is not valid YAML{where}") from None
-    return parse_task(raw, source=str(path))
+    return parse_task(read_task_yaml(path), source=str(path))

@@ -10,7 +10,6 @@ next step takes.  No HDF5 here, and no knowledge of the order of the steps.
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from collections import Counter
 from pathlib import Path
@@ -48,12 +47,20 @@ def default_run_dir(task: Task) -> Path:
     return Path("runs") / task.name
 
 
-def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tuple[Task, Path]:
+def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
+                   create: bool = True) -> tuple[Task, Path]:
     """A task file or a run directory (holding ``task.yaml``) -> (task, run directory).
 
-    A task file is copied into its run directory so later commands can be given the directory.
+    Everything about the task is checked first — the file, every value, the robot and the
+    path's geometry (reach, tangencies) — so a refused task writes nothing.  Then, with
+    ``create``, a task file is copied into its run directory (made if needed) so later
+    commands can be given the directory; without it (commands that only read, like
+    ``bb status``) nothing is made or copied.
     """
     target = Path(target)
+    if run_dir is not None and Path(run_dir).exists() and not Path(run_dir).is_dir():
+        raise InputError("--run-dir", f"{run_dir} is a file, not a directory: give a "
+                         "directory (it is made if missing)")
     if target.is_dir():
         task_file = target / "task.yaml"
         if not task_file.is_file():
@@ -61,18 +68,21 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None) -> tup
                              "or a run directory made by a bb stage")
         return load_task(task_file), Path(run_dir) if run_dir else target
     task = load_task(target)
-    # the robot and the path's geometry (reach, tangencies) are checked before anything is
-    # written
     require_planar_3r(task.robot, STEP1)
     rp = task.params.roadmap
     analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
             tangency_tol=rp.tangency_tol)
     out = Path(run_dir) if run_dir else default_run_dir(task)
+    if not create:
+        return task, out
+    if out.exists() and not out.is_dir():
+        raise InputError(str(out), "is a file, not a directory: give --run-dir a directory")
     out.mkdir(parents=True, exist_ok=True)
     dest = out / "task.yaml"
-    if not dest.exists() or dest.read_text() != target.read_text():
+    text = target.read_bytes()  # the bytes load_task checked (at most MAX_FILE_BYTES)
+    if not dest.is_file() or dest.read_bytes() != text:
         tmp = dest.with_suffix(".yaml.tmp")
-        shutil.copyfile(target, tmp)
+        tmp.write_bytes(text)
         tmp.replace(dest)
     return task, out
 

@@ -36,6 +36,14 @@ MINIMAL = {"name": "minimal", "robot": "paper-3r",
 BAD = [
     ("roadmap", "step", 0.0, "positive"),
     ("roadmap", "step", -0.1, "positive"),
+    ("roadmap", "step", 1e-12, "at least 0.0001"),  # would trace for days
+    ("roadmap", "newton_tol", 1e-16, "at least 1e-15"),  # below double precision
+    ("roadmap", "singular_step", 1e-9, "at least 1e-6"),
+    ("plan", "task_tol", 1e-15, "at least 1e-14"),
+    ("deform", "task_tol", 1e-20, "at least 1e-16"),
+    ("deform", "gtol", 1e-300, "at least 1e-15"),
+    ("deform", "trace_step", 1e-5, "at least 0.0001"),
+    ("plan", "guide_step", 1e-5, "at least 0.0001"),
     ("roadmap", "connection_samples", 0, "positive"),
     ("roadmap", "newton_tol", -1e-12, "positive"),
     ("plan", "samples_per_node", 2, "at least 3"),
@@ -162,12 +170,14 @@ def test_every_parameter_has_a_docstring():
 
 def test_markdown_table_rows():
     table = markdown_table(CertifyParams).splitlines()
-    assert table[0] == "| name | default | meaning |"
+    assert table[0] == "| name | default | allowed | meaning |"
     assert len(table) == 2 + len(dataclasses.fields(CertifyParams))
     row = next(r for r in table if r.startswith("| `gap` "))
-    assert row.startswith("| `gap` | 0.005 | Stop once")
+    assert row.startswith("| `gap` | 0.005 | > 0, < 1 | Stop once")
+    assert next(r for r in table if r.startswith("| `groups` ")).startswith(
+        "| `groups` | 16 | > 0, ≤ 10000 | ")  # the upper limit is documented
     s_box = next(r for r in table if r.startswith("| `s_box` "))
-    assert s_box.count(" | ") == 2  # the |sin q| bars are escaped, the row keeps 3 cells
+    assert s_box.count(" | ") == 3  # the |sin q| bars are escaped, the row keeps 4 cells
     assert "| `endpoint_tol` | 1e-9 |" in markdown_table(RoadmapParams)
     assert "| `solver` | `newton` |" in markdown_table(DeformStageParams)
 
