@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
 from pipeline.model.errors import InputError
-from pipeline.model.values import number_text, parse_number, shown
+from pipeline.model.values import key_text, number_text, parse_number, shown
 
 Rule = Callable[[Any], str | None]  # a value -> what is wrong with it (None: fine)
 
@@ -391,11 +391,12 @@ def _coerce(stage: str, cls: type[StageParams], values: Any) -> StageParams:
     if values is None:
         return cls()
     if not isinstance(values, dict):
-        raise InputError(f"params.{stage}", f"must be a mapping of parameter names, got {values!r}")
+        raise InputError(f"params.{stage}", "must be a mapping of parameter names, got "
+                         f"{shown(values)}")
     known = {f.name for f in fields(cls)}
     for key in values:
         if key not in known:
-            raise InputError(f"params.{stage}.{key}",
+            raise InputError(f"params.{stage}.{key_text(key)}",
                              f"unknown parameter; known ones are: {', '.join(sorted(known))}")
     return cls(**values)
 
@@ -405,11 +406,12 @@ def parse_params(raw: Any) -> TaskParams:
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):
-        raise InputError("params", f"must be a mapping of stage names, got {raw!r}")
+        raise InputError("params", f"must be a mapping of stage names, got {shown(raw)}")
     for stage in raw:
         if stage not in STAGE_PARAMS:
             raise InputError(
-                f"params.{stage}", f"unknown stage; known ones are: {', '.join(STAGE_PARAMS)}"
+                f"params.{key_text(stage)}",
+                f"unknown stage; known ones are: {', '.join(STAGE_PARAMS)}"
             )
     return TaskParams(**{stage: _coerce(stage, cls, raw.get(stage))
                          for stage, cls in STAGE_PARAMS.items()})

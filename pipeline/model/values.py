@@ -50,7 +50,7 @@ def parse_number(value: object) -> float:
         try:
             return float(value)
         except OverflowError:
-            return math.copysign(math.inf, value)
+            return math.inf if value > 0 else -math.inf
     if isinstance(value, numbers.Real):
         return float(value)
     if isinstance(value, str) and len(value) <= _LONGEST_NUMBER:
@@ -65,7 +65,7 @@ def parse_number(value: object) -> float:
             try:
                 return float(Fraction(num, den))
             except OverflowError:
-                return math.copysign(math.inf, num)
+                return math.inf if num > 0 else -math.inf
     raise ValueError(f"expected a number or a fraction like 6/15, got {shown(value)}")
 
 

@@ -1,0 +1,88 @@
+"""Bad task files through the ``bb`` command line (issue #14, part A): exit code 2, one line
+``error: …`` on stderr, no traceback, and nothing written — no run directory, no task.yaml.
+"""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from bbcli.app import app
+
+HEAD = ("name: door\nrobot: paper-3r\npath:\n"
+        "  waypoints: [[0.55, 0.10], [0.30, 0.35], [-0.10, 0.25]]\n")
+LAUGHS = "".join(
+    f"{chr(97 + i)}: &{chr(97 + i)} [{', '.join(['*' + chr(96 + i)] * 9) if i else 'lol'}]\n"
+    for i in range(9))
+BAD = {  # the issue's probe cases that ended in tracebacks, hangs or a written run directory
+    "1e400": HEAD.replace("0.10]", "1e400]", 1),
+    "coordinate-1e300": HEAD.replace("0.55", "1.0e300", 1),
+    "times-1e-300": HEAD + "  times: [0, 1.0e-300, 1]\n",
+    "non-utf8": HEAD + "description: caf\xe9\n",  # written as Latin-1 below
+    "deep-nesting": HEAD + "description: " + "[" * 5000 + "]" * 5000 + "\n",
+    "billion-laughs": LAUGHS + HEAD + "seed: *i\n",
+    "duplicate-key": HEAD + "name: other\n",
+    "step-nan": HEAD + "params: {roadmap: {step: .nan}}\n",
+    "samples-2e9": HEAD + "params: {optimize: {samples: 2000000000}}\n",
+    "nearly-singular-W": HEAD.replace("paper-3r", "{links: [6/15, 5/15, 4/15], weights: "
+                                      "[[1, 1, 0], [1, 1.000000000001, 0], [0, 0, 1]]}"),
+    "out-of-reach": HEAD.replace("0.55", "1.5", 1),  # refused by the geometry check
+}
+
+
+def _runner() -> CliRunner:
+    try:
+        return CliRunner(mix_stderr=False)  # click < 8.2
+    except TypeError:
+        return CliRunner()  # stdout and stderr are separate already
+
+
+def _one_line_error(result) -> str:
+    assert result.exit_code == 2, (result.exit_code, result.output)
+    assert result.exception is None or isinstance(result.exception, SystemExit), \
+        repr(result.exception)
+    err = result.stderr.strip()
+    assert err.startswith("error:") and "\n" not in err, repr(err)
+    assert "Traceback" not in result.output and not result.stdout.strip()
+    assert len(err) < 400
+    return err
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_task_file_is_one_line_and_writes_nothing(tmp_path, monkeypatch, case):
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "task.yaml"
+    f.write_bytes(BAD[case].encode("latin-1" if case == "non-utf8" else "utf-8"))
+    result = _runner().invoke(app, ["run", str(f), "--run-dir", str(tmp_path / "rd")])
+    _one_line_error(result)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]  # no rd, no runs/
+    result = _runner().invoke(app, ["roadmap", str(f)])  # the default run directory
+    _one_line_error(result)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_status_on_a_new_run_directory_creates_none(tmp_path):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    new = tmp_path / "new"
+    result = _runner().invoke(app, ["status", str(f), "--run-dir", str(new)])
+    assert result.exit_code == 1 and "missing" in result.stdout, result.output
+    assert not new.exists()
+
+
+def test_run_dir_naming_a_file_is_one_line(tmp_path):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    result = _runner().invoke(app, ["roadmap", str(f), "--run-dir", str(f)])
+    assert "--run-dir" in _one_line_error(result)
+    assert f.read_text() == HEAD
+
+
+def test_status_only_reads_an_existing_run_directory(tmp_path):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    rd = tmp_path / "rd"
+    rd.mkdir()
+    result = _runner().invoke(app, ["status", str(f), "--run-dir", str(rd)])
+    assert result.exit_code == 1 and "roadmap" in result.stdout, result.output
+    assert list(rd.iterdir()) == []  # no task.yaml copied by a command that only reads
