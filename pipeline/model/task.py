@@ -3,7 +3,9 @@
 A task file (YAML) names the robot, the waypoints of a cubic-spline task path over normalised
 time t ∈ [0, 1], the boundary conditions and per-stage parameters.  Only ``name``,
 ``robot`` and ``path.waypoints`` are required.  Parsing reports the first problem as an
-:class:`~pipeline.model.errors.InputError` naming the field.  Geometric checks that need the robot's
+:class:`~pipeline.model.errors.InputError` naming the field; every number must be finite and
+within the limits below (so nothing downstream overflows or runs for days), and the file is
+read by :mod:`pipeline.model.safe_yaml`.  Geometric checks that need the robot's
 structure (reachability, tangency to coregular circles) live in :mod:`pipeline.roadmap.structure`.
 """
 

@@ -474,3 +474,21 @@ def test_fuzz_load_task_from_mangled_yaml(raw, where, noise):
         refused(err, None)
     else:
         _valid(task)
+
+
+def test_readme_states_the_limits_of_the_code():
+    from pipeline.model import safe_yaml, task
+
+    text = " ".join((Path(__file__).resolve().parents[2] / "README.md").read_text().split())
+    for phrase in (f"at most {safe_yaml.MAX_FILE_BYTES:,} bytes",
+                   f"deeper than {safe_yaml.MAX_DEPTH} levels",
+                   f"more than {safe_yaml.MAX_VALUES:,} values",
+                   f"At most {task.MAX_WAYPOINTS} waypoints",
+                   f"within ±{number_text(task.MAX_COORDINATE)}",
+                   f"at least {number_text(task.MIN_TIME_STEP)} apart",
+                   f"from {number_text(task.LINK_RANGE[0])} to {number_text(task.LINK_RANGE[1])}",
+                   f"at most {number_text(task.MAX_WEIGHT)} in magnitude",
+                   f"condition number at most {number_text(task.MAX_CONDITION)}",
+                   f"within ±{number_text(task.MAX_ANGLE)} rad",
+                   f"at most {task.MAX_NAME} characters"):
+        assert phrase in text, phrase
