@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import sys
 from collections.abc import Callable
 from contextlib import contextmanager
@@ -17,7 +18,8 @@ from rich.markup import escape
 
 from pipeline import __version__
 from pipeline.model.errors import BBError
-from pipeline.store import analysis, artifacts, runner, stages
+from pipeline.model.task import Task
+from pipeline.store import analysis, artifacts, environment, runner, stages
 
 app = typer.Typer(
     name="bb",
@@ -75,10 +77,37 @@ def fail(exc: BBError) -> None:
 
 @contextmanager
 def handled():
+    """Every error a user or the machine causes as one line and its exit code (see the
+    README's "Errors and exit codes"): BBError as it is, OSError (a read-only or missing
+    directory, a full disk, …) as environment.fault words it."""
     try:
         yield
     except BBError as exc:
         fail(exc)
+    except OSError as exc:
+        fail(environment.fault(exc))
+
+
+def resolve(target: str, run_dir: Path | None) -> tuple[Task, Path]:
+    """stages.resolve_target, after refusing two mix-ups of files and directories before
+    anything is written: ``--run-dir`` naming a file, an artifact given as the target."""
+    from pipeline.model.errors import InputError
+
+    if run_dir is not None and run_dir.exists() and not run_dir.is_dir():
+        raise InputError("--run-dir", f"{run_dir} is a file, not a directory: give a "
+                         "directory (it is created when missing)")
+    t = Path(target)
+    if t.suffix == ".h5" and t.is_file():
+        raise InputError(str(t), "is an artifact, not a task file or run directory: give "
+                         f"the run directory that holds it ({t.parent})")
+    return stages.resolve_target(target, run_dir)
+
+
+def writable_dir(directory: Path) -> Path:
+    """``directory``, created when missing and probed for writing (before the work)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    environment.require_writable(directory)
+    return directory
 
 
 @contextmanager
@@ -156,7 +185,7 @@ def _stage_command(stage: str, printer: Callable, target: str, run_dir: Path | N
     """Resolve the target, run one cached stage, print its summary."""
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
             res = runner.run_stage(stage, task, rd, force=force, jobs=jobs, executor=executor,
                                    scheduler=scheduler, progress=say, **options)
@@ -357,7 +386,7 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
     """
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
             report = runner.run_all(task, rd, certify=certify, force=force, jobs=jobs,
                                     executor=executor, scheduler=scheduler, progress=say)
@@ -449,7 +478,7 @@ def certify_cmd(
     Example:  bb certify runs/general --gap 0.005 --time-budget 60 --json
     """
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
             res = runner.run_stage("certify", task, rd, gap=gap, time_budget=time_budget,
                                    max_levels=max_levels, force=force, progress=say)
@@ -501,7 +530,7 @@ def multistart_cmd(target: TargetArg,
     """
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
             res = runner.run_stage("multistart", task, rd, starts=starts, force=force,
                                    jobs=jobs, executor=executor, scheduler=scheduler,
@@ -530,7 +559,7 @@ def dp_cmd(target: TargetArg,
     Example:  bb dp tasks/general.yaml --steps 200 --phi 720 --json
     """
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
             res = runner.run_stage("dp", task, rd, steps=steps, phi=phi, force=force,
                                    progress=say)
@@ -564,12 +593,17 @@ def plot_cmd(target: TargetArg,
     from bbcli.plots import FIGURES, plot
 
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
+        out = writable_dir(out or rd / "figures")
         names = figure if figure and "all" not in figure else [
             f for f in FIGURES
             if f != "certificate" or artifacts.stage_path(rd, "certify").exists()]
         for name in names:
-            for p in plot(task, rd, name, out):
+            try:
+                written = plot(task, rd, name, out)
+            except OSError as exc:  # matplotlib's failed writes name no file
+                raise environment.fault(exc, exc.filename or out / name) from None
+            for p in written:
                 typer.echo(f"wrote {p}")
 
 
@@ -584,7 +618,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
     from pipeline.model.errors import InputError
 
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb run` first")
@@ -623,12 +657,15 @@ def export_cmd(target: TargetArg,
     if fmt not in ("csv", "json", "npz"):
         fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
-        data = analysis.ranked_path(task, rd, rank, samples)
         dest = out or rd / f"path-rank{rank}.{fmt}"
+        if dest.is_dir():
+            raise InputError("--out", f"{dest} is a directory: give a file name")
+        environment.require_writable(dest.parent)
+        data = analysis.ranked_path(task, rd, rank, samples)
         analysis.write_export(data, dest, fmt)
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
 
@@ -641,7 +678,7 @@ def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = 
     Example:  bb status runs/general
     """
     with handled():
-        task, rd = stages.resolve_target(target, run_dir)
+        task, rd = resolve(target, run_dir)
         rows = runner.status(task, rd)
     if as_json:
         print_json({"run_dir": str(rd), "stages": [{"stage": s, "state": st, "reason": r}
@@ -678,8 +715,18 @@ def inspect_cmd(
 
 
 def main() -> None:
+    """The ``bb`` console script: what escapes a command's own handling still ends in one
+    line.  SIGXFSZ is ignored so that a file size limit (``ulimit -f``) fails the write with
+    EFBIG, reported as such, instead of killing the process."""
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     try:
         app()
     except KeyboardInterrupt:
         err_console.print("interrupted")
         sys.exit(130)
+    except OSError as exc:  # raised outside a command's handled() block
+        try:
+            fail(environment.fault(exc))
+        except typer.Exit as ex:
+            sys.exit(ex.exit_code)

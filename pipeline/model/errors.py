@@ -24,3 +24,22 @@ class ArtifactError(BBError):
     """A file that is not a (complete) artifact of this project, or of the wrong stage."""
 
     exit_code = 2
+
+
+class EnvironmentFault(BBError):
+    """The machine refused: a directory that cannot be written or does not exist, a full
+    disk, a path of the wrong kind.  ``what: what to do``; exit code 3."""
+
+    exit_code = 3
+
+    def __init__(self, what: str, advice: str) -> None:
+        self.what = what
+        self.advice = advice
+        super().__init__(f"{what}: {advice}")
+
+
+class RunDirLocked(BBError):
+    """Another ``bb`` process holds the run directory's lock and waiting was declined; exit
+    code 4 (try again when it has finished)."""
+
+    exit_code = 4

@@ -82,9 +82,24 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
 
 
 def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
-    """Write a sampled path as csv (one row per sample), json or npz, atomically."""
+    """Write a sampled path as csv (one row per sample), json or npz, atomically: to a
+    temporary file beside ``out``, renamed into place, removed if anything fails."""
     out = Path(out)
     tmp = out.with_name(f".{out.name}.tmp")
+    try:
+        _write_export_file(path_data, tmp, fmt)
+        tmp.replace(out)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is None:  # a failed write names no file: this one
+            raise OSError(exc.errno, exc.strerror, str(out)) from None
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _write_export_file(path_data: dict[str, Any], tmp: Path, fmt: str) -> None:
     n = path_data["q"].shape[1]
     if fmt == "csv":
         cols = (["t"] + [f"q{i + 1}" for i in range(n)] + [f"qdot{i + 1}" for i in range(n)]
@@ -103,7 +118,6 @@ def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
             np.savez(f, **{k: np.asarray(v) for k, v in path_data.items()})
     else:
         raise InputError("--format", f"must be csv, json or npz, got {fmt!r}")
-    tmp.replace(out)
 
 
 # -- multi-start --------------------------------------------------------------------------------
