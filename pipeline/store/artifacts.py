@@ -32,7 +32,7 @@ import yaml
 from pipeline import __version__
 from pipeline.model.errors import ArtifactError
 from pipeline.model.task import sha256_of
-from pipeline.store import codec
+from pipeline.store import codec, h5image
 
 # Version 2: every artifact is a typed record written by pipeline.store.codec (version 1 was
 # written group by group by hand).
@@ -204,7 +204,7 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
     # would survive the rename): the artifact gets the usual umask permissions.
     tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     try:
-        with h5py.File(tmp, "w-") as f:
+        with h5image.new_file(tmp) as f:  # built in memory: a full disk is one OSError
             a = f.attrs
             a["schema"] = f"bb.{prov.stage}"
             a["schema_version"] = SCHEMA_VERSIONS[prov.stage]
