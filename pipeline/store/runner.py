@@ -22,7 +22,9 @@ from threadpoolctl import threadpool_limits
 from pipeline.model.errors import ArtifactError, InputError
 from pipeline.model.task import Task
 from pipeline.store import analysis, artifacts, stages
+from pipeline.store.environment import require_writable
 from pipeline.store.executors import Executor, make_executor
+from pipeline.store.lock import run_lock
 
 Progress = Callable[[str], None]
 
@@ -151,6 +153,13 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
     ctx = Context(task, Path(run_dir), force, progress, jobs, executor, scheduler, options)
     if stage.check:
         stage.check(ctx)
+    with run_lock(ctx.run_dir):  # one writer per run directory; a second one waits
+        return _run_locked(stage, ctx)
+
+
+def _run_locked(stage: Stage, ctx: Context) -> StageResult:
+    """:func:`run_stage` with the run directory's lock held."""
+    name, force = stage.name, ctx.force
     if stage.upstream:
         _require(ctx, stage.upstream)
     ctx.prov = provenance(stage, ctx)
@@ -158,6 +167,7 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
     if not force and artifacts.staleness(path, ctx.prov) is None:
         info = artifacts.open_info(path, name)
         return StageResult(name, path, {**info.summary, "cached": True}, True, 0.0)
+    require_writable(ctx.run_dir)  # before the work, not after it
     start = time.perf_counter()
     record, summarise = stage.compute(ctx)
     elapsed = time.perf_counter() - start
@@ -189,6 +199,14 @@ def run_all(task: Task, run_dir: Path, *, certify: bool = True, force: bool = Fa
     """The five steps in order (fresh ones reused), then the certificate unless
     ``certify`` is false, and one summary: the optimize headline, with the certificate the
     best known path and the verdict, every stage's own summary under ``stages``."""
+    with run_lock(Path(run_dir)):  # held across the steps: no other bb writes in between
+        return _run_all_locked(task, Path(run_dir), certify, force, jobs, executor,
+                               scheduler, progress)
+
+
+def _run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs: int | None,
+                    executor: str, scheduler: str | None,
+                    progress: Progress | None) -> RunReport:
     say = progress or (lambda _m: None)
     start = time.perf_counter()
     results = {}
