@@ -9,18 +9,29 @@ cluster: given a scheduler address (``tcp://HOST:PORT``) it connects to that clu
 it starts a private ``LocalCluster`` of single-threaded worker processes bound to 127.0.0.1
 (no dashboard) on the first ``map``.  Functions and items must be picklable and importable on
 the workers (module-level functions of ``pipeline``), exactly as for the process pool.
+
+Workers never outlive the process that started them: when it dies, even by ``kill -9``, the
+pool's workers and a local cluster's end within a second (:func:`die_with_parent`).
 """
 
 from __future__ import annotations
 
+import ctypes
 import importlib.util
 import logging
+import multiprocessing
 import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
 
 from threadpoolctl import threadpool_limits
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class Executor(Protocol):
@@ -36,6 +47,57 @@ class Executor(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def die_with_parent(parent_pid: int | None, poll_s: float = 0.5,
+                    pdeathsig: bool = True) -> None:
+    """End this worker process when its parent ``parent_pid`` (None: the process that
+    started it, e.g. a forkserver) dies, ``kill -9`` included.
+
+    A pool's workers otherwise outlive a killed parent: idle ones block on their task queue
+    for ever, busy ones finish work nobody collects.  On Linux (with ``pdeathsig``) the
+    kernel sends SIGKILL when the parent exits (``prctl(PR_SET_PDEATHSIG)``; strictly, when
+    the parent's thread that started this process exits: the pool's are started by the
+    thread that calls ``map``, which outlives the pool).  Everywhere a daemon thread also
+    polls ``os.getppid()`` and exits once the parent has changed (the orphan was
+    re-parented)."""
+    if pdeathsig and sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the thread below still watches
+            pass
+    if parent_pid is None:
+        parent_pid = os.getppid()
+    elif os.getppid() != parent_pid:  # the parent died before the watch was set
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="bb-parent-watch", daemon=True).start()
+
+
+def _pool_parent() -> int | None:
+    """The pid a pool worker's parent has: this process, unless a forkserver starts them."""
+    return None if multiprocessing.get_start_method() == "forkserver" else os.getpid()
+
+
+def _pool_worker_init(parent_pid: int | None) -> None:
+    """Initializer of every pool worker: die with the parent, single-threaded BLAS."""
+    die_with_parent(parent_pid)
+    single_threaded_blas()
+
+
+def _dask_worker_init() -> None:
+    """Run on every worker of our local cluster (its nannies live in this process, so it is
+    the workers' parent).  No PR_SET_PDEATHSIG here: the workers are started by a
+    ``distributed`` thread whose lifetime is not ours to rely on; distributed's own
+    parent-alive pipe and the ``getppid`` watch end them when this process dies."""
+    die_with_parent(None, pdeathsig=False)
+    single_threaded_blas()
 
 
 def single_threaded_blas() -> None:
@@ -86,7 +148,8 @@ class ProcessExecutor:
             return SerialExecutor().map(fn, items, on_done, on_result)
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
-                                             initializer=single_threaded_blas)
+                                             initializer=_pool_worker_init,
+                                             initargs=(_pool_parent(),))
         futures = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
         out: list[Any] = [None] * len(items)
         for n, fut in enumerate(as_completed(futures), start=1):
@@ -150,7 +213,10 @@ class DaskExecutor:
                 raise
             self._cluster = cluster
         self._client = client
-        client.run(single_threaded_blas)
+        if self._cluster is not None:  # our own workers: children of this process
+            client.run(_dask_worker_init)
+        else:
+            client.run(single_threaded_blas)
         return client
 
     def map(self, fn: Callable[[Any], Any], items: Sequence[Any],
