@@ -104,7 +104,9 @@ def require_writable(directory: str | Path) -> None:
     except OSError as exc:
         raise fault(exc, d) from None
     try:
-        os.write(fd, b"\0" * PROBE_BYTES)
+        view = memoryview(b"\0" * PROBE_BYTES)
+        while view:  # a write cut short by a limit fails on the next one
+            view = view[os.write(fd, view):]
         os.fsync(fd)
     except OSError as exc:
         raise fault(exc, d) from None
