@@ -84,29 +84,32 @@ def run_lock(run_dir: Path, *, wait: bool | None = None,
     A lock held by another process is waited for, after one ``notify`` line (default: on
     stderr) naming the holder; with ``wait`` false (default: unless ``BB_NO_WAIT`` is set)
     :class:`RunDirLocked` is raised instead."""
-    path = lock_path(run_dir).absolute()
-    if path in _HELD:
-        _HELD[path] += 1
+    path = lock_path(run_dir)  # as given, for the messages
+    key = path.absolute()
+    if key in _HELD:
+        _HELD[key] += 1
         try:
             yield path
         finally:
-            _HELD[path] -= 1
+            _HELD[key] -= 1
         return
     wait = not no_wait_requested() if wait is None else wait
-    fd = _acquire(path, wait, notify or _stderr)
+    fd = _acquire(key, wait, notify or _stderr, shown=path)
     if fd is None:
         yield None
         return
-    _HELD[path] = 1
+    _HELD[key] = 1
     try:
         yield path
     finally:
-        del _HELD[path]
-        _release(path, fd)
+        del _HELD[key]
+        _release(key, fd)
 
 
-def _acquire(path: Path, wait: bool, notify: Callable[[str], None]) -> int | None:
-    """The descriptor of the locked lock file, with this process's line in it."""
+def _acquire(path: Path, wait: bool, notify: Callable[[str], None],
+             shown: Path) -> int | None:
+    """The descriptor of the locked lock file ``path`` (absolute; ``shown`` in messages),
+    with this process's line in it."""
     told = False
     while True:
         try:
@@ -115,7 +118,7 @@ def _acquire(path: Path, wait: bool, notify: Callable[[str], None]) -> int | Non
         except OSError as exc:
             if exc.errno in _READ_ONLY:
                 return None
-            raise fault(exc, path) from None
+            raise fault(exc, shown) from None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -123,11 +126,11 @@ def _acquire(path: Path, wait: bool, notify: Callable[[str], None]) -> int | Non
                 holder = holder_of(path)
                 if not wait:
                     raise RunDirLocked(
-                        f"{path.parent}: {holder} is working in this run directory (it holds "
-                        f"{path}): wait for it to finish, or unset {NO_WAIT_ENV} to wait for "
+                        f"{shown.parent}: {holder} is working in this run directory (it holds "
+                        f"{shown}): wait for it to finish, or unset {NO_WAIT_ENV} to wait for "
                         "it") from None
                 if not told:
-                    notify(f"waiting for {holder} holding {path}")
+                    notify(f"waiting for {holder} holding {shown}")
                     told = True
                 fcntl.flock(fd, fcntl.LOCK_EX)
             if _same_file(fd, path):

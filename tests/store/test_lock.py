@@ -44,7 +44,7 @@ def hold(run_dir: Path, seconds: float) -> subprocess.Popen:
 
 def test_lock_file_holds_pid_and_command_and_goes_away(tmp_path):
     with lock.run_lock(tmp_path) as path:
-        assert path == (tmp_path / ".lock").absolute()
+        assert path == tmp_path / ".lock"
         pid, _, cmd = path.read_text().strip().partition(" ")
         assert int(pid) == os.getpid() and cmd
     assert list(tmp_path.iterdir()) == []
@@ -108,7 +108,7 @@ def test_waits_for_the_holder_saying_so_once(tmp_path):
     assert waited > 0.5
     assert len(said) == 1, said
     assert said[0].startswith(f"waiting for pid {p.pid} (") and \
-        said[0].endswith(f"holding {tmp_path.absolute() / '.lock'}")
+        said[0].endswith(f"holding {tmp_path / '.lock'}")
 
 
 def test_a_dead_holder_leaves_no_lock(tmp_path):
@@ -154,7 +154,7 @@ def test_a_second_bb_waits_then_reuses_the_first_ones_artifact(tmp_path):
         reader.start()
         reader.join(timeout=120)
         assert first and first[0].startswith(f"waiting for pid {os.getpid()} ("), first
-        assert first[0].rstrip().endswith(f"holding {rd.absolute() / '.lock'}")
+        assert first[0].rstrip().endswith(f"holding {rd / '.lock'}")
         res = runner.run_stage("roadmap", task, rd)  # re-entrant: we hold the lock
         assert not res.cached
     out, err = p.communicate(timeout=120)
