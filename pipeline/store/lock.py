@@ -118,7 +118,7 @@ def _acquire(path: Path, wait: bool, notify: Callable[[str], None],
         except OSError as exc:
             if exc.errno in _READ_ONLY:
                 return None
-            raise fault(exc, shown) from None
+            raise fault(exc) from None
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
