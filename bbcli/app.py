@@ -103,11 +103,6 @@ def resolve(target: str, run_dir: Path | None) -> tuple[Task, Path]:
     return stages.resolve_target(target, run_dir)
 
 
-def writable_dir(directory: Path) -> Path:
-    """``directory``, created when missing and probed for writing (before the work)."""
-    directory.mkdir(parents=True, exist_ok=True)
-    environment.require_writable(directory)
-    return directory
 
 
 @contextmanager
@@ -594,7 +589,8 @@ def plot_cmd(target: TargetArg,
 
     with handled():
         task, rd = resolve(target, run_dir)
-        out = writable_dir(out or rd / "figures")
+        out = out or rd / "figures"
+        environment.require_creatable(out)  # before drawing anything
         names = figure if figure and "all" not in figure else [
             f for f in FIGURES
             if f != "certificate" or artifacts.stage_path(rd, "certify").exists()]

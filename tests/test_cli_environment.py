@@ -251,7 +251,14 @@ def test_plot_into_a_read_only_directory(tmp_path, fresh_run, read_only):
     out.mkdir()
     read_only(out)
     one_line(bb("plot", fresh_run, "--figure", "solution-space", "--out", out / "sub"), 3,
-             str(out / "sub"))
+             f"{out}: ")  # where figures/sub would be created
+    assert entries(out) == []
+
+
+def test_plot_refused_creates_no_figures_directory(tmp_path, fresh_run):
+    rd = _copy_run(fresh_run, tmp_path / "run")
+    one_line(bb("plot", rd, "--figure", "arm"), 2, "optimal.h5", "missing")
+    assert not (rd / "figures").exists()
 
 
 def test_export_out_under_an_unwritable_directory(tmp_path, fresh_run, no_compute,

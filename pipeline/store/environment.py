@@ -113,3 +113,13 @@ def require_writable(directory: str | Path) -> None:
     finally:
         os.close(fd)
         Path(name).unlink(missing_ok=True)
+
+
+def require_creatable(directory: str | Path) -> None:
+    """:func:`require_writable` for a directory that may not exist yet: a missing one is
+    probed where it would be created (its nearest existing ancestor), so nothing is made
+    by a check that fails."""
+    d = Path(directory)
+    while not d.exists() and d.parent != d:
+        d = d.parent
+    require_writable(d)
