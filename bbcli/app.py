@@ -15,13 +15,41 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.markup import escape
+from typer.core import TyperGroup
 
 from pipeline import __version__
 from pipeline.model.errors import BBError
 from pipeline.model.task import Task
 from pipeline.store import analysis, artifacts, environment, runner, stages
 
+
+class OneLineErrors(TyperGroup):
+    """The command group with click's usage errors (a bad option value, an unknown option, a
+    missing argument) as one line ``error: …`` and exit code 2, like every other bad input,
+    instead of typer's multi-line box."""
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.TyperException as exc:  # click's exceptions (typer vendors click)
+            if type(exc).__name__ == "NoArgsIsHelpError":  # bare `bb`: the help, as before
+                exc.show()
+                sys.exit(exc.exit_code)
+            where = exc.ctx.command_path if getattr(exc, "ctx", None) else "bb"
+            msg = " ".join(exc.format_message().split())
+            err_console.print(f"[bold red]error:[/] {escape(msg)} (see {where} --help)",
+                              highlight=False, soft_wrap=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:  # Ctrl-C, which click turns into Abort
+            err_console.print("interrupted")
+            sys.exit(130)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
 app = typer.Typer(
+    cls=OneLineErrors,
     name="bb",
     help=(
         "Globally optimal path planning for manipulators with one degree of redundancy "
@@ -88,17 +116,21 @@ def handled():
         fail(environment.fault(exc))
 
 
-def resolve(target: str, run_dir: Path | None, *, create: bool = True) -> tuple[Task, Path]:
+def resolve(target: str, run_dir: Path | None, *, create: bool = True, stage: str | None = None,
+            **options: Any) -> tuple[Task, Path]:
     """stages.resolve_target (which refuses ``--run-dir`` naming a file), after refusing an
     artifact given as the target, before anything is written; ``create=False`` for commands
-    that only read."""
+    that only read.  With ``stage``, that stage's checks of ``options`` run first too, so a
+    refused option leaves no run directory behind."""
     from pipeline.model.errors import InputError
 
     t = Path(target)
     if t.suffix == ".h5" and t.is_file():
         raise InputError(str(t), "is an artifact, not a task file or run directory: give "
                          f"the run directory that holds it ({t.parent})")
-    return stages.resolve_target(target, run_dir, create=create)
+    before = ((lambda task, rd: runner.check_stage(stage, task, rd, **options))
+              if stage else None)
+    return stages.resolve_target(target, run_dir, create=create, before=before)
 
 
 @contextmanager
@@ -176,7 +208,7 @@ def _stage_command(stage: str, printer: Callable, target: str, run_dir: Path | N
     """Resolve the target, run one cached stage, print its summary."""
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = resolve(target, run_dir)
+        task, rd = resolve(target, run_dir, stage=stage, **options)
         with progress_line(not as_json) as say:
             res = runner.run_stage(stage, task, rd, force=force, jobs=jobs, executor=executor,
                                    scheduler=scheduler, progress=say, **options)
@@ -469,7 +501,8 @@ def certify_cmd(
     Example:  bb certify runs/general --gap 0.005 --time-budget 60 --json
     """
     with handled():
-        task, rd = resolve(target, run_dir)
+        task, rd = resolve(target, run_dir, stage="certify", gap=gap, time_budget=time_budget,
+                           max_levels=max_levels)
         with progress_line(not as_json) as say:
             res = runner.run_stage("certify", task, rd, gap=gap, time_budget=time_budget,
                                    max_levels=max_levels, force=force, progress=say)
@@ -521,7 +554,7 @@ def multistart_cmd(target: TargetArg,
     """
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = resolve(target, run_dir)
+        task, rd = resolve(target, run_dir, stage="multistart", starts=starts)
         with progress_line(not as_json) as say:
             res = runner.run_stage("multistart", task, rd, starts=starts, force=force,
                                    jobs=jobs, executor=executor, scheduler=scheduler,
@@ -550,7 +583,7 @@ def dp_cmd(target: TargetArg,
     Example:  bb dp tasks/general.yaml --steps 200 --phi 720 --json
     """
     with handled():
-        task, rd = resolve(target, run_dir)
+        task, rd = resolve(target, run_dir, stage="dp", steps=steps, phi=phi)
         with progress_line(not as_json) as say:
             res = runner.run_stage("dp", task, rd, steps=steps, phi=phi, force=force,
                                    progress=say)

@@ -86,3 +86,26 @@ def test_status_only_reads_an_existing_run_directory(tmp_path):
     result = _runner().invoke(app, ["status", str(f), "--run-dir", str(rd)])
     assert result.exit_code == 1 and "roadmap" in result.stdout, result.output
     assert list(rd.iterdir()) == []  # no task.yaml copied by a command that only reads
+
+
+BAD_OPTIONS = {  # refused by click (range) or by the stage's own check (after the task's)
+    "dp --steps 1": ["dp", "--steps", "1"],
+    "dp --phi -1": ["dp", "--phi", "-1"],
+    "plan --jobs -1": ["plan", "--jobs", "-1"],
+    "multistart --starts 0": ["multistart", "--starts", "0"],
+    "certify --gap 5": ["certify", "--gap", "5"],
+    "certify --time-budget -1": ["certify", "--time-budget", "-1"],
+    "export --samples 0": ["export", "--samples", "0"],
+    "unknown option": ["run", "--bogus"],
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_OPTIONS))
+def test_bad_option_is_one_line_and_writes_nothing(tmp_path, case):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    cmd, *opts = BAD_OPTIONS[case]
+    result = _runner().invoke(app, [cmd, str(f), *opts, "--run-dir", str(tmp_path / "rd")])
+    err = _one_line_error(result)
+    assert opts[0] in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]  # no run directory

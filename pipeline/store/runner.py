@@ -141,6 +141,15 @@ def _require(ctx: Context, name: str) -> None:
                          "(or `bb run`, which reruns every stale stage)")
 
 
+def check_stage(name: str, task: Task, run_dir: Path, **options: Any) -> None:
+    """The stage's own door check (its options against the task and robot), alone: the CLI
+    calls it before a task file is copied into a new run directory, so a refused command
+    writes nothing."""
+    stage = REGISTRY[name]
+    if stage.check:
+        stage.check(Context(task, Path(run_dir), False, None, None, "processes", None, options))
+
+
 def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
               progress: Progress | None = None, jobs: int | None = None,
               executor: str = "processes", scheduler: str | None = None,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -48,14 +49,16 @@ def default_run_dir(task: Task) -> Path:
 
 
 def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
-                   create: bool = True) -> tuple[Task, Path]:
+                   create: bool = True,
+                   before: Callable[[Task, Path], None] | None = None) -> tuple[Task, Path]:
     """A task file or a run directory (holding ``task.yaml``) -> (task, run directory).
 
     Everything about the task is checked first — the file, every value, the robot and the
     path's geometry (reach, tangencies) — so a refused task writes nothing.  Then, with
     ``create``, a task file is copied into its run directory (made if needed) so later
     commands can be given the directory; without it (commands that only read, like
-    ``bb status``) nothing is made or copied.
+    ``bb status``) nothing is made or copied.  ``before(task, run_dir)`` runs after the
+    task's checks and before anything is written (a command's own checks of its options).
     """
     target = Path(target)
     if run_dir is not None and Path(run_dir).exists() and not Path(run_dir).is_dir():
@@ -66,13 +69,18 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         if not task_file.is_file():
             raise InputError(str(target), "is a directory without task.yaml: give a task file "
                              "or a run directory made by a bb stage")
-        return load_task(task_file), Path(run_dir) if run_dir else target
+        task, out = load_task(task_file), Path(run_dir) if run_dir else target
+        if before:
+            before(task, out)
+        return task, out
     task = load_task(target)
     require_planar_3r(task.robot, STEP1)
     rp = task.params.roadmap
     analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
             tangency_tol=rp.tangency_tol)
     out = Path(run_dir) if run_dir else default_run_dir(task)
+    if before:
+        before(task, out)
     if not create:
         return task, out
     if out.exists() and not out.is_dir():
