@@ -25,11 +25,20 @@ FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d",
 
 
 def _save(fig, out: Path) -> list[Path]:
+    """PNG and PDF of ``fig``, each written to a temporary name and renamed into place (a
+    failed write leaves no half a figure)."""
     out.parent.mkdir(parents=True, exist_ok=True)
     paths = [out.with_suffix(".png"), out.with_suffix(".pdf")]
-    for p in paths:
-        fig.savefig(p, dpi=150, bbox_inches="tight")
-    plt.close(fig)
+    try:
+        for p in paths:
+            tmp = p.with_name(f".{p.stem}.tmp{p.suffix}")
+            try:
+                fig.savefig(tmp, dpi=150, bbox_inches="tight", format=p.suffix[1:])
+                tmp.replace(p)
+            finally:
+                tmp.unlink(missing_ok=True)
+    finally:
+        plt.close(fig)
     return paths
 
 
@@ -163,7 +172,8 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
     ax.plot([], [], ".", color="C0", label="coregular self-motions (bb-nodes)")
     for tc in crossings:
         ax.axvline(tc, color="0.5", lw=0.6)
-    ax.set_xlabel("normalised time t (grey: coregular crossings)")
+    ax.set_xlabel("normalised time t (vertical lines: coregular crossings, where the bb-node "
+                  "self-motions sit)")
     ax.set_ylabel("absolute angle of link 3, φ3 [rad]")
     ax.set_ylim(-np.pi, np.pi)
     ax.set_title(f"{task.name}: RIK solution space, top view (white: holes of the self-motion "

@@ -10,6 +10,9 @@ crossing of the cylinder's connection path.  A class of Tables 1–2 is then a r
 of ⌊u⌋ across the sub-task, which lets Step 2 steer initial paths into any class by guide
 configurations placed at interpolated u — a robust version of the intermediate point of
 Section 5.3.
+
+Planar 3R only (a :class:`~pipeline.model.robots.PlanarThreeR`): the strips are cut by the
+connection paths of Step 1's four-bar structure.
 """
 
 from __future__ import annotations
