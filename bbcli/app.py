@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import signal
@@ -10,7 +11,8 @@ from collections.abc import Callable
 from contextlib import contextmanager
 from fractions import Fraction
 from pathlib import Path
-from typing import Annotated, Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -19,8 +21,25 @@ from typer.core import TyperGroup
 
 from pipeline import __version__
 from pipeline.model.errors import BBError
-from pipeline.model.task import Task
-from pipeline.store import analysis, artifacts, environment, runner, stages
+from pipeline.store import environment
+
+if TYPE_CHECKING:
+    from pipeline.model.task import Task
+
+
+class _OnFirstUse(ModuleType):
+    """A module imported when a command first uses it: ``bb --help`` and ``bb --version`` do
+    not pay for numpy, scipy and numba (seconds of start-up)."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(importlib.import_module(self.__name__), attr)
+
+
+analysis, artifacts, runner, stages = (_OnFirstUse(f"pipeline.store.{m}") for m in (
+    "analysis", "artifacts", "runner", "stages"))
 
 
 class OneLineErrors(TyperGroup):
