@@ -367,7 +367,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
     the sum of the steps' ``times``), and the rank of each multi-start best among bb's
     locally optimal complete paths."""
     info, rec = R.load(run_dir, "optimize")
-    s = info.summary
+    s = _summary(info, best_cost=MAYBE_NUM, best_class=MAYBE_LIST, deformed_classes=(int,),
+                 block_deformations=(int,), stop_bound=NUM)
     d = rec.deformed
     bb_costs = sorted(float(c) for k, c in zip(d.kind, d.cost, strict=True) if k == "class")
     fixed = repaired_best(run_dir)
@@ -379,9 +380,11 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
     rows = [{"method": "bb", "best_cost": best_cost,
              "best_class": fixed.labels if fixed is not None else s["best_class"],
              "time_s": round(sum(times.values()), 3), "detail": detail}]
-    for f in sorted(Path(run_dir).glob("multistart-*.h5"),
-                    key=lambda p: int(p.stem.split("-")[1])):
-        m = artifacts.open_info(f, "multistart").summary
+    for f in sorted((p for p in Path(run_dir).glob("multistart-*.h5")
+                     if p.stem.split("-")[1].isdigit()), key=lambda p: int(p.stem.split("-")[1])):
+        m = _summary(artifacts.open_info(f, "multistart"), best_cost=MAYBE_NUM, starts=(int,),
+                     elapsed_s=NUM, best_class=MAYBE_LIST, distinct_optima=(int,),
+                     failed=(dict,))
         if m["best_cost"] is None:  # no start reached an optimum (e.g. fixed ends unmet)
             rows.append({"method": f"multi-start {m['starts']}", "best_cost": None,
                          "best_class": None, "time_s": m["elapsed_s"],
@@ -395,7 +398,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
                      "rank_among_bb": cheaper + 1, "rank_exact": heuristic_exact,
                      "detail": f"{m['distinct_optima']} distinct optima"})
     for f in sorted(Path(run_dir).glob("dp-*.h5")):
-        g = artifacts.open_info(f, "dp").summary
+        g = _summary(artifacts.open_info(f, "dp"), best_cost=MAYBE_NUM, steps=(int,),
+                     phi_samples=(int,), elapsed_s=NUM)
         # the DP's cost is discrete (Σ ½ Δqᵀ W Δq / Δt): compare it with bb's best path
         # sampled at the same times, which no grid path through on-task points can beat by
         # more than the angle grid's error
@@ -410,7 +414,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
                                f"{g['steps']} steps: {bb_discrete:.6f}"})
     cert_file = artifacts.stage_path(run_dir, "certify")
     if cert_file.is_file():
-        c = artifacts.open_info(cert_file, "certify").summary
+        c = _summary(artifacts.open_info(cert_file, "certify"), lower_bound=NUM,
+                     elapsed_s=NUM, gap=NUM)
         rows.append({"method": "certified lower bound", "best_cost": c["lower_bound"],
                      "best_class": None, "time_s": c["elapsed_s"],
                      "detail": f"no path costs less; gap {100 * c['gap']:.3f} %"})
@@ -418,6 +423,15 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
         ok = r["best_cost"] is not None and best_cost and math.isfinite(best_cost)
         r["vs_bb"] = (r["best_cost"] / best_cost - 1) if ok else None
     return {"task": task.name, "rows": rows}
+
+
+NUM, MAYBE_NUM, MAYBE_LIST = (int, float), (int, float, type(None)), (list, type(None))
+
+
+def _summary(info: artifacts.ArtifactInfo, **types: tuple[type, ...]) -> dict[str, Any]:
+    """The named values of an artifact's summary, each checked for its type: a summary is
+    parsed, never trusted (another bb may have written other keys)."""
+    return {k: info.get(k, *t) for k, t in types.items()}
 
 
 def _no_optimum_reason(m: dict[str, Any]) -> str:

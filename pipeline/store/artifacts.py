@@ -3,8 +3,12 @@ from stale without recomputing anything.
 
 Root attributes (see ../shared/DESIGN.md): ``schema`` (``bb.<stage>``), ``schema_version``,
 ``stage``, ``bb_version``, ``input_hash`` with its parts ``task_hash``, ``params_hash`` and
-``upstream_hash``, ``params`` (YAML text), ``created``, ``elapsed_s``, ``summary`` (JSON text) and
-``complete``, written last.  The data are one typed record (:mod:`pipeline.store.records`) stored
+``upstream_hash``, ``params`` (YAML text), ``created``, ``elapsed_s``, ``summary`` (JSON text),
+``complete`` and, written last, ``digest``: a hash of every dataset and attribute
+(:mod:`pipeline.store.digest`), checked by every read, so a corrupted artifact is refused (and
+recomputed by ``bb run``) instead of being trusted.  Every dataset also carries HDF5's
+fletcher32 checksum, and the metadata HDF5's own checksums (file format of HDF5 1.10 on).
+The data are one typed record (:mod:`pipeline.store.records`) stored
 by :mod:`pipeline.store.codec` as plain groups and datasets (units and meaning in their
 attributes), so ``h5ls -r`` and ``h5dump`` read them without ``bb``; reading validates them
 against the record.  A stage's cache key includes :func:`code_hash`, from the stage's import
@@ -17,8 +21,12 @@ import ast
 import functools
 import hashlib
 import json
+import math
 import os
+import re
+import shlex
 import time
+import typing
 import uuid
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -33,11 +41,14 @@ from pipeline import __version__
 from pipeline.model.errors import ArtifactError
 from pipeline.model.task import sha256_of
 from pipeline.store import codec, h5image
+from pipeline.store.digest import DIGEST_ATTR, content_digest
 
-# Version 2: every artifact is a typed record written by pipeline.store.codec (version 1 was
-# written group by group by hand).
-SCHEMA_VERSIONS = {"roadmap": 2, "plan": 2, "deform": 2, "refine": 2, "optimize": 2,
-                   "multistart": 2, "dp": 2, "certify": 2}
+# Version 3: a content digest and checksums (version 2, without them, cannot be verified, so
+# it is recomputed); version 2: every artifact is a typed record written by
+# pipeline.store.codec (version 1 was written group by group by hand).
+SCHEMA_VERSIONS = {"roadmap": 3, "plan": 3, "deform": 3, "refine": 3, "optimize": 3,
+                   "multistart": 3, "dp": 3, "certify": 3}
+DIGEST_SINCE = 3  # the first version with a content digest
 STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segments.h5",
                "refine": "refined.h5", "optimize": "optimal.h5",
                "multistart": "multistart-{starts}.h5", "dp": "dp-{steps}x{phi}.h5",
@@ -46,7 +57,7 @@ STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segment
 
 METADATA = frozenset({"schema", "schema_version", "stage", "bb_version", "input_hash",
                       "task_hash", "params_hash", "upstream_hash", "code_hash", "params",
-                      "created", "elapsed_s", "summary", "complete"})  # root attributes
+                      "created", "elapsed_s", "summary", "complete", DIGEST_ATTR})  # root
 
 
 def stage_path(run_dir: Path, stage: str, **name: Any) -> Path:
@@ -81,7 +92,7 @@ STAGE_ENTRY = {"roadmap": ("roadmap.characterize",), "plan": ("plan.initial_path
 GLUE = {"roadmap": "store.stages", "plan": "store.stages", "deform": "store.stages",
         "refine": "store.stages", "optimize": "store.stages", "multistart": "store.analysis",
         "dp": "store.analysis", "certify": "store.analysis"}
-STORE = ("store.runner", "store.records", "store.codec", "store.artifacts")
+STORE = ("store.runner", "store.records", "store.codec", "store.artifacts", "store.digest")
 PACKAGE = Path(__file__).parents[1]  # the pipeline package
 
 
@@ -189,10 +200,15 @@ def provenance(stage: str, task_hash: str, params: Mapping[str, Any],
                       code_hash(stage))
 
 
+# The HDF5 file format of 1.10 on: its object headers, heaps and B-trees carry checksums, so a
+# damaged metadata block is a read error instead of a silently different file.
+LIBVER = ("v110", "latest")
+
+
 def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
                    summary: Mapping[str, Any], record: Any, elapsed_s: float) -> None:
-    """Write a stage's record (see :mod:`pipeline.store.codec`) with its provenance to a temporary
-    file beside ``path``, then rename it into place."""
+    """Write a stage's record (see :mod:`pipeline.store.codec`) with its provenance to a
+    temporary file beside ``path``, digest what it holds, then rename it into place."""
     path = Path(path)
     scalars = codec.scalar_fields(type(record))
     if scalars:
@@ -204,7 +220,8 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
     # would survive the rename): the artifact gets the usual umask permissions.
     tmp = path.parent / f".{path.name}.{uuid.uuid4().hex}.tmp"
     try:
-        with h5image.new_file(tmp) as f:  # built in memory: a full disk is one OSError
+        # built in memory: a full disk is one OSError
+        with h5image.new_file(tmp, libver=LIBVER) as f:
             a = f.attrs
             a["schema"] = f"bb.{prov.stage}"
             a["schema_version"] = SCHEMA_VERSIONS[prov.stage]
@@ -220,8 +237,9 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             a["elapsed_s"] = float(elapsed_s)
             a["summary"] = json.dumps(summary, default=_json_default)
             codec.write(f, record)
-            f.flush()
             a["complete"] = True
+            f.flush()
+            a[DIGEST_ATTR] = content_digest(f)  # last: it covers everything above
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -240,7 +258,7 @@ def _json_default(obj: Any) -> Any:
 
 @dataclass
 class ArtifactInfo:
-    """Root metadata of an artifact."""
+    """Root metadata of an artifact (read only from a file whose digest matched)."""
 
     path: Path
     stage: str
@@ -256,68 +274,222 @@ class ArtifactInfo:
     elapsed_s: float
     bb_version: str
 
+    def get(self, key: str, *types: type) -> Any:
+        """``summary[key]``, refused unless present and of one of ``types`` (a summary is
+        parsed, not trusted: an artifact of another bb may lack a key this one reads)."""
+        value = self.summary.get(key, _ABSENT)
+        if value is _ABSENT or (types and (not isinstance(value, types) or (
+                isinstance(value, bool) and bool not in types))):
+            want = " or ".join(t.__name__ for t in types) or "a value"
+            _refuse(self.path, self.stage, f"malformed summary: {key!r} is not {want}")
+        return value
+
+
+_ABSENT = object()
+
+
+def recompute_command(path: Path, stage: str | None = None) -> str | None:
+    """The command that recomputes the artifact at ``path`` (its stage from ``stage`` or
+    the file name; None for a file that is no stage's)."""
+    path = Path(path)
+    options: dict[str, str] = {}
+    for name, pattern in {**STAGE_FILES, "optimize-checkpoint": "optimal.checkpoint.h5"}.items():
+        regex = re.sub(r"\\\{(\w+)\\\}", r"(?P<\1>\\d+)", re.escape(pattern))
+        m = re.fullmatch(regex, path.name)
+        if m and stage in (None, name.split("-")[0]):
+            stage, options = name.split("-")[0], m.groupdict()
+            break
+    if stage not in SCHEMA_VERSIONS:
+        return None
+    opts = "".join(f" --{k} {v}" for k, v in options.items())
+    return f"bb {stage} {shlex.quote(str(path.parent))}{opts} --force"
+
+
+def _refuse(path: Path, stage: str | None, what: str, detail: str = "") -> typing.NoReturn:
+    """Raise the ArtifactError of ``path``: what is wrong and the command that fixes it."""
+    cmd = recompute_command(path, stage)
+    fix = f"recompute with `{cmd}`" if cmd else ""
+    if what == "corrupted":
+        text = "corrupted" + (f": {fix}" if fix else "") + (f" ({detail})" if detail else "")
+    else:
+        text = what + (f"; {fix}" if fix else "")
+    raise ArtifactError(f"{path}: {text}")
+
 
 def open_info(path: Path, stage: str | None = None) -> ArtifactInfo:
-    """Read and check an artifact's metadata; refuse foreign, truncated or unfinished files."""
-    path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(f"{path}: no such file")
-    try:
-        with h5py.File(path, "r") as f:
-            a = dict(f.attrs)
-    except OSError:
-        raise ArtifactError(f"{path}: not a readable HDF5 file (truncated or foreign)") from None
-    schema = str(a.get("schema", ""))
-    if not schema.startswith("bb."):
-        raise ArtifactError(f"{path}: not a bb artifact (no bb schema attribute)")
-    if not a.get("complete", False):
-        raise ArtifactError(f"{path}: incomplete artifact (its stage was interrupted); rerun it")
-    found = str(a["stage"])
-    if stage is not None and found != stage:
-        raise ArtifactError(f"{path}: is a {found} artifact, expected {stage}")
-    return ArtifactInfo(
-        path=path, stage=found, schema_version=int(a["schema_version"]),
-        input_hash=str(a["input_hash"]), task_hash=str(a["task_hash"]),
-        params_hash=str(a["params_hash"]), upstream_hash=str(a["upstream_hash"]),
-        code_hash=str(a.get("code_hash", "")),
-        params=yaml.safe_load(str(a["params"])) or {}, summary=json.loads(str(a["summary"])),
-        created=str(a["created"]), elapsed_s=float(a["elapsed_s"]),
-        bb_version=str(a["bb_version"]),
-    )
+    """An artifact's metadata, from a file whose content digest matches (so the whole file
+    is read); foreign, truncated, unfinished, old, corrupted or malformed files are refused
+    with the reason and the command that recomputes them."""
+    return _read(Path(path), None, stage)[0]
 
 
 def read_artifact(path: Path, cls: type, stage: str | None = None
                   ) -> tuple[ArtifactInfo, Any]:
-    """Metadata and the record of an artifact, checked against the record's layout."""
-    info = open_info(path, stage)
-    if info.schema_version != SCHEMA_VERSIONS[info.stage]:
-        raise ArtifactError(f"{path}: {_old_schema(info)}; rerun `bb {info.stage}`")
+    """Metadata and the record of an artifact: its digest checked, then the record checked
+    against its layout."""
+    return _read(Path(path), cls, stage)
+
+
+def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo, Any]:
+    """Verify, then parse: nothing of the file is interpreted before its digest matched.
+
+    Whatever a damaged file makes h5py or numpy raise while it is read (OSError from a failed
+    checksum or filter, KeyError, ValueError, MemoryError, …) is corruption, reported as an
+    ArtifactError: no reader ever sees a traceback from a bad file."""
+    if not path.is_file():
+        raise ArtifactError(f"{path}: no such file")
     try:
-        with h5py.File(path, "r") as f:
+        f = h5py.File(path, "r")
+    except Exception:  # noqa: BLE001 - see the docstring
+        _refuse(path, stage, "not a readable HDF5 file (truncated, corrupted or foreign)")
+    with f:
+        try:
+            attrs = dict(f.attrs)
+        except Exception as exc:  # noqa: BLE001
+            _refuse(path, stage, "corrupted", f"its attributes cannot be read: {_short(exc)}")
+        schema = _text(attrs.get("schema"))
+        if schema is None or not schema.startswith("bb."):
+            _refuse(path, stage, "not a bb artifact (no bb schema attribute)")
+        _check_version(path, stage, attrs)
+        if not _is_true(attrs.get("complete")):
+            _refuse(path, stage, "incomplete artifact (its stage was interrupted)")
+        stored = _text(attrs.get(DIGEST_ATTR))
+        if stored is None:
+            _refuse(path, stage, "corrupted", "it has no content digest")
+        try:
+            actual = content_digest(f)
+        except Exception as exc:  # noqa: BLE001
+            _refuse(path, stage, "corrupted", f"its content cannot be read: {_short(exc)}")
+        if actual != stored:
+            _refuse(path, stage, "corrupted", "its content digest does not match"
+                    + _malformed(f, cls, stage or _text(attrs.get("stage"))))
+        info = _metadata(path, stage, attrs)
+        if stage is not None and info.stage != stage:
+            _refuse(path, stage, f"is a {info.stage} artifact, expected {stage}")
+        if cls is None:
+            return info, None
+        try:
             return info, codec.read(f, cls, METADATA)
+        except Exception as exc:  # noqa: BLE001 - a digest-valid file of another layout
+            _refuse(path, stage, f"malformed {info.stage} artifact: {_short(exc)}")
+
+
+def _malformed(f: h5py.File, cls: type | None, stage: str | None) -> str:
+    """What the codec finds wrong with a mismatching file, if anything (for the message)."""
+    if cls is None:
+        return ""
+    try:
+        codec.read(f, cls, METADATA)
     except codec.CodecError as exc:
-        raise ArtifactError(f"{path}: malformed {info.stage} artifact: {exc}") from None
-    except OSError as exc:  # damaged after its metadata (HDF5 reports a read error)
-        raise ArtifactError(f"{path}: unreadable {info.stage} artifact ({exc})") from None
+        return f"; malformed {stage} artifact: {exc}"
+    except Exception:  # noqa: BLE001 - it is corrupted anyway
+        return ""
+    return ""
 
 
-def _old_schema(info: ArtifactInfo) -> str:
-    current = SCHEMA_VERSIONS[info.stage]
-    return (f"written with artifact schema version {info.schema_version} (by bb "
-            f"{info.bb_version}); this bb reads version {current}, so it is recomputed")
+def _check_version(path: Path, stage: str | None, attrs: dict[str, Any]) -> None:
+    """Refuse an artifact of another schema version: it has no digest to check, or one of
+    another layout, and is recomputed."""
+    found, version = _text(attrs.get("stage")), attrs.get("schema_version")
+    if found in SCHEMA_VERSIONS and _is_int(version) and int(version) != SCHEMA_VERSIONS[found]:
+        raise ArtifactError(f"{path}: {_old_schema(found, int(version), attrs)}; "
+                            f"rerun `bb {found}`")
 
 
-def staleness(path: Path, prov: Provenance) -> str | None:
+def _old_schema(stage: str, version: int, attrs: Mapping[str, Any]) -> str:
+    current = SCHEMA_VERSIONS[stage]
+    by = _text(attrs.get("bb_version")) or "an unknown version"
+    why = ", before artifacts carried a content digest" if version < DIGEST_SINCE else ""
+    return (f"written with artifact schema version {version} (by bb {by}){why}; this bb "
+            f"reads version {current}, so it is recomputed")
+
+
+def _metadata(path: Path, stage: str | None, a: dict[str, Any]) -> ArtifactInfo:
+    """The root attributes, each parsed and checked for its type."""
+
+    def bad(what: str) -> typing.NoReturn:
+        _refuse(path, stage, f"malformed metadata: {what}")
+
+    def text(key: str) -> str:
+        v = _text(a.get(key))
+        if v is None:
+            bad(f"attribute {key!r} is missing or not text")
+        return v
+
+    found = text("stage")
+    if found not in SCHEMA_VERSIONS:
+        bad(f"stage {found[:40]!r} is none of bb's")
+    if not _is_int(a.get("schema_version")):
+        bad("attribute 'schema_version' is missing or not an integer")
+    elapsed = a.get("elapsed_s")
+    if not _is_number(elapsed) or not math.isfinite(elapsed) or elapsed < 0:
+        bad("attribute 'elapsed_s' is missing or not a non-negative number")
+    try:
+        params = yaml.safe_load(text("params"))
+    except yaml.YAMLError as exc:
+        bad(f"params are not YAML ({_short(exc)})")
+    try:
+        summary = json.loads(text("summary"))
+    except ValueError as exc:
+        bad(f"the summary is not JSON ({_short(exc)})")
+    params = {} if params is None else params
+    if not isinstance(params, dict) or not isinstance(summary, dict):
+        bad("params and summary must be mappings")
+    return ArtifactInfo(
+        path=path, stage=found, schema_version=int(a["schema_version"]),
+        input_hash=text("input_hash"), task_hash=text("task_hash"),
+        params_hash=text("params_hash"), upstream_hash=text("upstream_hash"),
+        code_hash=text("code_hash"), params=params, summary=summary, created=text("created"),
+        elapsed_s=float(elapsed), bb_version=text("bb_version"))
+
+
+def _text(v: Any) -> str | None:
+    if isinstance(v, bytes):
+        try:
+            return v.decode()
+        except UnicodeDecodeError:
+            return None
+    return str(v) if isinstance(v, str) else None
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+
+
+def _is_number(v: Any) -> bool:
+    return _is_int(v) or isinstance(v, float | np.floating)
+
+
+def _is_true(v: Any) -> bool:
+    return isinstance(v, bool | np.bool_) and bool(v)
+
+
+def _short(exc: BaseException, width: int = 120) -> str:
+    """An exception as at most ``width`` characters of one line (it may quote file content)."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= width else text[:width - 1] + "…"
+
+
+def staleness(path: Path, prov: Provenance, cls: type | None = None,
+              check: typing.Callable[[Any], None] | None = None) -> str | None:
     """None when the artifact at ``path`` is fresh for ``prov``, else the reason it is not."""
+    return examine(path, prov, cls, check)[1]
+
+
+def examine(path: Path, prov: Provenance, cls: type | None = None,
+            check: typing.Callable[[Any], None] | None = None
+            ) -> tuple[ArtifactInfo | None, str | None]:
+    """(metadata, None) when the artifact at ``path`` is fresh for ``prov``, else (None, why
+    not): missing; unreadable, old, incomplete, corrupted or malformed (with ``cls``, its
+    record is read and checked against the layout too); made from other inputs; or refused
+    by ``check(record)``, a stage's own test of its record (raising ArtifactError)."""
     path = Path(path)
     if not path.exists():
-        return "missing"
+        return None, "missing"
     try:
-        info = open_info(path, prov.stage)
+        info, record = _read(path, cls, prov.stage)
     except ArtifactError as exc:
-        return str(exc).split(": ", 1)[-1]
-    if info.schema_version != SCHEMA_VERSIONS[prov.stage]:
-        return _old_schema(info)
+        return None, str(exc).removeprefix(f"{path}: ")
     reasons = []
     if info.task_hash != prov.task_hash:
         reasons.append("the task changed")
@@ -329,4 +501,9 @@ def staleness(path: Path, prov: Provenance) -> str | None:
         reasons.append("bb's algorithm code changed since it was computed")
     if not reasons and info.input_hash != prov.input_hash:
         reasons.append("its inputs changed")
-    return "; ".join(reasons) or None
+    if not reasons and check is not None and record is not None:
+        try:
+            check(record)
+        except ArtifactError as exc:
+            reasons.append(str(exc).removeprefix(f"{path}: "))
+    return (None, "; ".join(reasons)) if reasons else (info, None)

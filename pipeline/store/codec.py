@@ -19,7 +19,9 @@ A :class:`Table` is a record whose array, ragged and label fields are columns of
 each; its rows must agree in number.  :func:`read` checks every group against its record
 class — names, kinds, dtypes, ranks, row counts, offsets, enum values — and raises
 :class:`CodecError` naming the member at fault, so a malformed or foreign file is refused
-with a reason instead of failing somewhere downstream.  Files stay plain HDF5 (``h5ls -r``).
+with a reason instead of failing somewhere downstream.  Every non-empty numeric dataset carries
+HDF5's fletcher32 checksum (string datasets cannot be filtered; the artifact's content digest
+covers them).  Files stay plain HDF5 (``h5ls -r``).
 """
 
 from __future__ import annotations
@@ -252,9 +254,11 @@ _ACCEPTS = {str: str, int: int | np.integer, float: float | int | np.floating | 
 def _dataset(group: h5py.Group, name: str, a: np.ndarray) -> h5py.Dataset:
     if a.dtype.kind not in "fiub":
         raise TypeError(f"{group.name}/{name}: cannot store dtype {a.dtype}")
-    kwargs = {}
+    kwargs: dict[str, Any] = {}
+    if a.size:  # HDF5's fletcher32 checksum needs chunks; an empty dataset has no data
+        kwargs = dict(chunks=True, fletcher32=True)
     if a.size >= 1024:
-        kwargs = dict(compression="gzip", shuffle=True, fletcher32=True, chunks=True)
+        kwargs.update(compression="gzip", shuffle=True)
     return group.create_dataset(name, data=a, **kwargs)
 
 

@@ -15,15 +15,17 @@ import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import h5py
 
 
 @contextmanager
-def new_file(path: Path) -> Iterator[h5py.File]:
+def new_file(path: Path, **options: Any) -> Iterator[h5py.File]:
     """A new HDF5 file for writing, stored at ``path`` (which must not exist) when the
-    ``with`` block ends without an exception; nothing is written if it raises."""
-    f = h5py.File(str(path), "w", driver="core", backing_store=False)
+    ``with`` block ends without an exception; nothing is written if it raises.  ``options``
+    go to ``h5py.File`` (e.g. ``libver``)."""
+    f = h5py.File(str(path), "w", driver="core", backing_store=False, **options)
     try:
         yield f
         f.flush()

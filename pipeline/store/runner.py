@@ -22,6 +22,7 @@ from threadpoolctl import threadpool_limits
 from pipeline.model.errors import ArtifactError, InputError
 from pipeline.model.task import Task
 from pipeline.store import analysis, artifacts, stages
+from pipeline.store import records as R
 from pipeline.store.environment import require_writable
 from pipeline.store.executors import Executor, make_executor
 from pipeline.store.lock import run_lock
@@ -76,6 +77,7 @@ class Stage:
     file_name: Callable[[Context], dict[str, Any]] = lambda ctx: {}
     check: Callable[[Context], None] | None = None  # refuse bad options before anything
     finish: Callable[[Context], None] | None = None  # after a computed artifact is written
+    validate: Callable[[Context, Any], None] | None = None  # its loader's test of a record
 
     def stage_params(self, ctx: Context) -> dict[str, Any]:
         return self.params(ctx) if self.params else ctx.task.stage_params(self.name)
@@ -85,7 +87,7 @@ class Stage:
 
 
 STEPS = (
-    Stage("roadmap", stages.compute_roadmap),
+    Stage("roadmap", stages.compute_roadmap, validate=stages.check_roadmap),
     Stage("plan", stages.compute_plan, "roadmap"),
     Stage("deform", stages.compute_deform, "plan"),
     Stage("refine", stages.compute_refine, "deform"),
@@ -117,23 +119,31 @@ class StageResult:
 
 
 def provenance(stage: Stage, ctx: Context) -> artifacts.Provenance:
-    """Provenance of ``stage`` given the task and the upstream artifact on disk (if any)."""
-    upstream = ""
-    if stage.upstream:
-        try:
-            up = REGISTRY[stage.upstream].path(ctx)
-            upstream = artifacts.open_info(up, stage.upstream).input_hash
-        except ArtifactError:  # missing or broken upstream: stale by construction
-            upstream = "<missing>"
+    """Provenance of ``stage`` from the task, the code and its upstream's provenance (not
+    the upstream file: an upstream recomputed from the same inputs has the same input hash,
+    so what is fresh does not depend on which files happen to exist)."""
+    upstream = provenance(REGISTRY[stage.upstream], ctx).input_hash if stage.upstream else ""
     return artifacts.provenance(stage.name, ctx.task.hash(), stage.stage_params(ctx),
                                 upstream)
+
+
+def freshness(stage: Stage, ctx: Context) -> tuple[artifacts.ArtifactInfo | None, str | None]:
+    """(metadata, None) when ``stage``'s artifact is fresh, else (None, why not).
+
+    The one decision ``bb status``, ``bb run`` and every stage's upstream check share: the
+    file's digest, its record read and checked as its loader checks it (the layout, and the
+    stage's own ``validate``), and its provenance.  So a file ``bb status`` calls fresh is
+    one ``bb run`` reuses and the next stage can read."""
+    check = (lambda rec: stage.validate(ctx, rec)) if stage.validate else None
+    return artifacts.examine(stage.path(ctx), provenance(stage, ctx), R.FILES[stage.name],
+                             check)
 
 
 def _require(ctx: Context, name: str) -> None:
     """The upstream artifact must exist and be fresh before a downstream stage runs."""
     stage = REGISTRY[name]
     path = stage.path(ctx)
-    reason = artifacts.staleness(path, provenance(stage, ctx))
+    reason = freshness(stage, ctx)[1]
     if reason == "missing":
         raise InputError(str(path), f"missing: run `bb {name}` first (or `bb run`)")
     if reason is not None:
@@ -173,8 +183,8 @@ def _run_locked(stage: Stage, ctx: Context) -> StageResult:
         _require(ctx, stage.upstream)
     ctx.prov = provenance(stage, ctx)
     path = stage.path(ctx)
-    if not force and artifacts.staleness(path, ctx.prov) is None:
-        info = artifacts.open_info(path, name)
+    info = None if force else freshness(stage, ctx)[0]
+    if info is not None:
         return StageResult(name, path, {**info.summary, "cached": True}, True, 0.0)
     require_writable(ctx.run_dir)  # before the work, not after it
     start = time.perf_counter()
@@ -251,19 +261,18 @@ def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
     """(stage, state, reason) for every step and the certificate (with the task's own
     certify parameters, as ``bb run`` makes it): state is fresh, stale or missing.
 
-    A stage downstream of a stale or missing one is stale too (it would be recomputed)."""
+    Fresh is what ``bb run`` reuses (:func:`freshness`): a stage whose upstream changed is
+    stale in its own right (its provenance names the upstream's inputs), while one whose
+    upstream is only missing or corrupted is fresh, since recomputing the upstream from the
+    same inputs leaves it valid."""
     ctx = Context(task, Path(run_dir))
     out = []
-    upstream_bad = None
     for stage in (*STEPS, REGISTRY["certify"]):
         path = stage.path(ctx)
-        reason = artifacts.staleness(path, provenance(stage, ctx))
-        if reason is None and upstream_bad:
-            reason = f"upstream {upstream_bad} is not fresh"
+        reason = freshness(stage, ctx)[1]
         if reason is None:
             out.append((stage.name, "fresh", ""))
             continue
-        upstream_bad = upstream_bad or stage.name
         if reason == "missing":
             out.append((stage.name, "missing", f"{path.name} does not exist"))
         else:

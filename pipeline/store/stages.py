@@ -35,7 +35,7 @@ from pipeline.refine.network import (
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.characterize import STEP1, SolutionSpace, SubtaskLabels, characterize
-from pipeline.roadmap.structure import analyse
+from pipeline.roadmap.structure import TaskStructure, analyse
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts
 from pipeline.store import records as R
@@ -157,18 +157,33 @@ def roadmap_record(space: SolutionSpace) -> R.RoadmapFile:
             homotopy_classes=str(space.homotopy_classes)))
 
 
+def _structure(task: Task) -> TaskStructure:
+    p = task.params.roadmap
+    return analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
+                   tangency_tol=p.tangency_tol)
+
+
+def check_roadmap(ctx: Context, rec: R.RoadmapFile) -> None:
+    """A roadmap record must have the crossings its task has (the runner's freshness and
+    the loader below both ask this, so ``bb status`` never calls fresh what Step 2 refuses)."""
+    _check_crossings(rec, _structure(ctx.task), ctx.run_dir)
+
+
+def _check_crossings(rec: R.RoadmapFile, st: TaskStructure, run_dir: Path) -> None:
+    stored_t = rec.structure.crossing_t
+    if len(stored_t) != len(st.crossings) or not np.allclose(
+            stored_t, [c.t for c in st.crossings], atol=1e-12):
+        path = artifacts.stage_path(run_dir, "roadmap")
+        raise ArtifactError(f"{path}: its crossings differ from the task's; recompute with "
+                            f"`{artifacts.recompute_command(path)}`")
+
+
 def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     """Rebuild Step 1's result from ``roadmap.h5`` (the structure is recomputed: it is exact
     and cheap, and checked against the stored crossings)."""
     _, rec = R.load(run_dir, "roadmap")
-    p = task.params.roadmap
-    st = analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
-                 tangency_tol=p.tangency_tol)
-    stored_t = rec.structure.crossing_t
-    if len(stored_t) != len(st.crossings) or not np.allclose(
-            stored_t, [c.t for c in st.crossings], atol=1e-12):
-        raise ArtifactError(f"{artifacts.stage_path(run_dir, 'roadmap')}: crossings differ "
-                            "from the task's; rerun roadmap")
+    st = _structure(task)
+    _check_crossings(rec, st, run_dir)
     nodes = {(int(n["layer"]), int(n["index"])): SelfMotionPath(
         t=float(n["t"]), x=n["x"], psi=n["psi"], q=n["q"], tangent=n["tangent"],
         kind=n["kind"], shift=n["shift"], max_error=float(n["max_error"]))
