@@ -254,7 +254,7 @@ def test_inspect_json(work):
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     assert info["stage"] == "roadmap"
-    assert info["schema_version"] == 2  # the record layout of issue #13
+    assert info["schema_version"] == 3  # the record layout of issue #13, with a digest (#14)
     assert info["bb_version"] == __version__
     assert len(info["input_hash"]) == 64
     assert info["params"]["step"] == 0.005

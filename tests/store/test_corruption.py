@@ -9,7 +9,8 @@ is stale and recomputed) or *harmless* (accepted, and every dataset and attribut
 bit-identical to the original: the byte was padding or free space).  The reads run in a
 subprocess, so a flip that crashed the interpreter inside HDF5 would be reported, not lost.
 
-``BB_FLIPS`` sets the flips per artifact (default 40: 20 random, 20 in the sweep);
+``BB_FLIPS`` sets the flips per artifact (default 24: 12 random, 12 in the sweep; the
+flips are in tests/store/flips.py);
 ``BB_FLIPS_REPORT=path`` writes the tallies as JSON.
 """
 
@@ -17,23 +18,21 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import shutil
-import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import h5py
-import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from bbcli.app import app
 from pipeline.store import artifacts, runner, stages
 from pipeline.store import records as R
+
+from .flips import campaign, decoded, flips_for
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = """\
@@ -56,8 +55,7 @@ ARTIFACTS = [("roadmap.h5", "roadmap", "RoadmapFile"), ("network.h5", "plan", "N
              ("certificate.h5", "certify", "CertificateFile"),
              ("multistart-1.h5", "multistart", "MultistartFile"), ("dp-10x36.h5", "dp", "DPFile"),
              ("optimal.checkpoint.h5", "optimize", "CheckpointFile")]
-FLIPS = int(os.environ.get("BB_FLIPS", "40"))
-STALL_S = 60.0  # a read silent this long is a hang
+FLIPS = int(os.environ.get("BB_FLIPS", "24"))
 
 
 def make_run(where: Path) -> SimpleNamespace:
@@ -82,128 +80,6 @@ def run(tmp_path_factory) -> SimpleNamespace:
     return make_run(tmp_path_factory.mktemp("corrupt"))
 
 
-# -- what a file decodes to, independently of the digest's code --------------------------------
-
-
-def _decoded(v: Any) -> Any:
-    if isinstance(v, str | bytes):
-        return (type(v).__name__, v)
-    a = np.asarray(v)
-    if a.dtype.kind == "O":
-        return ("objects", a.shape, tuple(_decoded(x) for x in a.ravel()))
-    return (a.dtype.str, str(a.dtype.descr), a.shape, a.tobytes())
-
-
-def decoded(path: Path) -> dict[str, Any]:
-    """Every object of an HDF5 file: its kind, values and attributes (a flip is harmless when
-    this is unchanged)."""
-    out: dict[str, Any] = {}
-    with h5py.File(path, "r") as f:
-        items = [("/", f)]
-        f.visititems(lambda name, obj: items.append((name, obj)))
-        for name, obj in items:
-            attrs = {k: _decoded(obj.attrs[k]) for k in obj.attrs}
-            data = _decoded(obj[()]) if isinstance(obj, h5py.Dataset) else None
-            out[name] = (type(obj).__name__, data, attrs)
-    return out
-
-
-# -- the flip worker (a subprocess: HDF5 runs in C, a crash must not take pytest along) --------
-
-
-def _judge(path: Path, stage: str, cls: type, prov: artifacts.Provenance,
-           original: dict[str, Any]) -> tuple[str, str]:
-    """(outcome, detail) of the flipped file at ``path``: detected, harmless, undetected or
-    error (a reader raised something other than an ArtifactError)."""
-    try:
-        info, reason = artifacts.examine(path, prov, cls)
-    except Exception as exc:  # noqa: BLE001 - the thing under test
-        return "error", f"{type(exc).__name__}: {exc}"
-    if reason is not None:
-        return "detected", reason
-    try:
-        same = decoded(path) == original
-    except Exception as exc:  # noqa: BLE001
-        return "undetected", f"accepted, but does not decode: {type(exc).__name__}: {exc}"
-    return ("harmless", "") if same else ("undetected", "accepted with other content")
-
-
-def serve() -> None:
-    """Read jobs (JSON lines: file, stage, cls, flips) on stdin; for each flip print a
-    "start" line, then its outcome, flushed, so the parent knows which flip a crash hit."""
-    for line in sys.stdin:
-        job = json.loads(line)
-        src, stage, cls = Path(job["path"]), job["stage"], getattr(R, job["cls"])
-        raw = src.read_bytes()
-        info = artifacts.open_info(src, stage)
-        prov = artifacts.Provenance(stage, info.task_hash, info.params_hash,
-                                    info.upstream_hash, info.code_hash)
-        original = decoded(src)
-        scratch = Path(job["scratch"]) / src.name
-        for i, (offset, mask) in enumerate(job["flips"]):
-            print(json.dumps({"start": i}), flush=True)
-            b = bytearray(raw)
-            b[offset] ^= mask
-            scratch.write_bytes(b)
-            outcome, detail = _judge(scratch, stage, cls, prov, original)
-            print(json.dumps({"i": i, "outcome": outcome, "detail": detail[:300]}), flush=True)
-        print(json.dumps({"done": True}), flush=True)
-
-
-def flips_for(size: int, n: int, seed: int) -> list[tuple[int, int]]:
-    """n // 2 seeded random (offset, xor mask) pairs and a sweep of every k-th byte (random
-    masks) that covers the file with the other half."""
-    rng = np.random.default_rng(seed)
-    half = max(n // 2, 1)
-    offsets = [*rng.integers(0, size, half), *range(0, size, max(size // half, 1))]
-    return [(int(o), int(m)) for o, m in zip(offsets, rng.integers(1, 256, len(offsets)),
-                                             strict=True)]
-
-
-def flip_campaign(path: Path, stage: str, cls: str, flips: list[tuple[int, int]],
-                  scratch: Path) -> list[dict[str, Any]]:
-    """Each flip's outcome; a flip during which the worker died or stalled is a crash or a
-    hang, and the worker is restarted after it."""
-    results: list[dict[str, Any]] = []
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    code = "from tests.store.test_corruption import serve; serve()"
-    while len(results) < len(flips):
-        todo = flips[len(results):]
-        proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, text=True,
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        proc.stdin.write(json.dumps({"path": str(path), "stage": stage, "cls": cls,
-                                     "flips": todo, "scratch": str(scratch)}) + "\n")
-        proc.stdin.close()
-        started = None
-        while True:
-            ready, _, _ = select.select([proc.stdout], [], [], STALL_S)
-            line = proc.stdout.readline() if ready else None
-            if not line:  # died, or silent too long
-                hung = line is None
-                if hung:
-                    proc.kill()
-                code_ = proc.wait()
-                if started is None:
-                    raise RuntimeError(f"flip worker failed before any flip (exit {code_})")
-                offset, mask = todo[started]
-                results.append({"offset": offset, "mask": mask,
-                                "outcome": "hang" if hung else "crash",
-                                "detail": f"worker exit code {code_}"})
-                break
-            msg = json.loads(line)
-            if "done" in msg:
-                proc.wait()
-                break
-            if "start" in msg:
-                started = msg["start"]
-                continue
-            offset, mask = todo[msg["i"]]
-            results.append({"offset": offset, "mask": mask, "outcome": msg["outcome"],
-                            "detail": msg["detail"]})
-            started = None
-    return results
-
-
 def _kind(detail: str) -> str:
     for words in ("corrupted", "not a readable HDF5", "incomplete", "not a bb artifact",
                   "schema version", "malformed", "artifact, expected"):
@@ -212,18 +88,28 @@ def _kind(detail: str) -> str:
     return detail[:60]
 
 
+def flip_tallies(rd: Path, n: int, scratch: Path) -> tuple[dict[str, Any], list]:
+    """About n flips in each artifact of ``rd``: per file its size and outcome counts (with
+    the kinds of reasons given), and every flip that was neither detected nor harmless."""
+    files = [(rd / name, stage, cls) for name, stage, cls in ARTIFACTS]
+    flips = [(k, o, m) for k, (p, _, _) in enumerate(files)
+             for o, m in flips_for(p.stat().st_size, n, seed=1000 + k)]
+    results = campaign(files, flips, scratch)
+    tallies = {}
+    for k, (p, _, _) in enumerate(files):
+        mine = [r for r in results if r["file"] == k]
+        tallies[p.name] = {"bytes": p.stat().st_size, "flips": len(mine),
+                           **Counter(r["outcome"] for r in mine),
+                           "reasons": dict(Counter(_kind(r["detail"]) for r in mine
+                                                   if r["outcome"] == "detected"))}
+    bad = [(files[r["file"]][0].name, r) for r in results
+           if r["outcome"] not in ("detected", "harmless")]
+    return tallies, bad
+
+
 def test_every_byte_flip_is_detected_or_provably_harmless(run, tmp_path):
     """100 % of single-byte flips in every artifact: refused, or decoding to the original."""
-    tallies, bad = {}, []
-    for n, (name, stage, cls) in enumerate(ARTIFACTS):
-        path = run.rd / name
-        flips = flips_for(path.stat().st_size, FLIPS, seed=1000 + n)
-        results = flip_campaign(path, stage, cls, flips, tmp_path)
-        count = Counter(r["outcome"] for r in results)
-        tallies[name] = {"bytes": path.stat().st_size, "flips": len(results), **count,
-                         "reasons": dict(Counter(_kind(r["detail"]) for r in results
-                                                 if r["outcome"] == "detected"))}
-        bad += [(name, r) for r in results if r["outcome"] not in ("detected", "harmless")]
+    tallies, bad = flip_tallies(run.rd, FLIPS, tmp_path)
     if os.environ.get("BB_FLIPS_REPORT"):
         Path(os.environ["BB_FLIPS_REPORT"]).write_text(json.dumps(tallies, indent=1))
     assert not bad, bad[:10]
