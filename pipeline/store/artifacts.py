@@ -236,10 +236,11 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             a["created"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
             a["elapsed_s"] = float(elapsed_s)
             a["summary"] = json.dumps(summary, default=_json_default)
-            codec.write(f, record)
+            written: dict[str, np.ndarray] = {}
+            codec.write(f, record, written)
             a["complete"] = True
             f.flush()
-            a[DIGEST_ATTR] = content_digest(f)  # last: it covers everything above
+            a[DIGEST_ATTR] = content_digest(f, written)  # last: it covers everything above
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -356,8 +357,9 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
         stored = _text(attrs.get(DIGEST_ATTR))
         if stored is None:
             _refuse(path, stage, "corrupted", "it has no content digest")
+        decoded: dict[str, np.ndarray] = {}
         try:
-            actual = content_digest(f)
+            actual = content_digest(f, decoded)
         except Exception as exc:  # noqa: BLE001
             _refuse(path, stage, "corrupted", f"its content cannot be read: {_short(exc)}")
         if actual != stored:
@@ -369,7 +371,7 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
         if cls is None:
             return info, None
         try:
-            return info, codec.read(f, cls, METADATA)
+            return info, codec.read(f, cls, METADATA, decoded)  # the values verified
         except Exception as exc:  # noqa: BLE001 - a digest-valid file of another layout
             _refuse(path, stage, f"malformed {info.stage} artifact: {_short(exc)}")
 

@@ -205,8 +205,10 @@ def scalar_fields(cls: type) -> list[str]:
 # -- writing -----------------------------------------------------------------------------------
 
 
-def write(group: h5py.Group, record: Any) -> None:
-    """Store ``record`` (a dataclass instance) in ``group``."""
+def write(group: h5py.Group, record: Any, values: dict[str, np.ndarray] | None = None
+          ) -> None:
+    """Store ``record`` (a dataclass instance) in ``group`` (``values``: if given, gets
+    every numeric array written, by dataset path, for the content digest)."""
     cls = type(record)
     group.attrs[RECORD_ATTR] = cls.__name__
     if getattr(cls, "UNITS", ""):
@@ -219,15 +221,15 @@ def write(group: h5py.Group, record: Any) -> None:
             continue
         key = s.key
         if s.how == "record":
-            write(group.create_group(key), value)
+            write(group.create_group(key), value, values)
         elif s.how == "ragged":
             g = group.create_group(key)
-            _dataset(g, "values", _as_kind(np.asarray(value.values), s.kind, s.ndim))
-            _dataset(g, "offsets", np.asarray(value.offsets, dtype=np.int64))
+            _dataset(g, "values", _as_kind(np.asarray(value.values), s.kind, s.ndim), values)
+            _dataset(g, "offsets", np.asarray(value.offsets, dtype=np.int64), values)
             if s.units:
                 g.attrs[UNITS_ATTR] = s.units
         elif s.how == "array":
-            ds = _dataset(group, key, _as_kind(np.asarray(value), s.kind, s.ndim))
+            ds = _dataset(group, key, _as_kind(np.asarray(value), s.kind, s.ndim), values)
             if s.units:
                 ds.attrs[UNITS_ATTR] = s.units
         elif s.how == "labels":
@@ -251,7 +253,8 @@ _ACCEPTS = {str: str, int: int | np.integer, float: float | int | np.floating | 
             bool: bool | np.bool_}
 
 
-def _dataset(group: h5py.Group, name: str, a: np.ndarray) -> h5py.Dataset:
+def _dataset(group: h5py.Group, name: str, a: np.ndarray,
+             values: dict[str, np.ndarray] | None) -> h5py.Dataset:
     if a.dtype.kind not in "fiub":
         raise TypeError(f"{group.name}/{name}: cannot store dtype {a.dtype}")
     kwargs: dict[str, Any] = {}
@@ -259,22 +262,28 @@ def _dataset(group: h5py.Group, name: str, a: np.ndarray) -> h5py.Dataset:
         kwargs = dict(chunks=True, fletcher32=True)
     if a.size >= 1024:
         kwargs.update(compression="gzip", shuffle=True)
-    return group.create_dataset(name, data=a, **kwargs)
+    ds = group.create_dataset(name, data=a, **kwargs)
+    if values is not None:
+        values[ds.name] = a
+    return ds
 
 
 # -- reading -----------------------------------------------------------------------------------
 
 
-def read(group: h5py.Group, cls: type, metadata: frozenset[str] = frozenset()) -> Any:
+def read(group: h5py.Group, cls: type, metadata: frozenset[str] = frozenset(),
+         decoded: Mapping[str, np.ndarray] | None = None) -> Any:
     """The record of class ``cls`` stored in ``group``, checked against its layout
     (``metadata``: attributes of the group that belong to someone else, e.g. a file's
-    provenance)."""
+    provenance; ``decoded``: datasets already decoded from this file, by path, e.g. while
+    its content digest was checked)."""
     where = group.name
     found = group.attrs.get(RECORD_ATTR)
     if found is None:
         raise CodecError(f"{where}: no '{RECORD_ATTR}' attribute (not written by this codec)")
     if str(found) != cls.__name__:
         raise CodecError(f"{where}: holds a {found} record, expected {cls.__name__}")
+    decoded = {} if decoded is None else decoded
     specs = _specs(cls)
     attrs = {k for k in group.attrs if k not in (RECORD_ATTR, UNITS_ATTR, *metadata)}
     members = set(group.keys())
@@ -292,14 +301,15 @@ def read(group: h5py.Group, cls: type, metadata: frozenset[str] = frozenset()) -
                                  "needs it)")
             values[name] = None
             continue
-        values[name] = _read_field(group, s, f"{where.rstrip('/')}/{s.key}")
+        values[name] = _read_field(group, s, f"{where.rstrip('/')}/{s.key}", decoded)
     record = cls(**values)
     if isinstance(record, Table):
         _check_rows(record, specs, where)
     return record
 
 
-def _read_field(group: h5py.Group, s: _Spec, where: str) -> Any:
+def _read_field(group: h5py.Group, s: _Spec, where: str,
+                decoded: Mapping[str, np.ndarray]) -> Any:
     if s.how == "scalar":
         v = group.attrs[s.key]
         v = v.item() if isinstance(v, np.generic) else v
@@ -315,12 +325,12 @@ def _read_field(group: h5py.Group, s: _Spec, where: str) -> Any:
     if s.how == "record":
         if not isinstance(item, h5py.Group):
             raise CodecError(f"{where}: expected a group ({s.typ.__name__})")
-        return read(item, s.typ)
+        return read(item, s.typ, decoded=decoded)
     if s.how == "ragged":
         if not isinstance(item, h5py.Group) or set(item.keys()) != {"values", "offsets"}:
             raise CodecError(f"{where}: expected a ragged group with values and offsets")
-        values = _array(item["values"], s.kind, s.ndim, f"{where}/values")
-        offsets = _array(item["offsets"], "i", 1, f"{where}/offsets")
+        values = _array(item["values"], s.kind, s.ndim, f"{where}/values", decoded)
+        offsets = _array(item["offsets"], "i", 1, f"{where}/offsets", decoded)
         if (len(offsets) == 0 or offsets[0] != 0 or np.any(np.diff(offsets) < 0)
                 or offsets[-1] != len(values)):
             raise CodecError(f"{where}/offsets: must rise from 0 to the {len(values)} "
@@ -329,18 +339,25 @@ def _read_field(group: h5py.Group, s: _Spec, where: str) -> Any:
     if s.how == "labels":
         if not isinstance(item, h5py.Dataset) or h5py.check_string_dtype(item.dtype) is None:
             raise CodecError(f"{where}: expected a string dataset")
-        labels = [x.decode() if isinstance(x, bytes) else str(x) for x in item[()]]
+        labels = [x.decode() if isinstance(x, bytes) else str(x)
+                  for x in _load(item, decoded)]
         if s.typ is str:
             return labels
         return [_enum(s.typ, x, where) for x in labels]
-    return _array(item, s.kind, s.ndim, where)
+    return _array(item, s.kind, s.ndim, where, decoded)
 
 
-def _array(item: Any, kind: str, ndim: int, where: str) -> np.ndarray:
+def _load(item: h5py.Dataset, decoded: Mapping[str, np.ndarray]) -> Any:
+    """A dataset's values: decoded already, or read now."""
+    a = decoded.get(item.name)
+    return item[()] if a is None else a
+
+
+def _array(item: Any, kind: str, ndim: int, where: str,
+           decoded: Mapping[str, np.ndarray]) -> np.ndarray:
     if not isinstance(item, h5py.Dataset):
         raise CodecError(f"{where}: expected a dataset")
-    a = item[()]
-    a = np.asarray(a)
+    a = np.asarray(_load(item, decoded))
     got = "i" if a.dtype.kind == "u" else a.dtype.kind
     if got != kind:
         raise CodecError(f"{where}: expected {_KIND_NAMES[kind]} values, found dtype "

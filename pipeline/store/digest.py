@@ -41,8 +41,13 @@ class DigestError(ValueError):
     """The file's content cannot be decoded (a damaged structure)."""
 
 
-def content_digest(f: h5py.File) -> str:
-    """``sha256:<hex>`` of the decoded content of the open file ``f`` (see the module)."""
+def content_digest(f: h5py.File, values: dict[str, np.ndarray] | None = None) -> str:
+    """``sha256:<hex>`` of the decoded content of the open file ``f`` (see the module).
+
+    ``values``: decoded datasets by path (``/a/b``), shared with the codec so each dataset is
+    decoded once.  One found there with the dataset's dtype and shape is hashed instead of
+    reading it (the writer passes the arrays it has just written); each one read is added
+    (the reader then parses exactly the values that were verified)."""
     h = hashlib.new(ALGORITHM)
     limit = MAX_EXPANSION * f.id.get_filesize() + (1 << 20)
     objects: list[tuple[str, Any]] = []
@@ -55,7 +60,13 @@ def content_digest(f: h5py.File) -> str:
             if nbytes > limit:
                 raise DigestError(f"{name}: declares {nbytes} bytes, more than the file holds")
             _feed(h, b"dataset", name.encode())
-            _value(h, obj[()])
+            key = "/" + name
+            known = None if values is None else values.get(key)
+            if known is None or known.dtype != obj.dtype or known.shape != obj.shape:
+                known = obj[()]
+                if values is not None:
+                    values[key] = known
+            _value(h, known)
         elif isinstance(obj, h5py.Group):
             _feed(h, b"group", name.encode())
         else:
@@ -88,7 +99,9 @@ def _value(h: Any, v: Any) -> None:
     dtype = a.dtype.str + (repr(a.dtype.descr) if a.dtype.fields else "")
     _feed(h, b"array", dtype.encode(), repr(a.shape).encode())
     if a.dtype.kind != "O":
-        _feed(h, np.ascontiguousarray(a).tobytes())
+        data = np.ascontiguousarray(a)
+        h.update(data.nbytes.to_bytes(8, "little"))
+        h.update(data)  # the buffer itself: no copy
         return
     for x in a.ravel():  # variable-length strings
         if isinstance(x, str):
