@@ -179,13 +179,13 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
 def _run_locked(stage: Stage, ctx: Context) -> StageResult:
     """:func:`run_stage` with the run directory's lock held."""
     name, force = stage.name, ctx.force
-    if stage.upstream:
-        _require(ctx, stage.upstream)
     ctx.prov = provenance(stage, ctx)
     path = stage.path(ctx)
     info = None if force else freshness(stage, ctx)[0]
-    if info is not None:
+    if info is not None:  # fresh whatever became of its upstream, as bb status says
         return StageResult(name, path, {**info.summary, "cached": True}, True, 0.0)
+    if stage.upstream:
+        _require(ctx, stage.upstream)
     require_writable(ctx.run_dir)  # before the work, not after it
     start = time.perf_counter()
     record, summarise = stage.compute(ctx)

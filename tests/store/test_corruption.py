@@ -94,7 +94,7 @@ def flip_tallies(rd: Path, n: int, scratch: Path) -> tuple[dict[str, Any], list]
     files = [(rd / name, stage, cls) for name, stage, cls in ARTIFACTS]
     flips = [(k, o, m) for k, (p, _, _) in enumerate(files)
              for o, m in flips_for(p.stat().st_size, n, seed=1000 + k)]
-    results = campaign(files, flips, scratch)
+    results, incidents = campaign(files, flips, scratch)
     tallies = {}
     for k, (p, _, _) in enumerate(files):
         mine = [r for r in results if r["file"] == k]
@@ -104,7 +104,7 @@ def flip_tallies(rd: Path, n: int, scratch: Path) -> tuple[dict[str, Any], list]
                                                    if r["outcome"] == "detected"))}
     bad = [(files[r["file"]][0].name, r) for r in results
            if r["outcome"] not in ("detected", "harmless")]
-    return tallies, bad
+    return tallies, bad + [("worker", i) for i in incidents]
 
 
 def test_every_byte_flip_is_detected_or_provably_harmless(run, tmp_path):
@@ -196,8 +196,9 @@ def test_status_says_corrupted_and_run_recomputes_to_the_identical_result(run, c
         f"corrupted: recompute with `bb roadmap {copy} --force`"), rows["roadmap"]
     fresh = {s for s, r in rows.items() if r["state"] == "fresh"}
     assert fresh == {"plan", "deform", "refine", "optimize", "certify"}
-    # a downstream command refuses to read it, naming it
-    one_line_error(bb("plan", copy), "roadmap.h5", "corrupted", "bb roadmap")
+    # plan's own artifact is fresh (and reused), but recomputing it refuses to read roadmap.h5
+    assert json.loads(bb("plan", copy, "--json").stdout)["cached"] is True
+    one_line_error(bb("plan", copy, "--force"), "roadmap.h5", "corrupted", "bb roadmap")
     res = bb("run", copy, "--json", "--jobs", "1", "--executor", "serial")
     assert res.exit_code == 0, res.output
     out = json.loads(res.stdout)
@@ -218,7 +219,7 @@ def test_a_flipped_summary_is_refused_not_printed(run, copy):
     assert at > 0 and raw.count(b'"homotopy_classes": 2') == 1
     _flip_at(path, at + len('"homotopy_classes": '), 0x01)  # 2 -> 3
     fix = f"recompute with `bb optimize {copy} --force`"
-    for args in (("export", copy), ("compare", copy), ("certify", copy),
+    for args in (("export", copy), ("compare", copy), ("certify", copy, "--force"),
                  ("inspect", path), ("plot", copy, "--figure", "cost-rate")):
         one_line_error(bb(*args), "optimal.h5", "corrupted", fix)
     rows = {r["stage"]: r for r in json.loads(bb("status", copy, "--json").stdout)["stages"]}
