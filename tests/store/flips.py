@@ -17,11 +17,13 @@ Only h5py, numpy and the store are imported here, so the worker starts quickly.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
-import select
+import queue
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -107,14 +109,23 @@ def serve() -> None:
         b[offset] ^= mask
         copy.write_bytes(b)
         outcome, detail = _judge(copy, cls, prov, original)
+        gc.collect()  # a crash while HDF5 objects are freed belongs to this flip too
         print(json.dumps({"i": i, "outcome": outcome, "detail": detail[:300]}), flush=True)
 
 
+def _pump(stream: Any, out: queue.Queue) -> None:
+    for line in stream:
+        out.put(line)
+    out.put("")  # end of output
+
+
 def campaign(files: list[tuple[Path, str, str]], flips: list[tuple[int, int, int]],
-             scratch: Path) -> list[dict[str, Any]]:
+             scratch: Path) -> tuple[list[dict[str, Any]], list[str]]:
     """The outcome of every flip (file index, offset, mask) of ``files`` ((path, stage,
-    record class name)), in order."""
+    record class name)), in order, and the incidents of the workers between flips (a
+    nonzero exit status after a flip's outcome, e.g. a crash while cleaning up)."""
     results: list[dict[str, Any]] = []
+    incidents: list[str] = []
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     code = "from tests.store.flips import serve; serve()"
     while len(results) < len(flips):
@@ -124,21 +135,28 @@ def campaign(files: list[tuple[Path, str, str]], flips: list[tuple[int, int, int
         proc.stdin.write(json.dumps({"files": [[str(p), s, c] for p, s, c in files],
                                      "flips": todo, "scratch": str(scratch)}))
         proc.stdin.close()
-        started = None
+        lines: queue.Queue = queue.Queue()
+        threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+        started, before = None, len(results)
         while True:
-            ready, _, _ = select.select([proc.stdout], [], [], STALL_S)
-            line = proc.stdout.readline() if ready else None
+            try:
+                line = lines.get(timeout=STALL_S)
+                hung = False
+            except queue.Empty:
+                line, hung = "", True
+                proc.kill()
             if not line:  # the worker ended, died or stalled
-                if line is None:
-                    proc.kill()
                 status = proc.wait()
                 if started is not None:
                     k, offset, mask = todo[started]
                     results.append({"file": k, "offset": offset, "mask": mask,
-                                    "outcome": "hang" if line is None else "crash",
+                                    "outcome": "hang" if hung else "crash",
                                     "detail": f"worker exit status {status}"})
-                elif len(results) < len(flips):
+                elif len(results) == before:  # died before its first flip
                     raise RuntimeError(f"the flip worker failed (exit status {status})")
+                elif status != 0:
+                    incidents.append(f"worker exit status {status} after flip "
+                                     f"{len(results) - 1}: {results[-1]}")
                 break
             msg = json.loads(line)
             if "start" in msg:
@@ -148,4 +166,4 @@ def campaign(files: list[tuple[Path, str, str]], flips: list[tuple[int, int, int
             results.append({"file": k, "offset": offset, "mask": mask,
                             "outcome": msg["outcome"], "detail": msg["detail"]})
             started = None
-    return results
+    return results, incidents
