@@ -1,5 +1,5 @@
-"""Artifacts on disk and how stages run: the record codec, the declared records, the cached-
-stage runner, the stage glue, executors.
+"""Artifacts on disk and how stages run: the record codec, the content digest, the declared
+records, the cached-stage runner, the stage glue, executors.
 
 Public API below (imported on first use, see :mod:`pipeline.lazy`)."""
 
@@ -7,9 +7,10 @@ from pipeline.lazy import attach
 
 __getattr__, __dir__, __all__ = attach(__name__, {
     "analysis": [],
-    "artifacts": ["SCHEMA_VERSIONS", "STAGE_FILES", "open_info", "provenance", "read_artifact",
-        "staleness", "write_artifact"],
+    "artifacts": ["SCHEMA_VERSIONS", "STAGE_FILES", "examine", "open_info", "provenance",
+        "read_artifact", "recompute_command", "staleness", "write_artifact"],
     "codec": ["CodecError", "Ragged", "Table", "col"],
+    "digest": ["content_digest"],
     "executors": ["DaskExecutor", "EXECUTORS", "Executor", "ProcessExecutor", "SerialExecutor",
         "make_executor"],
     "records": [],
