@@ -341,6 +341,10 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
         raise ArtifactError(f"{path}: no such file")
     try:
         f = h5py.File(path, "r")
+    except OSError as exc:
+        if exc.errno is not None:  # the machine's fault (EACCES, EIO, …), not the file's
+            raise
+        _refuse(path, stage, "not a readable HDF5 file (truncated, corrupted or foreign)")
     except Exception:  # noqa: BLE001 - see the docstring
         _refuse(path, stage, "not a readable HDF5 file (truncated, corrupted or foreign)")
     with f:
