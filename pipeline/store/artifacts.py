@@ -40,7 +40,7 @@ import yaml
 from pipeline import __version__
 from pipeline.model.errors import ArtifactError
 from pipeline.model.task import sha256_of
-from pipeline.store import codec, h5image
+from pipeline.store import codec, h5image, seal
 from pipeline.store.digest import DIGEST_ATTR, content_digest
 
 # Version 3: a content digest and checksums (version 2, without them, cannot be verified, so
@@ -57,7 +57,8 @@ STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segment
 
 METADATA = frozenset({"schema", "schema_version", "stage", "bb_version", "input_hash",
                       "task_hash", "params_hash", "upstream_hash", "code_hash", "params",
-                      "created", "elapsed_s", "summary", "complete", DIGEST_ATTR})  # root
+                      "created", "elapsed_s", "summary", "complete", DIGEST_ATTR,
+                      *seal.ATTRS})  # root attributes
 
 
 def stage_path(run_dir: Path, stage: str, **name: Any) -> Path:
@@ -92,7 +93,8 @@ STAGE_ENTRY = {"roadmap": ("roadmap.characterize",), "plan": ("plan.initial_path
 GLUE = {"roadmap": "store.stages", "plan": "store.stages", "deform": "store.stages",
         "refine": "store.stages", "optimize": "store.stages", "multistart": "store.analysis",
         "dp": "store.analysis", "certify": "store.analysis"}
-STORE = ("store.runner", "store.records", "store.codec", "store.artifacts", "store.digest")
+STORE = ("store.runner", "store.records", "store.codec", "store.artifacts", "store.digest",
+         "store.seal")
 PACKAGE = Path(__file__).parents[1]  # the pipeline package
 
 
@@ -240,7 +242,9 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             codec.write(f, record, written)
             a["complete"] = True
             f.flush()
-            a[DIGEST_ATTR] = content_digest(f, written)  # last: it covers everything above
+            a[DIGEST_ATTR] = content_digest(f, written)  # it covers everything above
+            f.flush()
+            seal.seal(f, f.id.get_file_image())  # last: the bytes HDF5 does not check
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -348,6 +352,12 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
     except Exception:  # noqa: BLE001 - see the docstring
         _refuse(path, stage, "not a readable HDF5 file (truncated, corrupted or foreign)")
     with f:
+        try:  # first of all: HDF5 must not parse a damaged string heap (it can hang)
+            broken = seal.check(f, path)
+        except Exception as exc:  # noqa: BLE001
+            broken = f"its seal cannot be read: {_short(exc)}"
+        if broken:
+            _refuse(path, stage, "corrupted", broken)
         try:
             attrs = dict(f.attrs)
         except Exception as exc:  # noqa: BLE001
@@ -361,6 +371,8 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
         stored = _text(attrs.get(DIGEST_ATTR))
         if stored is None:
             _refuse(path, stage, "corrupted", "it has no content digest")
+        if not seal.is_sealed(f):
+            _refuse(path, stage, "corrupted", "it has no seal")
         decoded: dict[str, np.ndarray] = {}
         try:
             actual = content_digest(f, decoded)

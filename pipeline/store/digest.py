@@ -9,7 +9,8 @@ length-prefixed so no two contents hash alike by concatenation):
   (``input_hash`` and its parts, ``code_hash``, ``params`` YAML, ``schema_version``,
   ``created``, ``elapsed_s``), the ``summary`` JSON and ``complete`` as much as the units.
 
-Only the :data:`DIGEST_ATTR` attribute itself is left out.  The provenance and summary are
+Only the :data:`DIGEST_ATTR` attribute itself and the seal written after it
+(:mod:`pipeline.store.seal`) are left out.  The provenance and summary are
 covered because readers act on them without reading the data: ``bb status`` and ``bb run``
 decide freshness from the hashes, ``bb compare`` and ``bb inspect`` print the summary.
 
@@ -30,7 +31,11 @@ from typing import Any
 import h5py
 import numpy as np
 
+from pipeline.store import seal
+
 DIGEST_ATTR = "digest"
+# added after the digest (the seal hashes bytes the digest's attribute is among)
+NOT_DIGESTED = frozenset({DIGEST_ATTR}) | seal.ATTRS
 ALGORITHM = "sha256"
 # A dataset cannot decode to much more than the file holds (gzip expands at most ~1000x):
 # a larger declared size is a damaged dataspace, refused before anything is allocated.
@@ -53,7 +58,7 @@ def content_digest(f: h5py.File, values: dict[str, np.ndarray] | None = None) ->
     objects: list[tuple[str, Any]] = []
     f.visititems(lambda name, obj: objects.append((name, obj)))  # None: visit every object
     _feed(h, b"root")
-    _attributes(h, f.attrs, skip=DIGEST_ATTR)
+    _attributes(h, f.attrs, skip=NOT_DIGESTED)
     for name, obj in sorted(objects, key=lambda item: item[0]):
         if isinstance(obj, h5py.Dataset):
             nbytes = int(np.prod(obj.shape, dtype=np.float64)) * obj.dtype.itemsize
@@ -81,9 +86,10 @@ def _feed(h: Any, *parts: bytes) -> None:
         h.update(p)
 
 
-def _attributes(h: Any, attrs: h5py.AttributeManager, skip: str | None = None) -> None:
+def _attributes(h: Any, attrs: h5py.AttributeManager, skip: frozenset[str] = frozenset()
+                ) -> None:
     for key in sorted(attrs.keys()):
-        if key != skip:
+        if key not in skip:
             _feed(h, b"attr", key.encode("utf-8", "surrogateescape"))
             _value(h, attrs[key])
 

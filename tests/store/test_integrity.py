@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from bbcli.app import app
 from pipeline.model.errors import ArtifactError
-from pipeline.store import artifacts, digest
+from pipeline.store import artifacts, digest, seal
 from pipeline.store.artifacts import open_info, provenance, read_artifact, staleness
 from pipeline.store.codec import Table, col
 
@@ -48,14 +48,23 @@ def artifact(tmp_path):
     return path
 
 
+def _resealed(f, path):
+    """Seal an edited file again (as if bb had written it so): what is tested is then the
+    digest alone."""
+    f.flush()
+    seal.seal(f, path.read_bytes())
+
+
 def _members(path):
-    """(object path, attribute name or None) of everything in the file but the digest."""
+    """(object path, attribute name or None) of everything in the file but the digest and
+    the seal."""
     out = []
     with h5py.File(path, "r") as f:
         objs = [("/", f)]
         f.visititems(lambda n, o: objs.append((n, o)))
         for name, obj in objs:
-            out += [(name, k) for k in obj.attrs if (name, k) != ("/", digest.DIGEST_ATTR)]
+            out += [(name, k) for k in obj.attrs
+                    if name != "/" or k not in digest.NOT_DIGESTED]
             if isinstance(obj, h5py.Dataset):
                 out.append((name, None))
     return out
@@ -75,7 +84,8 @@ def _changed(v):
 
 def test_every_attribute_and_dataset_is_covered(artifact):
     """Change any one attribute (provenance, summary, units, record names) or dataset in
-    place through HDF5 itself: the file is refused as corrupted; put it back: accepted."""
+    place through HDF5 itself, and seal the file again: it is refused (by the digest, or by
+    the check of that very attribute); put it back: accepted."""
     members = _members(artifact)
     assert ("/", "summary") in members and ("/", "input_hash") in members
     assert ("/", "complete") in members and ("rows/label", None) in members
@@ -87,6 +97,7 @@ def test_every_attribute_and_dataset_is_covered(artifact):
                 obj.attrs[attr] = _changed(before)
             else:
                 obj[...] = _changed(before)
+            _resealed(f, artifact)
         with pytest.raises(ArtifactError) as err:
             read_artifact(artifact, Small, "roadmap")
         assert "roadmap.h5: " in str(err.value), (name, attr)
@@ -95,7 +106,36 @@ def test_every_attribute_and_dataset_is_covered(artifact):
                 f[name].attrs[attr] = before
             else:
                 f[name][...] = before
+            _resealed(f, artifact)
         assert staleness(artifact, prov(), Small) is None, (name, attr)
+
+
+HANGS = """
+import sys
+from pipeline.model.errors import ArtifactError
+from pipeline.store import artifacts
+try:
+    artifacts.open_info(sys.argv[1])
+except ArtifactError as exc:
+    print(exc)
+"""
+
+
+def test_a_damaged_string_heap_is_refused_not_parsed(artifact):
+    """The flip that made HDF5 2.0 spin forever in a string attribute's heap (a heap
+    object's size byte, measured in optimal.h5): refused by the seal at once."""
+    import subprocess
+    import sys
+
+    raw = bytearray(artifact.read_bytes())
+    at = raw.find(b"GCOL")
+    assert at >= 0
+    raw[at + 16 + 8] ^= 0xAD  # the size of the collection's first object
+    artifact.write_bytes(bytes(raw))
+    done = subprocess.run([sys.executable, "-c", HANGS, str(artifact)], capture_output=True,
+                          text=True, timeout=120, cwd=artifacts.PACKAGE.parent)
+    assert done.returncode == 0, done.stderr
+    assert "corrupted" in done.stdout and "seal" in done.stdout
 
 
 def test_a_flip_in_an_attribute_value_says_corrupted_and_how_to_fix_it(artifact):
@@ -105,7 +145,7 @@ def test_a_flip_in_an_attribute_value_says_corrupted_and_how_to_fix_it(artifact)
     artifact.write_bytes(bytes(raw))
     reason = staleness(artifact, prov())
     assert reason == (f"corrupted: recompute with `bb roadmap {artifact.parent} --force` "
-                      "(its content digest does not match)")
+                      "(its string heaps do not match their seal)")
     with pytest.raises(ArtifactError, match="corrupted: recompute with `bb roadmap"):
         open_info(artifact)
 
@@ -143,10 +183,11 @@ def test_a_dataset_larger_than_its_file_is_refused_unread(tmp_path):
 
 
 def test_old_artifact_is_refused_as_old_not_as_corrupted(artifact):
-    """Schema version 2 (before the digest): stale with its reason, and recomputed."""
+    """Schema version 2 (before the digest and the seal): stale with its reason."""
     with h5py.File(artifact, "a") as f:
         f.attrs["schema_version"] = 2
-        del f.attrs[digest.DIGEST_ATTR]
+        for name in (digest.DIGEST_ATTR, *seal.ATTRS):
+            del f.attrs[name]
     reason = staleness(artifact, prov())
     assert "schema version 2" in reason and "before artifacts carried a content digest" in reason
     assert "recomputed" in reason
@@ -157,11 +198,18 @@ def test_old_artifact_is_refused_as_old_not_as_corrupted(artifact):
 def test_current_schema_without_digest_is_corrupted(artifact):
     with h5py.File(artifact, "a") as f:
         del f.attrs[digest.DIGEST_ATTR]
+        _resealed(f, artifact)
     assert "no content digest" in staleness(artifact, prov())
+    with h5py.File(artifact, "a") as f:
+        f.attrs[digest.DIGEST_ATTR] = digest.content_digest(f)
+        for name in seal.ATTRS:
+            del f.attrs[name]
+    assert "no seal" in staleness(artifact, prov())
 
 
 def _forge(path, **attrs):
-    """Set root attributes (None: delete) and re-digest, as a foreign writer could."""
+    """Set root attributes (None: delete), digest and seal again, as a foreign writer
+    could."""
     with h5py.File(path, "a") as f:
         for k, v in attrs.items():
             if v is None:
@@ -169,6 +217,7 @@ def _forge(path, **attrs):
             else:
                 f.attrs[k] = v
         f.attrs[digest.DIGEST_ATTR] = digest.content_digest(f)
+        _resealed(f, path)
 
 
 BAD_METADATA = [
@@ -209,6 +258,7 @@ def test_malformed_record_with_a_valid_digest_is_refused_by_name(artifact):
     with h5py.File(artifact, "a") as f:
         del f["rows/label"]
         f.attrs[digest.DIGEST_ATTR] = digest.content_digest(f)
+        _resealed(f, artifact)
     with pytest.raises(ArtifactError, match="malformed roadmap artifact.*rows/label: missing"):
         read_artifact(artifact, Small, "roadmap")
     assert staleness(artifact, prov()) is None  # without the record class: metadata only
