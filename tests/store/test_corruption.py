@@ -29,7 +29,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bbcli.app import app
-from pipeline.store import artifacts, runner, stages
+from pipeline.store import artifacts, digest, runner, stages
 from pipeline.store import records as R
 
 from .flips import campaign, decoded, flips_for
@@ -163,10 +163,11 @@ def _flip_at(path: Path, offset: int, mask: int = 0x10) -> None:
 
 def _without_timing(d: dict[str, Any]) -> dict[str, Any]:
     """A decoded file with what differs between two computations of it left out: when it
-    was made, how long it took (also in the summary) and so the digest."""
+    was made, how long it took (also in the summary) and so the digest and the seal."""
     out = {}
     for name, (kind, data, attrs) in d.items():
-        attrs = {k: v for k, v in attrs.items() if k not in ("created", "elapsed_s", "digest")}
+        attrs = {k: v for k, v in attrs.items()
+                 if k not in {"created", "elapsed_s", *digest.NOT_DIGESTED}}
         if "summary" in attrs:
             summary = json.loads(attrs["summary"][1])
             summary.pop("elapsed_s", None)
