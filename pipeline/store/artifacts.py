@@ -6,8 +6,10 @@ Root attributes (see ../shared/DESIGN.md): ``schema`` (``bb.<stage>``), ``schema
 ``upstream_hash``, ``params`` (YAML text), ``created``, ``elapsed_s``, ``summary`` (JSON text),
 ``complete`` and, written last, ``digest``: a hash of every dataset and attribute
 (:mod:`pipeline.store.digest`), checked by every read, so a corrupted artifact is refused (and
-recomputed by ``bb run``) instead of being trusted.  Every dataset also carries HDF5's
-fletcher32 checksum, and the metadata HDF5's own checksums (file format of HDF5 1.10 on).
+recomputed by ``bb run``) instead of being trusted.  Every numeric dataset also carries
+HDF5's fletcher32 checksum, the metadata HDF5's own checksums (file format of HDF5 1.10 on),
+and what HDF5 parses unchecked (the string heaps) the seal of :mod:`pipeline.store.seal`,
+checked before anything else.
 The data are one typed record (:mod:`pipeline.store.records`) stored
 by :mod:`pipeline.store.codec` as plain groups and datasets (units and meaning in their
 attributes), so ``h5ls -r`` and ``h5dump`` read them without ``bb``; reading validates them
