@@ -322,7 +322,7 @@ class CertifyParams(StageParams):
 
     gap: float = param(0.005, fraction)
     """Stop once (best − bound)/best is at most this (`--gap`)."""
-    time_budget_s: float = param(60.0, positive, at_most=1e7)
+    time_budget_s: float = param(60.0, positive, at_most=1e9)
     """No level starts that is predicted to end later (`--time-budget`); one budget for the
     whole of `bb certify`, repair rounds included."""
     max_levels: int = param(14, positive, at_most=40)
