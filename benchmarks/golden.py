@@ -107,10 +107,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorded {len(results)} tasks in {GOLDEN.relative_to(ROOT)}")
         return 0
     golden = json.loads(GOLDEN.read_text())
-    bad = [f"{name}{d}" for name in results
-           for d in differences(golden.get(name, {}), results[name], a.rtol)]
-    print("\n".join(bad) if bad else f"{len(results)} tasks: every result as recorded "
-          f"(rtol {a.rtol:g})")
+    found = [f"{name}{d}" for name in results
+             for d in differences(golden.get(name, {}), results[name], a.rtol)]
+    # a key the recording does not have is a new figure, not a changed result: listed, and
+    # recorded by the next --record, but no failure
+    added = [d for d in found if d.endswith(": new")]
+    bad = [d for d in found if not d.endswith(": new")]
+    if added:
+        print("new figures (not in the recording, not compared):\n  " + "\n  ".join(added))
+    print("\n".join(bad) if bad else f"{len(results)} tasks: every recorded result as "
+          f"recorded (rtol {a.rtol:g})")
     return 1 if bad else 0
 
 
