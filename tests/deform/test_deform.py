@@ -90,7 +90,7 @@ def test_gradient_and_hessian_in_u_match_finite_differences(c2_problem):
 
 def test_cost_never_increases_on_a_fixed_discretisation(c2_problem):
     task, _, _, pr = c2_problem
-    p = DeformParams(task_tol=1.0, cost_tol=0.0)  # no refinement, no doubling
+    p = DeformParams(task_tol=1e-2, cost_tol=0.0)  # largest allowed; no refinement, no doubling
     res = deform(task.robot, task.path, pr.t, pr.q, branches=pr.branches, params=p)
     assert len(res.t) == len(pr.t)
     assert np.all(np.diff(res.cost_history) <= 1e-12 * res.cost_history[0])
