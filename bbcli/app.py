@@ -666,6 +666,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb run` first")
+        runner.require_fresh("optimize", task, rd)  # this task's results, not another's
         table = analysis.compare(task, rd, runner.stage_times(rd))
     if as_json:
         print_json(table)
@@ -683,8 +684,9 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
 def export_cmd(target: TargetArg,
                fmt: Annotated[str, typer.Option("--format", "-f",
                                                 help="csv, json or npz.")] = "csv",
-               samples: Annotated[int, typer.Option("--samples", min=2, help="Samples in t "
-                                                    "(evenly spaced over [0, 1]).")] = 1001,
+               samples: Annotated[int, typer.Option("--samples", min=2, max=1_000_000,
+                                                    help="Samples in t (evenly spaced over "
+                                                    "[0, 1]), at most 10⁶.")] = 1001,
                rank: Annotated[int, typer.Option("--rank", min=1, help="1 = the best path "
                                                  "known; K = the K-th of the ranking (after a "
                                                  "repair, K = Step 5's (K-1)-th).")] = 1,
@@ -706,6 +708,7 @@ def export_cmd(target: TargetArg,
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
+        runner.require_fresh("optimize", task, rd)  # this task's results, not another's
         dest = out or rd / f"path-rank{rank}.{fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")

@@ -17,6 +17,7 @@ from pipeline.store import (
     analysis,  # noqa: E402
     artifacts,
     records,
+    runner,
     stages,
 )
 
@@ -311,4 +312,6 @@ def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list
     if figure.startswith("solution-space") and not artifacts.stage_path(rd, "optimize").exists():
         raise InputError(str(artifacts.stage_path(rd, "optimize")),
                          "missing: the solution-space figure draws the best path; run `bb run`")
+    # every figure but the roadmap draws Step 5's results: they must be this task's
+    runner.require_fresh("deform" if figure == "roadmap" else "optimize", task, rd)
     return fns[figure](task, rd, (out_dir or rd / "figures") / figure)

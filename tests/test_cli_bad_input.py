@@ -109,3 +109,28 @@ def test_bad_option_is_one_line_and_writes_nothing(tmp_path, case):
     err = _one_line_error(result)
     assert opts[0] in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]  # no run directory
+
+
+def test_readers_refuse_results_of_another_task(tmp_path):
+    """A hand-edited task.yaml: export, compare and plot refuse the old task's results."""
+    rd = tmp_path / "rd"
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
+                            ).exit_code == 0
+    assert _runner().invoke(app, ["export", str(rd)]).exit_code == 0
+    (rd / "task.yaml").write_text(HEAD.replace("0.55", "0.56", 1))
+    for cmd in (["export", str(rd)], ["compare", str(rd)],
+                ["plot", str(rd), "--figure", "cost-rate"]):
+        err = _one_line_error(_runner().invoke(app, cmd))
+        assert "stale" in err and "task" in err, err
+
+
+def test_grid_dp_work_is_capped(tmp_path):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    err = _one_line_error(_runner().invoke(app, ["dp", str(f), "--steps", "100000000",
+                                                 "--phi", "100000", "--run-dir",
+                                                 str(tmp_path / "rd")]))
+    assert "--steps" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]

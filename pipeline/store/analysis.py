@@ -186,6 +186,7 @@ def multistart_record(space: SolutionSpace, res: MultiStartResult) -> R.Multista
 # -- grid dynamic programming ----------------------------------------------------------------
 
 PERIODIC_DP_WORK = 2e10  # (2N)³·T operations the periodic grid DP may take (≲ a minute)
+DP_WORK = 2e11  # (2N)²·T transitions the free or fixed grid DP may take (several minutes)
 
 
 def check_dp(ctx: Context) -> None:
@@ -195,6 +196,11 @@ def check_dp(ctx: Context) -> None:
             raise InputError(name, f"must be at least 2, got {v}")
     task = ctx.task
     require_planar_3r(task.robot, GRID_DP)
+    work = float(2 * phi) ** 2 * steps
+    if work > DP_WORK:
+        raise InputError("--steps", f"the grid DP takes (2N)²·T = {work:.2g} transitions "
+                         f"here, more than {DP_WORK:.0e}: use fewer --steps or --phi (the "
+                         "README's figures use --steps 50 --phi 1440)")
     if task.boundary.kind == "periodic" and periodic_dp_work(steps, phi) > PERIODIC_DP_WORK:
         most = int((PERIODIC_DP_WORK / steps) ** (1 / 3) / 2)
         raise InputError("--phi", f"the periodic DP runs one DP per start state, (2N)³·T = "

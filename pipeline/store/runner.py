@@ -151,6 +151,13 @@ def _require(ctx: Context, name: str) -> None:
                          "(or `bb run`, which reruns every stale stage)")
 
 
+def require_fresh(name: str, task: Task, run_dir: Path) -> None:
+    """For commands that only read a stage's artifact (export, compare, plot): refuse one
+    that is missing or stale for ``task`` (a hand-edited task.yaml, another task's files),
+    instead of printing results of another task."""
+    _require(Context(task, Path(run_dir)), name)
+
+
 def check_stage(name: str, task: Task, run_dir: Path, **options: Any) -> None:
     """The stage's own door check (its options against the task and robot), alone: the CLI
     calls it before a task file is copied into a new run directory, so a refused command
