@@ -708,11 +708,11 @@ def export_cmd(target: TargetArg,
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
-        runner.require_fresh("optimize", task, rd)  # this task's results, not another's
         dest = out or rd / f"path-rank{rank}.{fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")
-        environment.require_writable(dest.parent)
+        environment.require_writable(dest.parent)  # cheap checks first, then the reading
+        runner.require_fresh("optimize", task, rd)  # this task's results, not another's
         data = analysis.ranked_path(task, rd, rank, samples)
         analysis.write_export(data, dest, fmt)
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
