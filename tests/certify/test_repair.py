@@ -75,19 +75,25 @@ def test_a_real_improvement_goes_on_repairing(monkeypatch):
     assert rep.best.cost == 1.05
 
 
+def _certificates_proving(monkeypatch, lowers, stop_reason):
+    """Real Certificates (so the repair loop can raise their bound) whose k-th proves
+    ``lowers[k]``."""
+    from pipeline.certify.bound import Certificate
+    it = iter(lowers)
+
+    def fake_certify(robot, path, upper, params, **kw):
+        lo = next(it)
+        return Certificate(upper, lo, (upper - lo) / upper, [], [], stop_reason, 1.0)
+
+    monkeypatch.setattr(repair, "certify", fake_certify)
+
+
 def test_a_bound_proved_in_an_earlier_round_is_kept(monkeypatch):
     # round 1 proves 1.5 below Step 5's 2.0; the repair finds 1.7; round 2 runs out of budget
     # (and the final full-budget one) at their first level and prove only 0: the result keeps
     # 1.5 (it holds for every path)
-    from pipeline.certify.bound import Certificate
     task, space, _ = _setup(monkeypatch, [1.7])
-    lowers = iter([1.5, 0.0, 0.0])
-
-    def fake_certify(robot, path, upper, params, **kw):
-        lo = next(lowers)
-        return Certificate(upper, lo, (upper - lo) / upper, [], [], "time_budget", 1.0)
-
-    monkeypatch.setattr(repair, "certify", fake_certify)
+    _certificates_proving(monkeypatch, [1.5, 0.0, 0.0], "time_budget")
     rep = repair.certify_with_repair(task, space, 2.0, None,
                                      CertifyParams(gap=0.01, time_budget_s=1000.0,
                                                    repair_rounds=1), DeformParams())
@@ -100,15 +106,8 @@ def test_a_bound_proved_in_an_earlier_round_is_kept(monkeypatch):
 def test_the_best_bound_can_close_the_gap_after_a_repair(monkeypatch):
     # round 1 proves 1.69 (gap 15 % of 2.0); the repair finds 1.7: 1.69 is within 1 % of it,
     # so the loop stops certified although round 2's own certificate proves less
-    from pipeline.certify.bound import Certificate
     task, space, _ = _setup(monkeypatch, [1.7])
-    lowers = iter([1.69, 1.0])
-
-    def fake_certify(robot, path, upper, params, **kw):
-        lo = next(lowers)
-        return Certificate(upper, lo, (upper - lo) / upper, [], [], "max_levels", 1.0)
-
-    monkeypatch.setattr(repair, "certify", fake_certify)
+    _certificates_proving(monkeypatch, [1.69, 1.0], "max_levels")
     rep = repair.certify_with_repair(task, space, 2.0, None,
                                      CertifyParams(gap=0.01, time_budget_s=1000.0,
                                                    repair_rounds=2), DeformParams())
