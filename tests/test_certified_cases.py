@@ -66,6 +66,29 @@ def test_fixed_ends_are_met_and_the_optimum_is_the_free_one(tmp_path):
     assert np.abs(wrap(best["q"][-1] - FIXED_ENDS["end"])).max() < 1e-9
 
 
+# The campaign's open-fixed seed 4: no crossing, one class, fixed ends far apart along the one
+# self-motion loop. Step 2 used to plan from the two given configurations only: one attempt,
+# whose halves ended 1.44 apart, so no class was covered and bb gave up on a solvable task.
+FAR_ENDS_PATH = [[0.7834, -0.2719], [0.4545, -0.7734], [0.1689, -0.491], [-0.0664, -0.8132],
+                 [-0.5174, -0.8114]]
+FAR_ENDS = {"type": "fixed",
+            "start": [-0.2052198905848126, -0.9052337825305115, -4.754741912349991],
+            "end": [-1.8330123435526737, -0.37462091561371175, -0.3040800708319565]}
+
+
+@pytest.mark.slow
+def test_fixed_ends_far_apart_on_one_loop_are_planned_and_met(tmp_path):
+    raw = {"name": "far", "robot": "paper-3r", "path": {"waypoints": FAR_ENDS_PATH},
+           "boundary": FAR_ENDS}
+    opt, cert, best, task = _run(tmp_path, raw)
+    assert opt["homotopy_classes"] == 1
+    assert cert["certified"] and cert["boundary"] == "fixed"
+    assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+    assert np.abs(wrap(best["q"][0] - FAR_ENDS["start"])).max() < 1e-9
+    assert np.abs(wrap(best["q"][-1] - FAR_ENDS["end"])).max() < 1e-9
+    assert np.abs(best["x"] - task.path.x(best["t"])).max() < 1e-6
+
+
 @pytest.mark.slow
 def test_periodic_closed_path_crossing_coregular_circles(tmp_path):
     raw = {"name": "loopper", "robot": "paper-3r",

@@ -122,18 +122,17 @@ def crossing_change(label: str) -> int:
     return sum(1 if part[1] == "+" else -1 for part in label.split(",")[1:-1])
 
 
-def _endpoint_samples(task: Task, space: SolutionSpace, samples, k: int, u: int, v: int):
-    """Configurations to plan sub-task k from (bb-node u) and to (v), the fixed ends where
-    they apply; empty where a node has none (Step 4 joins only from kept segments' ends, and
-    with fixed ends some bb-nodes are reached by no kept class)."""
+def _endpoint_samples(space: SolutionSpace, samples, k: int, u: int, v: int):
+    """Configurations to plan sub-task k from (bb-node u) and to (v); empty where a node has
+    none (Step 4 joins only from kept segments' ends).
+
+    Fixed ends are not planned from: Step 3 deforms with free ends anyway, and Step 5 pins
+    a complete path's end nodes to the given configurations along their self-motion sets
+    (:mod:`pipeline.kinematics.boundary`).  Planning from the one given configuration made a
+    single attempt per class, and when that one failed to meet, no class was covered."""
     none = np.zeros((0, 3))
     q_start = samples[(k, u)][1] if (k, u) in samples else none
     q_end = samples[(k + 1, v)][1] if (k + 1, v) in samples else none
-    if task.boundary.kind == "fixed":
-        if k == 0:
-            q_start = np.array([task.boundary.start])
-        if k == len(space.structure.subtasks) - 1:
-            q_end = np.array([task.boundary.end])
     return q_start, q_end
 
 
@@ -158,7 +157,7 @@ def build_attempts(task: Task, space: SolutionSpace,
         edges = sorted(((u, v, key, d) for u, v, key, d in space.graph.edges(keys=True, data=True)
                         if d["subtask"] == k), key=lambda e: e[2])
         for u, v in sorted({(e[0][1], e[1][1]) for e in edges}):
-            q_start, q_end = _endpoint_samples(task, space, samples, k, u, v)
+            q_start, q_end = _endpoint_samples(space, samples, k, u, v)
             for i, qa in enumerate(q_start):
                 for j, qb in enumerate(q_end):
                     attempts.append(Attempt(k, u, i, v, j, "direct", None,
@@ -166,7 +165,7 @@ def build_attempts(task: Task, space: SolutionSpace,
         if s.kind != "C":
             continue
         for eu, ev, key, d in edges:
-            q_start, q_end = _endpoint_samples(task, space, samples, k, eu[1], ev[1])
+            q_start, q_end = _endpoint_samples(space, samples, k, eu[1], ev[1])
             for i, qa in enumerate(q_start):
                 for j, qb in enumerate(q_end):
                     guided.append(Attempt(k, eu[1], i, ev[1], j, f"guided {d['label']}",
