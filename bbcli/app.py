@@ -85,7 +85,7 @@ err_console = Console(stderr=True)
 
 TargetArg = Annotated[str, typer.Argument(help="A task YAML file, or a run directory that holds "
                                           "task.yaml.", metavar="TASK.yaml|RUN_DIR")]
-RunDirOpt = Annotated[Path | None, typer.Option("--run-dir", help="Where artifacts go "
+RunDirOpt = Annotated[str | None, typer.Option("--run-dir", help="Where artifacts go "
                                                 "(default runs/<task name>/).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
                                         "fresh.")]
@@ -135,7 +135,7 @@ def handled():
         fail(environment.fault(exc))
 
 
-def resolve(target: str, run_dir: Path | None, *, create: bool = True, stage: str | None = None,
+def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str | None = None,
             **options: Any) -> tuple[Task, Path]:
     """stages.resolve_target (which refuses ``--run-dir`` naming a file), after refusing an
     artifact given as the target, before anything is written; ``create=False`` for commands
@@ -220,7 +220,7 @@ def _check_executor(executor: str, scheduler: str | None) -> None:
                             "'bb[dask]' (make install does)"))
 
 
-def _stage_command(stage: str, printer: Callable, target: str, run_dir: Path | None,
+def _stage_command(stage: str, printer: Callable, target: str, run_dir: str | None,
                    force: bool, as_json: bool, jobs: int | None = None,
                    executor: str = "processes", scheduler: str | None = None,
                    **options: Any) -> None:

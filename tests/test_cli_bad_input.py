@@ -134,3 +134,44 @@ def test_grid_dp_work_is_capped(tmp_path):
                                                  str(tmp_path / "rd")]))
     assert "--steps" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]
+
+
+def test_empty_run_dir_is_refused_not_the_current_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    for empty in ("", "  "):
+        err = _one_line_error(_runner().invoke(app, ["roadmap", str(f), "--run-dir", empty]))
+        assert err.startswith("error: --run-dir: is empty")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]
+
+
+def test_a_task_file_that_is_no_file_says_what_it_is(tmp_path):
+    import os
+    fifo, loop, broken = tmp_path / "fifo", tmp_path / "loop", tmp_path / "broken"
+    os.mkfifo(fifo)
+    os.symlink(tmp_path / "loop2", loop)
+    os.symlink(loop, tmp_path / "loop2")
+    os.symlink(tmp_path / "nowhere", broken)
+    for path, words in ((fifo, "not a regular file"), (loop, "loop of symbolic links"),
+                        (broken, "broken link"), (tmp_path / "missing.yaml", "no such task")):
+        err = _one_line_error(_runner().invoke(app, ["roadmap", str(path), "--run-dir",
+                                                     str(tmp_path / "rd")]))
+        assert words in err, err
+    assert not (tmp_path / "rd").exists()
+
+
+def test_inspect_on_a_directory_names_its_artifacts(tmp_path):
+    (tmp_path / "roadmap.h5").write_bytes(b"")
+    err = _one_line_error(_runner().invoke(app, ["inspect", str(tmp_path)]))
+    assert "is a directory, not an artifact" in err and "roadmap.h5" in err
+
+
+def test_another_tasks_artifact_is_named_as_such(tmp_path):
+    rd = tmp_path / "rd"
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(HEAD)
+    b.write_text(HEAD.replace("door", "other").replace("0.55", "0.56", 1))
+    assert _runner().invoke(app, ["roadmap", str(a), "--run-dir", str(rd)]).exit_code == 0
+    out = _runner().invoke(app, ["status", str(b), "--run-dir", str(rd)]).stdout
+    assert "computed for another task, 'door', not 'other'" in out, out

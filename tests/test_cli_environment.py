@@ -251,7 +251,7 @@ def test_plot_into_a_read_only_directory(tmp_path, fresh_run, read_only):
     out.mkdir()
     read_only(out)
     one_line(bb("plot", fresh_run, "--figure", "solution-space", "--out", out / "sub"), 3,
-             f"{out}: ")  # where figures/sub would be created
+             f"{out / 'sub'}: ")  # the directory given (figs, where it would be made, is read-only)
     assert entries(out) == []
 
 
@@ -324,7 +324,7 @@ def test_file_size_limit_at_the_start_is_found_by_the_probe(tmp_path):
     assert r.returncode == 3, r.stderr[-2000:]
     assert r.stderr.strip() == f"error: {rd}: file too large for this system's file size " \
         "limit (ulimit -f): raise the limit, then rerun (finished stages are kept)"
-    assert entries(rd) == ["task.yaml"]
+    assert not rd.exists()  # the probe comes before the run directory is made
 
 
 def test_export_past_a_file_size_limit_removes_its_temporary(tmp_path):
@@ -382,7 +382,7 @@ def test_disk_full_before_the_work(tmp_path, monkeypatch, no_compute):
     monkeypatch.setattr(os, "write", full)
     rd = tmp_path / "run"
     one_line(bb("roadmap", TASK, "--run-dir", rd), 3, f"{rd}: no space left")
-    assert no_compute == [] and entries(rd) == ["task.yaml"]
+    assert no_compute == [] and not rd.exists()  # refused before anything is made
 
 
 # -- the console script's own safety net ---------------------------------------------------------

@@ -148,7 +148,7 @@ class RoadmapParams(StageParams):
 
     STAGE: ClassVar[str] = "roadmap"
 
-    step: float = param(0.005, positive, at_least(1e-4), at_most=0.1)
+    step: float = param(0.005, positive, at_least(1e-3), at_most=0.1)
     """Arc-length step Δψ_d of the self-motion tracer (eq. 7), W-norm."""
     newton_tol: float = param(1e-12, positive, at_least(1e-15), at_most=1e-6)
     """Task error of every traced sample after Newton–Raphson."""

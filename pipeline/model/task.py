@@ -11,10 +11,12 @@ structure (reachability, tangency to coregular circles) live in :mod:`pipeline.r
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
 import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,7 +148,7 @@ MAX_WAYPOINTS = 1000
 MAX_COORDINATE = 1e4  # |x|, |y| of a waypoint
 MIN_TIME_STEP = 1e-6  # between consecutive waypoint times
 LINK_RANGE = (1e-3, 1e3)
-MAX_WEIGHT = 1e8  # |entry| of W
+W_SCALE = (1e-3, 10.0)  # the largest eigenvalue of W: bb's tolerances are in W's units
 MAX_CONDITION = 1e6  # of W
 MAX_ANGLE = 1e3  # |q_i| of a fixed boundary configuration [rad]
 MAX_NAME = 100  # characters of the task's and the robot's name
@@ -205,6 +207,26 @@ def _check_conditioning(W: np.ndarray, given: bool) -> None:
                          " (W is nearly singular)")
 
 
+def _check_scale(W: np.ndarray) -> None:
+    """W's largest eigenvalue within :data:`W_SCALE`.  The optimum does not depend on W's
+    scale (the cost scales with it), but the roadmap's trace step and the planner's and
+    deformer's tolerances are lengths in W's norm: at 1e3 the roadmap took 30× longer, at
+    1e4 and at 1e-6 it failed."""
+    top = float(np.linalg.eigvalsh(W).max())
+    lo, hi = W_SCALE
+    if top > 0 and not lo <= top <= hi:  # top <= 0: not positive definite, said below
+        raise InputError("robot.weights", f"the largest eigenvalue of W must be from "
+                         f"{number_text(lo)} to {number_text(hi)}, got {number_text(top)}: "
+                         f"{_rescale(top)} (the optimal path does not change, and its cost "
+                         "scales by the same factor)")
+
+
+def _rescale(top: float) -> str:
+    """The advice: a power of ten that brings ``top`` to between 1 and 10."""
+    e = int(np.floor(np.log10(top)))
+    return f"divide W by 1e{e}" if e > 0 else f"multiply W by 1e{-e}"
+
+
 def _parse_robot(raw: Any) -> PlanarArm:
     if isinstance(raw, str):
         if raw not in BUILTIN_ROBOTS:
@@ -236,9 +258,8 @@ def _parse_robot(raw: Any) -> PlanarArm:
         raise InputError("robot.weights", "must be 'transmission', a list (the diagonal) or a 3x3 "
                          f"matrix, got {shown(weights)}")
     given = weights != "transmission"
-    if given and np.abs(W).max() > MAX_WEIGHT:
-        raise InputError("robot.weights", f"entries must be at most {number_text(MAX_WEIGHT)} "
-                         f"in magnitude, got {number_text(float(np.abs(W).max()))}")
+    if given and np.isfinite(W).all() and np.allclose(W, W.T):
+        _check_scale(W)
     name = _name("robot.name", raw.get("name", "custom-3r"))
     try:
         arm = PlanarArm(links, W, name=name)
@@ -354,9 +375,26 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     return Task(name, robot, path, boundary, params, description, dict(raw))
 
 
+def _not_a_task_file(path: Path) -> str:
+    """Why ``path`` cannot be read as a task file, in the user's words."""
+    try:
+        st = path.stat()
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "a loop of symbolic links, not a task file: point it at a YAML file"
+        if path.is_symlink():
+            return "a symbolic link to nothing (broken link): point it at a YAML file"
+        if exc.errno == errno.EACCES:
+            return "permission denied: make the file readable"
+        return "no such task file"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a directory without task.yaml: give a task file or a run directory"
+    return ("not a regular file (a pipe, socket or device): give a task YAML file")
+
+
 def load_task(path: str | Path) -> Task:
     """Read and validate a task YAML file (read safely: :mod:`pipeline.model.safe_yaml`)."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(str(path), "no such task file")
+        raise InputError(str(path), _not_a_task_file(path))
     return parse_task(read_task_yaml(path), source=str(path))

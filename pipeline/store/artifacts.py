@@ -58,8 +58,8 @@ STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segment
 
 
 METADATA = frozenset({"schema", "schema_version", "stage", "bb_version", "input_hash",
-                      "task_hash", "params_hash", "upstream_hash", "code_hash", "params",
-                      "created", "elapsed_s", "summary", "complete", DIGEST_ATTR,
+                      "task_hash", "task_name", "params_hash", "upstream_hash", "code_hash",
+                      "params", "created", "elapsed_s", "summary", "complete", DIGEST_ATTR,
                       *seal.ATTRS})  # root attributes
 
 
@@ -78,6 +78,7 @@ class Provenance:
     params_hash: str
     upstream_hash: str  # the upstream artifact's input_hash ("" for Step 1)
     code_hash: str = ""
+    task_name: str = ""  # for messages only (not part of the key): whose file this is
 
     @property
     def input_hash(self) -> str:
@@ -199,9 +200,9 @@ def code_hash(stage: str, package_dir: Path = PACKAGE) -> str:
 
 
 def provenance(stage: str, task_hash: str, params: Mapping[str, Any],
-               upstream_hash: str = "") -> Provenance:
+               upstream_hash: str = "", task_name: str = "") -> Provenance:
     return Provenance(stage, task_hash, sha256_of(dict(params)), upstream_hash,
-                      code_hash(stage))
+                      code_hash(stage), task_name)
 
 
 # The HDF5 file format of 1.10 on: its object headers, heaps and B-trees carry checksums, so a
@@ -233,6 +234,7 @@ def write_artifact(path: Path, prov: Provenance, *, params: Mapping[str, Any],
             a["bb_version"] = __version__
             a["input_hash"] = prov.input_hash
             a["task_hash"] = prov.task_hash
+            a["task_name"] = prov.task_name
             a["params_hash"] = prov.params_hash
             a["upstream_hash"] = prov.upstream_hash
             a["code_hash"] = prov.code_hash
@@ -280,6 +282,7 @@ class ArtifactInfo:
     created: str
     elapsed_s: float
     bb_version: str
+    task_name: str = ""  # "" in files written before bb stored it
 
     def get(self, key: str, *types: type) -> Any:
         """``summary[key]``, refused unless present and of one of ``types`` (a summary is
@@ -460,7 +463,8 @@ def _metadata(path: Path, stage: str | None, a: dict[str, Any]) -> ArtifactInfo:
         input_hash=text("input_hash"), task_hash=text("task_hash"),
         params_hash=text("params_hash"), upstream_hash=text("upstream_hash"),
         code_hash=text("code_hash"), params=params, summary=summary, created=text("created"),
-        elapsed_s=float(elapsed), bb_version=text("bb_version"))
+        elapsed_s=float(elapsed), bb_version=text("bb_version"),
+        task_name=_text(a.get("task_name")) or "")
 
 
 def _text(v: Any) -> str | None:
@@ -512,7 +516,9 @@ def examine(path: Path, prov: Provenance, cls: type | None = None,
         return None, str(exc).removeprefix(f"{path}: ")
     reasons = []
     if info.task_hash != prov.task_hash:
-        reasons.append("the task changed")
+        other = info.task_name and prov.task_name and info.task_name != prov.task_name
+        reasons.append(f"it was computed for another task, {info.task_name!r}, not "
+                       f"{prov.task_name!r}" if other else "the task changed")
     if info.params_hash != prov.params_hash:
         reasons.append(f"params.{prov.stage} changed")
     if info.upstream_hash != prov.upstream_hash:

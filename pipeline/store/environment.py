@@ -92,24 +92,25 @@ def _first_words(exc: OSError, limit: int = 80) -> str:
 PROBE_BYTES = 4096  # one block: enough to meet a full disk or a file size limit early
 
 
-def require_writable(directory: str | Path) -> None:
+def require_writable(directory: str | Path, shown: str | Path | None = None) -> None:
     """Create, write, sync and remove a small temporary file in ``directory``; raise the
-    environment's error if any of that fails.
+    environment's error (about ``shown``, default ``directory``) if any of that fails.
 
     Called before long work so a read-only directory or a full disk is reported at once,
     not after the work is done."""
     d = Path(directory)
+    shown = d if shown is None else shown
     try:
         fd, name = tempfile.mkstemp(prefix=".bb-probe-", suffix=".tmp", dir=d)
     except OSError as exc:
-        raise fault(exc, d) from None
+        raise fault(exc, shown) from None
     try:
         view = memoryview(b"\0" * PROBE_BYTES)
         while view:  # a write cut short by a limit fails on the next one
             view = view[os.write(fd, view):]
         os.fsync(fd)
     except OSError as exc:
-        raise fault(exc, d) from None
+        raise fault(exc, shown) from None
     finally:
         os.close(fd)
         Path(name).unlink(missing_ok=True)
@@ -118,8 +119,8 @@ def require_writable(directory: str | Path) -> None:
 def require_creatable(directory: str | Path) -> None:
     """:func:`require_writable` for a directory that may not exist yet: a missing one is
     probed where it would be created (its nearest existing ancestor), so nothing is made
-    by a check that fails."""
+    by a check that fails; the error names ``directory``, the one the user gave."""
     d = Path(directory)
     while not d.exists() and d.parent != d:
         d = d.parent
-    require_writable(d)
+    require_writable(d, directory)

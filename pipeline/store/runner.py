@@ -124,7 +124,7 @@ def provenance(stage: Stage, ctx: Context) -> artifacts.Provenance:
     so what is fresh does not depend on which files happen to exist)."""
     upstream = provenance(REGISTRY[stage.upstream], ctx).input_hash if stage.upstream else ""
     return artifacts.provenance(stage.name, ctx.task.hash(), stage.stage_params(ctx),
-                                upstream)
+                                upstream, ctx.task.name)
 
 
 def freshness(stage: Stage, ctx: Context) -> tuple[artifacts.ArtifactInfo | None, str | None]:

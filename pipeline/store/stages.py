@@ -39,6 +39,7 @@ from pipeline.roadmap.structure import TaskStructure, analyse
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts
 from pipeline.store import records as R
+from pipeline.store.environment import require_creatable
 
 if TYPE_CHECKING:
     from pipeline.store.runner import Computed, Context
@@ -60,6 +61,11 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
     ``bb status``) nothing is made or copied.  ``before(task, run_dir)`` runs after the
     task's checks and before anything is written (a command's own checks of its options).
     """
+    if run_dir is not None and not str(run_dir).strip():
+        raise InputError("--run-dir", "is empty: give a directory, or leave the option out "
+                         "for runs/<task name>")
+    if not str(target).strip():
+        raise InputError("TARGET", "is empty: give a task file or a run directory")
     target = Path(target)
     if run_dir is not None and Path(run_dir).exists() and not Path(run_dir).is_dir():
         raise InputError("--run-dir", f"{run_dir} is a file, not a directory: give a "
@@ -85,14 +91,31 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         return task, out
     if out.exists() and not out.is_dir():
         raise InputError(str(out), "is a file, not a directory: give --run-dir a directory")
+    require_creatable(out)  # a full disk or read-only place: refused before anything is made
+    made = _missing_dirs(out)
     out.mkdir(parents=True, exist_ok=True)
     dest = out / "task.yaml"
     text = target.read_bytes()  # the bytes load_task checked (at most MAX_FILE_BYTES)
     if not dest.is_file() or dest.read_bytes() != text:
         tmp = dest.with_suffix(".yaml.tmp")
-        tmp.write_bytes(text)
-        tmp.replace(dest)
+        try:
+            tmp.write_bytes(text)
+            tmp.replace(dest)
+        except OSError:  # a full disk, say: leave nothing behind, not even the directories
+            tmp.unlink(missing_ok=True)
+            for d in made:
+                d.rmdir()
+            raise
     return task, out
+
+
+def _missing_dirs(path: Path) -> list[Path]:
+    """The directories ``path.mkdir(parents=True)`` would make, deepest first."""
+    out = []
+    while not path.exists() and path != path.parent:
+        out.append(path)
+        path = path.parent
+    return out
 
 
 def class_labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
@@ -599,6 +622,12 @@ def optimal_record(task: Task, space: SolutionSpace, res: OptimizeResult) -> R.O
 
 def inspect_summary(path: Path) -> dict[str, Any]:
     """Metadata and summary of any artifact of this project (for ``bb inspect``)."""
+    path = Path(path)
+    if path.is_dir():
+        found = sorted(p.name for p in path.glob("*.h5"))
+        hint = (f"artifacts there: {', '.join(found)}" if found
+                else "it holds no .h5 artifacts; `bb status` shows a run directory's stages")
+        raise InputError(str(path), f"is a directory, not an artifact: give one file ({hint})")
     info = artifacts.open_info(path)
     return {
         "file": str(path), "stage": info.stage, "schema_version": info.schema_version,

@@ -36,7 +36,7 @@ MINIMAL = {"name": "minimal", "robot": "paper-3r",
 BAD = [
     ("roadmap", "step", 0.0, "positive"),
     ("roadmap", "step", -0.1, "positive"),
-    ("roadmap", "step", 1e-12, "at least 0.0001"),  # would trace for days
+    ("roadmap", "step", 1e-12, "at least 0.001"),  # would trace for days
     ("roadmap", "newton_tol", 1e-16, "at least 1e-15"),  # below double precision
     ("roadmap", "singular_step", 1e-9, "at least 1e-6"),
     ("plan", "task_tol", 1e-15, "at least 1e-14"),

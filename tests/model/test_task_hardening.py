@@ -172,7 +172,14 @@ ISSUE_CASES = [  # (id, YAML after name/robot, field, words): the probe table of
 ]
 ROBOT_CASES = [  # (id, robot:, field, words)
     ("weights-1e300", "{links: [6/15, 5/15, 4/15], weights: [1.0e300, 1, 1]}",
-     "robot.weights", ["1e8"]),
+     "robot.weights", ["largest eigenvalue", "divide W by 1e300"]),
+    # inside the old entry limit (1e8) these hung or failed the roadmap: W's scale is refused
+    ("weights-1e8", "{links: [6/15, 5/15, 4/15], weights: [1.0e8, 1.0e8, 1.0e8]}",
+     "robot.weights", ["from 0.001 to 10", "divide W by 1e8", "optimal path does not change"]),
+    ("weights-1e-300", "{links: [6/15, 5/15, 4/15], weights: [1.0e-300, 1.0e-300, 1.0e-300]}",
+     "robot.weights", ["multiply W by 1e300"]),
+    ("weights-1e-4", "{links: [6/15, 5/15, 4/15], weights: [1.0e-4, 1.0e-4, 1.0e-4]}",
+     "robot.weights", ["got 0.0001", "multiply W by 1e4"]),
     ("weights-nan", "{links: [6/15, 5/15, 4/15], weights: [1, .nan, 1]}",
      "robot.weights[1]", ["finite"]),
     ("nearly-singular-W", "{links: [6/15, 5/15, 4/15], weights: [[1, 1, 0], "
@@ -186,7 +193,8 @@ ROBOT_CASES = [  # (id, robot:, field, words)
 ]
 PARAM_CASES = [  # (id, params:, field, words)
     ("step-nan", "{roadmap: {step: .nan}}", "params.roadmap.step", ["finite", "<= 0.1"]),
-    ("step-1e-12", "{roadmap: {step: 1e-12}}", "params.roadmap.step", ["at least 0.0001"]),
+    ("step-1e-12", "{roadmap: {step: 1e-12}}", "params.roadmap.step", ["at least 0.001"]),
+    ("step-1e-4", "{roadmap: {step: 0.0001}}", "params.roadmap.step", ["at least 0.001"]),
     ("gtol-nan", "{deform: {gtol: .nan}}", "params.deform.gtol", ["finite"]),
     ("meet_tol-inf", "{plan: {meet_tol: .inf}}", "params.plan.meet_tol", ["finite", "<= 1"]),
     ("ranking-1e23", "{optimize: {ranking: 1e23}}", "params.optimize.ranking",
@@ -487,7 +495,8 @@ def test_readme_states_the_limits_of_the_code():
                    f"within ±{number_text(task.MAX_COORDINATE)}",
                    f"at least {number_text(task.MIN_TIME_STEP)} apart",
                    f"from {number_text(task.LINK_RANGE[0])} to {number_text(task.LINK_RANGE[1])}",
-                   f"at most {number_text(task.MAX_WEIGHT)} in magnitude",
+                   f"largest eigenvalue of W from {number_text(task.W_SCALE[0])} to "
+                   f"{number_text(task.W_SCALE[1])}",
                    f"condition number at most {number_text(task.MAX_CONDITION)}",
                    f"within ±{number_text(task.MAX_ANGLE)} rad",
                    f"at most {task.MAX_NAME} characters"):
