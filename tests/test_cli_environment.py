@@ -398,3 +398,28 @@ def test_main_turns_a_stray_oserror_into_one_line(monkeypatch, capsys):
     assert exc.value.code == 3
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: /etc/bb: permission denied") and "\n" not in err
+
+
+# -- a Dask scheduler that is not there ----------------------------------------------------------
+
+
+def test_unreachable_dask_scheduler_is_one_line(tmp_path, fresh_run, monkeypatch):
+    """Nothing listens on the port: one line naming --scheduler, exit 3 (it was a 95-line
+    traceback, then an "HDF5 file: unreadable" message: a TimeoutError is an OSError)."""
+    pytest.importorskip("distributed")
+    from pipeline.store import executors
+
+    monkeypatch.setattr(executors, "CONNECT_TIMEOUT_S", 1.0)
+    rd = _copy_run(fresh_run, tmp_path / "run")
+    one_line(bb("plan", rd, "--force", "--executor", "dask", "--scheduler",
+                "tcp://127.0.0.1:9"), 3, "--scheduler tcp://127.0.0.1:9: no Dask scheduler "
+             "answered within 1 s")
+    one_line(bb("plan", rd, "--force", "--executor", "dask", "--scheduler", "nonsense://x"),
+             2, "--scheduler: 'nonsense://x' is not a Dask address")
+
+
+def test_an_oserror_without_errno_or_file_is_not_called_a_damaged_file():
+    err = environment.fault(TimeoutError("Timed out trying to connect after 30 s"))
+    assert isinstance(err, EnvironmentFault) and "Timed out" in str(err)
+    assert isinstance(environment.fault(OSError("Unable to open file (truncated file)")),
+                      ArtifactError)

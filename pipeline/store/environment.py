@@ -45,6 +45,8 @@ ADVICE = {
 
 # h5py puts the C library's errno and file name into its message, not into the exception
 _H5_ERRNO = re.compile(r"errno = (\d+)")
+_H5_WORDS = re.compile(r"unable to|hdf5|h5py|signature|filter|checksum|truncat|object header",
+                       re.IGNORECASE)
 _H5_NAME = re.compile(r"(?:file)?name = '([^']*)'")
 
 
@@ -63,6 +65,10 @@ def fault(exc: OSError, path: str | Path | None = None) -> BBError:
     if name is None:
         m = _H5_NAME.search(str(exc))
         name = m.group(1) if m else None
+    if code is None and name is None and not _H5_WORDS.search(str(exc)):
+        # no errno, no file, not h5py's words: a network or other fault, not a damaged file
+        return EnvironmentFault(type(exc).__name__, f"{_first_words(exc)}; check the machine "
+                                "and the network, then rerun (finished stages are kept)")
     if code is None:
         where = f"{name}" if name is not None else "an HDF5 file"
         return ArtifactError(f"{where}: unreadable (damaged or not a bb artifact: "

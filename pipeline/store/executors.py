@@ -31,6 +31,10 @@ from typing import Any, Protocol
 
 from threadpoolctl import threadpool_limits
 
+from pipeline.model.errors import EnvironmentFault, InputError
+
+CONNECT_TIMEOUT_S = 10.0  # waiting for a given Dask scheduler to answer
+
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
@@ -201,7 +205,17 @@ class DaskExecutor:
         except ImportError as e:
             raise RuntimeError(_DASK_MISSING) from e
         if self.scheduler is not None:
-            client = Client(self.scheduler)
+            try:
+                client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+            except ValueError as exc:
+                raise InputError("--scheduler", f"{self.scheduler!r} is not a Dask address "
+                                 f"({exc}): give tcp://HOST:PORT") from None
+            except (OSError, TimeoutError) as exc:  # nothing listens there, or it is silent
+                raise EnvironmentFault(
+                    f"--scheduler {self.scheduler}",
+                    f"no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
+                    f"({type(exc).__name__}): start one there (`dask scheduler`), check the "
+                    "address, or leave --scheduler out for a local cluster") from None
         else:
             cluster = LocalCluster(host="127.0.0.1", processes=True, n_workers=self._n_workers,
                                    threads_per_worker=1, dashboard_address=None,
