@@ -85,8 +85,9 @@ err_console = Console(stderr=True)
 
 TargetArg = Annotated[str, typer.Argument(help="A task YAML file, or a run directory that holds "
                                           "task.yaml.", metavar="TASK.yaml|RUN_DIR")]
-RunDirOpt = Annotated[str | None, typer.Option("--run-dir", help="Where artifacts go "
-                                                "(default runs/<task name>/).")]
+RunDirOpt = Annotated[str | None, typer.Option("--run-dir", metavar="DIR",
+                                                help="Where artifacts go (default "
+                                                "runs/<task name>/).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
                                         "fresh.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
