@@ -714,7 +714,7 @@ def export_cmd(target: TargetArg,
             raise InputError("--out", f"{dest} is a directory: give a file name")
         environment.require_writable(dest.parent)  # cheap checks first, then the reading
         runner.require_fresh("optimize", task, rd)  # this task's results, not another's
-        data = analysis.ranked_path(task, rd, rank, samples)
+        data = analysis.robot_view(task, analysis.ranked_path(task, rd, rank, samples))
         analysis.write_export(data, dest, fmt)
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
 

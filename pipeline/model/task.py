@@ -26,13 +26,14 @@ from scipy.interpolate import CubicSpline
 
 from pipeline.model.errors import InputError
 from pipeline.model.params import TaskParams, params_dict, parse_params
+from pipeline.model.pose import PoseReduction
 from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, transmission_weights
 from pipeline.model.safe_yaml import read_task_yaml
 from pipeline.model.values import key_text, number_text, parse_number, shown
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
 TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
-PATH_KEYS = {"waypoints", "times", "spline"}
+PATH_KEYS = {"waypoints", "times", "spline", "orientation"}
 ROBOT_KEYS = {"links", "weights", "name"}
 
 
@@ -111,10 +112,12 @@ class Task:
     params: TaskParams
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
+    pose: PoseReduction | None = None  # a 4R pose task, planned as its wrist's position task
 
     def canonical(self) -> dict[str, Any]:
-        """The resolved task as plain data: what stage hashes and artifacts record."""
-        return {
+        """The resolved task as plain data: what stage hashes and artifacts record (a pose
+        task adds its 4R arm and orientation; a 3R task's data is as it always was)."""
+        data = {
             "name": self.name,
             "robot": {"name": self.robot.name, "links": self.robot.links.tolist(),
                       "W": self.robot.W.tolist()},
@@ -124,6 +127,9 @@ class Task:
                          "start": list(self.boundary.start) if self.boundary.start else None,
                          "end": list(self.boundary.end) if self.boundary.end else None},
         }
+        if self.pose is not None:
+            data["pose"] = self.pose.canonical()
+        return data
 
     def stage_params(self, stage: str) -> dict[str, Any]:
         """The parameters of ``stage`` as plain data (for hashing and for the artifact)."""
@@ -238,25 +244,28 @@ def _parse_robot(raw: Any) -> PlanarArm:
     _unknown("robot", raw, ROBOT_KEYS)
     if "links" not in raw:
         raise InputError("robot.links", "missing; give the link lengths, e.g. [6/15, 5/15, 4/15]")
-    if isinstance(raw["links"], list | tuple) and len(raw["links"]) != 3:
+    if isinstance(raw["links"], list | tuple) and len(raw["links"]) not in (3, 4):
         raise InputError("robot.links", f"bb plans for one degree of redundancy: give 3 link "
-                         f"lengths of a planar arm, got {len(raw['links'])}")
-    links = _vector("robot.links", raw["links"], 3)
+                         f"lengths (a position task) or 4 (a pose task, with path.orientation), "
+                         f"got {len(raw['links'])}")
+    links = _vector("robot.links", raw["links"])
+    n = len(links)
     if np.any(links <= 0):
         raise InputError("robot.links", "link lengths must be positive")
-    links = _vector("robot.links", raw["links"], 3, *LINK_RANGE)
+    links = _vector("robot.links", raw["links"], n, *LINK_RANGE)
     weights = raw.get("weights", "transmission")
     if isinstance(weights, str) and weights == "transmission":
         W = transmission_weights(links)
     elif isinstance(weights, list) and weights and all(isinstance(r, list) for r in weights):
-        if len(weights) != 3:
-            raise InputError("robot.weights", f"must be a 3x3 matrix, got {len(weights)} rows")
-        W = np.array([_vector(f"robot.weights[{i}]", r, 3) for i, r in enumerate(weights)])
+        if len(weights) != n:
+            raise InputError("robot.weights", f"must be a {n}x{n} matrix, got {len(weights)} "
+                             "rows")
+        W = np.array([_vector(f"robot.weights[{i}]", r, n) for i, r in enumerate(weights)])
     elif isinstance(weights, list):
-        W = np.diag(_vector("robot.weights", weights, 3))
+        W = np.diag(_vector("robot.weights", weights, n))
     else:
-        raise InputError("robot.weights", "must be 'transmission', a list (the diagonal) or a 3x3 "
-                         f"matrix, got {shown(weights)}")
+        raise InputError("robot.weights", f"must be 'transmission', a list (the diagonal) or a "
+                         f"{n}x{n} matrix, got {shown(weights)}")
     given = weights != "transmission"
     if given and np.isfinite(W).all() and np.allclose(W, W.T):
         _check_scale(W)
@@ -309,7 +318,7 @@ def _parse_path(raw: Any) -> TaskPath:
     return TaskPath(pts, times, spline)
 
 
-def _parse_boundary(raw: Any) -> Boundary:
+def _parse_boundary(raw: Any, pose: PoseReduction | None = None) -> Boundary:
     if raw is None or raw == "free":
         return Boundary("free")
     if raw == "periodic":
@@ -327,12 +336,21 @@ def _parse_boundary(raw: Any) -> Boundary:
         if "start" in raw or "end" in raw:
             raise InputError("boundary", "start/end configurations only go with type: fixed")
         return Boundary(kind)
+    n = 3 if pose is None else 4
+    joints = ", ".join(f"q{i + 1}" for i in range(n))
     for key in ("start", "end"):
         if key not in raw:
-            raise InputError(f"boundary.{key}", "missing; fixed needs [q1, q2, q3] in radians")
-    start = tuple(_vector("boundary.start", raw["start"], 3, -MAX_ANGLE, MAX_ANGLE))
-    end = tuple(_vector("boundary.end", raw["end"], 3, -MAX_ANGLE, MAX_ANGLE))
-    return Boundary("fixed", start, end)
+            raise InputError(f"boundary.{key}", f"missing; fixed needs [{joints}] in radians")
+    ends = [_vector(f"boundary.{key}", raw[key], n, -MAX_ANGLE, MAX_ANGLE)
+            for key in ("start", "end")]
+    if pose is not None:  # the robot's four joints: their sum must be the orientation
+        for key, q in zip(("start", "end"), ends, strict=True):
+            off = float((q.sum() - pose.orientation + np.pi) % (2 * np.pi) - np.pi)
+            if abs(off) > 1e-9:
+                raise InputError(f"boundary.{key}", f"q1 + q2 + q3 + q4 must equal "
+                                 f"path.orientation (mod 2π); it is {off:.3g} rad off")
+        ends = [q[:3] for q in ends]
+    return Boundary("fixed", tuple(ends[0]), tuple(ends[1]))
 
 
 def parse_task(raw: Any, *, source: str = "task") -> Task:
@@ -356,7 +374,15 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
         raise InputError("description", "must be text")
     robot = _parse_robot(raw["robot"])
     path = _parse_path(raw["path"])
-    boundary = _parse_boundary(raw.get("boundary"))
+    orientation = _parse_orientation(raw["path"].get("orientation"), robot)
+    pose = None
+    if orientation is not None:  # a 4R pose task: plan for its wrist (pipeline.model.pose)
+        pose = PoseReduction(robot, orientation)
+        robot = pose.wrist_arm()
+        _check_scale(robot.W)
+        _check_conditioning(robot.W, True)
+        path = TaskPath(pose.wrist_points(path.waypoints), path.times, path.spline_kind)
+    boundary = _parse_boundary(raw.get("boundary"), pose)
     if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
         raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
     if boundary.kind == "periodic" and path.spline_kind != "periodic":
@@ -372,7 +398,23 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
                 raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
                                  "task path's endpoint; it must satisfy f(q) = x")
     params = parse_params(raw.get("params"))
-    return Task(name, robot, path, boundary, params, description, dict(raw))
+    return Task(name, robot, path, boundary, params, description, dict(raw), pose)
+
+
+def _parse_orientation(raw: Any, robot: PlanarArm) -> float | None:
+    """``path.orientation``: the end effector's constant angle φ, for (and only for) 4R arms."""
+    if robot.dof == 3:
+        if raw is not None:
+            raise InputError("path.orientation", "an orientation needs a 4R arm (give 4 link "
+                             "lengths); a 3R arm has one degree of redundancy for a position")
+        return None
+    if raw is None:
+        raise InputError("path.orientation", "missing: a 4R arm tracks a pose; give the end "
+                         "effector's angle in radians, e.g. orientation: -1.0472")
+    if isinstance(raw, list):
+        raise InputError("path.orientation", "one angle per waypoint (a varying orientation) "
+                         "is not supported yet: give one constant angle")
+    return float(_number("path.orientation", raw, -MAX_ANGLE, MAX_ANGLE))
 
 
 def _not_a_task_file(path: Path) -> str:

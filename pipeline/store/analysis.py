@@ -80,6 +80,22 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
             "source": "optimize", "optimize_rank": k}
 
 
+def robot_view(task: Task, path_data: dict[str, Any]) -> dict[str, Any]:
+    """A sampled path in the robot's own joints: unchanged for a 3R task; for a 4R pose task
+    (:mod:`pipeline.model.pose`) q and q̇ get the fourth joint (q₄ = φ − Σqᵢ) and x is the end
+    effector, not the wrist the algorithm planned for.  The cost rate is the same either way
+    (the reduction is exact)."""
+    if task.pose is None:
+        return path_data
+    pose = task.pose
+    q, qdot = pose.joints(path_data["q"]), pose.joint_rates(path_data["qdot"])
+    out = {**path_data, "q": q, "qdot": qdot, "x": pose.arm.fk(q),
+           "wrist_x": path_data["x"], "orientation": pose.orientation}
+    if pose.joint_names:
+        out["joint_names"] = list(pose.joint_names)
+    return out
+
+
 def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
     """Write a sampled path as csv (one row per sample), json or npz, atomically: to a
     temporary file beside ``out``, renamed into place, removed if anything fails."""
