@@ -25,11 +25,10 @@ class PoseReduction:
     """The 4R arm and the constant orientation that turn its pose task into a wrist task.
 
     ``arm`` is the robot itself (four links, its 4×4 weights); ``orientation`` is φ in
-    radians; ``joint_names`` are the robot's names for q₁..q₄ (from a URDF), if any."""
+    radians (the direction of the last link, wrist to tool point)."""
 
     arm: PlanarArm
     orientation: float
-    joint_names: tuple[str, ...] | None = None
 
     @property
     def tool(self) -> float:
@@ -63,5 +62,4 @@ class PoseReduction:
     def canonical(self) -> dict:
         """Plain data for the task's hash and the artifacts' record."""
         return {"links": self.arm.links.tolist(), "W": self.arm.W.tolist(),
-                "orientation": float(self.orientation),
-                "joint_names": list(self.joint_names) if self.joint_names else None}
+                "orientation": float(self.orientation)}

@@ -29,12 +29,14 @@ from pipeline.model.params import TaskParams, params_dict, parse_params
 from pipeline.model.pose import PoseReduction
 from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, transmission_weights
 from pipeline.model.safe_yaml import read_task_yaml
+from pipeline.model.urdf import JointMap, read_planar_arm
 from pipeline.model.values import key_text, number_text, parse_number, shown
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
 TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
 PATH_KEYS = {"waypoints", "times", "spline", "orientation"}
-ROBOT_KEYS = {"links", "weights", "name"}
+ROBOT_KEYS = {"links", "weights", "name", "urdf", "tool", "joints"}
+JOINT_KEYS = {"names", "offsets", "signs"}
 
 
 class TaskPath:
@@ -113,6 +115,7 @@ class Task:
     description: str = ""
     source: dict[str, Any] = field(default_factory=dict)
     pose: PoseReduction | None = None  # a 4R pose task, planned as its wrist's position task
+    joints: JointMap | None = None  # the robot's own joint names and zeros (URDF)
 
     def canonical(self) -> dict[str, Any]:
         """The resolved task as plain data: what stage hashes and artifacts record (a pose
@@ -129,7 +132,23 @@ class Task:
         }
         if self.pose is not None:
             data["pose"] = self.pose.canonical()
+        if self.joints is not None:
+            data["joints"] = self.joints.canonical()
         return data
+
+    def self_contained(self) -> dict[str, Any] | None:
+        """The task mapping with a URDF robot written out (links, weights, joint map), so a
+        run directory's copy loads without the URDF file; None when nothing refers to a
+        file (the task file's bytes are copied as they are)."""
+        robot = self.source.get("robot")
+        if not (isinstance(robot, dict) and "urdf" in robot):
+            return None
+        arm = self.pose.arm if self.pose is not None else self.robot
+        inline = {"links": arm.links.tolist(), "name": arm.name,
+                  "joints": self.joints.canonical()}
+        if robot.get("weights", "transmission") != "transmission":
+            inline["weights"] = arm.W.tolist()
+        return {**self.source, "robot": inline}
 
     def stage_params(self, stage: str) -> dict[str, Any]:
         """The parameters of ``stage`` as plain data (for hashing and for the artifact)."""
@@ -233,26 +252,51 @@ def _rescale(top: float) -> str:
     return f"divide W by 1e{e}" if e > 0 else f"multiply W by 1e{-e}"
 
 
-def _parse_robot(raw: Any) -> PlanarArm:
+def _parse_robot(raw: Any, base_dir: Path) -> tuple[PlanarArm, JointMap | None]:
+    """The robot (3 or 4 links) and, from a URDF or ``robot.joints``, its own joint names and
+    zero offsets; a relative ``urdf`` path is taken from ``base_dir`` (the task file's)."""
     if isinstance(raw, str):
         if raw not in BUILTIN_ROBOTS:
             raise InputError("robot", f"unknown built-in robot {shown(raw)}; known: "
                              f"{', '.join(BUILTIN_ROBOTS)} (or give links and weights)")
-        return BUILTIN_ROBOTS[raw]()
+        return BUILTIN_ROBOTS[raw](), None
     if not isinstance(raw, dict):
         raise InputError("robot", "must be a built-in name like paper-3r or a mapping with links")
     _unknown("robot", raw, ROBOT_KEYS)
-    if "links" not in raw:
-        raise InputError("robot.links", "missing; give the link lengths, e.g. [6/15, 5/15, 4/15]")
-    if isinstance(raw["links"], list | tuple) and len(raw["links"]) not in (3, 4):
+    joints = None
+    if "urdf" in raw:
+        for key in ("links", "joints"):
+            if key in raw:
+                raise InputError(f"robot.{key}", "comes from the URDF: give robot.urdf or "
+                                 f"robot.{key}, not both")
+        if not isinstance(raw["urdf"], str) or not raw["urdf"].strip():
+            raise InputError("robot.urdf", f"must be a file name, got {shown(raw['urdf'])}")
+        tool = raw.get("tool")
+        if tool is not None and not isinstance(tool, str):
+            raise InputError("robot.tool", f"must be a link name, got {shown(tool)}")
+        f = Path(raw["urdf"])
+        from_urdf = read_planar_arm(f if f.is_absolute() else base_dir / f, tool)
+        links_raw: Any = list(from_urdf.links)
+        joints, default_name = from_urdf.joints, from_urdf.name
+    else:
+        if "tool" in raw:
+            raise InputError("robot.tool", "names a URDF link: it goes with robot.urdf")
+        if "links" not in raw:
+            raise InputError("robot.links", "missing; give the link lengths, e.g. "
+                             "[6/15, 5/15, 4/15] (or robot.urdf: a URDF file)")
+        links_raw = raw["links"]
+        default_name = "custom-3r"
+    if isinstance(links_raw, list | tuple) and len(links_raw) not in (3, 4):
         raise InputError("robot.links", f"bb plans for one degree of redundancy: give 3 link "
                          f"lengths (a position task) or 4 (a pose task, with path.orientation), "
-                         f"got {len(raw['links'])}")
-    links = _vector("robot.links", raw["links"])
+                         f"got {len(links_raw)}")
+    links = _vector("robot.links", links_raw)
     n = len(links)
     if np.any(links <= 0):
         raise InputError("robot.links", "link lengths must be positive")
-    links = _vector("robot.links", raw["links"], n, *LINK_RANGE)
+    links = _vector("robot.links", links_raw, n, *LINK_RANGE)
+    if "joints" in raw:
+        joints = _parse_joints(raw["joints"], n)
     weights = raw.get("weights", "transmission")
     if isinstance(weights, str) and weights == "transmission":
         W = transmission_weights(links)
@@ -269,14 +313,34 @@ def _parse_robot(raw: Any) -> PlanarArm:
     given = weights != "transmission"
     if given and np.isfinite(W).all() and np.allclose(W, W.T):
         _check_scale(W)
-    name = _name("robot.name", raw.get("name", "custom-3r"))
+    name = _name("robot.name", raw.get("name", default_name))
     try:
         arm = PlanarArm(links, W, name=name)
     except ValueError as exc:
         raise InputError("robot.weights", str(exc)) from None
     _check_conditioning(arm.W, given)
-    return arm
+    return arm, joints
 
+
+def _parse_joints(raw: Any, n: int) -> JointMap:
+    """``robot.joints``: the robot's joint names, and the offsets and signs that map bb's
+    angles to its own (q_robot = sign · (q_bb − offset)); a URDF robot's run directory
+    keeps them this way."""
+    if not isinstance(raw, dict):
+        raise InputError("robot.joints", "must be a mapping: {names: [...], offsets: [...], "
+                         "signs: [...]}")
+    _unknown("robot.joints", raw, JOINT_KEYS)
+    names = raw.get("names", [f"q{i + 1}" for i in range(n)])
+    if not isinstance(names, list) or len(names) != n:
+        raise InputError("robot.joints.names", f"must be a list of {n} names")
+    names = [_name(f"robot.joints.names[{i}]", v) for i, v in enumerate(names)]
+    offsets = _vector("robot.joints.offsets", raw.get("offsets", [0.0] * n), n, -MAX_ANGLE,
+                      MAX_ANGLE)
+    signs = _vector("robot.joints.signs", raw.get("signs", [1.0] * n), n)
+    if not np.all(np.abs(signs) == 1):
+        raise InputError("robot.joints.signs", "must each be 1 or -1")
+    return JointMap(tuple(names), tuple(float(c) for c in offsets),
+                    tuple(float(v) for v in signs))
 
 def _parse_path(raw: Any) -> TaskPath:
     if not isinstance(raw, dict):
@@ -318,7 +382,8 @@ def _parse_path(raw: Any) -> TaskPath:
     return TaskPath(pts, times, spline)
 
 
-def _parse_boundary(raw: Any, pose: PoseReduction | None = None) -> Boundary:
+def _parse_boundary(raw: Any, pose: PoseReduction | None = None,
+                    joints: JointMap | None = None) -> Boundary:
     if raw is None or raw == "free":
         return Boundary("free")
     if raw == "periodic":
@@ -337,12 +402,14 @@ def _parse_boundary(raw: Any, pose: PoseReduction | None = None) -> Boundary:
             raise InputError("boundary", "start/end configurations only go with type: fixed")
         return Boundary(kind)
     n = 3 if pose is None else 4
-    joints = ", ".join(f"q{i + 1}" for i in range(n))
+    names = ", ".join(f"q{i + 1}" for i in range(n))
     for key in ("start", "end"):
         if key not in raw:
-            raise InputError(f"boundary.{key}", f"missing; fixed needs [{joints}] in radians")
+            raise InputError(f"boundary.{key}", f"missing; fixed needs [{names}] in radians")
     ends = [_vector(f"boundary.{key}", raw[key], n, -MAX_ANGLE, MAX_ANGLE)
             for key in ("start", "end")]
+    if joints is not None:  # given in the robot's own joint angles
+        ends = [joints.to_bb(q) for q in ends]
     if pose is not None:  # the robot's four joints: their sum must be the orientation
         for key, q in zip(("start", "end"), ends, strict=True):
             off = float((q.sum() - pose.orientation + np.pi) % (2 * np.pi) - np.pi)
@@ -353,7 +420,7 @@ def _parse_boundary(raw: Any, pose: PoseReduction | None = None) -> Boundary:
     return Boundary("fixed", tuple(ends[0]), tuple(ends[1]))
 
 
-def parse_task(raw: Any, *, source: str = "task") -> Task:
+def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") -> Task:
     """Validate a task mapping (as loaded from YAML) and fill in every default."""
     if not isinstance(raw, dict):
         raise InputError(source, "must be a YAML mapping with name, robot and path")
@@ -372,17 +439,20 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise InputError("description", "must be text")
-    robot = _parse_robot(raw["robot"])
+    robot, joints = _parse_robot(raw["robot"], base_dir)
     path = _parse_path(raw["path"])
     orientation = _parse_orientation(raw["path"].get("orientation"), robot)
     pose = None
     if orientation is not None:  # a 4R pose task: plan for its wrist (pipeline.model.pose)
         pose = PoseReduction(robot, orientation)
         robot = pose.wrist_arm()
-        _check_scale(robot.W)
-        _check_conditioning(robot.W, True)
+        given = isinstance(raw["robot"], dict) and raw["robot"].get("weights") not in (
+            None, "transmission")
+        if given:
+            _check_scale(robot.W)
+        _check_conditioning(robot.W, given)
         path = TaskPath(pose.wrist_points(path.waypoints), path.times, path.spline_kind)
-    boundary = _parse_boundary(raw.get("boundary"), pose)
+    boundary = _parse_boundary(raw.get("boundary"), pose, joints)
     if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
         raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
     if boundary.kind == "periodic" and path.spline_kind != "periodic":
@@ -398,7 +468,7 @@ def parse_task(raw: Any, *, source: str = "task") -> Task:
                 raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
                                  "task path's endpoint; it must satisfy f(q) = x")
     params = parse_params(raw.get("params"))
-    return Task(name, robot, path, boundary, params, description, dict(raw), pose)
+    return Task(name, robot, path, boundary, params, description, dict(raw), pose, joints)
 
 
 def _parse_orientation(raw: Any, robot: PlanarArm) -> float | None:
@@ -439,4 +509,4 @@ def load_task(path: str | Path) -> Task:
     path = Path(path)
     if not path.is_file():
         raise InputError(str(path), _not_a_task_file(path))
-    return parse_task(read_task_yaml(path), source=str(path))
+    return parse_task(read_task_yaml(path), source=str(path), base_dir=path.parent)

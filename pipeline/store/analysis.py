@@ -81,18 +81,20 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
 
 
 def robot_view(task: Task, path_data: dict[str, Any]) -> dict[str, Any]:
-    """A sampled path in the robot's own joints: unchanged for a 3R task; for a 4R pose task
+    """A sampled path in the robot's own joints: for a 4R pose task
     (:mod:`pipeline.model.pose`) q and q̇ get the fourth joint (q₄ = φ − Σqᵢ) and x is the end
-    effector, not the wrist the algorithm planned for.  The cost rate is the same either way
-    (the reduction is exact)."""
-    if task.pose is None:
-        return path_data
-    pose = task.pose
-    q, qdot = pose.joints(path_data["q"]), pose.joint_rates(path_data["qdot"])
-    out = {**path_data, "q": q, "qdot": qdot, "x": pose.arm.fk(q),
-           "wrist_x": path_data["x"], "orientation": pose.orientation}
-    if pose.joint_names:
-        out["joint_names"] = list(pose.joint_names)
+    effector, not the wrist the algorithm planned for; a URDF robot's angles are in its own
+    zeros and directions (:class:`~pipeline.model.urdf.JointMap`), with its joint names.  The
+    cost rate is the same either way (both maps are exact)."""
+    out = dict(path_data)
+    if task.pose is not None:
+        pose = task.pose
+        q, qdot = pose.joints(path_data["q"]), pose.joint_rates(path_data["qdot"])
+        out.update(q=q, qdot=qdot, x=pose.arm.fk(q), wrist_x=path_data["x"],
+                   orientation=pose.orientation)
+    if task.joints is not None:  # the robot's own zeros and directions (a URDF robot)
+        out.update(q=task.joints.to_robot(out["q"]), qdot=task.joints.rates_to_robot(
+            out["qdot"]), joint_names=list(task.joints.names))
     return out
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import yaml
 
 from pipeline.deform.segments import PathRecord, SegmentSet, deform_params, deform_segments
 from pipeline.kinematics.selfmotion import SelfMotionPath
@@ -95,7 +96,9 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
     made = _missing_dirs(out)
     out.mkdir(parents=True, exist_ok=True)
     dest = out / "task.yaml"
-    text = target.read_bytes()  # the bytes load_task checked (at most MAX_FILE_BYTES)
+    inline = task.self_contained()  # a URDF robot written out: the copy needs no other file
+    text = (target.read_bytes() if inline is None  # the bytes load_task checked
+            else yaml.safe_dump(inline, sort_keys=False, allow_unicode=True).encode())
     if not dest.is_file() or dest.read_bytes() != text:
         tmp = dest.with_suffix(".yaml.tmp")
         try:

@@ -119,7 +119,8 @@ def test_a_pose_task_end_to_end_exports_four_joints_that_meet_it(tmp_path):
     own ½ q̇ᵀ W₄ q̇."""
     raw = {"name": "pose-e2e", "robot": {"links": LINKS4, "weights": np.diag(W4).tolist()},
            "path": {"waypoints": [[0.55, 0.05], [0.5, 0.2], [0.4, 0.3]],
-                    "orientation": 0.7}}
+                    "orientation": 0.7},
+           "params": {"certify": {"time_budget_s": 1e5}}}  # a wall-clock budget: not on load
     f = tmp_path / "pose.yaml"
     f.write_text(yaml.safe_dump(raw))
     rd = tmp_path / "run"
