@@ -26,6 +26,7 @@ Planar 3R only: the functions take the link lengths (l1, l2, l3) of a
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,9 +137,18 @@ def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[Coregular
     """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius.
 
     Raises :class:`~pipeline.model.errors.InputError` (``robot.links``) for non-generic links (two
-    coinciding radii or a singular origin), where the sheet structure degenerates.
+    coinciding radii or a singular origin), where the sheet structure degenerates; the
+    message suggests a nearby generic arm, checked to be one.
     """
-    links = np.asarray(links, dtype=float)
+    found, problem = _coregular(np.asarray(links, dtype=float), tol)
+    if problem is not None:
+        raise InputError("robot.links", f"{problem}, which bb does not handle yet"
+                         f"{_generic_nearby(links, tol)}")
+    return found
+
+
+def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...], str | None]:
+    """The coregular values, and what is degenerate about the links (None: nothing)."""
     total = links.sum()
     inner = max(0.0, 2 * links.max() - total)
     found = []
@@ -150,17 +160,35 @@ def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[Coregular
             signs = np.sign(value) * np.array([1, s2, s3])
             r = abs(value)
             if r < tol:
-                raise InputError("robot.links", "links with l1 ± l2 ± l3 = 0 make the origin a "
-                                 "coregular point; perturb a link length")
+                return (), "links with l1 ± l2 ± l3 = 0 make the origin a coregular point"
             if r <= inner + tol:
                 continue  # inner workspace boundary: a critical value, not coregular
             found.append(CoregularValue(float(r), tuple(int(s) for s in signs)))
     found.sort(key=lambda c: c.radius)
     radii = [c.radius for c in found] + [float(total)]
     if np.any(np.diff(radii) < tol):
-        raise InputError("robot.links", "two coregular radii coincide for these links; perturb a "
-                         "link length")
-    return tuple(found)
+        i = int(np.argmin(np.diff(radii)))
+        return (), (f"two coregular radii coincide at r = {radii[i]:.6g} for these links "
+                    "(bifurcations at one instant)")
+    return tuple(found), None
+
+
+def _generic_nearby(links: np.ndarray, tol: float) -> str:
+    """A suggestion that works: the smallest change (0.5 % to 5 % of one link, then of two)
+    after which the coregular radii are distinct and the origin regular, checked here."""
+    steps = [(i, sg) for i in range(3) for sg in (1.0, -1.0)]
+    for changed in (1, 2):
+        for rel in (0.005, 0.01, 0.02, 0.05):
+            for combo in itertools.combinations(steps, changed):
+                if len({i for i, _ in combo}) < changed:
+                    continue
+                trial = np.array(links, dtype=float)
+                for i, sg in combo:
+                    trial[i] *= 1.0 + sg * rel
+                if _coregular(trial, tol)[1] is None:
+                    shown = ", ".join(f"{v:.6g}" for v in trial)
+                    return f"; a generic arm nearby works, e.g. links [{shown}]"
+    return ""
 
 
 def grashof_manifolds(r: float, links: np.ndarray) -> int:

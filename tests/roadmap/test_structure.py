@@ -138,3 +138,19 @@ def test_shipped_task_structures(name, types):
     task = load_task(task_file(name))
     st = analyse(task.path, task.robot.links)
     assert [s.type_name for s in st.subtasks] == types
+
+
+@pytest.mark.parametrize("links", [[7, 7, 4], [2, 2, 2], [1, 1, 0.5], [3, 2, 1], [0.5, 0.3, 0.2],
+                                   [0.4, 0.3, 0.3], [1, 2, 1]])
+def test_the_refusal_of_degenerate_links_suggests_links_that_work(links):
+    """A suggestion in an error must work: the suggested links pass the same check (for
+    [7, 7, 4], perturbing l3 would not: l1 = l2 keeps two radii equal)."""
+    import re
+
+    with pytest.raises(InputError) as info:
+        coregular_values(np.array(links, float))
+    m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
+    assert m, info.value.message
+    suggested = np.array([float(v) for v in m.group(1).split(",")])
+    assert np.abs(suggested / np.array(links, float) - 1).max() <= 0.05
+    assert len(coregular_values(suggested)) >= 1
