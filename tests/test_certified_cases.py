@@ -138,3 +138,19 @@ def test_baselines_and_certificate_honour_or_refuse_the_boundary(tmp_path):
                                   "--steps", "20", "--phi", "36", "--json"])
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["boundary"] == "periodic"
+
+
+@pytest.mark.slow
+def test_a_circle_round_the_base_without_crossings_is_planned(tmp_path):
+    """q1 gains 2π going round: Step 2 pulled each plan towards the end sample's image
+    nearest to the start and planned 0 of 9 (found by a fresh-eyes probe); the image the
+    task's own motion leads to is now tried too."""
+    raw = {"name": "circle", "robot": "paper-3r",
+           "path": {"waypoints": [[0.6, 0], [0, 0.6], [-0.6, 0], [0, -0.6], [0.6, 0]],
+                    "spline": "periodic"},
+           "params": {"certify": {"time_budget_s": 1e5}}}
+    opt, cert, best, task = _run(tmp_path, raw)
+    assert cert["certified"] and cert["lower_bound"] <= best["cost"]
+    assert best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+    assert np.abs(best["x"] - task.path.x(best["t"])).max() < 1e-6
+    assert abs(best["q"][-1, 0] - best["q"][0, 0]) > np.pi  # it does go round

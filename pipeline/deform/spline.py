@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import CubicSpline
+from scipy.linalg import cho_solve
 from scipy.optimize import minimize
 
 from pipeline.kinematics.selfmotion import (
@@ -264,7 +265,7 @@ def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gto
             except np.linalg.LinAlgError:
                 shift = max(2 * shift, 1e-8 * scale)
         d = np.zeros_like(x)
-        d[free] = -np.linalg.solve(L.T, np.linalg.solve(L, g[free]))
+        d[free] = -cho_solve((L, True), g[free])  # two triangular solves, not two LUs
         alpha = 1.0
         while True:
             step = x + alpha * d

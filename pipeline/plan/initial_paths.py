@@ -136,6 +136,23 @@ def _endpoint_samples(space: SolutionSpace, samples, k: int, u: int, v: int):
     return q_start, q_end
 
 
+def _carried(task: Task, s, q_start: np.ndarray, params: PlanParams) -> np.ndarray | None:
+    """Where instantaneous resolution carries each start sample by the sub-task's end, for a
+    sub-task between regular instants (kind F); None otherwise.
+
+    A joint path's end is an image q_b + 2πk of an end sample, and the nearest image to the
+    start is not always the right one: on a path that goes round the base, q₁ gains 2π, and
+    a plan pulled towards the nearest image fights the task's own motion and never meets
+    (a circle without crossings planned 0 of 9).  The image nearest to where the task's own
+    motion leads is the other candidate."""
+    if s.kind != "F" or len(q_start) == 0:
+        return None
+    res = resolve(task.robot, task.path, q_start, np.full(len(q_start), s.t0),
+                  np.full(len(q_start), s.t1), steps=params.steps, singular_threshold=0.0,
+                  grading=1.0)
+    return res.q[:, -1]
+
+
 def build_attempts(task: Task, space: SolutionSpace,
                    samples: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
                    params: PlanParams, subtasks: Collection[int] | None = None
@@ -158,10 +175,17 @@ def build_attempts(task: Task, space: SolutionSpace,
                         if d["subtask"] == k), key=lambda e: e[2])
         for u, v in sorted({(e[0][1], e[1][1]) for e in edges}):
             q_start, q_end = _endpoint_samples(space, samples, k, u, v)
+            carried = _carried(task, s, q_start, params)
             for i, qa in enumerate(q_start):
                 for j, qb in enumerate(q_end):
+                    near = qa + wrap(qb - qa)
                     attempts.append(Attempt(k, u, i, v, j, "direct", None,
-                                            [(s.t0, qa), (s.t1, qa + wrap(qb - qa))]))
+                                            [(s.t0, qa), (s.t1, near)]))
+                    if carried is not None:  # the image the task's own motion leads to
+                        lifted = carried[i] + wrap(qb - carried[i])
+                        if np.abs(lifted - near).max() > np.pi:
+                            attempts.append(Attempt(k, u, i, v, j, "direct", None,
+                                                    [(s.t0, qa), (s.t1, lifted)]))
         if s.kind != "C":
             continue
         for eu, ev, key, d in edges:
