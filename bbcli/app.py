@@ -64,6 +64,8 @@ class OneLineErrors(TyperGroup):
         except typer.Abort:  # Ctrl-C, which click turns into Abort
             err_console.print("interrupted")
             sys.exit(130)
+        if rv == 130:  # Ctrl-C inside a command: the vendored click returns Exit(130) silently
+            err_console.print("interrupted")
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
@@ -137,7 +139,7 @@ def handled():
 
 
 def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str | None = None,
-            **options: Any) -> tuple[Task, Path]:
+            force: bool = False, **options: Any) -> tuple[Task, Path]:
     """stages.resolve_target (which refuses ``--run-dir`` naming a file), after refusing an
     artifact given as the target, before anything is written; ``create=False`` for commands
     that only read.  With ``stage``, that stage's checks of ``options`` run first too, so a
@@ -146,10 +148,18 @@ def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str
 
     t = Path(target)
     if t.suffix == ".h5" and t.is_file():
-        raise InputError(str(t), "is an artifact, not a task file or run directory: give "
-                         f"the run directory that holds it ({t.parent})")
-    before = ((lambda task, rd: runner.check_stage(stage, task, rd, **options))
-              if stage else None)
+        holder = t.parent if (t.parent / "task.yaml").is_file() else None
+        raise InputError(str(t), "is an .h5 file, not a task file or run directory: give "
+                         + (f"the run directory that holds it ({holder})" if holder else
+                            "a task YAML file"))
+    stages.checkpoint_every_s()  # a bad environment variable, before any work
+
+    def before(task: Task, rd: Path) -> None:
+        if stage:  # the stage's own checks and its upstream, before anything is written
+            runner.check_stage(stage, task, rd, force, **options)
+        if create:
+            stages.check_run_dir_task(task, rd)
+
     return stages.resolve_target(target, run_dir, create=create, before=before)
 
 
@@ -228,7 +238,7 @@ def _stage_command(stage: str, printer: Callable, target: str, run_dir: str | No
     """Resolve the target, run one cached stage, print its summary."""
     _check_executor(executor, scheduler)
     with handled():
-        task, rd = resolve(target, run_dir, stage=stage, **options)
+        task, rd = resolve(target, run_dir, stage=stage, force=force, **options)
         with progress_line(not as_json) as say:
             res = runner.run_stage(stage, task, rd, force=force, jobs=jobs, executor=executor,
                                    scheduler=scheduler, progress=say, **options)
@@ -712,6 +722,10 @@ def export_cmd(target: TargetArg,
         dest = out or rd / f"path-rank{rank}.{fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")
+        if dest.resolve().parent == Path(rd).resolve() and (
+                dest.name == "task.yaml" or dest.suffix == ".h5"):
+            raise InputError("--out", f"{dest} is the run's own {dest.name}: give another "
+                             "file name")
         environment.require_writable(dest.parent)  # cheap checks first, then the reading
         runner.require_fresh("optimize", task, rd)  # this task's results, not another's
         data = analysis.robot_view(task, analysis.ranked_path(task, rd, rank, samples))

@@ -175,3 +175,52 @@ def test_another_tasks_artifact_is_named_as_such(tmp_path):
     assert _runner().invoke(app, ["roadmap", str(a), "--run-dir", str(rd)]).exit_code == 0
     out = _runner().invoke(app, ["status", str(b), "--run-dir", str(rd)]).stdout
     assert "computed for another task, 'door', not 'other'" in out, out
+
+
+def test_a_stage_refused_for_a_missing_upstream_writes_nothing(tmp_path):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    err = _one_line_error(_runner().invoke(app, ["plan", str(f), "--run-dir",
+                                                 str(tmp_path / "rd")]))
+    assert "roadmap.h5: missing" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]
+
+
+def test_a_run_directory_of_another_task_is_not_taken_over(tmp_path):
+    rd = tmp_path / "rd"
+    a, b = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    a.write_text(HEAD)
+    b.write_text(HEAD.replace("door", "other"))
+    assert _runner().invoke(app, ["roadmap", str(a), "--run-dir", str(rd)]).exit_code == 0
+    err = _one_line_error(_runner().invoke(app, ["roadmap", str(b), "--run-dir", str(rd)]))
+    assert "holds task 'door', not 'other'" in err
+    assert "name: door" in (rd / "task.yaml").read_text()
+
+
+def test_export_does_not_write_over_the_runs_own_files(tmp_path):
+    rd = tmp_path / "rd"
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
+                            ).exit_code == 0
+    for own in ("task.yaml", "roadmap.h5"):
+        before = (rd / own).read_bytes()
+        err = _one_line_error(_runner().invoke(app, ["export", str(rd), "--out",
+                                                     str(rd / own)]))
+        assert "--out" in err and "the run's own" in err
+        assert (rd / own).read_bytes() == before
+    # a stage given a run directory and a new --run-dir: the new one gets the task too
+    new = tmp_path / "new"
+    assert _runner().invoke(app, ["roadmap", str(rd), "--run-dir", str(new)]).exit_code == 0
+    assert (new / "task.yaml").read_bytes() == (rd / "task.yaml").read_bytes()
+
+
+def test_a_bad_checkpoint_interval_is_one_line_before_any_work(tmp_path, monkeypatch):
+    f = tmp_path / "task.yaml"
+    f.write_text(HEAD)
+    for bad in ("abc", "nan", "-1", "0"):
+        monkeypatch.setenv("BB_CHECKPOINT_EVERY_S", bad)
+        err = _one_line_error(_runner().invoke(app, ["run", str(f), "--run-dir",
+                                                     str(tmp_path / "rd")]))
+        assert err.startswith("error: BB_CHECKPOINT_EVERY_S: must be a number of seconds")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]

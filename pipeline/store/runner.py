@@ -1,11 +1,10 @@
 """The cached-stage runner: the one place that knows the stages, their order and their
 upstreams, and reuses a fresh artifact instead of recomputing it.
 
-A stage is a :class:`Stage`: a ``compute(ctx)`` returning (record, summarise), the stage it
-needs, and how its parameters and file name come from the :class:`Context`.
-:func:`run_stage` runs any of them (the five steps, ``certify``, ``multistart``, ``dp``),
-:func:`run_all` the five steps in order and then the certificate, :func:`status` says what
-is fresh.  The computations are in :mod:`pipeline.store.stages` and :mod:`pipeline.store.analysis`.
+A :class:`Stage` is a ``compute(ctx)`` returning (record, summarise), its upstream, and how
+its parameters and file name come from the :class:`Context`.  :func:`run_stage` runs any of
+them (the five steps, ``certify``, ``multistart``, ``dp``), :func:`run_all` the five steps and
+the certificate, :func:`status` says what is fresh (computations: :mod:`.stages`, :mod:`.analysis`).
 """
 
 from __future__ import annotations
@@ -158,13 +157,15 @@ def require_fresh(name: str, task: Task, run_dir: Path) -> None:
     _require(Context(task, Path(run_dir)), name)
 
 
-def check_stage(name: str, task: Task, run_dir: Path, **options: Any) -> None:
-    """The stage's own door check (its options against the task and robot), alone: the CLI
-    calls it before a task file is copied into a new run directory, so a refused command
-    writes nothing."""
-    stage = REGISTRY[name]
+def check_stage(name: str, task: Task, run_dir: Path, force: bool = False,
+                **options: Any) -> None:
+    """Option checks, and the upstream if the stage will compute: the CLI's, before writing."""
+    stage, ctx = REGISTRY[name], Context(task, Path(run_dir), False, None, None, "processes",
+                                         None, options)
     if stage.check:
-        stage.check(Context(task, Path(run_dir), False, None, None, "processes", None, options))
+        stage.check(ctx)
+    if stage.upstream and (force or freshness(stage, ctx)[1] is not None):
+        _require(ctx, stage.upstream)
 
 
 def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,

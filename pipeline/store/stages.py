@@ -9,6 +9,7 @@ next step takes.  No HDF5 here, and no knowledge of the order of the steps.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections import Counter
@@ -21,7 +22,7 @@ import yaml
 
 from pipeline.deform.segments import PathRecord, SegmentSet, deform_params, deform_segments
 from pipeline.kinematics.selfmotion import SelfMotionPath
-from pipeline.model.errors import ArtifactError, InputError
+from pipeline.model.errors import ArtifactError, BBError, InputError
 from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task, load_task
 from pipeline.plan.initial_paths import Network, plan_network
@@ -40,7 +41,7 @@ from pipeline.roadmap.structure import TaskStructure, analyse
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts
 from pipeline.store import records as R
-from pipeline.store.environment import require_creatable
+from pipeline.store.environment import require_creatable, require_writable
 
 if TYPE_CHECKING:
     from pipeline.store.runner import Computed, Context
@@ -79,6 +80,8 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         task, out = load_task(task_file), Path(run_dir) if run_dir else target
         if before:
             before(task, out)
+        if create and out.resolve() != target.resolve():  # a new home for this run's task
+            _copy_task(task, task_file, out)
         return task, out
     task = load_task(target)
     require_planar_3r(task.robot, STEP1)
@@ -90,6 +93,14 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         before(task, out)
     if not create:
         return task, out
+    _copy_task(task, target, out)
+    return task, out
+
+
+def _copy_task(task: Task, task_file: Path, out: Path) -> None:
+    """The task file into ``out``/task.yaml (made if needed), atomically; a URDF robot is
+    written out so the copy loads without the URDF.  A failed write (a full disk) leaves
+    nothing behind, not even the directories it made."""
     if out.exists() and not out.is_dir():
         raise InputError(str(out), "is a file, not a directory: give --run-dir a directory")
     require_creatable(out)  # a full disk or read-only place: refused before anything is made
@@ -97,8 +108,9 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
     out.mkdir(parents=True, exist_ok=True)
     dest = out / "task.yaml"
     inline = task.self_contained()  # a URDF robot written out: the copy needs no other file
-    text = (target.read_bytes() if inline is None  # the bytes load_task checked
+    text = (task_file.read_bytes() if inline is None  # the bytes load_task checked
             else yaml.safe_dump(inline, sort_keys=False, allow_unicode=True).encode())
+    new = not dest.exists()
     if not dest.is_file() or dest.read_bytes() != text:
         tmp = dest.with_suffix(".yaml.tmp")
         try:
@@ -109,7 +121,14 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
             for d in made:
                 d.rmdir()
             raise
-    return task, out
+    try:  # the copy may have taken the last free block: the stage's own probe would fail
+        require_writable(out)
+    except BBError:
+        if new:
+            dest.unlink(missing_ok=True)
+            for d in made:
+                d.rmdir()
+        raise
 
 
 def _missing_dirs(path: Path) -> list[Path]:
@@ -119,6 +138,35 @@ def _missing_dirs(path: Path) -> list[Path]:
         out.append(path)
         path = path.parent
     return out
+
+
+def checkpoint_every_s() -> float:
+    """``BB_CHECKPOINT_EVERY_S`` (default 2): how often Step 5 saves its progress; a bad value
+    is an InputError naming the variable (checked before any work)."""
+    raw = os.environ.get("BB_CHECKPOINT_EVERY_S", "2")
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= 86400:  # NaN fails too
+        raise InputError("BB_CHECKPOINT_EVERY_S", f"must be a number of seconds from 0 to "
+                         f"86400 (not 0), got {raw[:40]!r}: fix or unset it")
+    return value
+
+
+def check_run_dir_task(task: Task, run_dir: Path) -> None:
+    """A run directory holds one task: refuse to put another task (by name) into one that
+    holds results of a task of another name, before anything is written."""
+    held = Path(run_dir) / "task.yaml"
+    if not held.is_file():
+        return
+    try:
+        other = load_task(held).name
+    except InputError:
+        return  # a damaged copy: the task given replaces it
+    if other != task.name:
+        raise InputError("--run-dir", f"{run_dir} holds task {other!r}, not {task.name!r}: "
+                         "give another --run-dir (or delete that directory)")
 
 
 def class_labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
@@ -492,7 +540,7 @@ def compute_optimize(ctx: Context) -> Computed:
     task, run_dir, prov = ctx.task, ctx.run_dir, ctx.prov
     if prov is None:
         raise RuntimeError("compute_optimize runs under pipeline.store.runner, which sets ctx.prov")
-    checkpoint_every_s = float(os.environ.get("BB_CHECKPOINT_EVERY_S", "2"))
+    save_every_s = checkpoint_every_s()
     space = load_solution_space(task, run_dir)
     net, best = load_refined(run_dir)
     done = {} if ctx.force else load_checkpoint(run_dir, prov)
@@ -501,7 +549,7 @@ def compute_optimize(ctx: Context) -> Computed:
     last = [time.perf_counter()]
 
     def save(items: dict, final: bool = False) -> None:
-        if not final and time.perf_counter() - last[0] < checkpoint_every_s:
+        if not final and time.perf_counter() - last[0] < save_every_s:
             return
         artifacts.write_artifact(
             checkpoint_path(run_dir), prov, params=task.stage_params("optimize"),
