@@ -44,6 +44,15 @@ def _commit() -> str:
 
 
 def _one_in_subprocess(family: str, seed: int, starts: int, timeout: float) -> dict:
+    """One task in its own process; the row names the commit checked out when it started
+    (the tree may move on between tasks of a long campaign)."""
+    commit = _commit()
+    row = _run_child(family, seed, starts, timeout)
+    row.setdefault("commit", commit)
+    return row
+
+
+def _run_child(family: str, seed: int, starts: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.verify", "--family", family, "--seed", str(seed),
            "--starts", str(starts), "--json"]
     try:
@@ -141,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.seed is not None:
         with tempfile.TemporaryDirectory() as tmp:
             row = as_row(run_one(a.family or FAMILIES[0], a.seed, Path(tmp), starts=a.starts))
+        row["commit"] = _commit()
         print(json.dumps(row) if a.json else json.dumps(row, indent=1))
         return 0
     families = [a.family] if a.family else list(FAMILIES)
@@ -149,14 +159,12 @@ def main(argv: list[str] | None = None) -> int:
     planned = len(jobs)
     judged = {(r["family"], r["seed"]) for r in rows}
     jobs = [j for j in jobs if j not in judged]
-    commit = _commit()
     start = time.perf_counter() - before
     a.out.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(a.jobs) as pool:
         futures = [pool.submit(_one_in_subprocess, f, s, a.starts, a.timeout) for f, s in jobs]
         for fut in as_completed(futures):
             r = fut.result()
-            r["commit"] = commit
             rows.append(r)
             print(f"[{len(rows)}/{planned}] {r['family']} seed {r['seed']}: {r['verdict']} "
                   f"({r['seconds']:.0f} s) {r['reason'][:100]}", flush=True)
