@@ -148,9 +148,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="keep the tasks this earlier verify.json judged; run the rest")
     a = ap.parse_args(argv)
     if a.seed is not None:
+        commit = _commit()  # the code this process imported, before the tree can move on
         with tempfile.TemporaryDirectory() as tmp:
             row = as_row(run_one(a.family or FAMILIES[0], a.seed, Path(tmp), starts=a.starts))
-        row["commit"] = _commit()
+        row["commit"] = commit
         print(json.dumps(row) if a.json else json.dumps(row, indent=1))
         return 0
     families = [a.family] if a.family else list(FAMILIES)
