@@ -857,14 +857,19 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         eps_target /= 4
         add = [np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
         new = []
-        cells_of = _next_cells(links, metric, layers, upper, bc, eps_target)
-        for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
-            new.append(Layer(L.t, L.x, Prepared.of(cells, metric), pinned=L.pinned))
-            for tm in add[k] if k < len(add) else ():
-                xm = path.x(tm)
-                mid = _new_time_cells(links, metric, xm, float(tm), L, layers[k + 1], upper,
-                                      params, eps_target)
-                new.append(Layer(float(tm), xm, Prepared.of(mid, metric)))
+        try:
+            cells_of = _next_cells(links, metric, layers, upper, bc, eps_target)
+            for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
+                new.append(Layer(L.t, L.x, Prepared.of(cells, metric), pinned=L.pinned))
+                for tm in add[k] if k < len(add) else ():
+                    xm = path.x(tm)
+                    mid = _new_time_cells(links, metric, xm, float(tm), L, layers[k + 1],
+                                          upper, params, eps_target)
+                    new.append(Layer(float(tm), xm, Prepared.of(mid, metric)))
+        except MemoryError as exc:  # the next level would not fit: the last one's bound holds
+            say(f"stopped: {exc}")
+            stop = "cell_limit"
+            break
         layers = new
     gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
     cert = Certificate(upper, certified, gap, reports, layers, stop,

@@ -70,7 +70,9 @@ def _open_gap_reason(cert: Certificate, repair: str) -> str:
     """Why the gap stayed open: the certificate's own limit when it hit one, else what the
     last repair found."""
     limit = {"time_budget": "its time budget (params.certify.time_budget_s, --time-budget)",
-             "max_levels": "its level limit (params.certify.max_levels, --max-levels)"}
+             "max_levels": "its level limit (params.certify.max_levels, --max-levels)",
+             "cell_limit": "its cell limit (2,000,000 cells in one layer: the next level "
+                           "would not fit in memory)"}
     if cert.stop_reason in limit:
         return (f"the certificate stopped at {limit[cert.stop_reason]} with the gap at "
                 f"{100 * cert.gap:.3g} %; repair: {repair or 'none'}")

@@ -197,3 +197,26 @@ def test_too_coarse_a_time_grid_is_refused():
     assert err.field == "params.certify.max_steps" and err.exit_code == 2
     assert "too coarse" in err.message and "raise it (now 4)" in err.message
     assert "\n" not in str(err)
+
+
+def test_a_level_too_big_for_memory_ends_the_certificate_with_the_last_bound(monkeypatch):
+    """The cell cap (2,000,000 per layer) used to escape as MemoryError and crash `bb run`
+    (the campaign's on-circle seed 9); now the certificate stops there, and the bound it had
+    proved still holds."""
+    from pipeline.certify import bound
+
+    task = load_task(task_file("task1"))
+    best = optimized("task1").best
+    real, calls = bound._next_cells, []
+
+    def capped(*args, **kwargs):
+        calls.append(1)
+        if len(calls) >= 3:
+            raise MemoryError("more than 2000000 cells needed at x = [0 0]")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bound, "_next_cells", capped)
+    cert = certify(task.robot, task.path, best.cost, replace(COARSE, max_levels=6),
+                   best_q=best.spline())
+    assert cert.stop_reason == "cell_limit" and len(cert.levels) == 3
+    assert cert.lower_bound == cert.levels[-1].certified <= best.cost
