@@ -218,7 +218,7 @@ def test_export_does_not_write_over_the_runs_own_files(tmp_path):
 def test_a_bad_checkpoint_interval_is_one_line_before_any_work(tmp_path, monkeypatch):
     f = tmp_path / "task.yaml"
     f.write_text(HEAD)
-    for bad in ("abc", "nan", "-1", "0"):
+    for bad in ("abc", "nan", "-1", "1e400"):
         monkeypatch.setenv("BB_CHECKPOINT_EVERY_S", bad)
         err = _one_line_error(_runner().invoke(app, ["run", str(f), "--run-dir",
                                                      str(tmp_path / "rd")]))

@@ -148,9 +148,9 @@ def checkpoint_every_s() -> float:
         value = float(raw)
     except ValueError:
         value = math.nan
-    if not 0 < value <= 86400:  # NaN fails too
+    if not 0 <= value <= 86400:  # NaN fails too; 0 saves after every deformation
         raise InputError("BB_CHECKPOINT_EVERY_S", f"must be a number of seconds from 0 to "
-                         f"86400 (not 0), got {raw[:40]!r}: fix or unset it")
+                         f"86400, got {raw[:40]!r}: fix or unset it")
     return value
 
 
