@@ -4,6 +4,9 @@
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import pytest
 from typer.testing import CliRunner
 
@@ -111,13 +114,25 @@ def test_bad_option_is_one_line_and_writes_nothing(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["task.yaml"]  # no run directory
 
 
-def test_readers_refuse_results_of_another_task(tmp_path):
-    """A hand-edited task.yaml: export, compare and plot refuse the old task's results."""
-    rd = tmp_path / "rd"
-    f = tmp_path / "task.yaml"
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """``bb run --no-certify`` of HEAD, once for the tests that copy it."""
+    root = tmp_path_factory.mktemp("finished")
+    f = root / "task.yaml"
     f.write_text(HEAD)
+    rd = root / "rd"
     assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
                             ).exit_code == 0
+    return rd
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(run, tmp_path / "rd"))
+
+
+def test_readers_refuse_results_of_another_task(tmp_path, finished_run):
+    """A hand-edited task.yaml: export, compare and plot refuse the old task's results."""
+    rd = _copy(finished_run, tmp_path)
     assert _runner().invoke(app, ["export", str(rd)]).exit_code == 0
     (rd / "task.yaml").write_text(HEAD.replace("0.55", "0.56", 1))
     for cmd in (["export", str(rd)], ["compare", str(rd)],
@@ -197,12 +212,8 @@ def test_a_run_directory_of_another_task_is_not_taken_over(tmp_path):
     assert "name: door" in (rd / "task.yaml").read_text()
 
 
-def test_export_does_not_write_over_the_runs_own_files(tmp_path):
-    rd = tmp_path / "rd"
-    f = tmp_path / "task.yaml"
-    f.write_text(HEAD)
-    assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
-                            ).exit_code == 0
+def test_export_does_not_write_over_the_runs_own_files(tmp_path, finished_run):
+    rd = _copy(finished_run, tmp_path)
     for own in ("task.yaml", "roadmap.h5"):
         before = (rd / own).read_bytes()
         err = _one_line_error(_runner().invoke(app, ["export", str(rd), "--out",
