@@ -119,17 +119,34 @@ def _write(a: argparse.Namespace, rows: list[dict], planned: int, elapsed: float
 def _resumed(path: Path | None, jobs: list[tuple[str, int]]) -> tuple[list[dict], float]:
     """Rows of an earlier run of the same campaign that belong to ``jobs``, and its time.
 
-    A time-out says nothing about the answer (it depends on the machine's load), so a task
-    that timed out runs again."""
+    Timed-out rows are kept (the table must show them until they have an answer); the
+    caller runs those tasks again, last, and a rerun's row replaces the time-out."""
     if path is None:
         return [], 0.0
     if not path.is_file():
         raise SystemExit(f"error: --resume: {path} does not exist; drop --resume to start anew")
     old = json.loads(path.read_text())
     wanted = set(jobs)
-    rows = [r for r in old["rows"] if (r["family"], r["seed"]) in wanted
-            and not r["reason"].startswith("timed out")]
+    rows = [r for r in old["rows"] if (r["family"], r["seed"]) in wanted]
     return rows, float(old.get("elapsed_s", 0.0))
+
+
+def _timed_out(row: dict) -> bool:
+    """A time-out says nothing about the answer (it depends on the machine's load)."""
+    return row["verdict"] == "error" and row["reason"].startswith("timed out")
+
+
+def _to_run(jobs: list[tuple[str, int]], rows: list[dict]) -> list[tuple[str, int]]:
+    """The tasks still to run: those without a row first, then those that timed out."""
+    have = {(r["family"], r["seed"]): r for r in rows}
+    return ([j for j in jobs if j not in have]
+            + [j for j in jobs if j in have and _timed_out(have[j])])
+
+
+def _record(rows: list[dict], row: dict) -> list[dict]:
+    """``rows`` with ``row`` in place of any earlier row of the same task."""
+    key = (row["family"], row["seed"])
+    return [r for r in rows if (r["family"], r["seed"]) != key] + [row]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,15 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
     rows, before = _resumed(a.resume, jobs)
     planned = len(jobs)
-    judged = {(r["family"], r["seed"]) for r in rows}
-    jobs = [j for j in jobs if j not in judged]
+    jobs = _to_run(jobs, rows)
     start = time.perf_counter() - before
     a.out.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(a.jobs) as pool:
         futures = [pool.submit(_one_in_subprocess, f, s, a.starts, a.timeout) for f, s in jobs]
         for fut in as_completed(futures):
             r = fut.result()
-            rows.append(r)
+            rows = _record(rows, r)
             print(f"[{len(rows)}/{planned}] {r['family']} seed {r['seed']}: {r['verdict']} "
                   f"({r['seconds']:.0f} s) {r['reason'][:100]}", flush=True)
             _write(a, rows, planned, time.perf_counter() - start)  # after every task

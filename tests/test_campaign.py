@@ -33,7 +33,7 @@ def test_generated_task_is_certified_optimal(family, tmp_path):
 
 
 def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
-    from benchmarks.verify import _resumed
+    from benchmarks.verify import _record, _resumed, _to_run
 
     rows = [{"family": "open-free", "seed": 0, "verdict": "optimal", "commit": "abc"},
             {"family": "open-free", "seed": 9, "verdict": "optimal", "commit": "abc"},
@@ -43,7 +43,12 @@ def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
         r["reason"] = "certified: ..."
     old = tmp_path / "verify.json"
     old.write_text(__import__("json").dumps({"rows": rows, "elapsed_s": 12.5}))
-    kept, elapsed = _resumed(old, [("open-free", 0), ("open-free", 1), ("open-fixed", 0)])
-    assert kept == rows[:1] and elapsed == 12.5  # seed 9 is not in it; a time-out reruns
+    jobs = [("open-free", 0), ("open-free", 1), ("open-fixed", 0)]
+    kept, elapsed = _resumed(old, jobs)
+    # seed 9 is not in this campaign; the time-out stays in the table until its rerun ends
+    assert kept == [rows[0], rows[2]] and elapsed == 12.5
+    assert _to_run(jobs, kept) == [("open-free", 1), ("open-fixed", 0)]  # new tasks first
+    rerun = {"family": "open-fixed", "seed": 0, "verdict": "optimal", "reason": "certified"}
+    assert _record(kept, rerun) == [rows[0], rerun]
     with pytest.raises(SystemExit, match="--resume"):
         _resumed(tmp_path / "missing.json", [])
