@@ -217,12 +217,17 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
 
 def _check_executor(executor: str, scheduler: str | None) -> None:
     from pipeline.model.errors import InputError
-    from pipeline.store.executors import EXECUTORS
+    from pipeline.store.executors import EXECUTORS, check_scheduler_address
 
     if executor not in EXECUTORS:
         fail(InputError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}"))
     if scheduler is not None and executor != "dask":
         fail(InputError("--scheduler", "only goes with --executor dask"))
+    if scheduler is not None:
+        try:
+            check_scheduler_address(scheduler)
+        except InputError as exc:
+            fail(exc)
     if executor == "dask":
         import importlib.util
 

@@ -170,6 +170,26 @@ class ProcessExecutor:
             self._pool = None
 
 
+DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")  # distributed's network transports
+
+
+def check_scheduler_address(address: str) -> str:
+    """A Dask scheduler address as ``SCHEME://HOST:PORT`` (``tcp://`` when no scheme is
+    given), or an :class:`InputError` naming ``--scheduler``: checked before any work, so a
+    typo does not wait for the first stage that needs the cluster."""
+    fix = "give tcp://HOST:PORT, e.g. tcp://10.0.0.5:8786"
+    scheme, sep, rest = address.strip().partition("://")
+    if not sep:
+        scheme, rest = "tcp", address.strip()
+    if scheme not in DASK_SCHEMES:
+        raise InputError("--scheduler", f"{address!r}: unknown transport {scheme!r} "
+                         f"(one of {', '.join(DASK_SCHEMES)}); {fix}")
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host.strip("[]") or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError("--scheduler", f"{address!r} has no HOST:PORT (port 1–65535); {fix}")
+    return f"{scheme}://{rest}"
+
+
 _DASK_MISSING = "the dask executor needs dask[distributed]: pip install 'bb[dask]'"
 
 
