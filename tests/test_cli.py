@@ -276,6 +276,8 @@ def test_inspect_non_artifact(work):
     assert res.stdout == ""
     one_line_error(bb("inspect", "tasks/task3.yaml", "--json"), "task3.yaml")
     one_line_error(bb("inspect", "nothing.h5"), "nothing.h5", "no such file")
+    if Path("/dev/null").exists():  # a device is there, but is no artifact
+        one_line_error(bb("inspect", "/dev/null"), "/dev/null", "not a regular file")
 
 
 # -- bad task files --------------------------------------------------------------------------

@@ -129,7 +129,7 @@ def read_only():
 @pytest.mark.parametrize("code, words", [
     (errno.EACCES, "permission denied"), (errno.EROFS, "read-only file system"),
     (errno.ENOSPC, "no space left"), (errno.EDQUOT, "quota"), (errno.EFBIG, "ulimit -f"),
-    (errno.ENOENT, "no such file or directory"), (errno.ENOTDIR, "not a directory"),
+    (errno.ENOENT, "no such file or directory"), (errno.ENOTDIR, "a file where a directory belongs"),
     (errno.EIO, "input/output error"), (errno.ECONNRESET, "ECONNRESET"),
 ])
 def test_every_errno_gets_one_line_with_advice(code, words):
@@ -398,6 +398,19 @@ def test_main_turns_a_stray_oserror_into_one_line(monkeypatch, capsys):
     assert exc.value.code == 3
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: /etc/bb: permission denied") and "\n" not in err
+
+
+def test_a_directory_where_no_file_can_be_made_is_not_called_missing(tmp_path, monkeypatch):
+    """/proc/1 exists, but creating a file in it says ENOENT: the error must not read as if
+    the directory were missing."""
+    def no_files(*_a, **_k):
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory")
+
+    monkeypatch.setattr(environment.tempfile, "mkstemp", no_files)
+    with pytest.raises(EnvironmentFault, match="files cannot be created in this directory"):
+        environment.require_creatable(tmp_path)
+    with pytest.raises(EnvironmentFault, match="no such file or directory: check the path"):
+        environment.require_writable(tmp_path / "gone")
 
 
 # -- a Dask scheduler that is not there ----------------------------------------------------------

@@ -29,7 +29,7 @@ ADVICE = {
     errno.EFBIG: "file too large for this system's file size limit (ulimit -f): raise the "
                  "limit, then rerun (finished stages are kept)",
     errno.ENOENT: "no such file or directory: check the path, or create the directory first",
-    errno.ENOTDIR: "a part of this path is a file, not a directory: give a directory path",
+    errno.ENOTDIR: "a part of this path is a file where a directory belongs: check the path",
     errno.EEXIST: "exists and is not a directory: give a directory path, or move that file "
                   "away",
     errno.EISDIR: "is a directory where a file belongs: move it away or give another path",
@@ -109,6 +109,10 @@ def require_writable(directory: str | Path, shown: str | Path | None = None) -> 
     try:
         fd, name = tempfile.mkstemp(prefix=".bb-probe-", suffix=".tmp", dir=d)
     except OSError as exc:
+        if errno_of(exc) == errno.ENOENT and d.is_dir():  # e.g. /proc/1: there, yet no files
+            raise EnvironmentFault(str(shown), "files cannot be created in this directory "
+                                   "(the file system says: no such file or directory): "
+                                   "choose another directory (--run-dir, --out)") from None
         raise fault(exc, shown) from None
     try:
         view = memoryview(b"\0" * PROBE_BYTES)
