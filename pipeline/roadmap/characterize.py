@@ -121,13 +121,22 @@ def _branch_midpoint(b: SelfMotionPath) -> np.ndarray:
     return b.at(0.5 * b.length)
 
 
+def task_structure(task: Task, params: RoadmapParams) -> TaskStructure:
+    """:func:`~pipeline.roadmap.structure.analyse` of the task's (wrist) path; a pose task's
+    errors name its wrist path and first three links, not the tool path the user wrote."""
+    names = {} if task.pose is None else {
+        "subject": f"the wrist path (the tool path moved {task.pose.tool:g} back along "
+                   "path.orientation)", "arm": "the first three links'"}
+    return analyse(task.path, np.asarray(task.robot.links, float),
+                   endpoint_tol=params.endpoint_tol, tangency_tol=params.tangency_tol, **names)
+
+
 def characterize(task: Task, params: RoadmapParams, progress: Progress | None = None
                  ) -> SolutionSpace:
     """Run Step 1 on a task."""
     say = progress or (lambda _msg: None)
     robot, path = require_planar_3r(task.robot, STEP1), task.path
-    st = analyse(path, robot.links, endpoint_tol=params.endpoint_tol,
-                 tangency_tol=params.tangency_tol)
+    st = task_structure(task, params)
     subs = st.subtasks
     K = len(subs)
     layer_times = [subs[0].t0] + [s.t1 for s in subs]

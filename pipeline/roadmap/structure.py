@@ -297,20 +297,24 @@ def _radius_extrema(path: TaskPath) -> tuple[np.ndarray, np.ndarray]:
     return t, path.radius(t)
 
 
-def check_reachable(path: TaskPath, inner: float, outer: float, *, margin: float) -> None:
-    """Raise InputError when the path leaves the open workspace annulus (or touches it)."""
+def check_reachable(path: TaskPath, inner: float, outer: float, *, margin: float,
+                    subject: str = "the path", arm: str = "the arm's") -> None:
+    """Raise InputError when the path leaves the open workspace annulus (or touches it).
+
+    ``subject`` and ``arm`` name what is checked: a pose task's wrist path and its first
+    three links, whose reach is not the one the user's tool path and arm suggest."""
     t, r = _radius_extrema(path)
     i = int(np.argmax(r))
     if r[i] >= outer - margin:
-        raise InputError("path.waypoints", f"the path leaves the reachable workspace at "
-                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≥ the arm's full reach {outer:.6g}")
+        raise InputError("path.waypoints", f"{subject} leaves the reachable workspace at "
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≥ {arm} full reach {outer:.6g}")
     i = int(np.argmin(r))
     if inner > 0 and r[i] <= inner + margin:
-        raise InputError("path.waypoints", f"the path leaves the reachable workspace at "
-                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≤ the inner reach {inner:.6g}")
+        raise InputError("path.waypoints", f"{subject} leaves the reachable workspace at "
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≤ {arm} inner reach {inner:.6g}")
     if r[i] < 1e-6:
-        raise InputError("path.waypoints", f"the path passes through the base at t={t[i]:.4f}; "
-                         "move it away from the origin")
+        raise InputError("path.waypoints", f"{subject} passes through the base at t={t[i]:.4f};"
+                         " move it away from the origin")
 
 
 def find_crossings(
@@ -368,13 +372,15 @@ def _check_leaves(path: TaskPath, d: float, t: float, tol: float) -> None:
 
 
 def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
-            tangency_tol: float = 1e-6) -> TaskStructure:
-    """Crossings, W-sheets and sub-tasks of a task path (Step 1, first sub-step)."""
+            tangency_tol: float = 1e-6, subject: str = "the path", arm: str = "the arm's"
+            ) -> TaskStructure:
+    """Crossings, W-sheets and sub-tasks of a task path (Step 1, first sub-step); ``subject``
+    and ``arm`` name the path and arm in errors (see :func:`check_reachable`)."""
     links = np.asarray(links, dtype=float)
     coreg = coregular_values(links)
     all_sheets = sheets(links)
     inner, outer = all_sheets[0].r_lo, all_sheets[-1].r_hi
-    check_reachable(path, inner, outer, margin=tangency_tol)
+    check_reachable(path, inner, outer, margin=tangency_tol, subject=subject, arm=arm)
     crossings = find_crossings(path, coreg, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
     start_c = next((c for c in crossings if c.t == 0.0 and c.direction == 0), None)
     end_c = next((c for c in crossings if c.t == 1.0 and c.direction == 0), None)

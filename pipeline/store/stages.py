@@ -36,8 +36,14 @@ from pipeline.refine.network import (
 )
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
-from pipeline.roadmap.characterize import STEP1, SolutionSpace, SubtaskLabels, characterize
-from pipeline.roadmap.structure import TaskStructure, analyse
+from pipeline.roadmap.characterize import (
+    STEP1,
+    SolutionSpace,
+    SubtaskLabels,
+    characterize,
+    task_structure,
+)
+from pipeline.roadmap.structure import TaskStructure
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts
 from pipeline.store import records as R
@@ -85,9 +91,7 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         return task, out
     task = load_task(target)
     require_planar_3r(task.robot, STEP1)
-    rp = task.params.roadmap
-    analyse(task.path, np.asarray(task.robot.links), endpoint_tol=rp.endpoint_tol,
-            tangency_tol=rp.tangency_tol)
+    task_structure(task, task.params.roadmap)
     out = Path(run_dir) if run_dir else default_run_dir(task)
     if before:
         before(task, out)
@@ -232,9 +236,7 @@ def roadmap_record(space: SolutionSpace) -> R.RoadmapFile:
 
 
 def _structure(task: Task) -> TaskStructure:
-    p = task.params.roadmap
-    return analyse(task.path, task.robot.links, endpoint_tol=p.endpoint_tol,
-                   tangency_tol=p.tangency_tol)
+    return task_structure(task, task.params.roadmap)
 
 
 def check_roadmap(ctx: Context, rec: R.RoadmapFile) -> None:

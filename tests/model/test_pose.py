@@ -143,3 +143,21 @@ def test_a_pose_task_end_to_end_exports_four_joints_that_meet_it(tmp_path):
     rate = 0.5 * np.einsum("ni,ij,nj->n", v, arm.W, v)
     assert np.abs(rate - np.array(d["cost_rate"])).max() < 1e-9 * rate.max()
     assert np.trapezoid(rate, d["t"]) == pytest.approx(d["cost"], rel=1e-5)
+
+
+def test_a_pose_task_out_of_reach_names_its_wrist_path():
+    """The reach that fails is the first three links' for the wrist, not the whole arm's for
+    the tool point the user wrote: the error must say which, or it reads as a wrong number."""
+    from pipeline.roadmap.characterize import task_structure
+
+    raw = _raw(orientation=0.5)
+    raw["robot"] = {"links": [0.4, 0.3, 0.2, 0.1]}
+    raw["path"]["waypoints"] = [[0.5, 0.0], [0.9, 0.3], [1.05, 0.1]]  # tool reach 1.0, wrist 0.9
+    task = parse_task(raw)
+    with pytest.raises(InputError, match=r"the wrist path \(the tool path moved 0.1 back along "
+                       r"path.orientation\) leaves .* ≥ the first three links' full reach 0.9"):
+        task_structure(task, task.params.roadmap)
+    with pytest.raises(InputError, match="the path leaves .* the arm's full reach"):
+        task_structure(parse_task({**raw, "robot": {"links": [0.4, 0.3, 0.2]},
+                                   "path": {"waypoints": raw["path"]["waypoints"]}}),
+                       task.params.roadmap)
