@@ -347,9 +347,8 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
     checksum or filter, KeyError, ValueError, MemoryError, …) is corruption, reported as an
     ArtifactError: no reader ever sees a traceback from a bad file."""
     if not path.is_file():
-        raise ArtifactError(f"{path}: " + ("not a regular file (a directory, device or pipe):"
-                                           " give a bb artifact (.h5)" if path.exists()
-                                           else "no such file"))
+        raise ArtifactError(f"{path}: " + ("not a regular file (a directory, device or pipe)"
+                                           if path.exists() else "no such file"))
     try:
         f = h5py.File(path, "r")
     except OSError as exc:

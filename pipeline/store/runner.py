@@ -145,9 +145,9 @@ def _require(ctx: Context, name: str) -> None:
     reason = freshness(stage, ctx)[1]
     if reason == "missing":
         raise InputError(str(path), f"missing: run `bb {name}` first (or `bb run`)")
-    if reason is not None:
-        raise InputError(str(path), f"is stale ({reason}): run `bb {name}` first "
-                         "(or `bb run`, which reruns every stale stage)")
+    if reason is not None:  # a reason with its own fix (a corrupted file's command) as it is
+        raise InputError(str(path), reason if "`bb " in reason else f"is stale ({reason}): run "
+                         f"`bb {name}` first (or `bb run`, which reruns every stale stage)")
 
 
 def require_fresh(name: str, task: Task, run_dir: Path) -> None:

@@ -222,7 +222,8 @@ def test_a_flipped_summary_is_refused_not_printed(run, copy):
     fix = f"recompute with `bb optimize {copy} --force`"
     for args in (("export", copy), ("compare", copy), ("certify", copy, "--force"),
                  ("inspect", path), ("plot", copy, "--figure", "cost-rate")):
-        one_line_error(bb(*args), "optimal.h5", "corrupted", fix)
+        err = one_line_error(bb(*args), "optimal.h5", "corrupted", fix)
+        assert err.count("`bb ") == 1, err  # one fix, not a stale advice around another
     rows = {r["stage"]: r for r in json.loads(bb("status", copy, "--json").stdout)["stages"]}
     assert rows["optimize"]["reason"].startswith(f"corrupted: {fix}")
 
