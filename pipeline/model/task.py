@@ -432,6 +432,9 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
         if key not in raw:
             raise InputError(key, "missing (required: name, robot, path)")
     name = raw["name"]
+    if isinstance(name, (int, float)) and not isinstance(name, bool):
+        raise InputError("name", f"YAML reads {shown(name)} as a number, not a name: quote it "
+                         f"(name: '{shown(name)}')")
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):
         raise InputError("name", f"must be a word of letters, digits, '-', '_' or '.', "
                          f"got {shown(name)}")

@@ -262,6 +262,14 @@ def test_a_long_name_is_refused_by_its_length():
     refused(info.value, "name", "at most 100 characters")
 
 
+@pytest.mark.parametrize("name", [12, 1.5])
+def test_a_name_yaml_reads_as_a_number_says_to_quote_it(name):
+    """`name: 12` was told its name must be "letters, digits", which 12 is."""
+    with pytest.raises(InputError) as info:
+        parse_task(dict(MINIMAL, name=name))
+    refused(info.value, "name", "as a number", f"name: '{name}'")
+
+
 def test_shown_quotes_any_value_in_bounded_time():
     nested: list[Any] = [1] * 9
     for _ in range(30):  # 9**30 leaves if expanded
