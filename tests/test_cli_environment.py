@@ -129,7 +129,8 @@ def read_only():
 @pytest.mark.parametrize("code, words", [
     (errno.EACCES, "permission denied"), (errno.EROFS, "read-only file system"),
     (errno.ENOSPC, "no space left"), (errno.EDQUOT, "quota"), (errno.EFBIG, "ulimit -f"),
-    (errno.ENOENT, "no such file or directory"), (errno.ENOTDIR, "a file where a directory belongs"),
+    (errno.ENOENT, "no such file or directory"),
+    (errno.ENOTDIR, "a file where a directory belongs"),
     (errno.EIO, "input/output error"), (errno.ECONNRESET, "ECONNRESET"),
 ])
 def test_every_errno_gets_one_line_with_advice(code, words):
@@ -455,3 +456,16 @@ def test_an_oserror_without_errno_or_file_is_not_called_a_damaged_file():
     assert isinstance(err, EnvironmentFault) and "Timed out" in str(err)
     assert isinstance(environment.fault(OSError("Unable to open file (truncated file)")),
                       ArtifactError)
+
+
+def test_a_run_without_a_complete_path_says_so_on_export(tmp_path, monkeypatch):
+    """Step 5 built no complete path (bb run --no-certify ends with "best none"): export and
+    plot said "--rank must be between 1 and 0"."""
+    import types
+
+    empty = types.SimpleNamespace(ranking=[])
+    monkeypatch.setattr(analysis.R, "load", lambda *_a: (None, empty))
+    monkeypatch.setattr(analysis, "repaired_best", lambda _rd: None)
+    with pytest.raises(Exception, match="optimal.h5: holds no complete path") as info:
+        analysis.ranked_path(None, tmp_path, 1)
+    assert info.value.exit_code == 2

@@ -64,6 +64,10 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
         return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": fixed.cost,
                 "rank": 1, "class": [int(e) for e in fixed.class_], "labels": fixed.labels,
                 "task": task.name, "source": "repair"}
+    if len(ranking) + shift == 0:
+        raise InputError(str(run_dir / "optimal.h5"), "holds no complete path: Step 5 could "
+                         "not build one (see `bb optimize` and `bb refine`'s summaries), so "
+                         "there is nothing to export or plot")
     if not 1 <= rank - shift <= len(ranking):
         raise InputError("--rank", f"must be between 1 and {len(ranking) + shift} (the "
                          f"ranking of {run_dir / 'optimal.h5'}"
