@@ -235,18 +235,36 @@ class _Frame:
         return q, dq, ddq
 
 
+def shifted_cholesky(H: np.ndarray, hint: float = 0.0) -> tuple[np.ndarray, float]:
+    """Lower Cholesky factor of ``H + τI`` for the first τ of 0 (or ``hint``/10, the last
+    shift needed), then ×10 steps from 1e-8·max|diag|, that succeeds (Nocedal & Wright,
+    Alg. 3.3), and τ.  Steps of ×10 from the last shift, not ×2 from the smallest, keep
+    the failed factorisations per Newton step at one or two: they were 3/4 of a dense
+    deformation's time (20–30 failures a step on an indefinite Hessian)."""
+    scale = max(float(np.abs(np.diag(H)).max()), 1e-12)
+    shift = hint / 10 if hint > 1e-8 * scale else 0.0
+    eye = np.eye(len(H))
+    while True:
+        try:
+            return np.linalg.cholesky(H + shift * eye if shift else H), shift
+        except np.linalg.LinAlgError:
+            shift = max(10 * shift, 1e-8 * scale)
+
+
 def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gtol: float,
                      max_iter: int = 200) -> tuple[np.ndarray, int, str]:
     """Minimise a smooth function on a box by projected Newton steps (Bertsekas 1982).
 
     ``fgh(x)`` returns value, gradient and Hessian.  Variables at a bound whose gradient
     pushes outwards are held; the others take a Newton step (the Hessian shifted until
-    Cholesky succeeds where it is not positive definite), followed by an Armijo line search
-    along the projected path.  Stops when the projected gradient is below ``gtol``.
+    Cholesky succeeds where it is not positive definite: :func:`shifted_cholesky`),
+    followed by an Armijo line search along the projected path.  Stops when the projected
+    gradient is below ``gtol``.
     """
     x = np.clip(x0, lo, hi)
     f, g, H = fgh(x)
     message = "iteration limit"
+    shift = 0.0
     for it in range(1, max_iter + 1):
         at_lo, at_hi = x <= lo + 1e-12, x >= hi - 1e-12
         held = (at_lo & (g > 0)) | (at_hi & (g < 0))
@@ -254,16 +272,9 @@ def projected_newton(fgh, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, gto
         if not np.any(free) or np.abs(g[free]).max() <= gtol:
             return x, it - 1, "projected gradient below tolerance"
         Hf = H[np.ix_(free, free)]
-        shift = 0.0
-        scale = max(float(np.abs(np.diag(Hf)).max()), 1e-12)
         if not (np.all(np.isfinite(Hf)) and np.all(np.isfinite(g))):
             return x, it - 1, "non-finite derivatives"
-        while True:
-            try:
-                L = np.linalg.cholesky(Hf + shift * np.eye(len(Hf)))
-                break
-            except np.linalg.LinAlgError:
-                shift = max(2 * shift, 1e-8 * scale)
+        L, shift = shifted_cholesky(Hf, shift)
         d = np.zeros_like(x)
         d[free] = -cho_solve((L, True), g[free])  # two triangular solves, not two LUs
         alpha = 1.0
