@@ -52,3 +52,29 @@ def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
     assert _record(kept, rerun) == [rows[0], rerun]
     with pytest.raises(SystemExit, match="--resume"):
         _resumed(tmp_path / "missing.json", [])
+
+
+@pytest.mark.slow
+def test_crossings_crowded_at_one_end_are_bracketed_by_time_levels(tmp_path):
+    """open-free seed 7 (a time-out of the campaign).  The best path's own chord deficit on
+    32 uniform steps is small (0.07 of a 1.5 gap), so the deficit rule only split cells,
+    and the bound stalled at 8.74 of the best 10.25 (14.7 %): the cheapest cell path cut
+    across between two grid times near t = 0.38.  A stalled space level now bisects where
+    that path's projected midpoints add most to its chord cost, and repeats while that
+    pays: measured, the gap closes to 0.24 % in 11 levels (it never closed before)."""
+    from dataclasses import replace
+
+    from pipeline.certify.bound import certify
+    from pipeline.store import analysis, runner, stages
+
+    raw = generate("open-free", 7)
+    (tmp_path / "t.yaml").write_text(__import__("yaml").safe_dump(
+        {k: v for k, v in raw.items() if k != "description"}))
+    task, rd = stages.resolve_target(tmp_path / "t.yaml", tmp_path / "run")
+    for stage in runner.STAGES:
+        runner.run_stage(stage, task, rd, jobs=1, executor="serial")
+    upper, best_q = analysis.best_path_function(rd)
+    params = replace(task.params.certify, max_levels=14, time_budget_s=1e9)
+    cert = certify(task.robot, task.path, upper, params, best_q=best_q)
+    assert sum(r.kind == "time" for r in cert.levels) >= 3
+    assert cert.stop_reason == "gap" and 0 < cert.gap <= params.gap

@@ -661,6 +661,40 @@ def target_grid(deficit: ChordDeficit | None, upper: float, params: CertifyParam
     return t
 
 
+def _bisection_gain(layers: list[Layer], metric: Metric, robot: Manipulator, path
+                    ) -> np.ndarray:
+    """Per interval: what bisecting it adds to the chord cost of the level's cheapest cell
+    path (:func:`_cell_points`), its midpoint the chord's middle pulled onto the task.
+
+    A stalled bound with a small chord deficit of the best path is held down by paths
+    that are cheap on the grid only (they cut across between its times, e.g. from one
+    branch to another round a cluster of crossings); the cheapest cell path is one, and
+    where it cuts across, its projected midpoint lies far off its chord."""
+    t = np.array([L.t for L in layers])
+    q = absolute_to_joint(_cell_points(layers, metric))
+    tm = 0.5 * (t[:-1] + t[1:])
+    qm, _ = newton_project(robot, path.x(tm), 0.5 * (q[:-1] + q[1:]))
+    W = np.asarray(robot.W, float)
+
+    def chord(a: np.ndarray, b: np.ndarray, dt: np.ndarray) -> np.ndarray:
+        d = b - a
+        return 0.5 * np.einsum("ni,ij,nj->n", d, W, d) / dt
+
+    dt = np.diff(t)
+    gain = chord(q[:-1], qm, dt / 2) + chord(qm, q[1:], dt / 2) - chord(q[:-1], q[1:], dt)
+    return np.where(np.isfinite(gain), np.maximum(gain, 0.0), 0.0)
+
+
+def _worst_midpoints(t: np.ndarray, weight: np.ndarray) -> list[np.ndarray]:
+    """The midpoints of the intervals of largest ``weight`` that make up half its total
+    (as :func:`target_grid` picks them), one list per interval of ``t``."""
+    order = np.argsort(-weight, kind="stable")
+    share = np.cumsum(weight[order])
+    worst = set(order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1].tolist())
+    return [np.array([0.5 * (a + b)]) if k in worst else np.zeros(0)
+            for k, (a, b) in enumerate(zip(t[:-1], t[1:], strict=True))]
+
+
 def _new_times(t: np.ndarray, target: np.ndarray | None) -> list[np.ndarray]:
     """Times to add inside each interval of ``t``: its midpoint where the target grid is
     finer there (every interval, once the grid is as fine as the target everywhere) — at
@@ -752,9 +786,10 @@ def _program(layers: list[Layer], metric: Metric, upper: float, kind: str,
 
 
 def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: str,
-                eps_target: float) -> list[Cells]:
-    """Every layer's survivors, split and refined to ``eps_target``; point cells stay as
-    they are, and a periodic task's last layer stays the copy of its first."""
+                eps_target: float, divide: bool = True) -> list[Cells]:
+    """Every layer's survivors, split (unless not ``divide``) and refined to ``eps_target``;
+    point cells stay as they are, and a periodic task's last layer stays the copy of its
+    first."""
     out = []
     for k, L in enumerate(layers):
         if kind == "periodic" and k == len(layers) - 1:
@@ -762,8 +797,8 @@ def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: 
             continue
         s = _closed_survivors(L, upper) if kind == "periodic" and k == 0 else \
             _survivors(L, upper)
-        out.append(s if L.pinned else refine_to(links, metric.W_phi, L.x, split(s),
-                                                eps_target=eps_target))
+        out.append(s if L.pinned or not divide else refine_to(
+            links, metric.W_phi, L.x, split(s), eps_target=eps_target))
     return out
 
 
@@ -816,6 +851,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
                              params, bc, ends)
     reports: list[LevelReport] = []
     certified = -np.inf
+    undercut = None  # the last level's bisection gains, when a stall chose its times
     kind = "initial"
     stop = "max_levels"
     for level in range(params.max_levels):
@@ -847,18 +883,31 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         # refine the time grid once the gap is down to what the grid itself gives away
         # (the best path's chord deficit); without a best path, once splitting cells stalls
         t = np.array([L.t for L in layers])
+        cut_before, undercut = undercut is not None, None
         if deficit is not None:
             spatial = upper - certified > params.time_factor * deficit(t).sum()
+            gained = improvement >= params.space_gain * (upper - certified + improvement)
+            # after a stalled space level, and again after such a time level that paid
+            if spatial and certified > 0 and (kind == "space" and not gained
+                                              or cut_before and gained):
+                # splitting cells has stalled, yet the best path's own chord deficit is
+                # small: the grid is too coarse for the paths the bound still allows
+                # (cheap on the grid, dear between its times): bisect where they cut across
+                undercut = _bisection_gain(layers, metric, robot, path)
+                spatial = not np.any(undercut > 0)
         else:
             spatial = (kind != "space" or certified <= 0 or improvement
                        >= params.space_gain * (upper - certified + improvement))
         spatial = spatial or len(layers) - 1 >= params.max_steps
         kind = "space" if spatial else "time"
-        eps_target /= 4
-        add = [np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
+        divide = spatial or undercut is None  # a time level of a stall keeps the cells
+        if divide:
+            eps_target /= 4
+        add = ([np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
+               if undercut is None else _worst_midpoints(t, undercut))
         new = []
         try:
-            cells_of = _next_cells(links, metric, layers, upper, bc, eps_target)
+            cells_of = _next_cells(links, metric, layers, upper, bc, eps_target, divide)
             for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
                 new.append(Layer(L.t, L.x, Prepared.of(cells, metric), pinned=L.pinned))
                 for tm in add[k] if k < len(add) else ():
@@ -966,10 +1015,7 @@ def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarra
     metric = Metric.of(robot.W)
     layers = cert.layers
     t = np.array([L.t for L in layers])
-    phi = np.empty((len(layers), 3))
-    phi[0] = _first_point(layers[0])
-    for k in range(len(layers) - 1):
-        phi[k + 1] = _next_point(phi[k], layers[k + 1], t[k + 1] - t[k], metric)
+    phi = _cell_points(layers, metric)
     q, _ = newton_project(robot, path.x(t), absolute_to_joint(phi))
     shift = np.concatenate([[np.zeros(3)], np.round((q[:-1] - q[1:]) / TWO_PI)])
     q = q + TWO_PI * np.cumsum(shift, axis=0)
@@ -981,6 +1027,15 @@ def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarra
     elif cert.boundary == "periodic":
         q[-1] = q[0] + TWO_PI * np.round((q[-1] - q[0]) / TWO_PI)
     return t, q
+
+
+def _cell_points(layers: list[Layer], metric: Metric) -> np.ndarray:
+    """The chord points (absolute angles, unwrapped) :func:`cheapest_path` follows."""
+    phi = np.empty((len(layers), 3))
+    phi[0] = _first_point(layers[0])
+    for k in range(len(layers) - 1):
+        phi[k + 1] = _next_point(phi[k], layers[k + 1], layers[k + 1].t - layers[k].t, metric)
+    return phi
 
 
 def _seed_go(layer: Layer) -> Bound:

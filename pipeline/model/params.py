@@ -355,9 +355,12 @@ class CertifyParams(StageParams):
     Instead of parametrising ever closer to the folds."""
     time_factor: float = param(2.0, positive, at_most=1000.0)
     """Refine the time grid once the gap is below this many times the best path's chord
-    deficit on it; split cells otherwise."""
+    deficit on it; split cells otherwise (but see `space_gain`)."""
     space_gain: float = param(0.25, positive, at_most=1.0)
-    """Without a best path: keep splitting while a level closes this much of the gap."""
+    """A space level that closes less than this share of the gap has stalled: the next
+    level bisects the intervals where the cheapest cell path cuts across between grid
+    times, and repeats while that closes this share.  Without a best path: keep splitting
+    while a level closes this much of the gap."""
     growth: float = param(2.5, positive, at_most=1000.0)
     """Predicted cost of the next level relative to the last, for the budget."""
     groups: int = param(16, positive, at_most=10_000)

@@ -220,3 +220,15 @@ def test_a_level_too_big_for_memory_ends_the_certificate_with_the_last_bound(mon
                    best_q=best.spline())
     assert cert.stop_reason == "cell_limit" and len(cert.levels) == 3
     assert cert.lower_bound == cert.levels[-1].certified <= best.cost
+
+
+def test_a_stalled_bound_bisects_where_the_cheapest_cell_path_undercuts_the_best_path():
+    """The intervals chosen make up half the undercut, largest first; no others."""
+    from pipeline.certify.bound import _worst_midpoints
+
+    t = np.linspace(0.0, 1.0, 5)
+    add = _worst_midpoints(t, np.array([0.0, 3.0, 0.5, 1.0]))
+    assert [len(a) for a in add] == [0, 1, 0, 0] and add[1][0] == pytest.approx(0.375)
+    add = _worst_midpoints(t, np.array([1.0, 1.0, 1.0, 1.0]))
+    assert sum(len(a) for a in add) == 2
+
