@@ -469,3 +469,36 @@ def test_a_run_without_a_complete_path_says_so_on_export(tmp_path, monkeypatch):
     with pytest.raises(Exception, match="optimal.h5: holds no complete path") as info:
         analysis.ranked_path(None, tmp_path, 1)
     assert info.value.exit_code == 2
+
+
+@pytest.mark.parametrize("reply, words", [(None, "sent no Dask handshake"),
+                                          (b"HTTP/1.1 400 Bad Request\r\n\r\n",
+                                           "not a Dask handshake")])
+def test_a_listener_that_is_not_a_dask_scheduler_is_refused(reply, words):
+    """A dashboard port, a web server or a silent listener: Dask's client waited forever
+    (or read 'HTTP/1.1' as a frame length and died of a 3 EiB allocation)."""
+    import socket
+    import threading
+
+    from pipeline.store.executors import probe_scheduler
+
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+    held = []
+
+    def serve():
+        conn, _ = server.accept()
+        held.append(conn)
+        if reply:
+            conn.sendall(reply)
+
+    threading.Thread(target=serve, daemon=True).start()
+    try:
+        with pytest.raises(EnvironmentFault, match=words) as info:
+            probe_scheduler(f"tcp://127.0.0.1:{port}", timeout=0.5)
+        assert "8786" in str(info.value) and info.value.exit_code == 3
+    finally:
+        for c in held:
+            c.close()
+        server.close()
+    probe_scheduler(f"tcp://127.0.0.1:{port}", timeout=0.5)  # nothing there: the client's

@@ -25,6 +25,7 @@ import signal
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, Protocol
@@ -190,6 +191,51 @@ def check_scheduler_address(address: str) -> str:
     return f"{scheme}://{rest}"
 
 
+DASK_FIRST_WORD_MAX = 1 << 24  # a Dask handshake starts with a small frame-header size
+
+
+def probe_scheduler(address: str, timeout: float | None = None) -> None:
+    """Refuse a ``tcp://`` address where something listens that is not a Dask scheduler.
+
+    A scheduler speaks first: on accepting a connection it sends its handshake, whose
+    first 8 bytes are a small little-endian size.  Dask's own client waits for it without
+    a limit, so a dashboard port, a web server or a silent listener hung ``bb`` (and an
+    HTTP reply read as a frame length ended in a MemoryError).  Other transports, and
+    addresses where nothing listens, are left to the client (its connect timeout)."""
+    import socket
+    import struct
+
+    timeout = CONNECT_TIMEOUT_S if timeout is None else timeout
+    scheme, _, rest = check_scheduler_address(address).partition("://")
+    if scheme != "tcp":
+        return
+    host, _, port = rest.rpartition(":")
+    try:
+        conn = socket.create_connection((host.strip("[]"), int(port)), timeout=timeout)
+    except OSError:
+        return  # nothing there: the client's connect timeout says so
+    fix = ("check the address (a scheduler listens on 8786 by default; 8787 is its "
+           "dashboard), or leave --scheduler out for a local cluster")
+    with conn:
+        conn.settimeout(timeout)
+        head = b""
+        try:
+            while len(head) < 8:
+                chunk = conn.recv(8 - len(head))
+                if not chunk:
+                    break
+                head += chunk
+        except OSError:
+            pass
+    if len(head) < 8:
+        raise EnvironmentFault(f"--scheduler {address}", "something listens there but sent "
+                               f"no Dask handshake within {timeout:g} s: it is not a Dask "
+                               f"scheduler; {fix}")
+    if not 0 < struct.unpack("<Q", head)[0] < DASK_FIRST_WORD_MAX:
+        raise EnvironmentFault(f"--scheduler {address}", f"it answered {head!r}, not a Dask "
+                               f"handshake: it is not a Dask scheduler; {fix}")
+
+
 _DASK_MISSING = "the dask executor needs dask[distributed]: pip install 'bb[dask]'"
 
 
@@ -225,6 +271,7 @@ class DaskExecutor:
         except ImportError as e:
             raise RuntimeError(_DASK_MISSING) from e
         if self.scheduler is not None:
+            probe_scheduler(self.scheduler)
             try:
                 client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
             except ValueError as exc:
@@ -246,6 +293,16 @@ class DaskExecutor:
                 cluster.close()
                 raise
             self._cluster = cluster
+        if self._cluster is None and not client.nthreads():
+            try:
+                client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+            except TimeoutError:
+                client.close()
+                raise EnvironmentFault(
+                    f"--scheduler {self.scheduler}", f"the scheduler has no workers (none "
+                    f"joined within {CONNECT_TIMEOUT_S:g} s): start some there (`dask worker "
+                    f"{self.scheduler}`), or leave --scheduler out for a local cluster"
+                ) from None
         self._client = client
         if self._cluster is not None:  # our own workers: children of this process
             client.run(_dask_worker_init)
@@ -262,7 +319,9 @@ class DaskExecutor:
         from distributed import as_completed as dask_as_completed
 
         client = self._connect()
-        futures = client.map(fn, items, pure=False)
+        with warnings.catch_warnings():  # the work items are the graph; said once, not 6×
+            warnings.filterwarnings("ignore", message="Sending large graph")
+            futures = client.map(fn, items, pure=False)
         index = {fut.key: i for i, fut in enumerate(futures)}
         out: list[Any] = [None] * len(items)
         try:
