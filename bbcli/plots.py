@@ -314,4 +314,6 @@ def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list
                          "missing: the solution-space figure draws the best path; run `bb run`")
     # every figure but the roadmap draws Step 5's results: they must be this task's
     runner.require_fresh("deform" if figure == "roadmap" else "optimize", task, rd)
+    if figure == "certificate":
+        analysis.require_current_certificate(rd)
     return fns[figure](task, rd, (out_dir or rd / "figures") / figure)

@@ -141,6 +141,23 @@ def test_readers_refuse_results_of_another_task(tmp_path, finished_run):
         assert "stale" in err and "task" in err, err
 
 
+def test_plot_refuses_a_figure_drawn_from_another_tasks_upstream_file(tmp_path, finished_run):
+    """Another task's roadmap.h5 copied into a run: bb status calls it stale, and the
+    roadmap and solution-space figures drew it with exit 0 (only the stage a figure is
+    named after was checked, not the ones it was made from)."""
+    rd = _copy(finished_run, tmp_path)
+    other = tmp_path / "other.yaml"
+    other.write_text(HEAD.replace("door", "other").replace("0.55", "0.56", 1))
+    assert _runner().invoke(app, ["roadmap", str(other), "--run-dir",
+                                  str(tmp_path / "o")]).exit_code == 0
+    shutil.copy(tmp_path / "o" / "roadmap.h5", rd / "roadmap.h5")
+    for figure in ("roadmap", "solution-space", "cost-rate"):
+        err = _one_line_error(_runner().invoke(app, ["plot", str(rd), "--figure", figure,
+                                                     "--out", str(tmp_path / "f")]))
+        assert "roadmap.h5" in err and "another task, 'other'" in err, err
+    assert not (tmp_path / "f").exists()
+
+
 def test_grid_dp_work_is_capped(tmp_path):
     f = tmp_path / "task.yaml"
     f.write_text(HEAD)

@@ -502,3 +502,17 @@ def test_a_listener_that_is_not_a_dask_scheduler_is_refused(reply, words):
             c.close()
         server.close()
     probe_scheduler(f"tcp://127.0.0.1:{port}", timeout=0.5)  # nothing there: the client's
+
+
+def test_a_certificate_made_under_another_time_budget_stays_fresh(fresh_run):
+    """`bb certify --time-budget 30` was stale for `bb status` at once ("params.certify
+    changed") and recomputed by the next `bb run`; --gap still makes another certificate."""
+    task = stages.load_task(fresh_run / "task.yaml")
+    stage = runner.REGISTRY["certify"]
+
+    def key(**options):
+        ctx = runner.Context(task, fresh_run, False, None, None, "processes", None, options)
+        return runner.provenance(stage, ctx).params_hash
+
+    assert key(time_budget=30.0) == key()
+    assert key(gap=0.01) != key()

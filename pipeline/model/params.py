@@ -324,7 +324,8 @@ class CertifyParams(StageParams):
     """Stop once (best − bound)/best is at most this (`--gap`)."""
     time_budget_s: float = param(60.0, positive, at_most=1e9)
     """No level starts that is predicted to end later (`--time-budget`); one budget for the
-    whole of `bb certify`, repair rounds included."""
+    whole of `bb certify`, repair rounds included.  Not part of the certificate's cache key:
+    a certificate made under another budget is reused (`--force` makes a new one)."""
     max_levels: int = param(14, positive, at_most=40)
     """Refinement levels at most (`--max-levels`; a given number of levels gives the same
     result on any machine, a time budget may not)."""

@@ -45,6 +45,17 @@ def repaired_best(run_dir: Path) -> R.BestPath | None:
     return rec.best
 
 
+def require_current_certificate(run_dir: Path) -> None:
+    """Refuse a ``certificate.h5`` that was not made from the current ``optimal.h5`` (its
+    own parameters may differ: a certificate under ``--gap`` is still this run's)."""
+    path = artifacts.stage_path(run_dir, "certify")
+    info = artifacts.open_info(path, "certify")
+    if info.upstream_hash != artifacts.open_info(artifacts.stage_path(run_dir, "optimize"),
+                                                 "optimize").input_hash:
+        raise InputError(str(path), "was made from other Step 5 results than optimal.h5 "
+                         "holds now: run `bb certify` again (or `bb run`)")
+
+
 def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
                 ) -> dict[str, Any]:
     """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
@@ -253,6 +264,11 @@ def compute_dp(ctx: Context) -> Computed:
 # -- the certificate ---------------------------------------------------------------------------
 
 
+def dp_params(ctx: Context) -> dict[str, Any]:
+    """The grid DP's parameters, its cache key and its file name's (dp-STEPSxPHI.h5)."""
+    return {k: ctx.options[k] for k in ("steps", "phi")}
+
+
 def check_certify(ctx: Context) -> None:
     require_planar_3r(ctx.task.robot, CERTIFY)
     o = ctx.options
@@ -275,8 +291,14 @@ def _certify_params(ctx: Context) -> CertifyParams:
 
 
 def certify_params(ctx: Context) -> dict[str, Any]:
-    """The certificate's parameters: the task's, with the command line's overrides."""
-    return params_dict(_certify_params(ctx))
+    """The certificate's parameters (its cache key): the task's, with the command line's
+    overrides — but not the wall-clock budget.  A certificate made under another budget
+    proves the same kind of bound (its summary says where it stopped and why); keying on
+    the budget made `bb certify --time-budget 30` stale at once for `bb status` and threw
+    it away in the next `bb run`."""
+    params = params_dict(_certify_params(ctx))
+    params.pop("time_budget_s", None)
+    return params
 
 
 def best_path_function(run_dir: Path) -> tuple[float, PPoly | None]:

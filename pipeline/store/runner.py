@@ -49,8 +49,7 @@ class Context:
 
     @contextmanager
     def executor(self) -> Iterator[Executor]:
-        """The executor for ``--executor``/``--jobs`` (this process single-threaded in BLAS,
-        like the workers)."""
+        """The executor for ``--executor``/``--jobs`` (this process 1-thread BLAS, too)."""
         ex = make_executor(self.executor_kind, self.jobs, scheduler=self.scheduler)
         try:
             with threadpool_limits(1):
@@ -96,13 +95,10 @@ STAGES = tuple(s.name for s in STEPS)  # the five steps, in order
 EXTRAS = (
     Stage("certify", analysis.compute_certify, "optimize", params=analysis.certify_params,
           check=analysis.check_certify),
-    Stage("multistart", analysis.compute_multistart, "roadmap",
-          params=analysis.multistart_params,
+    Stage("multistart", analysis.compute_multistart, "roadmap", params=analysis.multistart_params,
           file_name=lambda ctx: {"starts": ctx.options["starts"]},
           check=analysis.check_multistart),
-    Stage("dp", analysis.compute_dp, params=lambda ctx: {k: ctx.options[k]
-                                                          for k in ("steps", "phi")},
-          file_name=lambda ctx: {k: ctx.options[k] for k in ("steps", "phi")},
+    Stage("dp", analysis.compute_dp, params=analysis.dp_params, file_name=analysis.dp_params,
           check=analysis.check_dp),
 )
 REGISTRY = {s.name: s for s in (*STEPS, *EXTRAS)}
@@ -151,10 +147,14 @@ def _require(ctx: Context, name: str) -> None:
 
 
 def require_fresh(name: str, task: Task, run_dir: Path) -> None:
-    """For commands that only read a stage's artifact (export, compare, plot): refuse one
-    that is missing or stale for ``task`` (a hand-edited task.yaml, another task's files),
-    instead of printing results of another task."""
-    _require(Context(task, Path(run_dir)), name)
+    """For commands that only read artifacts (export, compare, plot): refuse the stage, or
+    one it was made from, when missing or stale for ``task`` (upstream first), instead of
+    showing another task's results (a hand-edited task.yaml, another task's files)."""
+    chain = [name]
+    while REGISTRY[chain[-1]].upstream:
+        chain.append(REGISTRY[chain[-1]].upstream)
+    for stage in reversed(chain):
+        _require(Context(task, Path(run_dir)), stage)
 
 
 def check_stage(name: str, task: Task, run_dir: Path, force: bool = False,
