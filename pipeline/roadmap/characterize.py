@@ -20,6 +20,7 @@ No I/O: the result is a :class:`SolutionSpace`; :mod:`pipeline.store.stages` sto
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -36,6 +37,7 @@ from pipeline.kinematics.selfmotion import (
     trace_branches,
     trace_manifolds,
 )
+from pipeline.model.errors import InputError
 from pipeline.model.params import RoadmapParams
 from pipeline.model.robots import PlanarThreeR, require_planar_3r
 from pipeline.model.task import Task
@@ -127,8 +129,27 @@ def task_structure(task: Task, params: RoadmapParams) -> TaskStructure:
     names = {} if task.pose is None else {
         "subject": f"the wrist path (the tool path moved {task.pose.tool:g} back along "
                    "path.orientation)", "arm": "the first three links'"}
-    return analyse(task.path, np.asarray(task.robot.links, float),
-                   endpoint_tol=params.endpoint_tol, tangency_tol=params.tangency_tol, **names)
+    try:
+        return analyse(task.path, np.asarray(task.robot.links, float),
+                       endpoint_tol=params.endpoint_tol, tangency_tol=params.tangency_tol,
+                       **names)
+    except InputError as exc:
+        if task.pose is None or exc.field != "robot.links":
+            raise
+        raise InputError("robot.links", _pose_links_advice(exc.message, task)) from None
+
+
+def _pose_links_advice(message: str, task: Task) -> str:
+    """A 3R message about the wrist's links, for the 4R arm the user wrote: a suggested
+    link list gains the tool link, and a URDF arm is told where its links come from."""
+    tool = f"{task.pose.tool:g}"
+    text = re.sub(r"links \[([^\]]*)\]", lambda m: f"links [{m.group(1)}, {tool}]", message)
+    text = "the first three links: " + text
+    robot = task.source.get("robot")
+    if isinstance(robot, dict) and "urdf" in robot:
+        text += (" (the lengths come from the URDF's joint origins: change them there, or "
+                 "replace robot.urdf by robot.links with those 4 lengths)")
+    return text
 
 
 def characterize(task: Task, params: RoadmapParams, progress: Progress | None = None

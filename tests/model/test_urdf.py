@@ -149,3 +149,28 @@ def test_a_urdf_task_and_its_run_directory_copy(tmp_path):
     copy = load_task(rd / "task.yaml")
     assert copy.hash() == task.hash() and copy.joints == task.joints
     assert "urdf" not in yaml.safe_load((rd / "task.yaml").read_text())["robot"]
+
+
+def test_the_kazerounian_urdf_arm_is_refused_with_a_suggestion_that_works(tmp_path):
+    """Its wrist links [7, 7, 4] have coincident coregular radii.  The suggestion named the
+    three wrist links only ("links [7.035, 7, 4]"), which fails as the robot's links (4
+    weights, 3 links) and which a URDF user never wrote; it must name four, and work."""
+    from pipeline.roadmap.characterize import task_structure
+
+    raw = {"name": "kaz", "robot": {"urdf": str(KAZ), "tool": "tool", "weights": [1, 1, 1, 1]},
+           "path": {"waypoints": [[10, 4], [8, 7], [5, 8]], "orientation": -1.0472}}
+    task = load_task(_write(tmp_path / "k.yaml", raw))
+    with pytest.raises(InputError) as info:
+        task_structure(task, task.params.roadmap)
+    msg = info.value.message
+    assert info.value.field == "robot.links" and "URDF's joint origins" in msg, msg
+    links = yaml.safe_load(msg.split("e.g. links ")[1].split(" (")[0])
+    assert len(links) == 4 and links[3] == 1.5
+    raw["robot"] = {"links": links, "weights": [1, 1, 1, 1]}
+    again = load_task(_write(tmp_path / "k2.yaml", raw))
+    task_structure(again, again.params.roadmap)  # the suggested arm runs
+
+
+def _write(path: Path, raw: dict) -> Path:
+    path.write_text(yaml.safe_dump(raw))
+    return path
