@@ -158,6 +158,29 @@ def test_plot_refuses_a_figure_drawn_from_another_tasks_upstream_file(tmp_path, 
     assert not (tmp_path / "f").exists()
 
 
+def test_a_directory_where_a_file_belongs_says_to_remove_it(tmp_path, finished_run):
+    """optimal.h5 or task.yaml replaced by a directory: the advice was 'run bb optimize' /
+    'give the task file', and following it failed (no stage can write over a directory)."""
+    rd = _copy(finished_run, tmp_path)
+    shutil.rmtree(rd / "certificate.h5", ignore_errors=True)
+    (rd / "optimal.h5").unlink()
+    (rd / "optimal.h5").mkdir()
+    err = _one_line_error(_runner().invoke(app, ["export", str(rd)]))
+    assert f"rm -r {rd / 'optimal.h5'}" in err and "bb optimize" in err, err
+    (rd / "optimal.h5").rmdir()  # following the advice works
+    assert _runner().invoke(app, ["optimize", str(rd)]).exit_code == 0
+    (rd / "task.yaml").unlink()
+    (rd / "task.yaml").mkdir()
+    f = tmp_path / "again.yaml"
+    f.write_text(HEAD)
+    for cmd in (["status", str(rd)], ["run", str(f), "--run-dir", str(rd), "--no-certify"]):
+        err = _one_line_error(_runner().invoke(app, cmd))
+        assert f"rm -r {rd / 'task.yaml'}" in err, err
+    (rd / "task.yaml").rmdir()
+    assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
+                            ).exit_code == 0
+
+
 def test_grid_dp_work_is_capped(tmp_path):
     f = tmp_path / "task.yaml"
     f.write_text(HEAD)

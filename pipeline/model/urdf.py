@@ -106,7 +106,8 @@ def _load(path: Path):
         raise InputError(FIELD, "reading URDF needs yourdfpy: pip install -e '.[urdf]'") \
             from None
     if not path.is_file():
-        raise InputError(FIELD, f"no such file {path}")
+        raise InputError(FIELD, f"{path} is not a file (a directory, device or pipe): give "
+                         "the .urdf file" if path.exists() else f"no such file {path}")
     try:  # strictly well-formed first: yourdfpy would recover from broken XML and log it
         ElementTree.parse(path)
     except (ElementTree.ParseError, UnicodeDecodeError, ValueError) as exc:

@@ -347,7 +347,11 @@ def _read(path: Path, cls: type | None, stage: str | None) -> tuple[ArtifactInfo
     checksum or filter, KeyError, ValueError, MemoryError, …) is corruption, reported as an
     ArtifactError: no reader ever sees a traceback from a bad file."""
     if not path.is_file():
-        raise ArtifactError(f"{path}: " + ("not a regular file (a directory, device or pipe)"
+        if path.is_dir():  # no stage can write over it: the fix is to remove it
+            cmd = recompute_command(path, stage) or "bb run"
+            raise ArtifactError(f"{path}: is a directory, not an artifact: remove it "
+                                f"(rm -r {path}), then `{cmd}`")
+        raise ArtifactError(f"{path}: " + ("not a regular file (a device or pipe)"
                                            if path.exists() else "no such file"))
     try:
         f = h5py.File(path, "r")

@@ -22,10 +22,10 @@ ADVICE = {
     errno.EACCES: f"permission denied: {_WRITE_ELSEWHERE}",
     errno.EPERM: f"operation not permitted: {_WRITE_ELSEWHERE}",
     errno.EROFS: "read-only file system: choose a directory on a writable one (--run-dir, --out)",
-    errno.ENOSPC: "no space left on the device: free some space or choose another --run-dir, "
-                  "then rerun (finished stages are kept)",
-    errno.EDQUOT: "disk quota exceeded: free some space or choose another --run-dir, then rerun "
-                  "(finished stages are kept)",
+    errno.ENOSPC: "no space left on the device: free some space or choose another directory "
+                  "(--run-dir, --out), then rerun (finished stages are kept)",
+    errno.EDQUOT: "disk quota exceeded: free some space or choose another directory "
+                  "(--run-dir, --out), then rerun (finished stages are kept)",
     errno.EFBIG: "file too large for this system's file size limit (ulimit -f): raise the "
                  "limit, then rerun (finished stages are kept)",
     errno.ENOENT: "no such file or directory: check the path, or create the directory first",

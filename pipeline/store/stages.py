@@ -80,6 +80,10 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
                          "directory (it is made if missing)")
     if target.is_dir():
         task_file = target / "task.yaml"
+        if task_file.exists() and not task_file.is_file():
+            raise InputError(str(task_file), f"is not a file (a directory, device or pipe): "
+                             f"remove it (rm -r {task_file}), then give the task file again "
+                             f"(bb run TASK.yaml --run-dir {target})")
         if not task_file.is_file():
             raise InputError(str(target), "is a directory without task.yaml: give a task file "
                              "or a run directory made by a bb stage")
@@ -107,10 +111,13 @@ def _copy_task(task: Task, task_file: Path, out: Path) -> None:
     nothing behind, not even the directories it made."""
     if out.exists() and not out.is_dir():
         raise InputError(str(out), "is a file, not a directory: give --run-dir a directory")
+    dest = out / "task.yaml"
+    if dest.exists() and not dest.is_file():
+        raise InputError(str(dest), f"is not a file (a directory, device or pipe) where the "
+                         f"run's task file belongs: remove it (rm -r {dest}) and rerun")
     require_creatable(out)  # a full disk or read-only place: refused before anything is made
     made = _missing_dirs(out)
     out.mkdir(parents=True, exist_ok=True)
-    dest = out / "task.yaml"
     inline = task.self_contained()  # a URDF robot written out: the copy needs no other file
     text = (task_file.read_bytes() if inline is None  # the bytes load_task checked
             else yaml.safe_dump(inline, sort_keys=False, allow_unicode=True).encode())
