@@ -293,7 +293,8 @@ def _parse_robot(raw: Any, base_dir: Path) -> tuple[PlanarArm, JointMap | None]:
     links = _vector("robot.links", links_raw)
     n = len(links)
     if np.any(links <= 0):
-        raise InputError("robot.links", "link lengths must be positive")
+        raise InputError("robot.links", "link lengths must be positive (lengths in any "
+                         "one unit, e.g. [0.4, 0.3333, 0.2667])")
     links = _vector("robot.links", links_raw, n, *LINK_RANGE)
     if "joints" in raw:
         joints = _parse_joints(raw["joints"], n)

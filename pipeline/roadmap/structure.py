@@ -307,11 +307,14 @@ def check_reachable(path: TaskPath, inner: float, outer: float, *, margin: float
     i = int(np.argmax(r))
     if r[i] >= outer - margin:
         raise InputError("path.waypoints", f"{subject} leaves the reachable workspace at "
-                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≥ {arm} full reach {outer:.6g}")
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≥ {arm} full reach {outer:.6g}; "
+                         "move the waypoints closer to the base (a spline overshoots between "
+                         "them) or use longer links")
     i = int(np.argmin(r))
     if inner > 0 and r[i] <= inner + margin:
         raise InputError("path.waypoints", f"{subject} leaves the reachable workspace at "
-                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≤ {arm} inner reach {inner:.6g}")
+                         f"t={t[i]:.4f}: radius {r[i]:.6g} ≤ {arm} inner reach {inner:.6g}; "
+                         "move the waypoints away from the base")
     if r[i] < 1e-6:
         raise InputError("path.waypoints", f"{subject} passes through the base at t={t[i]:.4f};"
                          " move it away from the origin")

@@ -275,7 +275,8 @@ def check_certify(ctx: Context) -> None:
     gap, time_budget, max_levels = (o.get(k) for k in ("gap", "time_budget", "max_levels"))
     for name, v in (("--gap", gap), ("--time-budget", time_budget)):
         if v is not None and not v > 0:
-            raise InputError(name, f"must be positive, got {v}")
+            raise InputError(name, f"must be positive, got {v} (e.g. "
+                             f"{'--gap 0.005' if name == '--gap' else '--time-budget 60'})")
     if gap is not None and gap >= 1:
         raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
     if max_levels is not None and max_levels < 1:

@@ -219,7 +219,8 @@ def test_wrong_types():
     fails(path_with(waypoints=[[0.55, float("nan")], [0.3, 0.35]]), "path.waypoints[0][1]",
           "finite")
     fails(task_with(robot={"links": [0.4, "long", 0.2]}), "robot.links[1]", "expected a number")
-    fails(task_with(name=3), "name", "must be a word")
+    fails(task_with(name=3), "name", "as a number", "quote it")
+    fails(task_with(name=[3]), "name", "must be a word")
     fails(task_with(name="two words"), "name", "must be a word")
     fails(task_with(seed=0), "seed", "no random choice", "delete")  # bb is deterministic
     fails(task_with(description=3), "description", "text")
