@@ -93,9 +93,9 @@ RunDirOpt = Annotated[str | None, typer.Option("--run-dir", metavar="DIR",
 ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
                                         "fresh.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
-JobsOpt = Annotated[int | None, typer.Option("--jobs", "-j", min=1, help="Worker processes "
-                                             "(default: all cores; 1 runs serially). Results "
-                                             "are identical for any value.")]
+JobsOpt = Annotated[int | None, typer.Option(
+    "--jobs", "-j", min=1, max=1024, help="Worker processes (default: all cores; 1 runs "
+    "serially; at most 1024). Results are identical for any value.")]
 
 
 ExecutorOpt = Annotated[str, typer.Option(

@@ -95,6 +95,7 @@ BAD_OPTIONS = {  # refused by click (range) or by the stage's own check (after t
     "dp --steps 1": ["dp", "--steps", "1"],
     "dp --phi -1": ["dp", "--phi", "-1"],
     "plan --jobs -1": ["plan", "--jobs", "-1"],
+    "plan --jobs 100000": ["plan", "--jobs", "100000"],  # was accepted: 100000 processes
     "multistart --starts 0": ["multistart", "--starts", "0"],
     "certify --gap 5": ["certify", "--gap", "5"],
     "certify --time-budget -1": ["certify", "--time-budget", "-1"],
