@@ -719,6 +719,10 @@ def export_cmd(target: TargetArg,
 
     if fmt not in ("csv", "json", "npz"):
         fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
+    other = out.suffix.lower().lstrip(".") if out else fmt
+    if other in ("csv", "json", "npz") and other != fmt:  # npz bytes in a .csv file
+        fail(InputError("--out", f"{out.name} names a .{other} file but --format is {fmt}: "
+                        f"give --format {other}, or --out {out.stem}.{fmt}"))
     with handled():
         task, rd = resolve(target, run_dir, create=False)
         if not artifacts.stage_path(rd, "optimize").exists():

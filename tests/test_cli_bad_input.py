@@ -100,6 +100,7 @@ BAD_OPTIONS = {  # refused by click (range) or by the stage's own check (after t
     "certify --gap 5": ["certify", "--gap", "5"],
     "certify --time-budget -1": ["certify", "--time-budget", "-1"],
     "export --samples 0": ["export", "--samples", "0"],
+    "export --out x.csv --format npz": ["export", "--out", "x.csv", "--format", "npz"],
     "unknown option": ["run", "--bogus"],
 }
 
