@@ -217,7 +217,7 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
 
 def _check_executor(executor: str, scheduler: str | None) -> None:
     from pipeline.model.errors import InputError
-    from pipeline.store.executors import EXECUTORS, check_scheduler_address
+    from pipeline.store.executors import EXECUTORS, check_scheduler_address, probe_scheduler
 
     if executor not in EXECUTORS:
         fail(InputError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}"))
@@ -226,7 +226,8 @@ def _check_executor(executor: str, scheduler: str | None) -> None:
     if scheduler is not None:
         try:
             check_scheduler_address(scheduler)
-        except InputError as exc:
+            probe_scheduler(scheduler)  # a web server or dashboard port: before any work
+        except BBError as exc:
             fail(exc)
     if executor == "dask":
         import importlib.util
