@@ -175,7 +175,7 @@ def test_run_dir_naming_a_file_is_refused_and_the_file_untouched(tmp_path):
 def test_run_dir_below_a_file(tmp_path):
     f = tmp_path / "notes.txt"
     f.write_text("mine")
-    one_line(bb("roadmap", TASK, "--run-dir", f / "run"), 3, "not a directory")
+    one_line(bb("roadmap", TASK, "--run-dir", f / "run"), 3, "a file where a directory belongs")
     assert entries(tmp_path) == ["notes.txt"]
 
 
