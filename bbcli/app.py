@@ -573,8 +573,9 @@ def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
 
 @app.command("multistart")
 def multistart_cmd(target: TargetArg,
-                   starts: Annotated[int, typer.Option("--starts", "-n", min=1,
-                                                       help="Start configurations.")] = 100,
+                   starts: Annotated[int, typer.Option(
+                       "--starts", "-n", min=1, max=100_000,
+                       help="Start configurations (at most 100000).")] = 100,
                    run_dir: RunDirOpt = None, force: ForceOpt = False, jobs: JobsOpt = None,
                    executor: ExecutorOpt = "processes", scheduler: SchedulerOpt = None,
                    as_json: JsonOpt = False) -> None:
@@ -732,6 +733,9 @@ def export_cmd(target: TargetArg,
         dest = out or rd / f"path-rank{rank}.{fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")
+        if dest.exists() and not dest.is_file():  # renaming over /dev/null replaced it
+            raise InputError("--out", f"{dest} is a device or pipe, not a file: give a file "
+                             "name (the export is written to a new file, renamed into place)")
         if dest.resolve().parent == Path(rd).resolve() and (
                 dest.name == "task.yaml" or dest.suffix == ".h5"):
             raise InputError("--out", f"{dest} is the run's own {dest.name}: give another "

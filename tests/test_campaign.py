@@ -61,7 +61,7 @@ def test_crossings_crowded_at_one_end_are_bracketed_by_time_levels(tmp_path):
     and the bound stalled at 8.74 of the best 10.25 (14.7 %): the cheapest cell path cut
     across between two grid times near t = 0.38.  A stalled space level now bisects where
     that path's projected midpoints add most to its chord cost, and repeats while that
-    pays: measured, the gap closes to 0.24 % in 11 levels (it never closed before)."""
+    pays: measured, the gap closes to 0.2 % in 8 levels, 5.5 s (it never closed before)."""
     from dataclasses import replace
 
     from pipeline.certify.bound import certify

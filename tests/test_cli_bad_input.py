@@ -97,6 +97,7 @@ BAD_OPTIONS = {  # refused by click (range) or by the stage's own check (after t
     "plan --jobs -1": ["plan", "--jobs", "-1"],
     "plan --jobs 100000": ["plan", "--jobs", "100000"],  # was accepted: 100000 processes
     "multistart --starts 0": ["multistart", "--starts", "0"],
+    "multistart --starts 1e9": ["multistart", "--starts", "1000000000"],  # a 7 GiB array
     "certify --gap 5": ["certify", "--gap", "5"],
     "certify --time-budget -1": ["certify", "--time-budget", "-1"],
     "export --samples 0": ["export", "--samples", "0"],
@@ -181,6 +182,18 @@ def test_a_directory_where_a_file_belongs_says_to_remove_it(tmp_path, finished_r
     (rd / "task.yaml").rmdir()
     assert _runner().invoke(app, ["run", str(f), "--run-dir", str(rd), "--no-certify"]
                             ).exit_code == 0
+
+
+def test_export_does_not_replace_a_device_or_pipe(tmp_path, finished_run):
+    """`bb export --out /dev/null`, as root, renamed a regular file over the device."""
+    import os
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    err = _one_line_error(_runner().invoke(app, ["export", str(finished_run), "--out",
+                                                 str(fifo)]))
+    assert "device or pipe" in err
+    assert fifo.exists() and not fifo.is_file()
 
 
 def test_grid_dp_work_is_capped(tmp_path):

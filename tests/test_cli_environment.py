@@ -26,7 +26,7 @@ import pytest
 from typer.testing import CliRunner
 
 from bbcli import app as cli
-from pipeline.model.errors import ArtifactError, EnvironmentFault
+from pipeline.model.errors import ArtifactError, EnvironmentFault, InputError
 from pipeline.store import analysis, environment, h5image, runner, stages
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -429,11 +429,11 @@ def test_unreachable_dask_scheduler_is_one_line(tmp_path, fresh_run, monkeypatch
                 "tcp://127.0.0.1:9"), 3, "--scheduler tcp://127.0.0.1:9: no Dask scheduler "
              "answered within 1 s")
     one_line(bb("plan", rd, "--force", "--executor", "dask", "--scheduler", "nonsense://x"),
-             2, "--scheduler: 'nonsense://x': unknown transport 'nonsense'")
+             2, "--scheduler: 'nonsense://x': transport 'nonsense' is not one bb connects")
 
 
 @pytest.mark.parametrize("address", ["tcp://10.0.0.5", "10.0.0.5:port", "tcp://:8786",
-                                     "tcp://h:70000", "http://h:80"])
+                                     "tcp://h:70000", "http://h:80", "tls://h:8786"])
 def test_a_malformed_scheduler_address_is_refused_before_any_work(tmp_path, address):
     """Checked with the other options: a typo used to surface only when the first stage that
     needed the cluster ran, after `bb run` had recomputed the stages before it."""
@@ -448,7 +448,10 @@ def test_a_scheduler_address_without_scheme_is_tcp():
     from pipeline.store.executors import check_scheduler_address
 
     assert check_scheduler_address("10.0.0.5:8786") == "tcp://10.0.0.5:8786"
-    assert check_scheduler_address("tls://[::1]:8786") == "tls://[::1]:8786"
+    assert check_scheduler_address("ws://[::1]:8786") == "ws://[::1]:8786"
+    for unsupported in ("tls://h:8786", "ucx://h:8786"):  # Dask tracebacks, not errors
+        with pytest.raises(InputError, match="not one bb connects with"):
+            check_scheduler_address(unsupported)
 
 
 def test_an_oserror_without_errno_or_file_is_not_called_a_damaged_file():

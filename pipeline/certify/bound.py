@@ -687,10 +687,13 @@ def _bisection_gain(layers: list[Layer], metric: Metric, robot: Manipulator, pat
 
 def _worst_midpoints(t: np.ndarray, weight: np.ndarray) -> list[np.ndarray]:
     """The midpoints of the intervals of largest ``weight`` that make up half its total
-    (as :func:`target_grid` picks them), one list per interval of ``t``."""
+    (as :func:`target_grid` picks them) and of their neighbours, one list per interval of
+    ``t``.  A path that cuts across where two manifolds pass close can do so in any
+    interval round there: bisecting one only moved the cut next door, a level at a time."""
     order = np.argsort(-weight, kind="stable")
     share = np.cumsum(weight[order])
-    worst = set(order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1].tolist())
+    picked = order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1]
+    worst = {int(k) + d for k in picked for d in (-1, 0, 1)} & set(range(len(weight)))
     return [np.array([0.5 * (a + b)]) if k in worst else np.zeros(0)
             for k, (a, b) in enumerate(zip(t[:-1], t[1:], strict=True))]
 

@@ -171,7 +171,8 @@ class ProcessExecutor:
             self._pool = None
 
 
-DASK_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx")  # distributed's network transports
+DASK_SCHEMES = ("tcp", "ws", "wss")  # those bb connects with (tls needs an ssl_context,
+# ucx its own package: both ended in Dask tracebacks)
 
 
 def check_scheduler_address(address: str) -> str:
@@ -183,8 +184,8 @@ def check_scheduler_address(address: str) -> str:
     if not sep:
         scheme, rest = "tcp", address.strip()
     if scheme not in DASK_SCHEMES:
-        raise InputError("--scheduler", f"{address!r}: unknown transport {scheme!r} "
-                         f"(one of {', '.join(DASK_SCHEMES)}); {fix}")
+        raise InputError("--scheduler", f"{address!r}: transport {scheme!r} is not one bb "
+                         f"connects with ({', '.join(DASK_SCHEMES)}); {fix}")
     host, colon, port = rest.rpartition(":")
     if not colon or not host.strip("[]") or not port.isdigit() or not 0 < int(port) < 65536:
         raise InputError("--scheduler", f"{address!r} has no HOST:PORT (port 1–65535); {fix}")

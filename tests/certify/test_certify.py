@@ -223,12 +223,12 @@ def test_a_level_too_big_for_memory_ends_the_certificate_with_the_last_bound(mon
 
 
 def test_a_stalled_bound_bisects_where_the_cheapest_cell_path_undercuts_the_best_path():
-    """The intervals chosen make up half the undercut, largest first; no others."""
+    """The intervals chosen make up half the gain, largest first, with their neighbours."""
     from pipeline.certify.bound import _worst_midpoints
 
-    t = np.linspace(0.0, 1.0, 5)
-    add = _worst_midpoints(t, np.array([0.0, 3.0, 0.5, 1.0]))
-    assert [len(a) for a in add] == [0, 1, 0, 0] and add[1][0] == pytest.approx(0.375)
-    add = _worst_midpoints(t, np.array([1.0, 1.0, 1.0, 1.0]))
-    assert sum(len(a) for a in add) == 2
+    t = np.linspace(0.0, 1.0, 6)
+    add = _worst_midpoints(t, np.array([0.0, 0.0, 3.0, 0.5, 1.0]))
+    assert [len(a) for a in add] == [0, 1, 1, 1, 0] and add[2][0] == pytest.approx(0.5)
+    add = _worst_midpoints(t, np.array([1.0, 1.0, 1.0, 1.0, 1.0]))
+    assert [len(a) for a in add] == [1, 1, 1, 1, 0]
 
