@@ -654,11 +654,16 @@ def target_grid(deficit: ChordDeficit | None, upper: float, params: CertifyParam
         d = deficit(t)
         if d.sum() <= params.gap * upper / 4:
             break
-        order = np.argsort(-d, kind="stable")
-        share = np.cumsum(d[order])
-        worst = order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1]
+        worst = _largest_half(d)
         t = np.sort(np.concatenate([t, 0.5 * (t[worst] + t[worst + 1])]))
     return t
+
+
+def _largest_half(weight: np.ndarray) -> np.ndarray:
+    """Indices of the largest entries of ``weight`` that make up half its total."""
+    order = np.argsort(-weight, kind="stable")
+    share = np.cumsum(weight[order])
+    return order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1]
 
 
 def _bisection_gain(layers: list[Layer], metric: Metric, robot: Manipulator, path
@@ -687,13 +692,11 @@ def _bisection_gain(layers: list[Layer], metric: Metric, robot: Manipulator, pat
 
 def _worst_midpoints(t: np.ndarray, weight: np.ndarray) -> list[np.ndarray]:
     """The midpoints of the intervals of largest ``weight`` that make up half its total
-    (as :func:`target_grid` picks them) and of their neighbours, one list per interval of
-    ``t``.  A path that cuts across where two manifolds pass close can do so in any
-    interval round there: bisecting one only moved the cut next door, a level at a time."""
-    order = np.argsort(-weight, kind="stable")
-    share = np.cumsum(weight[order])
-    picked = order[:int(np.searchsorted(share, 0.5 * share[-1])) + 1]
-    worst = {int(k) + d for k in picked for d in (-1, 0, 1)} & set(range(len(weight)))
+    (:func:`_largest_half`) and of their neighbours, one list per interval of ``t``.  A
+    path that cuts across where two manifolds pass close can do so in any interval round
+    there: bisecting one only moved the cut next door, a level at a time."""
+    worst = {int(k) + d for k in _largest_half(weight) for d in (-1, 0, 1)} \
+        & set(range(len(weight)))
     return [np.array([0.5 * (a + b)]) if k in worst else np.zeros(0)
             for k, (a, b) in enumerate(zip(t[:-1], t[1:], strict=True))]
 
@@ -854,7 +857,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
                              params, bc, ends)
     reports: list[LevelReport] = []
     certified = -np.inf
-    undercut = None  # the last level's bisection gains, when a stall chose its times
+    gains = None  # the last level's bisection gains, when a stall chose its times
     kind = "initial"
     stop = "max_levels"
     for level in range(params.max_levels):
@@ -886,7 +889,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         # refine the time grid once the gap is down to what the grid itself gives away
         # (the best path's chord deficit); without a best path, once splitting cells stalls
         t = np.array([L.t for L in layers])
-        cut_before, undercut = undercut is not None, None
+        cut_before, gains = gains is not None, None
         if deficit is not None:
             spatial = upper - certified > params.time_factor * deficit(t).sum()
             gained = improvement >= params.space_gain * (upper - certified + improvement)
@@ -896,18 +899,18 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
                 # splitting cells has stalled, yet the best path's own chord deficit is
                 # small: the grid is too coarse for the paths the bound still allows
                 # (cheap on the grid, dear between its times): bisect where they cut across
-                undercut = _bisection_gain(layers, metric, robot, path)
-                spatial = not np.any(undercut > 0)
+                gains = _bisection_gain(layers, metric, robot, path)
+                spatial = not np.any(gains > 0)
         else:
             spatial = (kind != "space" or certified <= 0 or improvement
                        >= params.space_gain * (upper - certified + improvement))
         spatial = spatial or len(layers) - 1 >= params.max_steps
         kind = "space" if spatial else "time"
-        divide = spatial or undercut is None  # a time level of a stall keeps the cells
+        divide = spatial or gains is None  # a time level of a stall keeps the cells
         if divide:
             eps_target /= 4
         add = ([np.zeros(0)] * (len(t) - 1) if spatial else _new_times(t, target)
-               if undercut is None else _worst_midpoints(t, undercut))
+               if gains is None else _worst_midpoints(t, gains))
         new = []
         try:
             cells_of = _next_cells(links, metric, layers, upper, bc, eps_target, divide)

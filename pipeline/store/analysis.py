@@ -39,19 +39,20 @@ def repaired_best(run_dir: Path) -> R.BestPath | None:
     if not artifacts.stage_path(run_dir, "certify").is_file():
         return None
     info, rec = R.load(run_dir, "certify")
-    if info.upstream_hash != artifacts.open_info(artifacts.stage_path(run_dir, "optimize"),
-                                                 "optimize").input_hash:
-        return None
-    return rec.best
+    return rec.best if _made_from_current_optimum(info, run_dir) else None
+
+
+def _made_from_current_optimum(info: artifacts.ArtifactInfo, run_dir: Path) -> bool:
+    """Whether a certificate (its metadata) was made from the ``optimal.h5`` there now."""
+    return info.upstream_hash == artifacts.open_info(
+        artifacts.stage_path(run_dir, "optimize"), "optimize").input_hash
 
 
 def require_current_certificate(run_dir: Path) -> None:
     """Refuse a ``certificate.h5`` that was not made from the current ``optimal.h5`` (its
     own parameters may differ: a certificate under ``--gap`` is still this run's)."""
     path = artifacts.stage_path(run_dir, "certify")
-    info = artifacts.open_info(path, "certify")
-    if info.upstream_hash != artifacts.open_info(artifacts.stage_path(run_dir, "optimize"),
-                                                 "optimize").input_hash:
+    if not _made_from_current_optimum(artifacts.open_info(path, "certify"), run_dir):
         raise InputError(str(path), "was made from other Step 5 results than optimal.h5 "
                          "holds now: run `bb certify` again (or `bb run`)")
 

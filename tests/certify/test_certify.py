@@ -222,7 +222,7 @@ def test_a_level_too_big_for_memory_ends_the_certificate_with_the_last_bound(mon
     assert cert.lower_bound == cert.levels[-1].certified <= best.cost
 
 
-def test_a_stalled_bound_bisects_where_the_cheapest_cell_path_undercuts_the_best_path():
+def test_a_stalled_bound_bisects_the_intervals_of_largest_gain_and_their_neighbours():
     """The intervals chosen make up half the gain, largest first, with their neighbours."""
     from pipeline.certify.bound import _worst_midpoints
 
