@@ -26,7 +26,11 @@ FIXED_ENDS = {"type": "fixed",
 
 def _run(tmp_path: Path, raw: dict) -> tuple[dict, dict, dict, object]:
     """``bb run`` (serial) with the certificate: the optimize and certificate summaries, the
-    best path sampled and the task."""
+    best path sampled and the task.  The certificate's wall-clock budget is lifted: its
+    levels (params.certify.max_levels) decide, not the machine's load (under load the
+    default 60 s ended the periodic loop's certificate before its gap closed)."""
+    certify = raw.setdefault("params", {}).setdefault("certify", {})
+    certify.setdefault("time_budget_s", 1e5)
     f = tmp_path / f"{raw['name']}.yaml"
     f.write_text(yaml.safe_dump(raw))
     task, rd = stages.resolve_target(f, tmp_path / raw["name"])
