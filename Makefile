@@ -28,12 +28,15 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/report.py --runs runs --out results/report.md
 
 # the randomised campaign: >= 200 generated tasks (6 families), each bb run + certificate +
-# multi-start, judged; writes results/verify.json and results/verify.md after every task
-# (3-4 h on 2 cores). `make verify VERIFY_ARGS="--resume results/verify.json"` goes on
-# from an earlier run: the tasks it judged are kept, each row names its commit.
+# multi-start, judged (about 8 h on 2 cores). The campaign of record is committed:
+# benchmarks/verify.json and verify.md are rewritten after every task, and `make verify`
+# goes on from them (tasks judged there are kept, each row names its commit; time-outs run
+# again). `make verify VERIFY_OUT=results` starts a campaign of your own from nothing.
+VERIFY_OUT  ?= benchmarks
 VERIFY_ARGS ?=
 verify: $(STAMP)
-	$(BIN)/python -m benchmarks.verify --per-family 34 --out results $(VERIFY_ARGS)
+	$(BIN)/python -m benchmarks.verify --per-family 34 --out $(VERIFY_OUT) \
+	  $$(test -f $(VERIFY_OUT)/verify.json && echo --resume $(VERIFY_OUT)/verify.json) $(VERIFY_ARGS)
 
 # did a code change change a result? every figure of the shipped tasks but the timings,
 # against benchmarks/golden.json (about 5 min)

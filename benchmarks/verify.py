@@ -2,11 +2,12 @@
 
 Every task runs in its own process (two at a time on this 2-core machine; a stuck task is
 ended after ``--timeout`` seconds and counted as an error), and the per-family table goes to
-``results/verify.json`` and ``results/verify.md``.
+``verify.json`` and ``verify.md`` in ``--out`` (``make verify``: the committed campaign
+of record in ``benchmarks/``).
 
     python -m benchmarks.verify --per-family 34            # the campaign (204 tasks)
     python -m benchmarks.verify --family open-free --seed 17   # one task, to reproduce it
-    python -m benchmarks.verify --per-family 34 --resume results/verify.json  # go on
+    python -m benchmarks.verify --per-family 34 --resume benchmarks/verify.json  # go on
 
 A campaign that spans sessions resumes from its own ``verify.json``: tasks already judged are
 kept (each row names the commit it ran on), the others run.
@@ -101,19 +102,26 @@ def table(rows: list[dict]) -> str:
 
 
 def _write(a: argparse.Namespace, rows: list[dict], planned: int, elapsed: float) -> str:
-    """results/verify.json and verify.md for the tasks finished so far."""
+    """verify.json and verify.md in ``a.out`` for the tasks finished so far."""
     rows = sorted(rows, key=lambda r: (FAMILIES.index(r["family"]), r["seed"]))
     commits = sorted({r.get("commit", "unknown") for r in rows})
     summary = {"tasks": len(rows), "planned": planned, "elapsed_s": round(elapsed, 1),
                "commits": commits,
                "verdicts": dict(Counter(r["verdict"] for r in rows)), "rows": rows}
-    (a.out / "verify.json").write_text(json.dumps(summary, indent=1))
+    _write_atomically(a.out / "verify.json", json.dumps(summary, indent=1))
     done = "" if len(rows) == planned else f" (of {planned} planned, still running)"
     md = (f"# Verification campaign\n\n{len(rows)} generated tasks{done}, {elapsed:.0f} s, "
           f"`python -m benchmarks.verify --per-family {a.per_family} --first-seed "
           f"{a.first_seed}` on commit(s) {', '.join(commits)}\n\n" + table(rows) + "\n")
-    (a.out / "verify.md").write_text(md)
+    _write_atomically(a.out / "verify.md", md)
     return md
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """The campaign of record is committed while it runs: never leave it half written."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def _resumed(path: Path | None, jobs: list[tuple[str, int]]) -> tuple[list[dict], float]:
