@@ -163,14 +163,11 @@ def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str
     return stages.resolve_target(target, run_dir, create=create, before=before)
 
 
-@contextmanager
 def progress_line(enabled: bool):
-    """A spinner with the stage's latest message on stderr (silent with --json or no TTY)."""
-    if not enabled or not err_console.is_terminal:
-        yield lambda _msg: None
-        return
-    with err_console.status("working…") as st:
-        yield lambda msg: st.update(msg)
+    """The progress bar on stderr (silent with --json or when stderr is not a terminal)."""
+    from bbcli.progress import progress_bar
+
+    return progress_bar(enabled, err_console)
 
 
 def fmt_radius(r: float) -> str:

@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.model.robots import Manipulator, require_planar_3r
 from pipeline.model.task import TaskPath
+from pipeline.progress import Progress, silent
 
 
 @dataclass
@@ -40,7 +41,7 @@ def periodic_dp_work(steps: int, phi_samples: int) -> float:
 
 def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int, chunk: int = 256,
             start: np.ndarray | None = None, end: np.ndarray | None = None,
-            periodic: bool = False) -> GridDP:
+            periodic: bool = False, progress: Progress | None = None) -> GridDP:
     """Ferrentino–Chiacchio style DP: at each of ``steps`` + 1 times, the self-motion set
     sampled by the absolute angle φ3 of link 3 (``phi_samples`` values) and the elbow branch of
     links 1–2 (analytic inverse kinematics of the planar 3R arm); transition cost
@@ -70,10 +71,10 @@ def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int,
     W = robot.W
     diagonal = bool(np.all(W == np.diag(np.diag(W))))
     if periodic:
-        closed = _closed_costs(Q, ok, t, W, diagonal, chunk)
+        closed = _closed_costs(Q, ok, t, W, diagonal, chunk, say=progress or silent)
         s = int(np.flatnonzero(ok[0])[np.argmin(closed)])
         ok[0] = ok[steps] = np.arange(S) == s  # recover the path: the DP from s back to s
-    cost, idx = _layered_dp(Q, ok, t, W, diagonal, chunk)
+    cost, idx = _layered_dp(Q, ok, t, W, diagonal, chunk, say=progress or silent)
     q = Q[np.arange(steps + 1), idx]
     q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
     kind = "periodic" if periodic else ("fixed" if start is not None or end is not None
@@ -93,7 +94,7 @@ def _transitions(qa: np.ndarray, qb: np.ndarray, W: np.ndarray, dt: float,
 
 
 def _layered_dp(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray, diagonal: bool,
-                chunk: int) -> tuple[float, list[int]]:
+                chunk: int, say: Progress = silent) -> tuple[float, list[int]]:
     """The cheapest path through the layered grid (states Q, feasibility ok) from any feasible
     first-layer state to any feasible last-layer state: its cost and state per layer."""
     steps, S = len(t) - 1, Q.shape[1]
@@ -112,6 +113,7 @@ def _layered_dp(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray, dia
             arg[j0:j0 + chunk] = i
         V = np.where(ok[k + 1], new, np.inf)
         back[k] = arg
+        say("dynamic programming: time steps", done=k + 1, total=steps)
     j = int(np.argmin(V))
     cost = float(V[j])
     idx = [j]
@@ -121,7 +123,8 @@ def _layered_dp(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray, dia
 
 
 def _closed_costs(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray,
-                  diagonal: bool, chunk: int, batch: int = 32) -> np.ndarray:
+                  diagonal: bool, chunk: int, batch: int = 32,
+                  say: Progress = silent) -> np.ndarray:
     """For every feasible first-layer state s, the cost of the cheapest grid path from s back
     to state s of the last layer (a closed task path: the same states).  All start states
     advance together, a (min, +) product per step; no back-pointers (the caller reruns the
@@ -142,4 +145,5 @@ def _closed_costs(Q: np.ndarray, ok: np.ndarray, t: np.ndarray, W: np.ndarray,
                 new[b0:b0 + batch, j0:j0 + chunk] = np.min(
                     V[b0:b0 + batch, :, None] + C[None, :, j0:j0 + chunk], axis=1)
         V = np.where(ok[k + 1][None, :], new, np.inf)
+        say("closed grid paths from every start state: time steps", done=k + 1, total=steps)
     return V[np.arange(len(starts)), starts]

@@ -23,7 +23,6 @@ is in :mod:`pipeline.baselines.grid_dp`.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -36,12 +35,11 @@ from pipeline.kinematics.planner import qdot, resolve
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.params import OptimizeParams
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify, locate
 from pipeline.search.optimize import Deformed, deform_and_measure
 from pipeline.store.executors import Executor, SerialExecutor
-
-Progress = Callable[[str], None]
 
 
 @dataclass
@@ -207,7 +205,7 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
 
     Fixed ends: one start, boundary.start (``n`` is ignored; see the module docstring).
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     executor = executor or SerialExecutor()
     note = ""
     if task.boundary.kind == "fixed":
@@ -226,7 +224,8 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
                         steps) for a in range(0, len(q0), chunk)]
 
     def done(k: int, total: int) -> None:
-        say(f"multi-start: {min(k * chunk, len(q0))}/{len(q0)} starts resolved and deformed")
+        say("multi-start: starts resolved and deformed", done=min(k * chunk, len(q0)),
+            total=len(q0))
 
     starts = [s for part in executor.map(_run_starts, works, on_done=done) for s in part]
     optima: list[Optimum] = []

@@ -55,8 +55,8 @@ from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams
 from pipeline.model.robots import Manipulator, require_planar_3r
+from pipeline.progress import Progress, silent
 
-Progress = Callable[[str], None]
 DIST_SAFETY = 1e-10  # subtracted from every computed distance (W-norm) against rounding
 
 
@@ -845,7 +845,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     start = time.perf_counter()
     links = np.asarray(robot.links, float)
     metric = Metric.of(robot.W)
-    say = progress or (lambda _m: None)
+    say = progress or silent
     deficit = (ChordDeficit(best_q, robot.W, 8 * params.max_steps)
                if best_q is not None and np.isfinite(upper) else None)
     target = target_grid(deficit, upper, params)

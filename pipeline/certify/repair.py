@@ -26,10 +26,10 @@ from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_co
 from pipeline.deform.spline import DeformParams, Problem
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.search.optimize import Deformed, deform_and_measure
 
-Progress = Callable[[str], None]
 MIN_GAIN = 0.05  # a repair that closes less of the gap than this ends the early rounds
 
 
@@ -114,7 +114,7 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     ``upper`` and ``best_q`` describe Step 5's best path (finite: the certificate's first
     time grid is sized so that no jump to a far 2π image can beat it).
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     start = time.perf_counter()
     robot, path = task.robot, task.path
     best: Deformed | None = None

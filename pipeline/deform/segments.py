@@ -11,7 +11,6 @@ sub-task homotopy optimal path; its cost is the lower-bound ingredient of Step 5
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
@@ -28,11 +27,10 @@ from pipeline.deform.spline import (
 from pipeline.model.params import DeformSettings, DeformStageParams
 from pipeline.model.robots import Manipulator, PlanarThreeR
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify
 from pipeline.store.executors import Executor, SerialExecutor
-
-Progress = Callable[[str], None]
 
 
 @dataclass(frozen=True)
@@ -152,7 +150,7 @@ def deform_segments(task: Task, space: SolutionSpace, records: list[PathRecord],
     again with the strict criteria (cost within
     ``same_cost`` relative, paths within ``same_path``).
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     executor = executor or SerialExecutor()
     robot = task.robot
     coarse = replace(deform_params(sp), cost_tol=0.0)
@@ -161,7 +159,7 @@ def deform_segments(task: Task, space: SolutionSpace, records: list[PathRecord],
                     sp.min_nodes, sp.max_node_step) for i in range(0, len(records), batch)]
 
     def done(n: int, total: int) -> None:
-        say(f"deforming {len(records)} initial paths: batch {n}/{total}")
+        say(f"deforming {len(records)} initial paths (batches)", done=n, total=total)
 
     say(f"deforming {len(records)} initial paths")
     results = [r for part in executor.map(_deform_batch, items, on_done=done) for r in part]

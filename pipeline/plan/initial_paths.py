@@ -35,12 +35,11 @@ from pipeline.model.params import PlanParams
 from pipeline.model.robots import Manipulator, PlanarThreeR
 from pipeline.model.task import Task
 from pipeline.plan.strips import StripFrame, build_frames
+from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import SegmentClass, classify
 from pipeline.roadmap.homotopy import find_crossings
 from pipeline.store.executors import Executor, SerialExecutor
-
-Progress = Callable[[str], None]
 
 
 @dataclass
@@ -359,7 +358,7 @@ def plan_network(task: Task, space: SolutionSpace, params: PlanParams, *,
     Attempts go to the executor in fixed-size batches, planned and measured there; the
     result does not depend on the executor or the number of workers.
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     executor = executor or SerialExecutor()
     samples = sample_nodes(space, params.samples_per_node, params.bound_margin)
     say("placing guide configurations")
@@ -367,7 +366,7 @@ def plan_network(task: Task, space: SolutionSpace, params: PlanParams, *,
     say(f"planning and measuring {len(attempts)} paths")
 
     def done(n: int, total: int) -> None:
-        say(f"planning and measuring {len(attempts)} paths: batch {n}/{total}")
+        say(f"planning and measuring {len(attempts)} paths (batches)", done=n, total=total)
 
     out = plan_attempts(task, space, params, attempts, executor, on_done=done)
     net = Network(samples, out)

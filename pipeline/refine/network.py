@@ -30,10 +30,10 @@ from pipeline.deform.spline import node_spline
 from pipeline.model.params import PlanParams, RefineParams
 from pipeline.model.task import Task
 from pipeline.plan.initial_paths import build_attempts, plan_attempts
+from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.store.executors import Executor, SerialExecutor
 
-Progress = Callable[[str], None]
 TWO_PI = 2 * np.pi
 
 
@@ -206,7 +206,7 @@ def refine_network(task: Task, space: SolutionSpace, segments: list[dict],
     cost, t, q); ``step2_samples`` the node samples of Step 2, used where a joined sub-task
     starts or ends at a free task endpoint.
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     executor = executor or SerialExecutor()
     K = len(space.structure.subtasks)
     parity, need = choose_parity(space, params.parity)
@@ -256,7 +256,7 @@ def refine_network(task: Task, space: SolutionSpace, segments: list[dict],
         say(f"joining (round {round_}): {len(attempts)} planned paths across sub-tasks "
             f"{joined}")
         def done(n: int, total: int, r: int = round_, m: int = len(attempts)) -> None:
-            say(f"joining (round {r}): {m} planned paths, batch {n}/{total}")
+            say(f"joining (round {r}): {m} planned paths (batches)", done=n, total=total)
 
         planned = plan_attempts(task, space, pp, attempts, executor, on_done=done)
         for p in planned:

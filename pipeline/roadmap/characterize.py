@@ -21,7 +21,6 @@ No I/O: the result is a :class:`SolutionSpace`; :mod:`pipeline.store.stages` sto
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import networkx as nx
@@ -41,11 +40,10 @@ from pipeline.model.errors import InputError
 from pipeline.model.params import RoadmapParams
 from pipeline.model.robots import PlanarThreeR, require_planar_3r
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
 from pipeline.roadmap.structure import Subtask, TaskStructure, analyse, singular_configuration
-
-Progress = Callable[[str], None]
 
 STEP1 = "Step 1 (the solution-space structure that Steps 2-5 build on)"
 
@@ -155,7 +153,7 @@ def _pose_links_advice(message: str, task: Task) -> str:
 def characterize(task: Task, params: RoadmapParams, progress: Progress | None = None
                  ) -> SolutionSpace:
     """Run Step 1 on a task."""
-    say = progress or (lambda _msg: None)
+    say = progress or silent
     robot, path = require_planar_3r(task.robot, STEP1), task.path
     st = task_structure(task, params)
     subs = st.subtasks

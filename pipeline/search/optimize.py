@@ -65,6 +65,7 @@ from pipeline.kinematics.jointpath import piecewise_cost
 from pipeline.kinematics.selfmotion import nearest_on, newton_project
 from pipeline.model.params import OptimizeParams
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent
 from pipeline.refine.network import TWO_PI, RefinedNetwork, piece_cost, route_dp, subtask_edges
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap.characterize import SolutionSpace
@@ -72,7 +73,6 @@ from pipeline.roadmap.classify import classify
 from pipeline.search import bounds
 from pipeline.store.executors import Executor, SerialExecutor
 
-Progress = Callable[[str], None]
 Key = tuple  # ("class", e_0, …, e_{K−1}), ("block", start, k, e_k, …) or ("polish", e_0, …)
 
 
@@ -483,14 +483,14 @@ def _run(executor: Executor, task: Task, space: SolutionSpace, params: DeformPar
         return
     works = [_Work(task, space, params, todo[i:i + item_size])
              for i in range(0, len(todo), item_size)]
-    say(f"{what}: 0/{len(todo)}")
+    say(what, done=0, total=len(todo))
     finished = [0]
 
     def collect(part: list[Deformed]) -> None:
         for d in part:
             done[d.key] = d
         finished[0] += len(part)
-        say(f"{what}: {finished[0]}/{len(todo)}")
+        say(what, done=finished[0], total=len(todo))
         if checkpoint:
             checkpoint(done)
 
@@ -510,7 +510,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     ``done`` holds deformations finished by an earlier, interrupted run (from its checkpoint);
     they are reused, never recomputed.  ``checkpoint(done)`` is called as work finishes.
     """
-    say = progress or (lambda _m: None)
+    say = progress or silent
     executor = executor or SerialExecutor()
     done = {} if done is None else dict(done)
     resumed = len(done)

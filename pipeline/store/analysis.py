@@ -254,7 +254,7 @@ def compute_dp(ctx: Context) -> Computed:
     res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
                   start=np.array(task.boundary.start) if fixed else None,
                   end=np.array(task.boundary.end) if fixed else None,
-                  periodic=kind == "periodic")
+                  periodic=kind == "periodic", progress=ctx.progress)
     summary = lambda el: {"best_cost": res.cost, "boundary": res.boundary,  # noqa: E731
                           "steps": steps, "phi_samples": phi, "states_per_step": res.states,
                           "min_feasible_states": int(res.feasible.min()),

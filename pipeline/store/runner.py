@@ -20,13 +20,12 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.model.errors import ArtifactError, InputError
 from pipeline.model.task import Task
+from pipeline.progress import Progress, silent, tagged
 from pipeline.store import analysis, artifacts, stages
 from pipeline.store import records as R
 from pipeline.store.environment import require_writable
 from pipeline.store.executors import Executor, make_executor
 from pipeline.store.lock import run_lock
-
-Progress = Callable[[str], None]
 
 
 @dataclass
@@ -43,9 +42,9 @@ class Context:
     options: dict[str, Any] = field(default_factory=dict)  # starts, steps, phi, gap, …
     prov: artifacts.Provenance | None = None  # set before compute
 
-    def say(self, msg: str) -> None:
+    def say(self, msg: str, *, done: int | None = None, total: int | None = None) -> None:
         if self.progress:
-            self.progress(msg)
+            self.progress(msg, done=done, total=total)
 
     @contextmanager
     def executor(self) -> Iterator[Executor]:
@@ -232,20 +231,21 @@ def run_all(task: Task, run_dir: Path, *, certify: bool = True, force: bool = Fa
 
 
 def _run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs: int | None,
-                    executor: str, scheduler: str | None,
-                    progress: Progress | None) -> RunReport:
-    say = progress or (lambda _m: None)
+                    executor: str, scheduler: str | None, progress: Progress | None) -> RunReport:
+    say = progress or silent
     start = time.perf_counter()
     results = {}
     for n, name in enumerate(STAGES, start=1):
-        def tagged(msg: str, n: int = n, name: str = name) -> None:
-            say(f"[{n}/{len(STAGES)} {name}] {msg}")
-
-        tagged("starting")
-        results[name] = run_stage(name, task, run_dir, force=force, jobs=jobs,
-                                  executor=executor, scheduler=scheduler, progress=tagged)
-    cert = run_stage("certify", task, run_dir, force=force,
-                     progress=lambda m: say(f"[certify] {m}")) if certify else None
+        tell = tagged(say, f"[{n}/{len(STAGES)} {name}]")
+        tell("starting")
+        results[name] = r = run_stage(name, task, run_dir, force=force, jobs=jobs,
+                                      executor=executor, scheduler=scheduler, progress=tell)
+        tell("reused (fresh)" if r.cached else f"done in {r.elapsed_s:.1f} s", finished=True)
+    cert = None
+    if certify:
+        tell = tagged(say, "[certify]")
+        cert = run_stage("certify", task, run_dir, force=force, progress=tell)
+        tell("reused (fresh)" if cert.cached else f"done in {cert.elapsed_s:.1f} s", finished=True)
     elapsed = time.perf_counter() - start
     opt = results["optimize"].summary
     head: dict[str, Any] = {key: opt.get(key) for key in HEADLINE}

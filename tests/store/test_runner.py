@@ -46,10 +46,18 @@ def test_run_all_runs_the_steps_in_order_then_certifies(monkeypatch, tmp_path):
         return runner.StageResult(name, Path(run_dir) / name, summary, name == "plan", 0.5)
 
     monkeypatch.setattr(runner, "run_stage", fake)
-    report = runner.run_all(object(), tmp_path, progress=said.append)
+    kept = []
+
+    def listen(msg, *, done=None, total=None, finished=False):
+        (kept if finished else said).append(msg)
+
+    report = runner.run_all(object(), tmp_path, progress=listen)
     assert calls == [*runner.STAGES, "certify"]
     assert said[:2] == ["[1/5 roadmap] starting", "[1/5 roadmap] working"]
     assert "[5/5 optimize] working" in said and said[-1] == "[certify] working"
+    # the lines a terminal keeps: each stage once it is done, with its time or "reused"
+    assert kept[:2] == ["[1/5 roadmap] done in 0.5 s", "[2/5 plan] reused (fresh)"]
+    assert kept[-1] == "[certify] done in 0.5 s" and len(kept) == 6
     s = report.summary
     assert list(s["stages"]) == list(runner.STAGES)
     assert s["cached"] == ["plan"] and s["stage_times"]["plan"] == 0.0
