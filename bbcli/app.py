@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 import math
+import re
 import signal
 import sys
 from collections.abc import Callable
@@ -69,6 +71,17 @@ class OneLineErrors(TyperGroup):
         sys.exit(rv if isinstance(rv, int) else 0)
 
 
+def _flags_without_a_type() -> None:
+    """typer 0.29 labels every flag ``<bool>`` in the help (``--help <bool>``, ``--version
+    <bool>``), which reads as if the flag took a value: flags show no type here."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else shown(self, ctx)
+
+
+_flags_without_a_type()
+
 app = typer.Typer(
     cls=OneLineErrors,
     name="bb",
@@ -76,20 +89,32 @@ app = typer.Typer(
         "Globally optimal path planning for manipulators with one degree of redundancy "
         "(the bifurcation branch algorithm).\n\n"
         "Five cached stages, each reading and writing HDF5 artifacts in a run directory "
-        "(default runs/<task name>/): roadmap -> plan -> deform -> refine -> optimize.\n\n"
+        "(default runs/NAME/, NAME the task's name): roadmap -> plan -> deform -> refine -> "
+        "optimize.\n\n"
         "Example:  bb roadmap tasks/general.yaml"
     ),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
 )
 err_console = Console(stderr=True)
+
+
+def command(name: str) -> Callable:
+    """``app.command`` with the first sentence of the docstring as the line in ``bb --help``'s
+    list (the whole first paragraph made that list a wall of text)."""
+    def register(fn: Callable) -> Callable:
+        paragraph = inspect.cleandoc(fn.__doc__ or "").split("\n\n")[0]
+        sentence = re.split(r"\.(?: {2,}|\n)", paragraph)[0].rstrip(".")
+        return app.command(name, short_help=" ".join(sentence.split()) + ".")(fn)
+    return register
 
 TargetArg = Annotated[str, typer.Argument(help="A task YAML file, or a run directory that holds "
                                           "task.yaml.", metavar="TASK.yaml|RUN_DIR")]
 RunDirOpt = Annotated[str | None, typer.Option("--run-dir", metavar="DIR",
                                                 help="Where artifacts go (default "
-                                                "runs/<task name>/).")]
+                                                "runs/NAME/, NAME the task's name).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Recompute even when the artifact is "
                                         "fresh.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")]
@@ -267,7 +292,7 @@ def _print_plan(summary: dict, path: Path, cached: bool) -> None:
                f"{summary['max_meeting_gap']:.2e}")
 
 
-@app.command("roadmap")
+@command("roadmap")
 def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
                 as_json: JsonOpt = False) -> None:
     """Step 1: find the coregular crossings, trace every bb-node self-motion and connection
@@ -278,7 +303,7 @@ def roadmap_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = 
     _stage_command("roadmap", _print_roadmap, target, run_dir, force, as_json)
 
 
-@app.command("plan")
+@command("plan")
 def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
              jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
              scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
@@ -315,7 +340,7 @@ def _print_deform(summary: dict, path: Path, cached: bool) -> None:
                    "Step 5's bounds take the best found as the class optimum (heuristic)")
 
 
-@app.command("deform")
+@command("deform")
 def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
                jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
                scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
@@ -385,7 +410,7 @@ PRINTERS = {"roadmap": _print_roadmap, "plan": _print_plan, "deform": _print_def
             "refine": _print_refine, "optimize": _print_optimize}
 
 
-@app.command("refine")
+@command("refine")
 def refine_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
                jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
                scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
@@ -400,7 +425,7 @@ def refine_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
                    executor, scheduler)
 
 
-@app.command("optimize")
+@command("optimize")
 def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
                  jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
                  scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
@@ -417,7 +442,7 @@ def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt =
                    executor, scheduler)
 
 
-@app.command("run")
+@command("run")
 def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
             jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
             scheduler: SchedulerOpt = None,
@@ -508,7 +533,7 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  verdict          {s['statement']}")
 
 
-@app.command("certify")
+@command("certify")
 def certify_cmd(
     target: TargetArg,
     gap: Annotated[float | None, typer.Option(
@@ -568,7 +593,7 @@ def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
                    f"{' '.join(summary['best_class'])}")
 
 
-@app.command("multistart")
+@command("multistart")
 def multistart_cmd(target: TargetArg,
                    starts: Annotated[int, typer.Option(
                        "--starts", "-n", min=1, max=100_000,
@@ -599,7 +624,7 @@ def multistart_cmd(target: TargetArg,
         _print_multistart(res.summary, res.path, res.cached)
 
 
-@app.command("dp")
+@command("dp")
 def dp_cmd(target: TargetArg,
            steps: Annotated[int, typer.Option("--steps", "-T", min=2,
                                               help="Time steps T over t ∈ [0, 1].")] = 200,
@@ -632,7 +657,7 @@ def dp_cmd(target: TargetArg,
                f"{s.get('boundary', 'free')} ends)")
 
 
-@app.command("plot")
+@command("plot")
 def plot_cmd(target: TargetArg,
              figure: Annotated[list[str] | None, typer.Option(
                  "--figure", help="cost-rate (Fig. 15), arm (Fig. 14, stroboscopic), pruning "
@@ -666,7 +691,7 @@ def plot_cmd(target: TargetArg,
                 typer.echo(f"wrote {p}")
 
 
-@app.command("compare")
+@command("compare")
 def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
     """One table: bb against the baselines computed in the run directory (bb multistart,
     bb dp): best cost, its class, time, and the rank of the multi-start best among bb's
@@ -695,7 +720,7 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
                    f"{rank:>13}  {r['detail']}")
 
 
-@app.command("export")
+@command("export")
 def export_cmd(target: TargetArg,
                fmt: Annotated[str, typer.Option("--format", "-f",
                                                 help="csv, json or npz.")] = "csv",
@@ -706,7 +731,7 @@ def export_cmd(target: TargetArg,
                                                  "known; K = the K-th of the ranking (after a "
                                                  "repair, K = Step 5's (K-1)-th).")] = 1,
                out: Annotated[Path | None, typer.Option("--out", "-o", help="Output file "
-                                                        "(default RUN_DIR/path-rank<K>.<fmt>)."
+                                                        "(default RUN_DIR/path-rankK.FORMAT)."
                                                         )] = None,
                run_dir: RunDirOpt = None) -> None:
     """Write the best (or K-th best) joint path of optimal.h5 as samples of t, q, q̇, x and the
@@ -744,7 +769,7 @@ def export_cmd(target: TargetArg,
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
 
 
-@app.command("status")
+@command("status")
 def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = False) -> None:
     """List the five steps and the certificate as fresh, stale (and why) or missing; exit 1
     unless the five steps are fresh (a run made with --no-certify has no certificate).
@@ -764,7 +789,7 @@ def status_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt = 
     raise typer.Exit(0 if all(st == "fresh" for s, st, _ in rows if s in runner.STAGES) else 1)
 
 
-@app.command("inspect")
+@command("inspect")
 def inspect_cmd(
     file: Annotated[Path, typer.Argument(help="An artifact: roadmap.h5, network.h5, …")],
     as_json: JsonOpt = False,

@@ -125,6 +125,38 @@ def test_subcommand_help_has_example(command):
     assert res.exit_code == 0, res.output
     assert "Example" in res.stdout
     assert f"bb {command}" in res.stdout
+    # the example is the help's last paragraph (before the option tables)
+    text = typer.main.get_command(app).commands[command].help
+    assert text.strip().split("\n\n")[-1].lstrip().startswith("Example:  bb ")
+
+
+def _words(text: str) -> list[str]:
+    """The words of a help screen, without its box drawing (a wrapped help reflows them)."""
+    return [w for w in text.replace("│", " ").split() if w.strip("─╭╮╰╯")]
+
+
+@pytest.mark.parametrize("width", [60, 100, 160])
+@pytest.mark.parametrize("command", [None, *_commands()])
+def test_help_reflows_whole_paragraphs_at_any_width(command, width, monkeypatch):
+    """Every word of the docstring is shown (markdown eats nothing), flags show no ``<bool>``,
+    and each paragraph is wrapped by the terminal's width, not at the docstring's line
+    breaks: no line of a paragraph but its last stops short of the width by a word."""
+    monkeypatch.setenv("COLUMNS", str(width))
+    monkeypatch.setenv("TERM", "dumb")
+    res = bb(*([command] if command else []), "--help")
+    assert res.exit_code == 0
+    assert "<bool>" not in res.stdout
+    group = typer.main.get_command(app)
+    doc = (group.commands[command] if command else group).help
+    shown = " ".join(_words(res.stdout))
+    for para in doc.strip().split("\n\n"):
+        assert " ".join(para.replace("`", "").split()) in shown, para[:60]
+    lines = res.stdout.splitlines()
+    head = lines[:next(i for i, ln in enumerate(lines) if ln.lstrip().startswith("╭"))]
+    for line, after in zip(head, head[1:], strict=False):
+        nxt = after.split()
+        if line.strip() and nxt:  # the next line continues this paragraph
+            assert len(line.rstrip()) + 1 + len(nxt[0]) > width - 2, (line, after)
 
 
 # -- roadmap ---------------------------------------------------------------------------------
