@@ -722,37 +722,47 @@ def compare_cmd(target: TargetArg, run_dir: RunDirOpt = None, as_json: JsonOpt =
 
 @command("export")
 def export_cmd(target: TargetArg,
-               fmt: Annotated[str, typer.Option("--format", "-f",
-                                                help="csv, json or npz.")] = "csv",
-               samples: Annotated[int, typer.Option("--samples", min=2, max=1_000_000,
-                                                    help="Samples in t (evenly spaced over "
-                                                    "[0, 1]), at most 10⁶.")] = 1001,
+               fmt: Annotated[str, typer.Option(
+                   "--format", "-f", help="csv (a header row with units), json, npz, or "
+                   "joint-trajectory (a trajectory_msgs/JointTrajectory as YAML; JSON when "
+                   "--out ends in .json).")] = "csv",
+               samples: Annotated[int | None, typer.Option(
+                   "--samples", min=2, max=1_000_000, help="Samples evenly spaced over the "
+                   "task's duration, at most 10⁶ (default 1001).")] = None,
+               period: Annotated[float | None, typer.Option(
+                   "--period", help="Instead of --samples: one sample every PERIOD seconds "
+                   "from 0 (the end is added when the duration is not a multiple).")] = None,
+               angles: Annotated[str, typer.Option(
+                   "--angles", help="unwrap (continuous, as planned) or wrap (each angle in "
+                   "[−π, π); the path then jumps by 2π).")] = "unwrap",
                rank: Annotated[int, typer.Option("--rank", min=1, help="1 = the best path "
                                                  "known; K = the K-th of the ranking (after a "
                                                  "repair, K = Step 5's (K-1)-th).")] = 1,
                out: Annotated[Path | None, typer.Option("--out", "-o", help="Output file "
-                                                        "(default RUN_DIR/path-rankK.FORMAT)."
+                                                        "(default RUN_DIR/path-rankK.csv, "
+                                                        ".json, .npz or .trajectory.yaml)."
                                                         )] = None,
                run_dir: RunDirOpt = None) -> None:
-    """Write the best (or K-th best) joint path of optimal.h5 as samples of t, q, q̇, x and the
-    cost rate ½ q̇ᵀWq̇, for a controller or another tool.
+    """Write the best (or K-th best) joint path as samples in the task's time (path.duration
+    seconds): t [s], the robot's joint angles [rad], velocities [rad/s] and accelerations
+    [rad/s²], the end effector and the cost rate, for a controller or another tool.
 
-    Example:  bb export runs/general --format csv --samples 5000
+    The exported joints are checked against the task on the export grid (the largest task
+    error is printed), and each joint's peak velocity and acceleration (on a dense mesh,
+    between the samples too) are shown, so you can see whether the robot can follow it.
+
+    Example:  bb export runs/general --format joint-trajectory --period 0.01
     """
     from pipeline.model.errors import InputError
+    from pipeline.store import export
 
-    if fmt not in ("csv", "json", "npz"):
-        fail(InputError("--format", f"must be csv, json or npz, got {fmt!r}"))
-    other = out.suffix.lower().lstrip(".") if out else fmt
-    if other in ("csv", "json", "npz") and other != fmt:  # npz bytes in a .csv file
-        fail(InputError("--out", f"{out.name} names a .{other} file but --format is {fmt}: "
-                        f"give --format {other}, or --out {out.stem}.{fmt}"))
+    dest_fmt = _export_checks(fmt, samples, period, angles, out)
     with handled():
         task, rd = resolve(target, run_dir, create=False)
         if not artifacts.stage_path(rd, "optimize").exists():
             raise InputError(str(artifacts.stage_path(rd, "optimize")),
                              "missing: run `bb optimize` first (or `bb run`)")
-        dest = out or rd / f"path-rank{rank}.{fmt}"
+        dest = out or rd / f"path-rank{rank}.{dest_fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")
         if dest.exists() and not dest.is_file():  # renaming over /dev/null replaced it
@@ -764,9 +774,51 @@ def export_cmd(target: TargetArg,
                              "file name")
         environment.require_writable(dest.parent)  # cheap checks first, then the reading
         runner.require_fresh("optimize", task, rd)  # this task's results, not another's
-        data = analysis.robot_view(task, analysis.ranked_path(task, rd, rank, samples))
-        analysis.write_export(data, dest, fmt)
-    typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g}, {samples} samples")
+        times = export.export_times(task, samples, period)
+        data = export.in_seconds(task, analysis.robot_view(
+            task, analysis.ranked_path(task, rd, rank, times)))
+        if angles == "wrap":
+            data["q"] = export.wrap_angles(data["q"])
+        dense = export.in_seconds(task, analysis.robot_view(  # peaks between the samples too
+            task, analysis.ranked_path(task, rd, rank, export.PEAK_SAMPLES)))
+        error, top = export.task_error(task, data), export.peaks(dense)
+        export.write_export(data, dest, fmt)
+    grid = f"every {period:g} s" if period else "evenly spaced"
+    typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g} over {task.duration:g} s, "
+               f"{len(times)} samples ({grid})")
+    typer.echo(f"  max task error {error:.2e} on the export grid")
+    names = export.joint_names(data)
+    typer.echo(f"  peaks on a {export.PEAK_SAMPLES:,}-point mesh of the path:")
+    typer.echo("  peak |velocity|      " + "  ".join(
+        f"{n} {v:.4g}" for n, v in zip(names, top["velocity"], strict=True)) + " rad/s")
+    typer.echo("  peak |acceleration|  " + "  ".join(
+        f"{n} {a:.4g}" for n, a in zip(names, top["acceleration"], strict=True)) + " rad/s²")
+
+
+def _export_checks(fmt: str, samples: int | None, period: float | None, angles: str,
+                   out: Path | None) -> str:
+    """``bb export``'s option checks, before anything is read; the default file extension."""
+    from pipeline.model.errors import InputError
+    from pipeline.store.export import ANGLES, FORMATS
+
+    if fmt not in FORMATS:
+        fail(InputError("--format", f"must be one of {', '.join(FORMATS)}, got {fmt!r}"))
+    if angles not in ANGLES:
+        fail(InputError("--angles", f"must be unwrap or wrap, got {angles!r}"))
+    if samples is not None and period is not None:
+        fail(InputError("--period", "goes instead of --samples, not with it: give one"))
+    if period is not None and not (math.isfinite(period) and period > 0):
+        fail(InputError("--period", f"must be a positive number of seconds, got {period:g}"))
+    ext = "trajectory.yaml" if fmt == "joint-trajectory" else fmt
+    given = out.suffix.lower().lstrip(".") if out else ext
+    fits = {"csv": ("csv",), "json": ("json",), "npz": ("npz",),
+            "joint-trajectory": ("yaml", "yml", "json")}[fmt]
+    known = ("csv", "json", "npz", "yaml", "yml")
+    if out and given in known and given not in fits:  # npz bytes in a .csv file
+        wanted = "joint-trajectory" if given in ("yaml", "yml") else given
+        fail(InputError("--out", f"{out.name} names a .{given} file but --format is {fmt}: "
+                        f"give --format {wanted}, or --out {out.stem}.{fits[0]}"))
+    return ext
 
 
 @command("status")

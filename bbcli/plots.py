@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.kinematics.selfmotion import analytic_configurations  # noqa: E402
+from pipeline.model import units  # noqa: E402
 from pipeline.model.errors import InputError  # noqa: E402
 from pipeline.model.task import Task  # noqa: E402
 from pipeline.store import (
@@ -53,27 +54,31 @@ def _multistart_best(task: Task, rd: Path):
     if not len(paths):
         return None
     best = paths.deformed()[paths.key(0)]
-    return {"label": f"multi-start best ({info.summary['starts']} starts)", "cost": best.cost,
-            **stages.sampled_path(task, best.spline(), (0.0, 1.0), 2001)}
+    return {"label": f"multi-start best ({info.summary['starts']} starts)",
+            **stages.sampled_path(task, best.spline(), (0.0, 1.0), 2001),
+            "cost": units.cost(best.cost, task.duration)}
 
 
 def _bb_best(task: Task, rd: Path):
+    """The best path, over normalised t, with its cost for the task's duration (as every
+    figure quotes costs)."""
     d = analysis.ranked_path(task, rd, 1, 2001)
-    return {"label": "bb best", **d}
+    return {"label": "bb best", **d, "cost": units.cost(d["cost"], task.duration)}
 
 
 def cost_rate(task: Task, rd: Path, out: Path) -> list[Path]:
     """Fig. 15: the cost rate ½ q̇ᵀWq̇ of the best bb path (and the best multi-start path)."""
     fig, ax = plt.subplots(figsize=(8, 3.5))
+    D = task.duration
     for path, style in ((_bb_best(task, rd), "-"), (_multistart_best(task, rd), "--")):
         if path is None:
             continue
-        ax.plot(path["t"], path["cost_rate"], style,
+        ax.plot(path["t"] * D, path["cost_rate"] / D**2, style,
                 label=f"{path['label']}: G = {path['cost']:.4f}")
     for tc in records.load(rd, "roadmap")[1].structure.crossing_t:
-        ax.axvline(tc, color="0.8", lw=0.8, zorder=0)
-    ax.set_xlabel("normalised time t")
-    ax.set_ylabel("cost rate ½ q̇ᵀ W q̇  [1 / unit t²]")
+        ax.axvline(tc * D, color="0.8", lw=0.8, zorder=0)
+    ax.set_xlabel(f"time [s] (the task takes {D:g} s)")
+    ax.set_ylabel("cost rate ½ q̇ᵀ W q̇  [per s]")
     ax.set_title(f"{task.name}: cost rate along the path (grey: coregular crossings)")
     ax.legend()
     return _save(fig, out)
@@ -98,7 +103,8 @@ def arm(task: Task, rd: Path, out: Path, frames: int = 13) -> list[Path]:
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-        ax.set_title(f"{p['label']}\nG = {p['cost']:.4f} (colour: t from 0 to 1)")
+        ax.set_title(f"{p['label']}\nG = {p['cost']:.4f} (colour: time from 0 to "
+                     f"{task.duration:g} s)")
         ax.legend(loc="lower left")
     return _save(fig, out)
 
@@ -107,25 +113,27 @@ def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
     """The search: lower bounds of the classes it took, in order, against the upper bound."""
     rec = records.load(rd, "optimize")[1]
     s = rec.search
+    per_s = 1.0 / task.duration  # costs are stored for t ∈ [0, 1]
     fig, ax = plt.subplots(figsize=(8, 4))
     n = np.arange(1, len(s.lower_bound) + 1)
-    ax.plot(n, s.subtask_lower_bound, ".", ms=3, color="0.6",
+    ax.plot(n, s.subtask_lower_bound * per_s, ".", ms=3, color="0.6",
             label="sub-task bound (the paper's)")
-    ax.plot(n, s.lower_bound, ".", ms=4, label="block-tightened bound (used)")
+    ax.plot(n, s.lower_bound * per_s, ".", ms=4, label="block-tightened bound (used)")
     d = rec.deformed
-    done = {d.key(i)[1:]: float(d.cost[i]) for i in range(len(d)) if d.kind[i] == "class"}
+    done = {d.key(i)[1:]: float(d.cost[i]) * per_s for i in range(len(d))
+            if d.kind[i] == "class"}
     got = [(i + 1, done[tuple(int(e) for e in c)]) for i, c in enumerate(s.class_)
            if tuple(int(e) for e in c) in done]
     if got:
         ax.plot(*zip(*got, strict=True), "x", ms=4, color="C4",
                 label="cost of the deformed class")
     ranked = len(rec.ranking)
-    ax.axhline(s.first_upper_bound, color="C3", ls=":",
-               label=f"first upper bound {s.first_upper_bound:.4f}")
+    first, stop = s.first_upper_bound * per_s, s.stop_bound * per_s
+    ax.axhline(first, color="C3", ls=":", label=f"first upper bound {first:.4f}")
     if rec.best is not None:
-        ax.axhline(rec.best.cost, color="C2", label=f"best cost {rec.best.cost:.4f}")
-    ax.axhline(s.stop_bound, color="C1", ls="--",
-               label=f"next bound (search stops) {s.stop_bound:.4f}")
+        ax.axhline(rec.best.cost * per_s, color="C2",
+                   label=f"best cost {rec.best.cost * per_s:.4f}")
+    ax.axhline(stop, color="C1", ls="--", label=f"next bound (search stops) {stop:.4f}")
     ax.set_xlabel("classes in the order of the search")
     ax.set_ylabel("cost G")
     ax.set_title(f"{task.name}: ordered search ({len(n)} classes taken, "
@@ -173,8 +181,8 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
     ax.plot([], [], ".", color="C0", label="coregular self-motions (bb-nodes)")
     for tc in crossings:
         ax.axvline(tc, color="0.5", lw=0.6)
-    ax.set_xlabel("normalised time t (vertical lines: coregular crossings, where the bb-node "
-                  "self-motions sit)")
+    ax.set_xlabel("normalised time t = time / duration (vertical lines: coregular crossings, "
+                  "where the bb-node self-motions sit)")
     ax.set_ylabel("absolute angle of link 3, φ3 [rad]")
     ax.set_ylim(-np.pi, np.pi)
     ax.set_title(f"{task.name}: RIK solution space, top view (white: holes of the self-motion "
@@ -270,9 +278,11 @@ def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
         ax.annotate(f"{kind[0]}{steps}", (x, y), fontsize=7, xytext=(3, 3),
                     textcoords="offset points")
     ax.axhline(100 * s["gap_target"], color="C3", ls=":", label="target")
-    ax.set_xlabel("time [s]  (levels: i initial, s cells split, t time grid refined; steps)")
+    ax.set_xlabel("compute time [s]  (levels: i initial, s cells split, t time grid refined; "
+                  "steps)")
     ax.set_ylabel("gap (best − bound)/best [%]")
-    ax.set_title(f"bound {s['lower_bound']:.6g} ≤ G* ≤ {s['best_cost']:.6g}", fontsize=10)
+    low, high = (units.cost(s[k], task.duration) for k in ("lower_bound", "best_cost"))
+    ax.set_title(f"bound {low:.6g} ≤ G* ≤ {high:.6g}", fontsize=10)
     ax.legend(fontsize=8)
     t = grid.t[tube.time_index]
     centre = 0.5 * (tube.start + tube.end)
@@ -288,7 +298,7 @@ def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
                             strict=True):
         bx.plot(seg_t, seg_p, color="C3", lw=1)
     bx.plot([], [], color="C3", label="bb best path")
-    bx.set_xlabel("t")
+    bx.set_xlabel("normalised time t = time / duration")
     bx.set_ylabel("absolute angle of link 3 [rad]")
     verdict = {True: "only the best path's basin", False: "more than the best path's basin",
                None: ""}[s["tube_contains_only_best"]]

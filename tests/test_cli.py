@@ -425,9 +425,9 @@ def test_run_all_stages_then_everything_is_cached(tmp_path):
         res = runner.invoke(app, ["export", str(tmp_path), "--format", fmt, "--samples", "4001"])
         assert res.exit_code == 0, res.output
     data = np.load(tmp_path / "path-rank1.npz")
-    csv = np.loadtxt(tmp_path / "path-rank1.csv", delimiter=",")
+    csv = np.loadtxt(tmp_path / "path-rank1.csv", delimiter=",", skiprows=1)  # header row
     js = json.loads((tmp_path / "path-rank1.json").read_text())
-    assert csv.shape == (4001, 10) and np.allclose(csv[:, 1:4], data["q"], rtol=0, atol=1e-15)
+    assert csv.shape == (4001, 13) and np.allclose(csv[:, 1:4], data["q"], rtol=0, atol=1e-15)
     assert js["cost"] == out["best_cost"] == float(data["cost"])
     assert np.trapezoid(data["cost_rate"], data["t"]) == pytest.approx(out["best_cost"],
                                                                        rel=1e-5)

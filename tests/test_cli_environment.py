@@ -333,13 +333,14 @@ def test_export_past_a_file_size_limit_removes_its_temporary(tmp_path):
     code = f"""
 import errno, resource, signal, numpy as np
 from pathlib import Path
-from pipeline.store.analysis import write_export
+from pipeline.store.export import write_export
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
 n = 3000
 data = dict(t=np.linspace(0, 1, n), q=np.ones((n, 3)), qdot=np.ones((n, 3)),
-            x=np.ones((n, 2)), cost_rate=np.ones(n), task="t", rank=1, cost=1.0, labels=["a"])
-for fmt in ("csv", "json", "npz"):
+            qddot=np.ones((n, 3)), x=np.ones((n, 2)), cost_rate=np.ones(n), task="t", rank=1,
+            cost=1.0, labels=["a"])
+for fmt in ("csv", "json", "npz", "joint-trajectory"):
     out = Path({str(tmp_path)!r}) / f"p.{{fmt}}"
     try:
         write_export(data, out, fmt)

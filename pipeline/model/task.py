@@ -34,7 +34,7 @@ from pipeline.model.values import key_text, number_text, parse_number, shown
 
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
 TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
-PATH_KEYS = {"waypoints", "times", "spline", "orientation"}
+PATH_KEYS = {"waypoints", "times", "spline", "orientation", "duration"}
 ROBOT_KEYS = {"links", "weights", "name", "urdf", "tool", "joints"}
 JOINT_KEYS = {"names", "offsets", "signs"}
 
@@ -116,6 +116,10 @@ class Task:
     source: dict[str, Any] = field(default_factory=dict)
     pose: PoseReduction | None = None  # a 4R pose task, planned as its wrist's position task
     joints: JointMap | None = None  # the robot's own joint names and zeros (URDF)
+    # seconds the task takes (path.duration): bb plans over t ∈ [0, 1], so the duration
+    # scales the reported times and costs only (pipeline.model.units), and it is not part of
+    # the canonical task: changing it reuses every artifact
+    duration: float = 1.0
 
     def canonical(self) -> dict[str, Any]:
         """The resolved task as plain data: what stage hashes and artifacts record (a pose
@@ -177,6 +181,7 @@ W_SCALE = (1e-3, 10.0)  # the largest eigenvalue of W: bb's tolerances are in W'
 MAX_CONDITION = 1e6  # of W
 MAX_ANGLE = 1e3  # |q_i| of a fixed boundary configuration [rad]
 MAX_NAME = 100  # characters of the task's and the robot's name
+MIN_DURATION, MAX_DURATION = 1e-3, 1e6  # seconds of path.duration
 
 
 def _unknown(where: str, mapping: dict, allowed: set[str]) -> None:
@@ -472,7 +477,10 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
                 raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
                                  "task path's endpoint; it must satisfy f(q) = x")
     params = parse_params(raw.get("params"))
-    return Task(name, robot, path, boundary, params, description, dict(raw), pose, joints)
+    duration = float(_number("path.duration", raw["path"].get("duration", 1.0), MIN_DURATION,
+                             MAX_DURATION))
+    return Task(name, robot, path, boundary, params, description, dict(raw), pose, joints,
+                duration)
 
 
 def _parse_orientation(raw: Any, robot: PlanarArm) -> float | None:

@@ -7,7 +7,6 @@ declared in :mod:`pipeline.store.records`."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +19,7 @@ from pipeline.baselines.multistart import MultiStartResult, multistart
 from pipeline.certify.bound import CERTIFY, Certificate, cheapest_path, chord_cost
 from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
+from pipeline.model import units
 from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams, params_dict
 from pipeline.model.robots import require_planar_3r
@@ -57,10 +57,11 @@ def require_current_certificate(run_dir: Path) -> None:
                          "holds now: run `bb certify` again (or `bb run`)")
 
 
-def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int = 2001
+def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndarray = 2001
                 ) -> dict[str, Any]:
-    """The rank-th best complete path sampled densely: t, q, q̇, x and the cost rate
-    ½ q̇ᵀ W q̇, with its class and cost (for export to controllers and tools).
+    """The rank-th best complete path sampled densely (``samples`` points, or at the given
+    normalised times): t, q, q̇, q̈, x and the cost rate ½ q̇ᵀ W q̇, with its class and cost
+    (for export to controllers and tools; in normalised time, D = 1).
 
     Rank 1 is the best path known.  When the certificate's repair found a path cheaper than
     Step 5's, that path is rank 1 and Step 5's ranking follows it (rank K + 1 is Step 5's
@@ -105,52 +106,15 @@ def robot_view(task: Task, path_data: dict[str, Any]) -> dict[str, Any]:
     out = dict(path_data)
     if task.pose is not None:
         pose = task.pose
-        q, qdot = pose.joints(path_data["q"]), pose.joint_rates(path_data["qdot"])
-        out.update(q=q, qdot=qdot, x=pose.arm.fk(q), wrist_x=path_data["x"],
-                   orientation=pose.orientation)
+        q = pose.joints(path_data["q"])
+        out.update(q=q, qdot=pose.joint_rates(path_data["qdot"]),
+                   qddot=pose.joint_rates(path_data["qddot"]), x=pose.arm.fk(q),
+                   wrist_x=path_data["x"], orientation=pose.orientation)
     if task.joints is not None:  # the robot's own zeros and directions (a URDF robot)
-        out.update(q=task.joints.to_robot(out["q"]), qdot=task.joints.rates_to_robot(
-            out["qdot"]), joint_names=list(task.joints.names))
+        rates = task.joints.rates_to_robot
+        out.update(q=task.joints.to_robot(out["q"]), qdot=rates(out["qdot"]),
+                   qddot=rates(out["qddot"]), joint_names=list(task.joints.names))
     return out
-
-
-def write_export(path_data: dict[str, Any], out: Path, fmt: str) -> None:
-    """Write a sampled path as csv (one row per sample), json or npz, atomically: to a
-    temporary file beside ``out``, renamed into place, removed if anything fails."""
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp")
-    try:
-        _write_export_file(path_data, tmp, fmt)
-        tmp.replace(out)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        if exc.filename is None:  # a failed write names no file: this one
-            raise OSError(exc.errno, exc.strerror, str(out)) from None
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _write_export_file(path_data: dict[str, Any], tmp: Path, fmt: str) -> None:
-    n = path_data["q"].shape[1]
-    if fmt == "csv":
-        cols = (["t"] + [f"q{i + 1}" for i in range(n)] + [f"qdot{i + 1}" for i in range(n)]
-                + ["x", "y", "cost_rate"])
-        table = np.column_stack([path_data["t"], path_data["q"], path_data["qdot"],
-                                 path_data["x"], path_data["cost_rate"]])
-        header = (f"bb path of task {path_data['task']}, rank {path_data['rank']}, cost "
-                  f"{path_data['cost']!r}, class {' '.join(path_data['labels'])}; t normalised, "
-                  "q [rad], qdot [rad per unit t], x y [m]\n" + ",".join(cols))
-        np.savetxt(tmp, table, delimiter=",", header=header, comments="# ", fmt="%.17g")
-    elif fmt == "json":
-        tmp.write_text(json.dumps({k: (v.tolist() if isinstance(v, np.ndarray) else v)
-                                   for k, v in path_data.items()}))
-    elif fmt == "npz":
-        with open(tmp, "wb") as f:
-            np.savez(f, **{k: np.asarray(v) for k, v in path_data.items()})
-    else:
-        raise InputError("--format", f"must be csv, json or npz, got {fmt!r}")
 
 
 # -- multi-start --------------------------------------------------------------------------------
@@ -338,21 +302,30 @@ def compute_certify(ctx: Context) -> Computed:
     return record, summarise
 
 
-def certified_statement(task: Task, rep: Repaired) -> str:
-    """One sentence that claims exactly what the certificate backs."""
-    cert = rep.certificate
+def certified_statement(s: dict[str, Any]) -> str:
+    """One sentence that claims exactly what a certificate's summary ``s`` backs (made from
+    the summary, so that it quotes the costs the user sees: see :func:`in_task_time`)."""
     ends = {"free": "", "fixed": " with the given end configurations",
-            "periodic": " that is periodic"}[task.boundary.kind]
+            "periodic": " that is periodic"}[s["boundary"]]
     bound = (f"no joint path of this task{ends}, in any homotopy class, costs less than "
-             f"{cert.lower_bound:.8g}")
-    if not np.isfinite(cert.best_cost):
+             f"{s['lower_bound']:.8g}")
+    if s["best_cost"] is None or not np.isfinite(s["best_cost"]):
         return f"not certified: no path was found; {bound}"
-    if rep.certified:
-        return (f"certified: the best path ({cert.best_cost:.8g}) is within "
-                f"{100 * cert.gap:.3g} % of the global optimum; {bound}")
-    return (f"NOT certified: the best path ({cert.best_cost:.8g}) may be up to "
-            f"{100 * cert.gap:.3g} % above the global optimum (target "
-            f"{100 * rep.target:.3g} %); {bound}")
+    if s["certified"]:
+        return (f"certified: the best path ({s['best_cost']:.8g}) is within "
+                f"{100 * s['gap']:.3g} % of the global optimum; {bound}")
+    return (f"NOT certified: the best path ({s['best_cost']:.8g}) may be up to "
+            f"{100 * s['gap']:.3g} % above the global optimum (target "
+            f"{100 * s['gap_target']:.3g} %); {bound}")
+
+
+def in_task_time(task: Task, summary: dict[str, Any]) -> dict[str, Any]:
+    """A stage's summary as the user reads it: its costs (stored for t ∈ [0, 1]) for the
+    task's duration, and a certificate's statement quoting those costs."""
+    out = units.costs_of(summary, task.duration)
+    if "statement" in out and "lower_bound" in out:
+        out["statement"] = certified_statement(out)
+    return out
 
 
 def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
@@ -361,7 +334,7 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
     last = cert.levels[-1]
     comps = cert.tube_components
     repaired = rep.best is not None
-    return {
+    summary = {
         "best_cost": cert.best_cost, "lower_bound": cert.lower_bound, "gap": cert.gap,
         "gap_target": rep.target, "gap_met": rep.certified, "certified": rep.certified,
         "boundary": task.boundary.kind,
@@ -381,9 +354,10 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
         "levels": len(cert.levels), "steps": last.steps, "tube_cells": int(sum(
             len(L.cells.cells) for L in cert.layers)),
         "stop_reason": cert.stop_reason,
-        "statement": certified_statement(task, rep),
+        "statement": "",  # made from these figures, below
         "elapsed_s": round(elapsed, 4),
     }
+    return summary | {"statement": certified_statement(summary)}
 
 
 def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np.ndarray
@@ -428,7 +402,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
     detail = f"{s['deformed_classes']} classes + {s['block_deformations']} blocks deformed"
     if fixed is not None:
         bb_costs = sorted([*bb_costs, best_cost])
-        detail += f"; best path from certificate-guided repair (Step 5: {s['best_cost']:.6g})"
+        detail += ("; best path from certificate-guided repair (Step 5: "
+                   f"{units.cost(s['best_cost'], task.duration):.6g})")
     rows = [{"method": "bb", "best_cost": best_cost,
              "best_class": fixed.labels if fixed is not None else s["best_class"],
              "time_s": round(sum(times.values()), 3), "detail": detail}]
@@ -463,7 +438,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
                      g["best_cost"], "best_class": None, "time_s": g["elapsed_s"],
                      "bb_discrete": bb_discrete,
                      "detail": f"discrete cost on the grid; bb's path at the same "
-                               f"{g['steps']} steps: {bb_discrete:.6f}"})
+                               f"{g['steps']} steps: "
+                               f"{units.cost(bb_discrete, task.duration):.6f}"})
     cert_file = artifacts.stage_path(run_dir, "certify")
     if cert_file.is_file():
         c = _summary(artifacts.open_info(cert_file, "certify"), lower_bound=NUM,
@@ -474,7 +450,8 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
     for r in rows:
         ok = r["best_cost"] is not None and best_cost and math.isfinite(best_cost)
         r["vs_bb"] = (r["best_cost"] / best_cost - 1) if ok else None
-    return {"task": task.name, "rows": rows}
+    return {"task": task.name, "duration_s": task.duration,
+            "rows": units.costs_of(rows, task.duration)}
 
 
 NUM, MAYBE_NUM, MAYBE_LIST = (int, float), (int, float, type(None)), (list, type(None))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -129,8 +129,7 @@ def freshness(stage: Stage, ctx: Context) -> tuple[artifacts.ArtifactInfo | None
     stage's own ``validate``), and its provenance.  So a file ``bb status`` calls fresh is
     one ``bb run`` reuses and the next stage can read."""
     check = (lambda rec: stage.validate(ctx, rec)) if stage.validate else None
-    return artifacts.examine(stage.path(ctx), provenance(stage, ctx), R.FILES[stage.name],
-                             check)
+    return artifacts.examine(stage.path(ctx), provenance(stage, ctx), R.FILES[stage.name], check)
 
 
 def _require(ctx: Context, name: str) -> None:
@@ -180,7 +179,8 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
     if stage.check:
         stage.check(ctx)
     with run_lock(ctx.run_dir):  # one writer per run directory; a second one waits
-        return _run_locked(stage, ctx)
+        res = _run_locked(stage, ctx)
+    return replace(res, summary=analysis.in_task_time(task, res.summary))  # the task's time
 
 
 def _run_locked(stage: Stage, ctx: Context) -> StageResult:

@@ -631,13 +631,14 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult,
     }
 
 
-def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int
+def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int | np.ndarray
                  ) -> dict[str, np.ndarray]:
-    """A joint path q(t) (a spline with ``derivative``) sampled uniformly: t, q, q̇, the
-    end effector f(q) and the cost rate ½ q̇ᵀ W q̇."""
-    t = np.linspace(*t_range, samples)
-    q, v = sp(t), sp.derivative()(t)
-    return {"t": t, "q": q, "qdot": v, "x": task.robot.fk(q),
+    """A joint path q(t) (a spline with ``derivative``) sampled uniformly over ``t_range``
+    (``samples`` points) or at the normalised times ``samples``: t, q, q̇, q̈, the end
+    effector f(q) and the cost rate ½ q̇ᵀ W q̇."""
+    t = np.linspace(*t_range, samples) if np.ndim(samples) == 0 else np.asarray(samples, float)
+    q, v, a = sp(t), sp.derivative()(t), sp.derivative(2)(t)
+    return {"t": t, "q": q, "qdot": v, "qddot": a, "x": task.robot.fk(q),
             "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
 
 

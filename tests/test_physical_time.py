@@ -1,0 +1,202 @@
+"""path.duration and bb export: costs scale as 1/duration (exactly), every artifact is reused
+when only the duration changes, and the robot-ready export round-trips with the right
+fields, units and a checked task error."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from bbcli.app import app
+from pipeline.model import units
+from pipeline.model.errors import InputError
+from pipeline.model.task import parse_task
+
+TASK = {"name": "timed", "robot": "paper-3r",
+        "path": {"waypoints": [[0.62, 0.05], [0.52, 0.22], [0.36, 0.28]]},
+        "params": {"certify": {"time_budget_s": 1e5}}}  # levels decide, not the load
+D = 2.5
+
+# numeric summary fields that are not costs (counts, times, errors, ratios, radii, …); with
+# units.COSTS they must cover every numeric field, so a new cost field cannot slip past the
+# duration unscaled
+NOT_COSTS = {
+    "homotopy_classes", "promising_classes", "deformed_classes", "block_deformations",
+    "max_task_error", "elapsed_s", "t", "radius", "sheets", "sheet_indices", "bb_nodes",
+    "bb_edges", "max_selfmotion_error", "coverage", "covered_classes", "total_classes",
+    "paths", "attempts", "failed", "no-meet", "mismatched", "max_meeting_gap", "segments",
+    "classes_with_several_optima", "subtask", "edge", "optima", "spread", "classes_covered",
+    "classes_total", "deformed", "jumped", "unconverged", "on_class_boundary",
+    "max_point_error", "max_residual", "max_transversality", "nodes", "classes",
+    "kept_subtasks", "joined_subtasks", "even", "odd", "planned_paths", "joins", "joins_ok",
+    "joins_failed", "kept_segments", "joined_classes", "max_position_gap", "max_velocity_gap",
+    "velocity_tol", "velocity_gaps_above_tol", "block_level", "block_extra_starts",
+    "blocks_with_several_optima", "needed_with_subtask_bounds", "deformations_saved",
+    "search_rounds", "best_class_numbers", "best_nodes", "left_class", "unbuildable_promising",
+    "checked", "violations", "rel_tol", "resumed_deformations", "rank", "class", "roadmap",
+    "plan", "deform", "refine", "optimize", "gap", "gap_target", "repair_rounds",
+    "bound_round", "certify_s", "task_error", "max_tube_components", "tube_max_radius",
+    "levels", "steps", "tube_cells", "measured", "starts", "not-on-a-bb-node",
+    "cannot-meet-boundary", "distinct_optima", "left_initial_class", "phi_samples",
+    "states_per_step", "min_feasible_states", "grid_step_phi", "time_s", "rank_among_bb",
+    "vs_bb", "duration_s", "feasible_classes", "several_optima_widest",
+}
+
+
+def _numeric_fields(obj, key="", out=None):
+    """(field name, value) of every number in a JSON summary."""
+    out = [] if out is None else out
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _numeric_fields(v, k, out)
+    elif isinstance(obj, list):
+        for v in obj:
+            _numeric_fields(v, key, out)
+    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        out.append((key, obj))
+    return out
+
+
+def _bb(*args) -> dict:
+    res = CliRunner().invoke(app, [str(a) for a in args])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout) if "--json" in args else res.stdout
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The task run at 1 s (every stage, a multi-start, a DP), then the same run directory
+    copied and told the task takes 2.5 s: each command again, on the reused artifacts."""
+    root = tmp_path_factory.mktemp("timed")
+    out = {}
+    for duration in (1.0, D):
+        raw = {**TASK, "path": {**TASK["path"], "duration": duration}}
+        rd = root / f"d{duration}"
+        if duration != 1.0:
+            shutil.copytree(root / "d1.0", rd)
+        f = root / f"task-{duration}.yaml"
+        f.write_text(yaml.safe_dump(raw))
+        out[duration] = {
+            "rd": rd,
+            "run": _bb("run", f, "--run-dir", rd, "--jobs", "1", "--json"),
+            "multistart": _bb("multistart", rd, "--starts", "4", "--jobs", "1", "--json"),
+            "dp": _bb("dp", rd, "--steps", "20", "--phi", "60", "--json"),
+            "compare": _bb("compare", rd, "--json"),
+        }
+    return out
+
+
+def test_duration_is_parsed_and_checked():
+    assert parse_task(TASK).duration == 1.0
+    assert parse_task({**TASK, "path": {**TASK["path"], "duration": "5/2"}}).duration == 2.5
+    for bad in (0, -1, "soon", 1e9):
+        with pytest.raises(InputError, match="path.duration"):
+            parse_task({**TASK, "path": {**TASK["path"], "duration": bad}})
+
+
+def test_the_duration_is_not_part_of_any_stage_hash():
+    timed = parse_task({**TASK, "path": {**TASK["path"], "duration": D}})
+    assert timed.hash() == parse_task(TASK).hash()
+
+
+def test_every_numeric_summary_field_is_known_as_cost_or_not(runs):
+    for what, summary in runs[1.0].items():
+        if what == "rd":
+            continue
+        unknown = {k for k, _ in _numeric_fields(summary)} - units.COSTS - NOT_COSTS
+        assert not unknown, (what, unknown)
+
+
+def test_costs_scale_as_one_over_the_duration_and_nothing_is_recomputed(runs):
+    one, timed = runs[1.0], runs[D]
+    assert all(s["cached"] for s in timed["run"]["stages"].values())
+    assert timed["run"]["certificate"]["cached"] and timed["dp"]["cached"]
+    for what in ("run", "multistart", "dp", "compare"):
+        a, b = _numeric_fields(one[what]), _numeric_fields(timed[what])
+        assert [k for k, _ in a] == [k for k, _ in b], what
+        for (k, x), (_, y) in zip(a, b, strict=True):
+            if k in units.COSTS:
+                assert y == pytest.approx(x / D, rel=1e-12, abs=0), (what, k)
+            elif k not in ("elapsed_s", "time_s", "certify_s", "roadmap", "plan", "deform",
+                           "refine", "optimize", "duration_s"):
+                assert y == x, (what, k)
+    statement = timed["run"]["statement"]
+    assert f"({one['run']['best_cost'] / D:.8g})" in statement, statement
+
+
+@pytest.mark.parametrize("fmt", ["csv", "json", "npz", "joint-trajectory"])
+def test_export_round_trips_in_seconds(runs, fmt, tmp_path):
+    rd = runs[D]["rd"]
+    ext = {"joint-trajectory": "trajectory.yaml"}.get(fmt, fmt)
+    out = tmp_path / f"p.{ext}"
+    said = _bb("export", rd, "--format", fmt, "--samples", "2001", "--out", out)
+    assert "max task error" in said and "rad/s²" in said
+    ref = tmp_path / "ref.npz"
+    _bb("export", rd, "--format", "npz", "--samples", "2001", "--out", ref)
+    data = dict(np.load(ref))
+    assert data["t"][-1] == pytest.approx(D, rel=1e-15)
+    best = runs[D]["run"]["best_cost"]
+    assert float(data["cost"]) == pytest.approx(best, rel=1e-12)
+    assert np.trapezoid(data["cost_rate"], data["t"]) == pytest.approx(best, rel=1e-4)
+    # velocities are the derivative of the positions in seconds
+    assert np.allclose(np.gradient(data["q"], data["t"], axis=0)[5:-5], data["qdot"][5:-5],
+                       rtol=0, atol=1e-3 * np.abs(data["qdot"]).max())
+    if fmt == "csv":
+        with open(out) as f:
+            header = f.readline().strip().split(",")
+        assert header[0] == "t [s]" and header[1] == "joint1 [rad]"
+        assert "joint1 velocity [rad/s]" in header and "joint3 acceleration [rad/s^2]" in header
+        table = np.loadtxt(out, delimiter=",", skiprows=1)
+        assert table.shape == (2001, 1 + 9 + 3)
+        assert np.array_equal(table[:, 0], data["t"]) and np.array_equal(table[:, 1:4], data["q"])
+    elif fmt == "json":
+        js = json.loads(out.read_text())
+        assert np.array_equal(np.array(js["qddot"]), data["qddot"])
+        assert js["duration_s"] == D
+    elif fmt == "joint-trajectory":
+        msg = yaml.safe_load(out.read_text())
+        assert list(msg) == ["header", "joint_names", "points"]
+        assert msg["joint_names"] == ["joint1", "joint2", "joint3"]
+        p = msg["points"]
+        assert len(p) == 2001
+        assert set(p[0]) == {"positions", "velocities", "accelerations", "effort",
+                             "time_from_start"}
+        stamps = [pt["time_from_start"] for pt in p]
+        assert all(isinstance(s["sec"], int) and isinstance(s["nanosec"], int)
+                   and 0 <= s["nanosec"] < 10**9 for s in stamps)
+        ns = np.array([s["sec"] * 10**9 + s["nanosec"] for s in stamps])
+        assert np.all(np.diff(ns) > 0) and ns[-1] == round(D * 1e9)
+        assert np.array_equal(np.array([pt["positions"] for pt in p]), data["q"])
+        assert np.array_equal(np.array([pt["accelerations"] for pt in p]), data["qddot"])
+
+
+def test_export_by_period_wraps_on_request_and_reports_the_task_error(runs, tmp_path):
+    rd = runs[D]["rd"]
+    out = tmp_path / "p.json"
+    said = _bb("export", rd, "--format", "joint-trajectory", "--period", "0.3", "--angles",
+               "wrap", "--out", out)
+    msg = json.loads(out.read_text())  # .json: the same message as JSON
+    sec = [pt["time_from_start"]["sec"] + 1e-9 * pt["time_from_start"]["nanosec"]
+           for pt in msg["points"]]
+    assert sec == pytest.approx([0.0, 0.3, 0.6, 0.9, 1.2, 1.5, 1.8, 2.1, 2.4, 2.5], abs=1e-9)
+    q = np.array([pt["positions"] for pt in msg["points"]])
+    assert q.min() >= -np.pi and q.max() < np.pi
+    error = float(said.split("max task error ")[1].split()[0])
+    assert error < 1e-6  # the wrapped angles still put the end effector on the task
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--period", "0.1", "--samples", "10"], "--period"),
+    (["--period", "-1"], "--period"),
+    (["--angles", "fold"], "--angles"),
+    (["--format", "joint-trajectory", "--out", "p.csv"], "--out"),
+    (["--format", "csv", "--out", "p.yaml"], "--out"),
+])
+def test_export_option_errors(runs, args, field):
+    res = CliRunner().invoke(app, ["export", str(runs[D]["rd"]), *args])
+    assert res.exit_code == 2 and field in res.output, res.output
