@@ -12,7 +12,7 @@ all: test
 $(STAMP): pyproject.toml Makefile
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev,dask,urdf]'
+	$(BIN)/pip install --quiet -e '.[dev,dask,urdf,report]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -570,6 +570,12 @@ def certify_cmd(
     _print_certify(res.summary, res.path, res.cached)
 
 
+def _ffmpeg_note() -> str | None:
+    from bbcli.animation import ffmpeg_note
+
+    return ffmpeg_note()
+
+
 def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
     _headline("multistart", path, cached, summary)
     lo, hi = summary["cost_range_before"]
@@ -662,8 +668,9 @@ def plot_cmd(target: TargetArg,
              figure: Annotated[list[str] | None, typer.Option(
                  "--figure", help="cost-rate (Fig. 15), arm (Fig. 14, stroboscopic), pruning "
                  "(bounds of the search), solution-space (Figs. 11-13, top view), roadmap "
-                 "(Figs. 5/8), certificate (gap by level and the tube; needs bb certify) or "
-                 "all (default; certificate only if certificate.h5 exists); repeat for "
+                 "(Figs. 5/8), certificate (gap by level and the tube; needs bb certify), "
+                 "animation (the arm following the task: GIF, MP4 with ffmpeg, a PNG frame) "
+                 "or all (default; certificate only if certificate.h5 exists); repeat for "
                  "several.")] = None,
              out: Annotated[Path | None, typer.Option("--out", help="Directory (default "
                                                       "RUN_DIR/figures).")] = None,
@@ -689,6 +696,8 @@ def plot_cmd(target: TargetArg,
                 raise environment.fault(exc, exc.filename or out / name) from None
             for p in written:
                 typer.echo(f"wrote {p}")
+            if name == "animation" and (note := _ffmpeg_note()):
+                typer.echo(f"note: {note}")
 
 
 @command("compare")
@@ -813,11 +822,9 @@ def _export_checks(fmt: str, samples: int | None, period: float | None, angles: 
     given = out.suffix.lower().lstrip(".") if out else ext
     fits = {"csv": ("csv",), "json": ("json",), "npz": ("npz",),
             "joint-trajectory": ("yaml", "yml", "json")}[fmt]
-    known = ("csv", "json", "npz", "yaml", "yml")
-    if out and given in known and given not in fits:  # npz bytes in a .csv file
-        wanted = "joint-trajectory" if given in ("yaml", "yml") else given
+    if out and given in ("csv", "json", "npz") and given not in fits:  # npz bytes in a .csv
         fail(InputError("--out", f"{out.name} names a .{given} file but --format is {fmt}: "
-                        f"give --format {wanted}, or --out {out.stem}.{fits[0]}"))
+                        f"give --format {given}, or --out {out.stem}.{fits[0]}"))
     return ext
 
 

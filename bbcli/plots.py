@@ -23,7 +23,7 @@ from pipeline.store import (
 )
 
 FIGURES = ("cost-rate", "arm", "pruning", "solution-space", "solution-space-3d", "roadmap",
-           "certificate")
+           "certificate", "animation")
 
 
 def _save(fig, out: Path) -> list[Path]:
@@ -308,10 +308,18 @@ def certificate(task: Task, rd: Path, out: Path) -> list[Path]:
     return _save(fig, out)
 
 
+def animation(task: Task, rd: Path, out: Path) -> list[Path]:
+    """The arm following the task (bbcli.animation): GIF, MP4 with ffmpeg, a PNG frame."""
+    from bbcli.animation import animation as animate
+
+    paths = [p for p in (_bb_best(task, rd), _multistart_best(task, rd)) if p is not None]
+    return animate(task, paths, records.load(rd, "roadmap")[1].structure.crossing_t, out)
+
+
 def plot(task: Task, rd: Path, figure: str, out_dir: Path | None = None) -> list[Path]:
     fns = {"cost-rate": cost_rate, "arm": arm, "pruning": pruning,
            "solution-space": solution_space, "solution-space-3d": solution_space_3d,
-           "roadmap": roadmap, "certificate": certificate}
+           "roadmap": roadmap, "certificate": certificate, "animation": animation}
     if figure not in fns:
         raise InputError("--figure", f"must be one of {', '.join(FIGURES)}, got {figure!r}")
     need = ("roadmap" if figure.startswith("solution-space") else "deform"

@@ -1,19 +1,58 @@
-"""``make reproduce``: collect every run directory's artifacts into results/report.md."""
+"""``make reproduce``: collect every run directory's artifacts into results/report.md, and the
+same report as one self-contained page, results/report.html (every figure and animation
+embedded, so it opens in a browser without a server and travels as one file)."""
 
 from __future__ import annotations
 
 import argparse
+import base64
+import html
+import re
 from pathlib import Path
 
 from pipeline.store import artifacts
 
 
 def summaries(runs: list[Path], stage: str):
-    """(run directory, summary of its ``stage`` artifact) for the runs that have one."""
+    """(run directory, summary of its ``stage`` artifact) for the runs that have one, with
+    costs for the task's duration, as bb prints them."""
+    from pipeline.model.task import load_task
+    from pipeline.store.analysis import in_task_time
+
     for run in runs:
         path = run / artifacts.STAGE_FILES[stage]
         if path.exists():
-            yield run, artifacts.open_info(path, stage).summary
+            summary = artifacts.open_info(path, stage).summary
+            yield run, in_task_time(load_task(run / "task.yaml"), summary)
+
+
+MIME = {".png": "image/png", ".gif": "image/gif", ".svg": "image/svg+xml"}
+STYLE = """body{font-family:system-ui,sans-serif;max-width:72rem;margin:2rem auto;padding:0 1rem;
+line-height:1.45;color:#222}table{border-collapse:collapse;margin:1rem 0;font-size:.9rem}
+td,th{border:1px solid #ccc;padding:.25rem .5rem;text-align:left}th{background:#f4f4f4}
+img{max-width:100%;height:auto;margin:.5rem 0;border:1px solid #eee}code{background:#f4f4f4;
+padding:0 .2rem}h2{border-bottom:1px solid #ddd;padding-bottom:.2rem;margin-top:2.2rem}"""
+
+
+def to_html(markdown_text: str, base: Path) -> str:
+    """The report as one HTML page: Python-Markdown (tables extension) renders it, and every
+    image it links (relative to ``base``) is embedded as a data: URI."""
+    import markdown
+
+    body = markdown.markdown(markdown_text, extensions=["tables"], output_format="html")
+
+    def embed(m: re.Match) -> str:
+        src = html.unescape(m.group(1))
+        f = (base / src).resolve()
+        if f.suffix.lower() not in MIME or not f.is_file():
+            return m.group(0)
+        data = base64.b64encode(f.read_bytes()).decode("ascii")
+        return f'src="data:{MIME[f.suffix.lower()]};base64,{data}"'
+
+    body = re.sub(r'src="([^"]+)"', embed, body)
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            "<title>bb reproduction report</title><style>" + STYLE + "</style></head><body>\n"
+            + body + "\n</body></html>\n")
 
 
 def main() -> None:
@@ -123,8 +162,11 @@ def main() -> None:
                      "pruning", "certificate"):
             png = figs / f"{name}.png"
             if png.exists():
-                rel = Path("..") / png
-                lines.append(f"![{run.name} {name}]({rel})")
+                lines.append(f"![{run.name} {name}]({_relative(png, args.out.parent)})")
+        gif = figs / "animation.gif"
+        if gif.exists():
+            lines += ["", f"The arm following the task (`bb plot {run} --figure animation`):",
+                      "", f"![{run.name} animation]({_relative(gif, args.out.parent)})"]
         lines.append("")
     lines += ["Paper counterparts: roadmap — Figs. 5 and 8; solution-space and "
               "solution-space-3d — Figs. 11–13 (the paper draws the self-motion manifolds as "
@@ -157,8 +199,20 @@ def main() -> None:
                 f"{n} {100 * c['gap']:.3f} % in {c['wall_s']:.1f} s" for n, c in certs.items())
                 + "."]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out}")
+    text = "\n".join(lines) + "\n"
+    page = args.out.with_suffix(".html")
+    for path, content in ((args.out, text), (page, to_html(text, args.out.parent))):
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(content, encoding="utf-8")
+        tmp.replace(path)
+        print(f"wrote {path}")
+
+
+def _relative(path: Path, start: Path) -> str:
+    """``path`` as a link from a file in ``start`` (results/ → ../runs/…)."""
+    import os
+
+    return Path(os.path.relpath(path.resolve(), start.resolve())).as_posix()
 
 
 if __name__ == "__main__":

@@ -269,10 +269,11 @@ def test_a_run_directory_of_another_task_is_not_taken_over(tmp_path):
 
 def test_export_does_not_write_over_the_runs_own_files(tmp_path, finished_run):
     rd = _copy(finished_run, tmp_path)
-    for own in ("task.yaml", "roadmap.h5"):
+    for own, fmt in (("task.yaml", "csv"), ("roadmap.h5", "csv"),
+                     ("task.yaml", "joint-trajectory")):  # a YAML export: still not there
         before = (rd / own).read_bytes()
-        err = _one_line_error(_runner().invoke(app, ["export", str(rd), "--out",
-                                                     str(rd / own)]))
+        err = _one_line_error(_runner().invoke(app, ["export", str(rd), "--format", fmt,
+                                                     "--out", str(rd / own)]))
         assert "--out" in err and "the run's own" in err
         assert (rd / own).read_bytes() == before
     # a stage given a run directory and a new --run-dir: the new one gets the task too

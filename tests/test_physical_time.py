@@ -195,7 +195,7 @@ def test_export_by_period_wraps_on_request_and_reports_the_task_error(runs, tmp_
     (["--period", "-1"], "--period"),
     (["--angles", "fold"], "--angles"),
     (["--format", "joint-trajectory", "--out", "p.csv"], "--out"),
-    (["--format", "csv", "--out", "p.yaml"], "--out"),
+    (["--format", "npz", "--out", "p.json"], "--out"),
 ])
 def test_export_option_errors(runs, args, field):
     res = CliRunner().invoke(app, ["export", str(runs[D]["rd"]), *args])
