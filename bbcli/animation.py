@@ -1,6 +1,6 @@
 """``bb plot RUN --figure animation``: the arm following the task, as a GIF (Pillow, from
-frames blitted on one matplotlib canvas) and an MP4 when ffmpeg is on PATH (matplotlib's
-animation module), with a PNG of its middle frame.
+frames blitted on one matplotlib canvas) and, when ffmpeg is on PATH, the same frames as an
+MP4, with a PNG of its middle frame.
 
 Top: the arm on bb's best path, beside the multi-start's best when a multistart-N.h5 exists.
 Bottom: the cost rate with a time cursor, and the solution space (the absolute angle of link
@@ -11,6 +11,7 @@ computed before the first frame, so a frame only moves a few artists.
 from __future__ import annotations
 
 import shutil
+import subprocess
 from pathlib import Path
 
 import matplotlib
@@ -18,7 +19,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.animation import FFMpegWriter, FuncAnimation  # noqa: E402
 
 from pipeline.kinematics.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.model.task import Task  # noqa: E402
@@ -124,10 +124,9 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
         written.append(_atomic(out.with_suffix(".gif"), lambda f: images[0].save(
             f, format="GIF", save_all=True, append_images=images[1:], loop=0,
             duration=round(1000 / fps))))
-        if ffmpeg_note() is None:  # matplotlib's writer: every frame drawn in full (slower)
-            anim = FuncAnimation(fig, draw, frames=frames, blit=False)
-            written.append(_atomic(out.with_suffix(".mp4"), lambda f: anim.save(
-                f, writer=FFMpegWriter(fps=fps), dpi=100)))
+        if ffmpeg_note() is None:
+            written.append(_atomic(out.with_suffix(".mp4"),
+                                   lambda f: _mp4(images, f, fps)))
     finally:
         plt.close(fig)
     return written
@@ -155,6 +154,27 @@ def _blitted_frames(fig, draw, frames: int, moving: list) -> list:
     for a in moving:
         a.set_animated(False)
     return images
+
+
+def _mp4(images: list, path: str, fps: int) -> None:
+    """The same frames as an H.264 MP4, piped to ffmpeg as raw RGB (matplotlib's
+    FFMpegWriter would redraw every frame in full: 64 s of CPU instead of about 2 for
+    Task 1's 72 frames)."""
+    w, h = images[0].size
+    cmd = ["ffmpeg", "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+           "-s", f"{w}x{h}", "-framerate", str(fps), "-i", "-", "-c:v", "libx264",
+           "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-f", "mp4", path]
+    with subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+        try:
+            for im in images:
+                proc.stdin.write(im.tobytes())
+        except BrokenPipeError:
+            pass
+        proc.stdin.close()
+        err = proc.stderr.read().decode(errors="replace").strip()
+    if proc.returncode != 0:
+        raise OSError(f"ffmpeg failed to write the MP4 (exit {proc.returncode}): "
+                      f"{err.splitlines()[-1] if err else 'no message'}")
 
 
 def _atomic(path: Path, write) -> Path:

@@ -3,7 +3,11 @@ instead of an MP4 when ffmpeg is missing."""
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+
 import numpy as np
+import pytest
 from PIL import Image
 
 from bbcli import animation as anim
@@ -44,3 +48,15 @@ def test_a_pose_task_draws_all_four_links():
     assert pts.shape == (1, 5, 2)  # base, three joints, the tool point
     tool = task.pose.arm.fk(task.pose.joints(q))
     assert np.allclose(pts[0, -1], tool[0], atol=1e-12)
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None, reason="ffmpeg is not installed")
+def test_an_mp4_of_the_same_frames_with_ffmpeg(tmp_path):
+    task = parse_task(TASK)
+    written = anim.animation(task, [_path("bb best")], np.array([0.4]), tmp_path / "a",
+                             frames=6, fps=12)
+    assert (tmp_path / "a.mp4") in written and anim.ffmpeg_note() is None
+    probe = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-show_entries",
+                            "stream=nb_read_frames", "-of", "csv=p=0",
+                            str(tmp_path / "a.mp4")], capture_output=True, text=True)
+    assert probe.stdout.strip() == "6"
