@@ -482,8 +482,9 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
         _print_certify(cert.summary, cert.path, cert.cached)
     typer.echo("")
     typer.echo(f"summary  {rd}")
-    typer.echo(f"  costs are for the task's duration, {task.duration:g} s (path.duration; a "
-               "cost scales as 1/duration, the optimal path's shape does not change)")
+    if task.duration != 1.0:
+        typer.echo(f"  costs are for the task's duration, {task.duration:g} s (path.duration; "
+                   "a cost scales as 1/duration, the optimal path's shape does not change)")
     typer.echo(f"  classes {opt['homotopy_classes']:,}   promising {opt['promising_classes']:,}"
                f"   deformed {opt['deformed_classes']:,} (+{opt['block_deformations']} blocks)")
     if opt["best_cost"] is not None:
