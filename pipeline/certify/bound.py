@@ -871,8 +871,9 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         reports.append(LevelReport(level, kind, len(layers) - 1, ncells, eps_target, raw,
                                    bound, certified, time.perf_counter() - start, alive))
         gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
-        say(f"level {level} ({kind}): {len(layers) - 1} steps, {ncells:,} cells, "
-            f"bound {certified:.8g}, gap {100 * gap:.3f} %")
+        say(f"levels (at most {params.max_levels}; the last: {kind}, {len(layers) - 1} steps, "
+            f"{ncells:,} cells, gap {100 * gap:.3f} %)", done=level + 1,
+            total=params.max_levels)  # the gap is duration-free; the bound is not
         if gap <= params.gap:
             stop = "gap"
             break
