@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_cost
-from pipeline.deform.spline import DeformParams, Problem
+from pipeline.deform.spline import DeformParams, Problem, initial_nodes, node_spline
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
@@ -31,6 +31,7 @@ from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.search.optimize import Deformed, deform_and_measure
 
 MIN_GAIN = 0.05  # a repair that closes less of the gap than this ends the early rounds
+HOPELESS = 100.0  # a seed spline costing this many times the best path is not deformed
 
 
 @dataclass
@@ -98,10 +99,36 @@ def _with_best_bound(cert: Certificate, rounds: list[RepairRound]) -> tuple[Cert
     return replace(cert, lower_bound=lower, gap=gap), k
 
 
-def _seed_problem(task: Task, t: np.ndarray, q: np.ndarray) -> Problem:
+def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
+                  ) -> Problem:
     """The cheapest cell path as a deformation problem (no branch constraints: the deformed
-    path may settle in any class, which is measured afterwards)."""
-    return Problem(np.asarray(t, float), np.asarray(q, float), {}, task.boundary.kind)
+    path may settle in any class, which is measured afterwards).
+
+    Its points (one per certificate time step, often thousands) are resampled onto the
+    nodes Step 5 gives a complete path (eq. 12's monitor over the whole task: denser where
+    the seed moves fast).  A spline through every point oscillates between the cells'
+    chord points (open-fixed seed 9 of the campaign: a start cost of 5·10⁹ against a best
+    path of 35), and each Newton step would factorise a dense matrix of their size: the
+    repair then ran for more than ten minutes."""
+    p = task.params.optimize
+    t, q = np.asarray(t, float), np.asarray(q, float)
+    n = len(space.structure.subtasks)
+    tk, qk = initial_nodes(t, q, np.gradient(q, t, axis=0), task.robot.W, float(t[0]),
+                           float(t[-1]), density=p.nodes_per_unit_time,
+                           min_nodes=p.min_nodes * n, max_step=p.max_node_step,
+                           max_nodes=max(600, 100 * n))
+    if task.boundary.kind == "fixed":  # the ends exactly as the certificate's path has them
+        qk[0], qk[-1] = q[0], q[-1]
+    return Problem(tk, qk, {}, task.boundary.kind)
+
+
+def _start_cost(task: Task, problem: Problem) -> float:
+    """The cost of the spline a deformation starts from (on a dense mesh)."""
+    sp = node_spline(problem.t, problem.q, problem.bc)
+    tt = np.linspace(problem.t[0], problem.t[-1], 20 * len(problem.t) + 1)
+    v = sp.derivative()(tt)
+    rate = 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)
+    return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(tt)))
 
 
 def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
@@ -155,7 +182,14 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
         say(f"repair {repairs}: gap {100 * cert.gap:.3f} %, deforming the certificate's "
             f"cheapest cell path (discrete cost {rnd.seed_cost:.6g})")
         key = ("repair", repairs)
-        d = deform_and_measure(task, space, [(key, _seed_problem(task, t, q), rnd.seed_cost,
+        seed = _seed_problem(task, space, t, q)
+        start_cost = _start_cost(task, seed) if seed is not None else 0.0
+        if start_cost > HOPELESS * upper:  # a deformation only descends: nothing to find
+            rnd.reason = (f"the cheapest cell path, as a spline, costs {start_cost:.3g}, over "
+                          f"{HOPELESS:g}× the best path: no seed for a repair")
+            early = False  # certify again, to the full budget
+            continue
+        d = deform_and_measure(task, space, [(key, seed, rnd.seed_cost,
                                               list(range(len(space.structure.subtasks))))],
                                fine)[0]
         rnd.deformed_cost, rnd.task_error, rnd.measured = d.cost, d.task_error, d.measured

@@ -41,7 +41,7 @@ def _setup(monkeypatch, costs, *, cert_s=10.0, lower=1.0):
                                                                    np.zeros((2, 3))))
     monkeypatch.setattr(repair, "chord_cost", lambda t, q, W: 1.5)
     monkeypatch.setattr(repair, "deform_and_measure", fake_deform)
-    monkeypatch.setattr(repair, "_seed_problem", lambda task, t, q: None)
+    monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: None)
     task = SimpleNamespace(robot=SimpleNamespace(W=None), path=None, boundary=None)
     space = SimpleNamespace(structure=SimpleNamespace(subtasks=[0]))
     return task, space, budgets
@@ -113,3 +113,35 @@ def test_the_best_bound_can_close_the_gap_after_a_repair(monkeypatch):
                                                    repair_rounds=2), DeformParams())
     assert rep.certified and rep.certificate.lower_bound == 1.69
     assert rep.rounds[-1].reason == "gap closed" and len(rep.rounds) == 2
+
+
+def test_the_seed_is_resampled_onto_step_5s_nodes_not_every_cell_point():
+    """A spline through every chord point of a jagged cell path oscillates (the campaign's
+    open-fixed seed 9 started a repair at 10⁸ times the best cost, which ran for more than ten
+    minutes); resampled as Step 5 places nodes, it starts near the smooth path's cost."""
+    from pipeline.deform.spline import Problem
+    from pipeline.model.task import parse_task
+
+    task = parse_task({"name": "seed", "robot": "paper-3r",
+                       "path": {"waypoints": [[0.62, 0.05], [0.52, 0.22], [0.36, 0.28]]}})
+    t = np.linspace(0.0, 1.0, 2001)
+    smooth = np.stack([0.3 * t, 1.0 + 0.5 * t, -0.4 * t**2], axis=1)
+    jagged = smooth + 1e-3 * ((-1.0) ** np.arange(len(t)))[:, None]
+    space = SimpleNamespace(structure=SimpleNamespace(subtasks=[0, 1]))
+    seed = repair._seed_problem(task, space, t, jagged)
+    assert len(seed.t) <= 600 and seed.t[0] == 0.0 and seed.t[-1] == 1.0
+    every = repair._start_cost(task, Problem(t, jagged, {}, "free"))
+    clean = repair._start_cost(task, Problem(t, smooth, {}, "free"))
+    assert every > 10 * clean  # the spline through all points: the oscillation dominates
+    assert repair._start_cost(task, seed) < 1.5 * clean
+
+
+def test_a_hopeless_seed_is_not_deformed(monkeypatch):
+    task, space, _ = _setup(monkeypatch, [])  # deforming would exhaust the seeds: an error
+    monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: "seed")
+    monkeypatch.setattr(repair, "_start_cost", lambda task, seed: 1e6)
+    rep = repair.certify_with_repair(task, space, 2.0, None,
+                                     CertifyParams(time_budget_s=1000.0, repair_rounds=4),
+                                     DeformParams())
+    assert "no seed for a repair" in rep.rounds[0].reason and rep.best is None
+    assert len(rep.rounds) == 2  # then one certificate to the full budget, and the end
