@@ -33,7 +33,7 @@ def ffmpeg_note() -> str | None:
     return "no ffmpeg on PATH, so no MP4: the GIF is written (install ffmpeg for an MP4 too)"
 
 
-def _arm_points(task: Task, q: np.ndarray) -> np.ndarray:
+def arm_points(task: Task, q: np.ndarray) -> np.ndarray:
     """Joint and tool positions (frames, links + 1, 2) of bb's angles ``q`` (a pose task's
     wrist angles get the fourth link back, so all four joints show)."""
     links = np.asarray(task.robot.links, dtype=float)
@@ -44,7 +44,8 @@ def _arm_points(task: Task, q: np.ndarray) -> np.ndarray:
     return np.concatenate([np.zeros((len(q), 1, 2)), np.cumsum(seg, axis=1)], axis=1)
 
 
-def _tool_path(task: Task, t: np.ndarray) -> np.ndarray:
+def tool_path(task: Task, t: np.ndarray) -> np.ndarray:
+    """The path the end effector follows (a pose task's tool point, not its wrist)."""
     x = task.path.x(t)
     return x + task.pose.wrist_offset() if task.pose is not None else x
 
@@ -61,11 +62,11 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
     rate_ax = fig.add_subplot(grid[1, 0])
     space_ax = fig.add_subplot(grid[1, 1:] if len(paths) > 2 else grid[1, 1])
     idx = np.linspace(0, len(paths[0]["t"]) - 1, frames).astype(int)
-    tool = _tool_path(task, np.linspace(0, 1, 400))
+    tool = tool_path(task, np.linspace(0, 1, 400))
     reach = float(np.sum(task.pose.arm.links if task.pose is not None else task.robot.links))
     arms, trails, points = [], [], []
     for ax, p, colour in zip(arm_axes, paths, ("k", "C1"), strict=False):
-        pts = _arm_points(task, p["q"])[idx]
+        pts = arm_points(task, p["q"])[idx]
         points.append(pts)
         ax.plot(tool[:, 0], tool[:, 1], "--", color="0.6", lw=1, label="task path")
         arms.append(ax.plot([], [], "-o", color=colour, lw=2.5, ms=4)[0])

@@ -88,15 +88,13 @@ def arm(task: Task, rd: Path, out: Path, frames: int = 13) -> list[Path]:
     """Fig. 14: stroboscopic pictures of the arm on the best bb and multi-start paths."""
     paths = [p for p in (_bb_best(task, rd), _multistart_best(task, rd)) if p is not None]
     fig, axes = plt.subplots(1, len(paths), figsize=(5.5 * len(paths), 5), squeeze=False)
-    links = np.asarray(task.robot.links)
-    xs = task.path.x(np.linspace(0, 1, 400))
+    from bbcli.animation import arm_points, tool_path
+
+    xs = tool_path(task, np.linspace(0, 1, 400))  # a pose task: its tool path, four links
     for ax, p in zip(axes[0], paths, strict=True):
         idx = np.linspace(0, len(p["t"]) - 1, frames).astype(int)
         cmap = plt.get_cmap("viridis")
-        for n, i in enumerate(idx):
-            ang = np.cumsum(p["q"][i])
-            seg = links[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (3, 2)
-            pts = np.vstack([[0.0, 0.0], np.cumsum(seg, axis=0)])
+        for n, pts in enumerate(arm_points(task, p["q"][idx])):
             ax.plot(pts[:, 0], pts[:, 1], "-o", color=cmap(n / max(frames - 1, 1)), ms=2.5,
                     lw=1.2, alpha=0.85)
         ax.plot(xs[:, 0], xs[:, 1], "k--", lw=1, label="task path")

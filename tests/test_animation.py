@@ -44,7 +44,7 @@ def test_a_gif_of_the_frames_and_a_png_without_ffmpeg(tmp_path, monkeypatch):
 def test_a_pose_task_draws_all_four_links():
     task = parse_task(POSE)
     q = np.array([[0.2, 0.9, -0.4]])
-    pts = anim._arm_points(task, q)
+    pts = anim.arm_points(task, q)
     assert pts.shape == (1, 5, 2)  # base, three joints, the tool point
     tool = task.pose.arm.fk(task.pose.joints(q))
     assert np.allclose(pts[0, -1], tool[0], atol=1e-12)
