@@ -23,7 +23,9 @@ import numpy as np  # noqa: E402
 from pipeline.kinematics.selfmotion import analytic_configurations  # noqa: E402
 from pipeline.model.task import Task  # noqa: E402
 
-FRAMES, FPS, GIF_DPI = 72, 18, 72
+# 80 frames at 20 per second: 4 s of playback whatever the task's duration (a GIF counts
+# frame times in hundredths of a second, so 20 fps is exact in both the GIF and the MP4)
+FRAMES, FPS, GIF_DPI = 80, 20, 72
 
 
 def ffmpeg_note() -> str | None:
@@ -58,7 +60,8 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
     D = task.duration
     fig = plt.figure(figsize=(4.6 * max(2, len(paths)), 8.2))
     grid = fig.add_gridspec(2, max(2, len(paths)), height_ratios=[1.25, 1])
-    arm_axes = [fig.add_subplot(grid[0, i]) for i in range(len(paths))]
+    arm_axes = ([fig.add_subplot(grid[0, i]) for i in range(len(paths))] if len(paths) > 1
+                else [fig.add_subplot(grid[0, :])])  # one arm: the whole top row
     rate_ax = fig.add_subplot(grid[1, 0])
     space_ax = fig.add_subplot(grid[1, 1:] if len(paths) > 2 else grid[1, 1])
     idx = np.linspace(0, len(paths[0]["t"]) - 1, frames).astype(int)
@@ -70,7 +73,7 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
         points.append(pts)
         ax.plot(tool[:, 0], tool[:, 1], "--", color="0.6", lw=1, label="task path")
         arms.append(ax.plot([], [], "-o", color=colour, lw=2.5, ms=4)[0])
-        trails.append(ax.plot([], [], "-", color="C3", lw=1.2)[0])
+        trails.append(ax.plot([], [], "-", color="C3", lw=1.2, label="tool so far")[0])
         ax.set_xlim(-1.05 * reach, 1.05 * reach)
         ax.set_ylim(-1.05 * reach, 1.05 * reach)
         ax.set_aspect("equal")
@@ -96,8 +99,9 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
         jumps = np.flatnonzero(np.abs(np.diff(ph)) > np.pi) + 1
         for seg in np.split(np.arange(len(ph)), jumps):
             space_ax.plot(p["t"][seg] * D, ph[seg], color=colour, lw=1.3)
-    marks = [space_ax.plot([], [], "o", color=c, ms=7, mec="w")[0]
-             for c in ("C3", "C1")[:len(paths)]]
+    # bb's dot larger, the multi-start's smaller on top of it: an identical path hides neither
+    marks = [space_ax.plot([], [], "o", color=c, ms=s, mec="w", zorder=z)[0]
+             for c, s, z in (("C3", 9, 6), ("C1", 5, 7))[:len(paths)]]
     space_ax.set_xlim(0, D)
     space_ax.set_ylim(-np.pi, np.pi)
     space_ax.set_xlabel("time [s]")
@@ -113,14 +117,15 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
         cursor.set_xdata([paths[0]["t"][i] * D] * 2)
         for mark, p, ph in zip(marks, paths, phi3, strict=True):
             mark.set_data([p["t"][i] * D], [ph[i]])
-        clock.set_text(f"{task.name}: t = {paths[0]['t'][i] * D:.3f} s of {D:g} s")
+        clock.set_text(f"{task.name}: t = {paths[0]['t'][i] * D:.3f} s of {D:g} s "
+                       f"(played in {frames / fps:g} s)")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     try:
         draw(frames // 2)
         written.append(_atomic(out.with_name(out.name + "-frame.png"),
-                               lambda f: fig.savefig(f, dpi=90, format="png")))
+                               lambda f: fig.savefig(f, dpi=150, format="png")))
         images = _blitted_frames(fig, draw, frames, [*arms, *trails, cursor, *marks, clock])
         written.append(_atomic(out.with_suffix(".gif"), lambda f: images[0].save(
             f, format="GIF", save_all=True, append_images=images[1:], loop=0,

@@ -795,10 +795,17 @@ def export_cmd(target: TargetArg,
             task, analysis.ranked_path(task, rd, rank, export.PEAK_SAMPLES)))
         error, top = export.task_error(task, data), export.peaks(dense)
         export.write_export(data, dest, fmt)
-    grid = f"every {period:g} s" if period else "evenly spaced"
+    grid = (f"every {period:g} s" + ("" if len(times) > 2 or period <= task.duration
+                                     else ", so only the start and the end") if period
+            else "evenly spaced")
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g} over {task.duration:g} s, "
                f"{len(times)} samples ({grid})")
-    typer.echo(f"  max task error {error:.2e} on the export grid")
+    typer.echo(f"  max task error {error:.2e} on the export grid (in the links' length unit)")
+    first, last = export.end_speeds(data)
+    if max(first, last) > 1e-6:
+        typer.echo(f"  not at rest: the path starts at |q̇| ≤ {first:.4g} and ends at ≤ "
+                   f"{last:.4g} rad/s, as the task's spline moves there (path.spline: clamped "
+                   "makes the task, and with free ends its optimum, start and end at rest)")
     names = export.joint_names(data)
     typer.echo(f"  peaks on a {export.PEAK_SAMPLES:,}-point mesh of the path:")
     typer.echo("  peak |velocity|      " + "  ".join(
@@ -868,6 +875,8 @@ def inspect_cmd(
     typer.echo(f"{info['file']}: {info['stage']} artifact (schema v{info['schema_version']}, "
                f"bb {info['bb_version']}, created {info['created']}, {info['elapsed_s']:.2f} s)")
     typer.echo(f"  input hash {info['input_hash'][:16]}…")
+    typer.echo("  costs as stored: for t in [0, 1] (a duration of 1 s); bb's other commands "
+               "divide them by the task's path.duration")
     for k, v in info["params"].items():
         typer.echo(f"  params.{k} = {v}")
     for k, v in info["summary"].items():

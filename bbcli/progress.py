@@ -17,15 +17,37 @@ from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
     Progress,
+    ProgressColumn,
     SpinnerColumn,
     TaskID,
     TextColumn,
     TimeElapsedColumn,
     TimeRemainingColumn,
 )
+from rich.text import Text
 
 from pipeline.progress import Progress as Listener
 from pipeline.progress import silent
+
+
+class _Left(ProgressColumn):
+    """"≈ 0:01:05 left" for a phase that counts, nothing for one that does not (a spinner
+    has no estimate to give)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.remaining = TimeRemainingColumn()
+
+    def render(self, task) -> Text:
+        if task.total is None:
+            return Text("")
+        shown = self.remaining.render(task)
+        return Text.assemble("≈ ", shown, " left", style=shown.style)
+
+
+class _Counts(MofNCompleteColumn):
+    def render(self, task) -> Text:
+        return Text("") if task.total is None else super().render(task)
 
 
 class _Bar:
@@ -61,8 +83,7 @@ def progress_bar(enabled: bool, console: Console) -> Iterator[Listener]:
     if not enabled or not console.is_terminal:
         yield silent
         return
-    columns = (SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
-               MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("left"),
-               TimeRemainingColumn())
+    columns = (SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), _Counts(),
+               TimeElapsedColumn(), TextColumn("elapsed"), _Left())
     with Progress(*columns, console=console, transient=True) as progress:
         yield _Bar(progress)

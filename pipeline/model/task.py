@@ -123,7 +123,8 @@ class Task:
 
     def canonical(self) -> dict[str, Any]:
         """The resolved task as plain data: what stage hashes and artifacts record (a pose
-        task adds its 4R arm and orientation; a 3R task's data is as it always was)."""
+        task adds its 4R arm and orientation; a 3R task's data is as it always was; the
+        duration and the joint map, which only change how results are shown, are left out)."""
         data = {
             "name": self.name,
             "robot": {"name": self.robot.name, "links": self.robot.links.tolist(),
@@ -136,8 +137,9 @@ class Task:
         }
         if self.pose is not None:
             data["pose"] = self.pose.canonical()
-        if self.joints is not None:
-            data["joints"] = self.joints.canonical()
+        # robot.joints (names, zeros, directions) only relabels what leaves the pipeline
+        # (fixed ends are read into bb's angles above): like path.duration it is not hashed,
+        # so adding or renaming joints reuses every artifact
         return data
 
     def self_contained(self) -> dict[str, Any] | None:

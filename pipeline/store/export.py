@@ -35,7 +35,8 @@ PEAK_SAMPLES = 20_001  # the mesh the velocity and acceleration peaks are taken 
 
 def export_times(task: Task, samples: int | None, period: float | None) -> np.ndarray:
     """The normalised times to sample: ``samples`` evenly over [0, 1], or one sample every
-    ``period`` seconds from 0 with the end added when the duration is not a multiple."""
+    ``period`` seconds from 0, the last at the end (added when the duration is not a
+    multiple of the period, moved onto it when it is one up to 0.1 % of a period)."""
     if period is None:
         return np.linspace(0.0, 1.0, samples or 1001)
     if not period > 0:
@@ -45,7 +46,9 @@ def export_times(task: Task, samples: int | None, period: float | None) -> np.nd
         raise InputError("--period", f"{period:g} s over the task's {task.duration:g} s is "
                          f"{n:,} samples, above {MAX_SAMPLES:,}: give a longer period")
     seconds = period * np.arange(n)
-    if task.duration - seconds[-1] > 1e-9 * task.duration:
+    if task.duration - seconds[-1] <= 1e-3 * period:  # the end, up to rounding: exactly it
+        seconds[-1] = task.duration
+    else:  # the path must reach its end: one shorter last step
         seconds = np.append(seconds, task.duration)
     return np.clip(seconds / task.duration, 0.0, 1.0)
 
@@ -85,6 +88,13 @@ def peaks(data: dict[str, Any]) -> dict[str, list[float]]:
             "acceleration": np.abs(data["qddot"]).max(axis=0).tolist()}
 
 
+def end_speeds(data: dict[str, Any]) -> tuple[float, float]:
+    """The largest joint speed [rad/s] at the first and at the last sample: a robot at rest
+    can only follow a path that starts (and a controller stop one that ends) at rest."""
+    v = np.abs(np.asarray(data["qdot"]))
+    return float(v[0].max()), float(v[-1].max())
+
+
 def joint_names(data: dict[str, Any]) -> list[str]:
     return list(data.get("joint_names") or
                 [f"joint{i + 1}" for i in range(np.shape(data["q"])[1])])
@@ -105,8 +115,8 @@ def joint_trajectory(data: dict[str, Any]) -> dict[str, Any]:
 def csv_columns(data: dict[str, Any]) -> list[str]:
     names = joint_names(data)
     return (["t [s]"] + [f"{n} [rad]" for n in names] + [f"{n} velocity [rad/s]" for n in names]
-            + [f"{n} acceleration [rad/s^2]" for n in names] + ["x [m]", "y [m]",
-                                                                "cost_rate [1/s]"])
+            + [f"{n} acceleration [rad/s^2]" for n in names]
+            + ["x [link length unit]", "y [link length unit]", "cost_rate [W rad^2/s^2]"])
 
 
 def write_export(data: dict[str, Any], out: Path, fmt: str) -> None:

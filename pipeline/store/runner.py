@@ -252,7 +252,7 @@ def _run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs:
     head.update(stage_times={n: (0.0 if r.cached else round(r.elapsed_s, 3))
                              for n, r in results.items()},
                 cached=[n for n, r in results.items() if r.cached],
-                elapsed_s=round(elapsed, 3))
+                elapsed_s=round(elapsed, 3), duration_s=task.duration)
     if cert:
         c = cert.summary
         head.update(best_cost=c["best_cost"], certified=c["certified"],
