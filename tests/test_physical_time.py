@@ -200,3 +200,13 @@ def test_export_by_period_wraps_on_request_and_reports_the_task_error(runs, tmp_
 def test_export_option_errors(runs, args, field):
     res = CliRunner().invoke(app, ["export", str(runs[D]["rd"]), *args])
     assert res.exit_code == 2 and field in res.output, res.output
+
+
+def test_a_period_ends_exactly_at_the_end():
+    from pipeline.store.export import export_times
+
+    task = parse_task({**TASK, "path": {**TASK["path"], "duration": 4.0}})
+    for period, n in ((1.0, 5), (0.333333333, 13), (0.3, 15), (5.0, 2)):
+        t = export_times(task, None, period) * task.duration
+        assert len(t) == n and t[0] == 0.0 and t[-1] == 4.0, (period, t[-3:])
+        assert np.all(np.diff(t) > 0.01 * min(period, 4.0))  # no near-duplicate last sample
