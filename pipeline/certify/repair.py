@@ -104,12 +104,11 @@ def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
     """The cheapest cell path as a deformation problem (no branch constraints: the deformed
     path may settle in any class, which is measured afterwards).
 
-    Its points (one per certificate time step, often thousands) are resampled onto the
-    nodes Step 5 gives a complete path (eq. 12's monitor over the whole task: denser where
-    the seed moves fast).  A spline through every point oscillates between the cells'
-    chord points (open-fixed seed 9 of the campaign: a start cost of 5·10⁹ against a best
-    path of 35), and each Newton step would factorise a dense matrix of their size: the
-    repair then ran for more than ten minutes."""
+    Its points (one per certificate time step) are resampled onto the nodes Step 5 gives a
+    complete path (eq. 12's monitor over the whole task: denser where the seed moves fast).
+    A spline through every point oscillates between the cells' chord points (open-fixed
+    seed 9 of the campaign: Newton's objective 5·10⁹ against a best path of 35), and that
+    repair was still in its dense Newton steps after 40 minutes."""
     p = task.params.optimize
     t, q = np.asarray(t, float), np.asarray(q, float)
     n = len(space.structure.subtasks)
