@@ -795,9 +795,8 @@ def export_cmd(target: TargetArg,
             task, analysis.ranked_path(task, rd, rank, export.PEAK_SAMPLES)))
         error, top = export.task_error(task, data), export.peaks(dense)
         export.write_export(data, dest, fmt)
-    grid = (f"every {period:g} s" + ("" if len(times) > 2 or period <= task.duration
-                                     else ", so only the start and the end") if period
-            else "evenly spaced")
+    grid = "evenly spaced" if period is None else f"every {period:g} s" + (
+        ", so only the start and the end" if period > task.duration else "")
     typer.echo(f"wrote {dest}: rank {rank}, cost {data['cost']:.8g} over {task.duration:g} s, "
                f"{len(times)} samples ({grid})")
     typer.echo(f"  max task error {error:.2e} on the export grid (in the links' length unit)")

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pipeline.model import units
 from pipeline.model.errors import InputError
 from pipeline.model.task import Task
 
@@ -58,7 +59,8 @@ def in_seconds(task: Task, data: dict[str, Any]) -> dict[str, Any]:
     rad/s², the cost rate per s and the cost of the path run over ``task.duration``."""
     d = task.duration
     return {**data, "t": data["t"] * d, "qdot": data["qdot"] / d, "qddot": data["qddot"] / d**2,
-            "cost_rate": data["cost_rate"] / d**2, "cost": data["cost"] / d, "duration_s": d}
+            "cost_rate": data["cost_rate"] / d**2, "cost": units.cost(data["cost"], d),
+            "duration_s": d}
 
 
 def wrap_angles(q: np.ndarray) -> np.ndarray:
