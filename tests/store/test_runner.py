@@ -7,6 +7,7 @@ from __future__ import annotations
 import ast
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import pytest
@@ -51,7 +52,8 @@ def test_run_all_runs_the_steps_in_order_then_certifies(monkeypatch, tmp_path):
     def listen(msg, *, done=None, total=None, finished=False):
         (kept if finished else said).append(msg)
 
-    report = runner.run_all(object(), tmp_path, progress=listen)
+    task = SimpleNamespace(duration=2.0)  # run_all reads only the duration itself
+    report = runner.run_all(task, tmp_path, progress=listen)
     assert calls == [*runner.STAGES, "certify"]
     assert said[:2] == ["[1/5 roadmap] starting", "[1/5 roadmap] working"]
     assert "[5/5 optimize] working" in said and said[-1] == "[certify] working"
@@ -62,8 +64,9 @@ def test_run_all_runs_the_steps_in_order_then_certifies(monkeypatch, tmp_path):
     assert list(s["stages"]) == list(runner.STAGES)
     assert s["cached"] == ["plan"] and s["stage_times"]["plan"] == 0.0
     assert s["certified"] is True and s["certificate"]["best_cost"] == 1.0
+    assert s["duration_s"] == 2.0
     calls.clear()
-    assert "certificate" not in runner.run_all(object(), tmp_path, certify=False).summary
+    assert "certificate" not in runner.run_all(task, tmp_path, certify=False).summary
     assert calls == list(runner.STAGES)
 
 
