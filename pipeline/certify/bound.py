@@ -948,29 +948,28 @@ def _point_in(prep: Prepared, phi: np.ndarray, metric: Metric) -> tuple[bool, fl
 
 
 def tube_components(prep: Prepared, metric: Metric, tol: float = 1e-9) -> int:
-    """Connected pieces of the union of the cells' enclosures (touching counts)."""
+    """Connected pieces of the union of the cells' enclosures (touching counts).
+
+    Candidate pairs come from a k-d tree on the periodic embedding ``z = K φ`` (``‖Δz‖ ≤
+    ‖Δφ‖_W`` for the nearest image, so two balls that touch are within the sum of the two
+    largest radii in z): near-linear in the cells, where all pairs took minutes on a tube of
+    10⁵ cells.  Each candidate is then checked exactly, nearest image per coordinate."""
     n = len(prep.cells)
     if n <= 1:
         return n
-    rows, cols = [], []
-    step = max(1, 1_000_000 // n)
-    for i0 in range(0, n, step):
-        ia = np.arange(i0, min(n, i0 + step))
-        delta = prep.centre[None, :, :] - prep.centre[ia, None, :]
-        k = np.round(delta / TWO_PI)
-        delta -= TWO_PI * k
-        ball = np.sqrt(((delta @ metric.R.T) ** 2).sum(-1)) - prep.radius[ia, None] \
-            - prep.radius[None, :]
-        ai, bi = np.nonzero(ball <= tol)
-        shift = (-TWO_PI * k[ai, bi]) @ metric.R.T
-        a_idx = ia[ai]
-        d = segment_distance(prep.p[a_idx], prep.q[a_idx], prep.p[bi] - shift,
-                             prep.q[bi] - shift)
-        touch = d <= prep.cells.eps[a_idx] + prep.cells.eps[bi] + tol
-        rows.append(a_idx[touch])
-        cols.append(bi[touch])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size), (r, c)), shape=(n, n))
+    reach = 2.0 * float(prep.radius.max()) + tol
+    tree = cKDTree(metric.embed(prep.centre), boxsize=metric.box)
+    pairs = tree.query_pairs(reach, output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    delta = prep.centre[b] - prep.centre[a]
+    k = np.round(delta / TWO_PI)
+    delta -= TWO_PI * k
+    near = np.sqrt(((delta @ metric.R.T) ** 2).sum(-1)) - prep.radius[a] - prep.radius[b] <= tol
+    a, b, k = a[near], b[near], k[near]
+    image = (-TWO_PI * k) @ metric.R.T  # cell b moved to its image nearest cell a
+    d = segment_distance(prep.p[a], prep.q[a], prep.p[b] + image, prep.q[b] + image)
+    touch = d <= prep.cells.eps[a] + prep.cells.eps[b] + tol
+    graph = coo_matrix((np.ones(int(touch.sum())), (a[touch], b[touch])), shape=(n, n))
     return int(connected_components(graph, directed=False)[0])
 
 

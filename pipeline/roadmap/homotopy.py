@@ -29,7 +29,7 @@ from scipy.optimize import brentq
 
 from pipeline.kinematics.selfmotion import wrap
 from pipeline.model.robots import PlanarThreeR
-from pipeline.roadmap.structure import VERTEX_SIDES, ConnectionConstraint
+from pipeline.roadmap.structure import CONSTRAINT_SIDES, ConnectionConstraint
 
 
 def quadrilateral_sides(robot: PlanarThreeR, q: np.ndarray) -> np.ndarray:
@@ -46,7 +46,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _constrained_sides(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray):
     """The two sides the constraint keeps collinear, and the product of their lengths."""
     s = quadrilateral_sides(robot, q)
-    a, b = VERTEX_SIDES[c.vertex]
+    a, b = CONSTRAINT_SIDES[c.vertex]
     va, vb = s[..., a, :], s[..., b, :]
     return va, vb, np.linalg.norm(va, axis=-1) * np.linalg.norm(vb, axis=-1)
 
@@ -66,6 +66,10 @@ def constraint_alignment(robot: PlanarThreeR, c: ConnectionConstraint, q: np.nda
 
 def triangle_orientation(robot: PlanarThreeR, c: ConnectionConstraint, q: np.ndarray) -> np.ndarray:
     """Sign (±1) of the triangle left by the reduced mechanism: which mirror solution."""
+    if c.vertex >= 4:  # opposite sides merged: the triangle of the two other sides
+        s = quadrilateral_sides(robot, q)
+        other = [i for i in range(4) if i not in CONSTRAINT_SIDES[c.vertex]]
+        return np.sign(_cross(s[..., other[0], :], s[..., other[1], :]))
     p = robot.joint_positions(q)
     keep = [i for i in range(4) if i != c.vertex]
     a, b, d = p[..., keep[0], :], p[..., keep[1], :], p[..., keep[2], :]
@@ -117,9 +121,18 @@ def _mirror_configurations(robot: PlanarThreeR, c: ConnectionConstraint, x: np.n
         m = l2 + eps * l3
         p2 = _apex(zero, x, l1, np.full(len(x), abs(m)), sigma)
         p3 = p2 + (x - p2) * (l2 / m)
-    else:  # link 3 along ±x: joint 3 on the base–end-effector line
+    elif c.vertex == 3:  # link 3 along ±x: joint 3 on the base–end-effector line
         p3 = x * (1.0 + eps * l3 / r)
         p2 = _apex(zero, p3, l1, np.full(len(x), l2), sigma)
+    elif c.vertex == 4:  # link 3 = ±link 1's direction: links 1 and 3 add to one of l1 ± l3
+        m = l1 + eps * l3
+        p = _apex(zero, x, abs(m), np.full(len(x), l2), sigma)
+        p2 = p * (l1 / m)
+        p3 = p2 + (x - p)
+    else:  # link 2 along ∓x: links 1 and 3 reach x ± l2 x̂
+        y = x * (1.0 + eps * l2 / r)
+        p2 = _apex(zero, y, l1, np.full(len(x), l3), sigma)
+        p3 = p2 - eps * l2 * x / r
     phi1 = np.arctan2(p2[:, 1], p2[:, 0])
     d2 = p3 - p2
     d3 = x - p3

@@ -41,6 +41,10 @@ from pipeline.model.task import TaskPath
 VERTEX_NAMES = ("base", "joint 2", "joint 3", "end effector")
 # Merging vertex v makes its incoming side (v − 1) and outgoing side (v) collinear.
 VERTEX_SIDES = {0: (3, 0), 1: (0, 1), 2: (1, 2), 3: (2, 3)}
+# Every reduced mechanism: the four vertex merges, then the two pairs of opposite sides held
+# parallel (4: link 1 ∥ link 3, 5: link 2 ∥ the end effector–base line).  Either way the two
+# sides add up to one side of length |L_a ± L_b| and the linkage is a rigid triangle.
+CONSTRAINT_SIDES = {**VERTEX_SIDES, 4: (0, 2), 5: (1, 3)}
 
 
 @dataclass(frozen=True)
@@ -82,10 +86,11 @@ class Crossing:
 
 @dataclass(frozen=True)
 class ConnectionConstraint:
-    """Reduced mechanism of a connection path: sides around ``vertex`` kept collinear.
+    """Reduced mechanism of a connection path: two sides of the quadrilateral kept parallel.
 
-    ``orientation`` is +1 when the two sides point the same way (e.g. q2 = 0) and −1 when folded
-    back (q2 = π).
+    ``vertex`` 0–3: the two sides around that vertex (collinear there); 4: link 1 and link 3;
+    5: link 2 and the end effector–base line (:data:`CONSTRAINT_SIDES`).  ``orientation`` is +1
+    when the two sides point the same way (e.g. q2 = 0) and −1 when opposite (q2 = π).
     """
 
     vertex: int
@@ -93,6 +98,11 @@ class ConnectionConstraint:
 
     def describe(self) -> str:
         v = self.vertex
+        if v == 4:
+            return f"link 1 ∥ link 3 ({'same' if self.orientation > 0 else 'opposite'} direction)"
+        if v == 5:
+            where = "towards" if self.orientation > 0 else "away from"
+            return f"link 2 ∥ the base–end-effector line (pointing {where} the base)"
         if v in (1, 2):
             return f"q{v + 1} = {'0' if self.orientation > 0 else 'π'}"
         other = "joint 2" if v == 0 else "joint 3"
@@ -185,10 +195,26 @@ def _generic_nearby(links: np.ndarray, tol: float) -> str:
                 trial = np.array(links, dtype=float)
                 for i, sg in combo:
                     trial[i] *= 1.0 + sg * rel
-                if _coregular(trial, tol)[1] is None:
+                if _coregular(trial, tol)[1] is None and _every_sheet_connects(trial, tol):
                     shown = ", ".join(f"{v:.6g}" for v in trial)
                     return f"; a generic arm nearby works, e.g. links [{shown}]"
     return ""
+
+
+def _every_sheet_connects(links: np.ndarray, tol: float) -> bool:
+    """Whether every W-sheet of generic links has a reduced mechanism (a suggestion must run)."""
+    found, _ = _coregular(links, tol)
+    inner = max(0.0, 2 * float(links.max()) - float(links.sum()))
+    bounds = [inner] + [c.radius for c in found] + [float(links.sum())]
+    for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        sheet = Sheet(i, lo, hi, grashof_manifolds(0.5 * (lo + hi), links))
+        bounding = bounding_values(sheet, found)
+        try:
+            if bounding:
+                connection_constraint(links, sheet, bounding)
+        except InputError:
+            return False
+    return True
 
 
 def grashof_manifolds(r: float, links: np.ndarray) -> int:
@@ -233,13 +259,14 @@ def connection_constraint(
     must keep one relative orientation in the singular configurations of all of them, so the
     same constraint serves every sub-task of the sheet, whichever circles it starts and ends on.
     Candidates are tried in the order base, joint 2, joint 3, end effector (the paper's choices
-    come out of this order); the first valid over the whole sheet wins.  Raises
+    come out of this order), then the opposite pairs (links 1 and 3, link 2 and the base line:
+    e.g. links [7, 7.01, 4] on 4.01 < r < 10.01, where no vertex merge has one orientation at
+    both circles); the first valid over the whole sheet wins.  Raises
     :class:`~pipeline.model.errors.InputError` (``robot.links``) when none is: bb cannot label the
     sheet's homotopy classes.
     """
     lengths = np.asarray(links, dtype=float)
-    for vertex in range(4):
-        a, b = VERTEX_SIDES[vertex]
+    for vertex, (a, b) in CONSTRAINT_SIDES.items():
         orientations = {c.side_signs[a] * c.side_signs[b] for c in bounding}
         if len(orientations) != 1:
             continue
@@ -262,7 +289,7 @@ def bounding_values(sheet: Sheet, coregular: tuple[CoregularValue, ...], *,
 def _triangle_sides(lengths: np.ndarray, vertex: int, orientation: int, r: np.ndarray):
     """Side lengths of the rigid triangle left after merging the sides at ``vertex``."""
     side = [lengths[0], lengths[1], lengths[2], r]
-    a, b = VERTEX_SIDES[vertex]
+    a, b = CONSTRAINT_SIDES[vertex]
     merged = np.abs(side[a] + orientation * side[b])
     rest = [side[i] for i in range(4) if i not in (a, b)]
     return merged, rest[0], rest[1]

@@ -232,3 +232,49 @@ def test_a_stalled_bound_bisects_the_intervals_of_largest_gain_and_their_neighbo
     add = _worst_midpoints(t, np.array([1.0, 1.0, 1.0, 1.0, 1.0]))
     assert [len(a) for a in add] == [1, 1, 1, 1, 0]
 
+
+
+def _brute_components(prep, metric, tol=1e-9) -> int:
+    """All pairs, all 27 nearest images: the tube's pieces the slow, obvious way."""
+    from pipeline.certify.bound import segment_distance
+
+    n, parent = len(prep.cells), list(range(len(prep.cells)))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    offsets = 2 * np.pi * np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1)
+                                    for k in (-1, 0, 1)], dtype=float) @ metric.R.T
+    for a in range(n):
+        for b in range(a + 1, n):
+            d = min(segment_distance(prep.p[a:a + 1], prep.q[a:a + 1], prep.p[b:b + 1] + o,
+                                     prep.q[b:b + 1] + o)[0] for o in offsets)
+            if d <= prep.cells.eps[a] + prep.cells.eps[b] + tol:
+                parent[root(a)] = root(b)
+    return len({root(i) for i in range(n)})
+
+
+@pytest.mark.parametrize("weights", ["diagonal", "full"])
+def test_tube_pieces_match_brute_force_across_the_2pi_seam(weights):
+    """The k-d tree count equals the all-pairs, all-images count on random capsules that
+    straddle φ = 0 ≡ 2π (the all-pairs version used to move a seam neighbour the wrong way
+    and count one piece as two)."""
+    from pipeline.certify.bound import Metric, Prepared, tube_components
+    from pipeline.certify.cells import Cells
+
+    rng = np.random.default_rng(7)
+    W = np.diag([1.0, 0.36, 0.07]) if weights == "diagonal" else \
+        np.array([[1.0, 0.2, 0.05], [0.2, 0.5, 0.1], [0.05, 0.1, 0.2]])
+    metric = Metric.of(W)
+    for trial in range(6):
+        n = 40
+        start = rng.uniform(-0.4, 0.4, (n, 3)) + np.where(rng.random((n, 1)) < 0.5, 0, 2 * np.pi)
+        end = start + rng.normal(0, 0.15, (n, 3))
+        z = np.zeros(n)
+        cells = Cells(z.astype(int), z.astype(int), z, z, z, z, start, end,
+                      rng.uniform(0.01, 0.12, n), np.zeros((n, 3)), np.zeros((n, 3)),
+                      np.zeros((n, 2)))
+        prep = Prepared.of(cells, metric)
+        assert tube_components(prep, metric) == _brute_components(prep, metric), trial

@@ -46,3 +46,27 @@ def test_labels_agree_with_every_measured_path(name):
         if p.status == "unclassified":
             m = p.measured
             assert max(abs(m.h_A), abs(m.h_B)) >= 2 or abs(m.h_A) + abs(m.h_B) >= 3, m.label
+
+
+def test_labels_agree_on_a_sheet_connected_by_opposite_sides():
+    """[1, 1.2, 0.5] on 0.7 < r < 1.7 is labelled by links 1 ∥ 3 (no vertex merge works there,
+    and bb refused this arm before): the same independent check of labels and tables as on
+    the shipped tasks, and the class count from the tables equals the graph's."""
+    from pipeline.model.task import parse_task
+    from pipeline.plan.initial_paths import plan_network
+    from pipeline.roadmap.characterize import characterize
+
+    task = parse_task({"name": "opposite", "robot": {"links": [1, 1.2, 0.5],
+                                                     "weights": [1, 0.6, 0.3]},
+                       "path": {"waypoints": [[0.5, 0.1], [1.2, 0.5], [2.05, 0.3]]}})
+    space = characterize(task, task.params.roadmap)
+    st = space.structure
+    assert [s.type_name for s in st.subtasks] == ["S1", "C2", "T1"]
+    assert st.subtasks[1].constraint.vertex == 4
+    assert roadmap.count_routes(space.graph) == space.homotopy_classes == 6
+    net = plan_network(task, space, task.params.plan)
+    assert net.valid_paths()
+    for p in net.paths:
+        if p.status == "unclassified":
+            m = p.measured
+            assert max(abs(m.h_A), abs(m.h_B)) >= 2 or abs(m.h_A) + abs(m.h_B) >= 3, m.label

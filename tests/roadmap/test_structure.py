@@ -90,14 +90,75 @@ def test_general_rule_finds_a_constraint_for_every_sheet(links):
             connection_constraint(links, s, bounding_values(s, cv))
 
 
-def test_a_sheet_without_connection_paths_is_an_input_error():
-    links = np.array([0.65, 0.76, 0.59])  # its sheet 0.7 < r < 0.82 has no reduced mechanism
+def test_opposite_sides_connect_the_sheets_no_vertex_merge_can():
+    """[0.65, 0.76, 0.59] on 0.7 < r < 0.82 (and [7, 7.01, 4], the Kazerounian wrist made
+    generic, on 4.01 < r < 10.01): no two adjacent sides keep one orientation at both circles,
+    links 1 and 3 do (antiparallel at both)."""
+    for links, lo in (([0.65, 0.76, 0.59], 0.7), ([7, 7.01, 4], 4.01)):
+        links = np.array(links)
+        cv = coregular_values(links)
+        sheet = next(s for s in sheets(links) if abs(s.r_lo - lo) < 1e-9)
+        c = connection_constraint(links, sheet, bounding_values(sheet, cv))
+        assert (c.vertex, c.orientation) == (4, -1)
+        assert c.describe() == "link 1 ∥ link 3 (opposite direction)"
+
+
+def test_a_sheet_without_connection_paths_is_an_input_error(monkeypatch):
+    """No candidate valid (forced here: none of 3,000 random arms has such a sheet now)."""
+    from pipeline.roadmap import structure
+
+    monkeypatch.setattr(structure, "_triangle_valid", lambda *a: False)
+    links = np.array([0.65, 0.76, 0.59])
     cv = coregular_values(links)
     sheet = next(s for s in sheets(links) if abs(s.r_lo - 0.7) < 1e-9)
     with pytest.raises(InputError) as info:
         connection_constraint(links, sheet, bounding_values(sheet, cv))
     assert info.value.field == "robot.links" and "no reduced mechanism" in info.value.message
     assert "0.7 < r < 0.82" in info.value.message
+
+
+def test_every_sheet_of_random_arms_has_connection_paths_that_reach_its_circles():
+    """300 random generic arms: every sheet on a coregular circle gets a reduced mechanism whose
+    two closed-form solutions meet the task, hold the constraint, are mirror images (opposite
+    triangle orientations) and close in on the singular configuration at each circle."""
+    from pipeline.kinematics.selfmotion import torus_distance
+    from pipeline.roadmap import homotopy
+
+    rng = np.random.default_rng(11)
+    used, arms = set(), 0
+    while arms < 300:
+        links = rng.uniform(0.2, 1.0, 3)
+        try:
+            cv = coregular_values(links)
+        except InputError:
+            continue
+        arms += 1
+        arm = PlanarArm(links, np.eye(3))
+        for sheet in sheets(links):
+            bounding = bounding_values(sheet, cv)
+            if not bounding:
+                continue
+            c = connection_constraint(links, sheet, bounding)
+            used.add(c.vertex)
+            width = sheet.r_hi - sheet.r_lo
+            r = sheet.r_lo + width * np.array([1e-10, 0.3, 0.7, 1 - 1e-10])
+            theta = rng.uniform(-np.pi, np.pi, r.size)
+            x = np.stack([r * np.cos(theta), r * np.sin(theta)], -1)
+            q0, q1 = (homotopy.connection_configurations(arm, c, x, k) for k in (0, 1))
+            for q in (q0, q1):
+                assert np.abs(arm.fk(q) - x).max() < 1e-9
+                g = np.abs(homotopy.constraint_value(arm, c, q[1:3]))
+                assert g.max() < 1e-12  # (square-root conditioned at the ends)
+                assert homotopy.constraint_alignment(arm, c, q[1:3]).min() > 1 - 1e-12
+            assert (homotopy.triangle_orientation(arm, c, q0[1:3]) > 0).all()
+            assert (homotopy.triangle_orientation(arm, c, q1[1:3]) < 0).all()
+            for i, radius in ((0, sheet.r_lo), (3, sheet.r_hi)):
+                ends = [v for v in bounding if abs(v.radius - radius) < 1e-12]
+                if ends:
+                    q_s = singular_configuration(ends[0], theta[i])
+                    assert torus_distance(arm, q0[i], q_s) < 1e-3
+                    assert torus_distance(arm, q1[i], q_s) < 1e-3
+    assert 4 in used  # the opposite pair is needed, not only available
 
 
 def test_non_generic_links_are_rejected():
@@ -153,4 +214,8 @@ def test_the_refusal_of_degenerate_links_suggests_links_that_work(links):
     assert m, info.value.message
     suggested = np.array([float(v) for v in m.group(1).split(",")])
     assert np.abs(suggested / np.array(links, float) - 1).max() <= 0.05
-    assert len(coregular_values(suggested)) >= 1
+    cv = coregular_values(suggested)
+    assert len(cv) >= 1
+    for sheet in sheets(suggested):  # and every sheet of the suggestion can be labelled
+        if bounding_values(sheet, cv):
+            connection_constraint(suggested, sheet, bounding_values(sheet, cv))
