@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 TASKS   := $(wildcard tasks/*.yaml)
 
-.PHONY: all install test lint bench verify golden reproduce clean
+.PHONY: all install test test-slow test-all lint bench verify golden reproduce clean
 
 all: test
 
@@ -17,8 +17,17 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
+# make test: every test but the slow tier, on both cores (pytest-xdist; about 6 min on 2
+# cores).  make test-slow: the slow tier, end to end (one campaign task per family, the five
+# cases of issue #8 through bb run, kill -9 stress; about 15 min).  CI runs both.
+XDIST ?= -n 2 --dist worksteal
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(XDIST) -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest $(XDIST) -m slow
+
+test-all: test test-slow
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

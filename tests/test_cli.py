@@ -388,6 +388,7 @@ def test_minimal_task_end_to_end(work):
     assert json.loads(res.stdout)["summary"]["homotopy_classes"] == 6
 
 
+@pytest.mark.slow
 def test_run_all_stages_then_everything_is_cached(tmp_path):
     """`bb run` on the smallest shipped task: all five steps, then a second run reuses all."""
     runner = CliRunner()

@@ -147,8 +147,9 @@ def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[Coregular
     """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius.
 
     Raises :class:`~pipeline.model.errors.InputError` (``robot.links``) for non-generic links (two
-    coinciding radii or a singular origin), where the sheet structure degenerates; the
-    message suggests a nearby generic arm, checked to be one.
+    coinciding radii), where the sheet structure degenerates; the message suggests a nearby
+    generic arm, checked to be one.  A coregular radius 0 (l1 = l2 + l3, …) is not one: the
+    origin bounds the innermost sheet, and no path may pass through it anyway.
     """
     found, problem = _coregular(np.asarray(links, dtype=float), tol)
     if problem is not None:
@@ -170,7 +171,10 @@ def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...
             signs = np.sign(value) * np.array([1, s2, s3])
             r = abs(value)
             if r < tol:
-                return (), "links with l1 ± l2 ± l3 = 0 make the origin a coregular point"
+                # l1 = l2 + l3 (or a permutation): the origin is reached only by a singular
+                # configuration, like an inner boundary of radius 0; check_reachable keeps
+                # every path off it, so it bounds the innermost sheet and is crossed by none
+                continue
             if r <= inner + tol:
                 continue  # inner workspace boundary: a critical value, not coregular
             found.append(CoregularValue(float(r), tuple(int(s) for s in signs)))

@@ -32,6 +32,7 @@ def task2_multistart():
                           task.params.optimize)
 
 
+@pytest.mark.slow
 def test_multistart_optima_are_local_optima_no_cheaper_than_bb(task2_multistart):
     task, _ = solution_space("task2")
     res = task2_multistart

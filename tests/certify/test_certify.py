@@ -62,7 +62,8 @@ def _check_paths(task, paths, params=COARSE, within=0.2):
     return cert
 
 
-@pytest.mark.parametrize("name", ["task1", "task2", "task3"])
+@pytest.mark.parametrize("name", ["task1", "task2",
+                                  pytest.param("task3", marks=pytest.mark.slow)])
 def test_bound_is_below_every_deformed_and_multistart_optimum(name):
     task = load_task(task_file(name))
     res = optimized(name)
@@ -72,6 +73,7 @@ def test_bound_is_below_every_deformed_and_multistart_optimum(name):
     _check_paths(task, paths)
 
 
+@pytest.mark.slow
 def test_bound_is_below_every_multistart_optimum_of_the_general_task():
     task = load_task(task_file("general"))
     paths = _multistart_paths("general", 8)

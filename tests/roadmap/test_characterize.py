@@ -33,7 +33,7 @@ def test_c2_labels_put_connection_path_a_on_cylinder_a():
         assert all(e.solution == lab.a_solution for e in lab.probe_events)
 
 
-@pytest.mark.parametrize("name", ["task3", "general"])
+@pytest.mark.parametrize("name", ["task3", pytest.param("general", marks=pytest.mark.slow)])
 def test_labels_agree_with_every_measured_path(name):
     """Independent check of the A/B naming and end permutations: every Step 2 path whose
     measured crossings (h_A, h_B) occur in Tables 1-2 lands on the end node the labelled
@@ -48,6 +48,7 @@ def test_labels_agree_with_every_measured_path(name):
             assert max(abs(m.h_A), abs(m.h_B)) >= 2 or abs(m.h_A) + abs(m.h_B) >= 3, m.label
 
 
+@pytest.mark.slow
 def test_labels_agree_on_a_sheet_connected_by_opposite_sides():
     """[1, 1.2, 0.5] on 0.7 < r < 1.7 is labelled by links 1 ∥ 3 (no vertex merge works there,
     and bb refused this arm before): the same independent check of labels and tables as on

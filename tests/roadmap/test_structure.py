@@ -64,6 +64,27 @@ def test_manifold_counts_agree_with_numerical_tracing(links):
         assert len(found) == sh.manifolds == grashof_manifolds(r, links), (links, r)
 
 
+@pytest.mark.parametrize("links", [[0.5, 0.3, 0.2], [0.2, 0.5, 0.3], [0.3, 0.2, 0.5]])
+def test_a_coregular_radius_at_the_origin_bounds_the_innermost_sheet(links):
+    """l1 = l2 + l3 (and its permutations): the origin is singular, not a crossing.  Sheets
+    from r = 0, counts confirmed by tracing at radii near 0, mid-sheet and near each circle,
+    and a path that passes near the base is refused."""
+    links = np.array(links)
+    arm = PlanarArm(links)
+    rng = np.random.default_rng(3)
+    cv = coregular_values(links)
+    sh = sheets(links)
+    assert sh[0].r_lo == 0.0 and all(c.radius > 0.1 for c in cv)
+    for s in sh:
+        for r in s.r_lo + (s.r_hi - s.r_lo) * np.array([0.02, 0.5, 0.98]):
+            x = r * np.array([np.cos(-2.1), np.sin(-2.1)])
+            assert len(numeric_manifolds(arm, x, rng, samples=48)) == s.manifolds, (links, r)
+        if bounding_values(s, cv):
+            connection_constraint(links, s, bounding_values(s, cv))
+    with pytest.raises(InputError, match="passes through the base"):
+        analyse(TaskPath(np.array([[0.3, 0.1], [1e-7, 0.0], [-0.3, 0.1]])), links)
+
+
 def test_counts_alternate_across_coregular_radii():
     for links in [PAPER, *OTHER_LINKS]:
         counts = [s.manifolds for s in sheets(links)]
@@ -162,8 +183,6 @@ def test_every_sheet_of_random_arms_has_connection_paths_that_reach_its_circles(
 
 
 def test_non_generic_links_are_rejected():
-    with pytest.raises(InputError, match="coincide|origin"):
-        coregular_values(np.array([0.5, 0.3, 0.2]))  # l1 − l2 − l3 = 0
     with pytest.raises(InputError, match="robot.links: two coregular radii coincide"):
         coregular_values(np.array([0.4, 0.3, 0.3]))  # l1 − l2 + l3 = l1 + l2 − l3
 
@@ -201,8 +220,7 @@ def test_shipped_task_structures(name, types):
     assert [s.type_name for s in st.subtasks] == types
 
 
-@pytest.mark.parametrize("links", [[7, 7, 4], [2, 2, 2], [1, 1, 0.5], [3, 2, 1], [0.5, 0.3, 0.2],
-                                   [0.4, 0.3, 0.3], [1, 2, 1]])
+@pytest.mark.parametrize("links", [[7, 7, 4], [2, 2, 2], [1, 1, 0.5], [0.4, 0.3, 0.3], [1, 2, 1]])
 def test_the_refusal_of_degenerate_links_suggests_links_that_work(links):
     """A suggestion in an error must work: the suggested links pass the same check (for
     [7, 7, 4], perturbing l3 would not: l1 = l2 keeps two radii equal)."""

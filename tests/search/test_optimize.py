@@ -239,6 +239,7 @@ def _optimize(rd: Path, kill_after: int = 0, **env) -> subprocess.CompletedProce
                           env={**os.environ, "PYTHONPATH": str(ROOT), **env}, timeout=600)
 
 
+@pytest.mark.slow
 def test_killed_optimize_resumes_to_the_uninterrupted_result(tmp_path):
     a = _prepared_run_dir(tmp_path / "a")
     b = tmp_path / "b"

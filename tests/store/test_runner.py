@@ -148,6 +148,7 @@ def _edit(path: Path, old: str, new: str) -> None:
     path.write_text(text.replace(old, new, 1))
 
 
+@pytest.mark.slow
 def test_code_changes_make_stages_stale_prose_does_not(tmp_path):
     pkg = _copy_package(tmp_path)
     before = {s: artifacts.code_hash(s, pkg) for s in artifacts.STAGE_ENTRY}
