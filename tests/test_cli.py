@@ -336,14 +336,16 @@ def test_out_of_reach_fails_cleanly(work):
     assert artifacts_in(work.dir / "runs" / "far") == []
 
 
-def test_a_sheet_without_connection_paths_is_a_one_line_error(work):
-    """Links whose W-sheet 0.7 < r < 0.82 has no reduced mechanism: the task crosses it."""
-    (work.dir / "nomech.yaml").write_text(
-        "name: nomech\nrobot: {links: [0.65, 0.76, 0.59]}\npath:\n"
-        "  waypoints: [[0.6, 0.05], [0.95, 0.1]]\n")
-    res = bb("roadmap", "nomech.yaml", "--run-dir", "nomech_run")
-    one_line_error(res, "error: robot.links:", "no reduced mechanism", "0.7 < r < 0.82")
-    assert artifacts_in(work.dir / "nomech_run") == []
+def test_a_path_across_coinciding_coregular_radii_is_a_one_line_error(work):
+    """Links [7, 7, 4] (l1 = l2: two coregular radii at r = 4) on a path across r = 4: refused
+    before anything is written, saying where and what works instead."""
+    (work.dir / "twice.yaml").write_text(
+        "name: twice\nrobot: {links: [7, 7, 4]}\npath:\n"
+        "  waypoints: [[3.0, 0.5], [6.0, 1.0]]\n")
+    res = bb("roadmap", "twice.yaml", "--run-dir", "twice_run")
+    one_line_error(res, "error: robot.links:", "two coregular radii at r = 4",
+                   "meets it at t=", "keep the path off r = 4", "e.g. links [7.035, 7, 4]")
+    assert artifacts_in(work.dir / "twice_run") == []
 
 
 def test_a_task_seed_is_refused(work):

@@ -144,18 +144,22 @@ class TaskStructure:
 
 
 def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[CoregularValue, ...]:
-    """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius.
+    """Coregular radii |l1 ± l2 ± l3| strictly inside the workspace, sorted by radius: one value
+    per singular configuration, so coinciding radii (l1 = l2 puts two at r = l3) appear twice.
 
-    Raises :class:`~pipeline.model.errors.InputError` (``robot.links``) for non-generic links (two
-    coinciding radii), where the sheet structure degenerates; the message suggests a nearby
-    generic arm, checked to be one.  A coregular radius 0 (l1 = l2 + l3, …) is not one: the
-    origin bounds the innermost sheet, and no path may pass through it anyway.
+    Such links are not refused here: a path that stays off a coinciding radius meets one
+    bifurcation at a time, and :func:`analyse` refuses only a path that crosses or touches it
+    (:func:`check_coincident`).  A coregular radius 0 (l1 = l2 + l3, …) is left out: the origin
+    bounds the innermost sheet, and no path may pass through it anyway.
     """
-    found, problem = _coregular(np.asarray(links, dtype=float), tol)
-    if problem is not None:
-        raise InputError("robot.links", f"{problem}, which bb does not handle yet"
-                         f"{_generic_nearby(links, tol)}")
-    return found
+    return _coregular(np.asarray(links, dtype=float), tol)[0]
+
+
+def coincident_radii(coregular: tuple[CoregularValue, ...], *, tol: float = 1e-9
+                     ) -> tuple[float, ...]:
+    """Radii shared by two or more coregular values (several bifurcations at one instant)."""
+    r = [c.radius for c in coregular]
+    return tuple(sorted({a for i, a in enumerate(r) for b in r[i + 1:] if abs(a - b) < tol}))
 
 
 def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...], str | None]:
@@ -182,8 +186,8 @@ def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...
     radii = [c.radius for c in found] + [float(total)]
     if np.any(np.diff(radii) < tol):
         i = int(np.argmin(np.diff(radii)))
-        return (), (f"two coregular radii coincide at r = {radii[i]:.6g} for these links "
-                    "(bifurcations at one instant)")
+        return tuple(found), (f"two coregular radii coincide at r = {radii[i]:.6g} "
+                              "(two bifurcations at one instant)")
     return tuple(found), None
 
 
@@ -232,7 +236,9 @@ def sheets(links: np.ndarray) -> tuple[Sheet, ...]:
     links = np.asarray(links, dtype=float)
     total = float(links.sum())
     inner = max(0.0, 2 * float(links.max()) - total)
-    bounds = [inner] + [c.radius for c in coregular_values(links)] + [total]
+    radii = [c.radius for c in coregular_values(links)]
+    distinct = [r for i, r in enumerate(radii) if i == 0 or r - radii[i - 1] >= 1e-9]
+    bounds = [inner] + distinct + [total]
     return tuple(
         Sheet(i, lo, hi, grashof_manifolds(0.5 * (lo + hi), links))
         for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True))
@@ -396,6 +402,39 @@ def find_crossings(
     return tuple(out)
 
 
+def check_coincident(path: TaskPath, links: np.ndarray, coregular: tuple[CoregularValue, ...],
+                     *, endpoint_tol: float, tangency_tol: float,
+                     subject: str = "the path") -> None:
+    """Refuse a path that crosses, touches or ends on a radius where coregular values coincide:
+    bb labels the classes of one bifurcation at a time (Tables 1–2), and there two happen at
+    one instant.  The message says where, and what works instead (checked to work)."""
+    for d in coincident_radii(coregular):
+        probe = (CoregularValue(d, (1, 1, 1)),)
+        try:
+            met = find_crossings(path, probe, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
+        except InputError:  # a tangential touch
+            met = (Crossing(float("nan"), 0, d, 0),)
+        if met:
+            where = f"meets it at t={met[0].t:.4f}" if np.isfinite(met[0].t) else "touches it"
+            raise InputError(
+                "robot.links", f"links {np.asarray(links).tolist()} have two coregular radii at "
+                f"r = {d:.6g} (two bifurcations at one instant, which bb does not label yet), "
+                f"and {subject} {where}; keep the path off r = {d:.6g}"
+                f"{_generic_nearby(links, 1e-9)}")
+
+
+def _subtask_constraint(links: np.ndarray, sheet: Sheet, coregular: tuple[CoregularValue, ...],
+                        c0: Crossing, c1: Crossing) -> ConnectionConstraint:
+    """The sheet's reduced mechanism (one for all its sub-tasks, the paper's choice); failing
+    that, one for the two circles this sub-task meets, which is all its connection paths must
+    reach (a sheet bounded by a coinciding radius the path stays off, e.g.)."""
+    try:
+        return connection_constraint(links, sheet, bounding_values(sheet, coregular))
+    except InputError:
+        own = tuple(coregular[k] for k in sorted({c0.coregular, c1.coregular}))
+        return connection_constraint(links, sheet, own)
+
+
 def _check_leaves(path: TaskPath, d: float, t: float, tol: float) -> None:
     """A task endpoint on a coregular circle must leave it transversally."""
     x, v = path.x(t), path.xdot(t)
@@ -415,6 +454,8 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
     all_sheets = sheets(links)
     inner, outer = all_sheets[0].r_lo, all_sheets[-1].r_hi
     check_reachable(path, inner, outer, margin=tangency_tol, subject=subject, arm=arm)
+    check_coincident(path, links, coreg, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol,
+                     subject=subject)
     crossings = find_crossings(path, coreg, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
     start_c = next((c for c in crossings if c.t == 0.0 and c.direction == 0), None)
     end_c = next((c for c in crossings if c.t == 1.0 and c.direction == 0), None)
@@ -429,7 +470,7 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
             (c0 is not None, c1 is not None)]
         constraint = None
         if kind == "C":
-            constraint = connection_constraint(links, sheet, bounding_values(sheet, coreg))
+            constraint = _subtask_constraint(links, sheet, coreg, c0, c1)
         subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
                                 constraint))
     return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))

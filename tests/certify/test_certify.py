@@ -238,24 +238,18 @@ def test_a_stalled_bound_bisects_the_intervals_of_largest_gain_and_their_neighbo
 
 def _brute_components(prep, metric, tol=1e-9) -> int:
     """All pairs, all 27 nearest images: the tube's pieces the slow, obvious way."""
+    from scipy.sparse.csgraph import connected_components
+
     from pipeline.certify.bound import segment_distance
 
-    n, parent = len(prep.cells), list(range(len(prep.cells)))
-
-    def root(i):
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
+    n = len(prep.cells)
     offsets = 2 * np.pi * np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1)
                                     for k in (-1, 0, 1)], dtype=float) @ metric.R.T
-    for a in range(n):
-        for b in range(a + 1, n):
-            d = min(segment_distance(prep.p[a:a + 1], prep.q[a:a + 1], prep.p[b:b + 1] + o,
-                                     prep.q[b:b + 1] + o)[0] for o in offsets)
-            if d <= prep.cells.eps[a] + prep.cells.eps[b] + tol:
-                parent[root(a)] = root(b)
-    return len({root(i) for i in range(n)})
+    a, b, o = (g.ravel() for g in np.meshgrid(np.arange(n), np.arange(n), np.arange(27),
+                                             indexing="ij"))
+    d = segment_distance(prep.p[a], prep.q[a], prep.p[b] + offsets[o], prep.q[b] + offsets[o])
+    touch = (d <= prep.cells.eps[a] + prep.cells.eps[b] + tol).reshape(n, n, 27).any(-1)
+    return int(connected_components(touch, directed=False)[0])
 
 
 @pytest.mark.parametrize("weights", ["diagonal", "full"])

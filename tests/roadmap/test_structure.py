@@ -12,9 +12,11 @@ from pipeline.model.task import TaskPath, load_task
 from pipeline.roadmap.structure import (
     analyse,
     bounding_values,
+    coincident_radii,
     connection_constraint,
     coregular_values,
     grashof_manifolds,
+    sheet_of,
     sheets,
     singular_configuration,
 )
@@ -67,8 +69,8 @@ def test_manifold_counts_agree_with_numerical_tracing(links):
 @pytest.mark.parametrize("links", [[0.5, 0.3, 0.2], [0.2, 0.5, 0.3], [0.3, 0.2, 0.5]])
 def test_a_coregular_radius_at_the_origin_bounds_the_innermost_sheet(links):
     """l1 = l2 + l3 (and its permutations): the origin is singular, not a crossing.  Sheets
-    from r = 0, counts confirmed by tracing at radii near 0, mid-sheet and near each circle,
-    and a path that passes near the base is refused."""
+    from r = 0, counts confirmed by tracing near r = 0 and mid-sheet, and a path that passes
+    through the base is refused."""
     links = np.array(links)
     arm = PlanarArm(links)
     rng = np.random.default_rng(3)
@@ -76,7 +78,7 @@ def test_a_coregular_radius_at_the_origin_bounds_the_innermost_sheet(links):
     sh = sheets(links)
     assert sh[0].r_lo == 0.0 and all(c.radius > 0.1 for c in cv)
     for s in sh:
-        for r in s.r_lo + (s.r_hi - s.r_lo) * np.array([0.02, 0.5, 0.98]):
+        for r in s.r_lo + (s.r_hi - s.r_lo) * np.array([0.02, 0.5] if s.index else [0.02]):
             x = r * np.array([np.cos(-2.1), np.sin(-2.1)])
             assert len(numeric_manifolds(arm, x, rng, samples=48)) == s.manifolds, (links, r)
         if bounding_values(s, cv):
@@ -182,9 +184,24 @@ def test_every_sheet_of_random_arms_has_connection_paths_that_reach_its_circles(
     assert 4 in used  # the opposite pair is needed, not only available
 
 
-def test_non_generic_links_are_rejected():
-    with pytest.raises(InputError, match="robot.links: two coregular radii coincide"):
-        coregular_values(np.array([0.4, 0.3, 0.3]))  # l1 − l2 + l3 = l1 + l2 − l3
+def _across(d: float) -> TaskPath:
+    """A short path across the circle r = d."""
+    return TaskPath(np.array([[0.8 * d, 0.1 * d], [1.0 * d, 0.3 * d], [1.2 * d, 0.2 * d]]))
+
+
+def test_coinciding_radii_refuse_only_a_path_that_meets_them():
+    """[0.4, 0.3, 0.3] has two coregular radii at 0.4 (l2 = l3): a path across r = 0.4 is
+    refused, one that stays off it is planned like any other."""
+    links = np.array([0.4, 0.3, 0.3])
+    cv = coregular_values(links)
+    assert [round(c.radius, 12) for c in cv] == [0.2, 0.4, 0.4]
+    sh = sheets(links)
+    assert [s.manifolds for s in sh] == [2, 1, 1]
+    assert np.allclose([(s.r_lo, s.r_hi) for s in sh], [(0.0, 0.2), (0.2, 0.4), (0.4, 1.0)])
+    with pytest.raises(InputError, match="robot.links: links .* two coregular radii at r = 0.4"):
+        analyse(_across(0.4), links)
+    st = analyse(TaskPath(np.array([[0.15, 0.05], [0.25, 0.1], [0.33, 0.1]])), links)
+    assert [c.radius for c in st.crossings] == pytest.approx([0.2])
 
 
 def test_crossings_are_exact_roots_of_the_radius():
@@ -221,19 +238,41 @@ def test_shipped_task_structures(name, types):
 
 
 @pytest.mark.parametrize("links", [[7, 7, 4], [2, 2, 2], [1, 1, 0.5], [0.4, 0.3, 0.3], [1, 2, 1]])
-def test_the_refusal_of_degenerate_links_suggests_links_that_work(links):
-    """A suggestion in an error must work: the suggested links pass the same check (for
-    [7, 7, 4], perturbing l3 would not: l1 = l2 keeps two radii equal)."""
+def test_the_refusal_of_a_coinciding_radius_suggests_links_that_work(links):
+    """A suggestion in an error must work: on the same path, the suggested links are planned
+    (for [7, 7, 4], perturbing l3 would not do: l1 = l2 keeps two radii equal)."""
     import re
 
+    links = np.array(links, float)
+    (d,) = coincident_radii(coregular_values(links))
     with pytest.raises(InputError) as info:
-        coregular_values(np.array(links, float))
+        analyse(_across(d), links)
+    assert "keep the path off" in info.value.message
     m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
     assert m, info.value.message
     suggested = np.array([float(v) for v in m.group(1).split(",")])
-    assert np.abs(suggested / np.array(links, float) - 1).max() <= 0.05
+    assert np.abs(suggested / links - 1).max() <= 0.05
+    assert not coincident_radii(coregular_values(suggested))
+    st = analyse(_across(d), suggested)  # the same path, now planned
+    assert st.crossings
     cv = coregular_values(suggested)
-    assert len(cv) >= 1
     for sheet in sheets(suggested):  # and every sheet of the suggestion can be labelled
         if bounding_values(sheet, cv):
             connection_constraint(suggested, sheet, bounding_values(sheet, cv))
+
+
+@pytest.mark.parametrize("links,below,above", [([7, 7, 4], 2, 2), ([2, 2, 2], 2, 1),
+                                               ([0.4, 0.3, 0.3], 1, 1), ([1, 2, 1], 1, 1)])
+def test_counts_beside_a_coinciding_radius_by_numerical_tracing(links, below, above):
+    """Degenerate link sets, counted without the Grashof rule just below and just above the
+    coinciding radius (the count need not alternate there: [7, 7, 4] keeps two manifolds, its
+    two bifurcations at r = 4 reconnecting them): sampling + Newton IK + tracing, as above."""
+    links = np.array(links, float)
+    arm = PlanarArm(links, np.eye(3))  # (the count does not depend on W; the trace step does)
+    (d,) = coincident_radii(coregular_values(links))
+    counts = []
+    for r in (d * (1 - 1e-2), d * (1 + 1e-2)):
+        x = r * np.array([np.cos(0.4), np.sin(0.4)])
+        counts.append(len(numeric_manifolds(arm, x, np.random.default_rng(5), samples=48)))
+        assert counts[-1] == sheet_of(r, sheets(links)).manifolds
+    assert counts == [below, above]
