@@ -164,7 +164,7 @@ def handled():
 
 
 def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str | None = None,
-            force: bool = False, **options: Any) -> tuple[Task, Path]:
+            force: bool = False, structure: bool = True, **options: Any) -> tuple[Task, Path]:
     """stages.resolve_target (which refuses ``--run-dir`` naming a file), after refusing an
     artifact given as the target, before anything is written; ``create=False`` for commands
     that only read.  With ``stage``, that stage's checks of ``options`` run first too, so a
@@ -185,7 +185,8 @@ def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str
         if create:
             stages.check_run_dir_task(task, rd)
 
-    return stages.resolve_target(target, run_dir, create=create, before=before)
+    return stages.resolve_target(target, run_dir, create=create, structure=structure,
+                                 before=before)
 
 
 def progress_line(enabled: bool):
@@ -651,7 +652,8 @@ def dp_cmd(target: TargetArg,
     Example:  bb dp tasks/general.yaml --steps 200 --phi 720 --json
     """
     with handled():
-        task, rd = resolve(target, run_dir, stage="dp", steps=steps, phi=phi)
+        task, rd = resolve(target, run_dir, stage="dp", steps=steps, phi=phi,
+                           structure=False)  # the DP needs no sheet structure
         with progress_line(not as_json) as say:
             res = runner.run_stage("dp", task, rd, steps=steps, phi=phi, force=force,
                                    progress=say)

@@ -346,6 +346,12 @@ def test_a_path_across_coinciding_coregular_radii_is_a_one_line_error(work):
     one_line_error(res, "error: robot.links:", "two coregular radii at r = 4",
                    "meets it at t=", "keep the path off r = 4", "e.g. links [7.035, 7, 4]")
     assert artifacts_in(work.dir / "twice_run") == []
+    # the grid DP needs no sheet structure: it solves the task Step 1 refuses
+    res = bb("dp", "twice.yaml", "--run-dir", "twice_run", "--steps", "12", "--phi", "90",
+             "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["best_cost"] > 0
+    assert artifacts_in(work.dir / "twice_run") == ["dp-12x90.h5"]
 
 
 def test_a_task_seed_is_refused(work):

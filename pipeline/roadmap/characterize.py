@@ -43,7 +43,14 @@ from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
-from pipeline.roadmap.structure import Subtask, TaskStructure, analyse, singular_configuration
+from pipeline.roadmap.structure import (
+    Subtask,
+    TaskStructure,
+    analyse,
+    check_reachable,
+    sheets,
+    singular_configuration,
+)
 
 STEP1 = "Step 1 (the solution-space structure that Steps 2-5 build on)"
 
@@ -124,9 +131,7 @@ def _branch_midpoint(b: SelfMotionPath) -> np.ndarray:
 def task_structure(task: Task, params: RoadmapParams) -> TaskStructure:
     """:func:`~pipeline.roadmap.structure.analyse` of the task's (wrist) path; a pose task's
     errors name its wrist path and first three links, not the tool path the user wrote."""
-    names = {} if task.pose is None else {
-        "subject": f"the wrist path (the tool path moved {task.pose.tool:g} back along "
-                   "path.orientation)", "arm": "the first three links'"}
+    names = _error_names(task)
     try:
         return analyse(task.path, np.asarray(task.robot.links, float),
                        endpoint_tol=params.endpoint_tol, tangency_tol=params.tangency_tol,
@@ -135,6 +140,22 @@ def task_structure(task: Task, params: RoadmapParams) -> TaskStructure:
         if task.pose is None or exc.field != "robot.links":
             raise
         raise InputError("robot.links", _pose_links_advice(exc.message, task)) from None
+
+
+def check_reach(task: Task, params: RoadmapParams) -> None:
+    """Only the reach part of :func:`task_structure`: the (wrist) path inside the annulus the
+    first three links reach.  For a method that needs no sheet structure (the grid DP), so a
+    degenerate arm that Step 1 refuses can still be solved by it."""
+    all_sheets = sheets(np.asarray(task.robot.links, float))
+    check_reachable(task.path, all_sheets[0].r_lo, all_sheets[-1].r_hi,
+                    margin=params.tangency_tol, **_error_names(task))
+
+
+def _error_names(task: Task) -> dict[str, str]:
+    """How errors name the path and the arm: a pose task's wrist path and first three links."""
+    return {} if task.pose is None else {
+        "subject": f"the wrist path (the tool path moved {task.pose.tool:g} back along "
+                   "path.orientation)", "arm": "the first three links'"}
 
 
 def _pose_links_advice(message: str, task: Task) -> str:

@@ -41,6 +41,7 @@ from pipeline.roadmap.characterize import (
     SolutionSpace,
     SubtaskLabels,
     characterize,
+    check_reach,
     task_structure,
 )
 from pipeline.roadmap.structure import TaskStructure
@@ -58,7 +59,7 @@ def default_run_dir(task: Task) -> Path:
 
 
 def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
-                   create: bool = True,
+                   create: bool = True, structure: bool = True,
                    before: Callable[[Task, Path], None] | None = None) -> tuple[Task, Path]:
     """A task file or a run directory (holding ``task.yaml``) -> (task, run directory).
 
@@ -68,6 +69,8 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
     commands can be given the directory; without it (commands that only read, like
     ``bb status``) nothing is made or copied.  ``before(task, run_dir)`` runs after the
     task's checks and before anything is written (a command's own checks of its options).
+    ``structure=False`` checks the path's reach only, not its sheet structure: for the grid
+    DP, which needs none (a path across coinciding coregular radii, e.g.).
     """
     if run_dir is not None and not str(run_dir).strip():
         raise InputError("--run-dir", "is empty: give a directory, or leave the option out "
@@ -95,7 +98,7 @@ def resolve_target(target: str | Path, run_dir: str | Path | None = None, *,
         return task, out
     task = load_task(target)
     require_planar_3r(task.robot, STEP1)
-    task_structure(task, task.params.roadmap)
+    (task_structure if structure else check_reach)(task, task.params.roadmap)
     out = Path(run_dir) if run_dir else default_run_dir(task)
     if before:
         before(task, out)
