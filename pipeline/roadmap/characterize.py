@@ -137,9 +137,15 @@ def task_structure(task: Task, params: RoadmapParams) -> TaskStructure:
                        endpoint_tol=params.endpoint_tol, tangency_tol=params.tangency_tol,
                        **names)
     except InputError as exc:
-        if task.pose is None or exc.field != "robot.links":
+        if exc.field != "robot.links":
             raise
-        raise InputError("robot.links", _pose_links_advice(exc.message, task)) from None
+        message = exc.message
+        if task.boundary.kind == "fixed" and "e.g. links [" in message:
+            message += (" (then give boundary.start and boundary.end for those links: the "
+                        "fixed angles must meet the path's ends with them)")
+        if task.pose is None:
+            raise InputError("robot.links", message) from None
+        raise InputError("robot.links", _pose_links_advice(message, task)) from None
 
 
 def check_reach(task: Task, params: RoadmapParams) -> None:

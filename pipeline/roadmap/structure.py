@@ -27,6 +27,8 @@ Planar 3R only: the functions take the link lengths (l1, l2, l3) of a
 from __future__ import annotations
 
 import itertools
+import re
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -191,9 +193,11 @@ def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...
     return tuple(found), None
 
 
-def _generic_nearby(links: np.ndarray, tol: float) -> str:
+def _generic_nearby(links: np.ndarray, tol: float, works: Callable[[np.ndarray], bool] | None = None
+                    ) -> str:
     """A suggestion that works: the smallest change (0.5 % to 5 % of one link, then of two)
-    after which the coregular radii are distinct and the origin regular, checked here."""
+    after which the coregular radii are distinct and every sheet has connection paths, and
+    ``works(trial)`` holds (the caller's own check: its path planned by the trial arm)."""
     steps = [(i, sg) for i in range(3) for sg in (1.0, -1.0)]
     for changed in (1, 2):
         for rel in (0.005, 0.01, 0.02, 0.05):
@@ -203,7 +207,8 @@ def _generic_nearby(links: np.ndarray, tol: float) -> str:
                 trial = np.array(links, dtype=float)
                 for i, sg in combo:
                     trial[i] *= 1.0 + sg * rel
-                if _coregular(trial, tol)[1] is None and _every_sheet_connects(trial, tol):
+                if _coregular(trial, tol)[1] is None and _every_sheet_connects(trial, tol) \
+                        and (works is None or works(trial)):
                     shown = ", ".join(f"{v:.6g}" for v in trial)
                     return f"; a generic arm nearby works, e.g. links [{shown}]"
     return ""
@@ -412,15 +417,28 @@ def check_coincident(path: TaskPath, links: np.ndarray, coregular: tuple[Coregul
         probe = (CoregularValue(d, (1, 1, 1)),)
         try:
             met = find_crossings(path, probe, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
-        except InputError:  # a tangential touch
-            met = (Crossing(float("nan"), 0, d, 0),)
-        if met:
-            where = f"meets it at t={met[0].t:.4f}" if np.isfinite(met[0].t) else "touches it"
+            where = f"meets it at t={met[0].t:.4f}" if met else ""
+        except InputError as exc:  # a tangential touch: its message has the t
+            near = re.search(r"near t=([0-9.]+)", exc.message)
+            where = f"touches it near t={near.group(1)}" if near else "touches it"
+        if where:
+            many = sum(abs(c.radius - d) < 1e-9 for c in coregular)
+
+            def plans(trial: np.ndarray) -> bool:
+                try:
+                    analyse(path, trial, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
+                except InputError:
+                    return False
+                return True
+
             raise InputError(
-                "robot.links", f"links {np.asarray(links).tolist()} have two coregular radii at "
-                f"r = {d:.6g} (two bifurcations at one instant, which bb does not label yet), "
-                f"and {subject} {where}; keep the path off r = {d:.6g}"
-                f"{_generic_nearby(links, 1e-9)}")
+                "robot.links", f"these links put {NUMBER_WORDS.get(many, many)} coregular radii "
+                f"at r = {d:.6g} ({NUMBER_WORDS.get(many, many)} bifurcations at one instant, "
+                f"which bb does not label yet), and {subject} {where}; keep the path off "
+                f"r = {d:.6g}{_generic_nearby(links, 1e-9, plans)}")
+
+
+NUMBER_WORDS = {2: "two", 3: "three"}
 
 
 def _subtask_constraint(links: np.ndarray, sheet: Sheet, coregular: tuple[CoregularValue, ...],

@@ -152,13 +152,18 @@ def test_a_urdf_task_and_its_run_directory_copy(tmp_path):
 
 
 def test_the_kazerounian_urdf_arm_is_refused_with_a_suggestion_that_works(tmp_path):
-    """Its wrist links [7, 7, 4] have coincident coregular radii.  The suggestion named the
-    three wrist links only ("links [7.035, 7, 4]"), which fails as the robot's links (4
-    weights, 3 links) and which a URDF user never wrote; it must name four, and work."""
+    """Its wrist links [7, 7, 4] have coincident coregular radii at r = 4, and this piece of
+    the benchmark circle takes the wrist across r = 4.  The suggestion named the three wrist
+    links only ("links [7.035, 7, 4]"), which fails as the robot's links (4 weights, 3 links)
+    and which a URDF user never wrote; it must name four, and work.  (A path that keeps the
+    wrist off r = 4, [[10, 4], [8, 7], [5, 8]], is planned.)"""
     from pipeline.roadmap.characterize import task_structure
 
     raw = {"name": "kaz", "robot": {"urdf": str(KAZ), "tool": "tool", "weights": [1, 1, 1, 1]},
            "path": {"waypoints": [[10, 4], [8, 7], [5, 8]], "orientation": -1.0472}}
+    task = load_task(_write(tmp_path / "k0.yaml", raw))
+    task_structure(task, task.params.roadmap)  # planned: the wrist stays beyond r = 10
+    raw["path"]["waypoints"] = [[2.346, 2.373], [3.185, 1.158], [4.5, 0.6]]
     task = load_task(_write(tmp_path / "k.yaml", raw))
     with pytest.raises(InputError) as info:
         task_structure(task, task.params.roadmap)

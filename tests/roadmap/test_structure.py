@@ -198,8 +198,11 @@ def test_coinciding_radii_refuse_only_a_path_that_meets_them():
     sh = sheets(links)
     assert [s.manifolds for s in sh] == [2, 1, 1]
     assert np.allclose([(s.r_lo, s.r_hi) for s in sh], [(0.0, 0.2), (0.2, 0.4), (0.4, 1.0)])
-    with pytest.raises(InputError, match="robot.links: links .* two coregular radii at r = 0.4"):
+    with pytest.raises(InputError, match="robot.links: these links put two coregular radii at "
+                       "r = 0.4 .* meets it at t="):
         analyse(_across(0.4), links)
+    with pytest.raises(InputError, match="three coregular radii at r = 2 "):
+        analyse(_across(2.0), np.array([2.0, 2.0, 2.0]))
     st = analyse(TaskPath(np.array([[0.15, 0.05], [0.25, 0.1], [0.33, 0.1]])), links)
     assert [c.radius for c in st.crossings] == pytest.approx([0.2])
 
@@ -276,3 +279,25 @@ def test_counts_beside_a_coinciding_radius_by_numerical_tracing(links, below, ab
         counts.append(len(numeric_manifolds(arm, x, np.random.default_rng(5), samples=48)))
         assert counts[-1] == sheet_of(r, sheets(links)).manifolds
     assert counts == [below, above]
+
+
+def test_a_suggestion_is_checked_against_the_path_it_is_for():
+    """The line x = 4 is tangent to r = 4 of [7, 7, 4]: the error gives the t.  The line
+    x = 3.965 crosses r = 4 and is tangent to r = 3.965, a radius of [7.035, 7, 4], the
+    first arm nearby (a helper found that suggestion refused on this path): the suggestion
+    is now one that plans this very path."""
+    import re
+
+    links = np.array([7.0, 7.0, 4.0])
+    path = TaskPath(np.array([[4.0, -2.0], [4.0, 0.0], [4.0, 2.0]]))  # tangent to r = 4
+    with pytest.raises(InputError) as info:
+        analyse(path, links)
+    assert "touches it near t=0.5" in info.value.message
+    m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
+    analyse(path, np.array([float(v) for v in m.group(1).split(",")]))  # planned
+    path = TaskPath(np.array([[3.965, -2.0], [3.965, 0.0], [3.965, 2.0]]))
+    with pytest.raises(InputError) as info:
+        analyse(path, links)
+    m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
+    assert m and m.group(1) != "7.035, 7, 4", info.value.message
+    analyse(path, np.array([float(v) for v in m.group(1).split(",")]))
