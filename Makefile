@@ -17,9 +17,9 @@ $(STAMP): pyproject.toml Makefile
 
 install: $(STAMP)
 
-# make test: every test but the slow tier, on both cores (pytest-xdist; about 6 min on 2
+# make test: every test but the slow tier, on both cores (pytest-xdist; 7 min 38 s on 2
 # cores).  make test-slow: the slow tier, end to end (one campaign task per family, the five
-# cases of issue #8 through bb run, kill -9 stress; about 15 min).  CI runs both.
+# cases of issue #8 through bb run, kill -9 stress; 15 min 5 s).  CI runs both.
 XDIST ?= -n 2 --dist worksteal
 test: $(STAMP)
 	$(BIN)/python -m pytest $(XDIST) -m "not slow"
