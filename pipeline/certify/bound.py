@@ -952,8 +952,8 @@ def tube_components(prep: Prepared, metric: Metric, tol: float = 1e-9) -> int:
 
     Candidate pairs come from a k-d tree on the periodic embedding ``z = K φ`` (``‖Δz‖ ≤
     ‖Δφ‖_W`` for the nearest image, so two balls that touch are within the sum of the two
-    largest radii in z): near-linear in the cells, where all pairs took minutes on a tube of
-    10⁵ cells.  Each candidate is then checked exactly, nearest image per coordinate."""
+    largest radii in z), instead of all pairs of a layer's cells.  Each candidate is then
+    checked exactly, nearest image per coordinate."""
     n = len(prep.cells)
     if n <= 1:
         return n

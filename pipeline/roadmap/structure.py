@@ -154,18 +154,7 @@ def coregular_values(links: np.ndarray, *, tol: float = 1e-9) -> tuple[Coregular
     (:func:`check_coincident`).  A coregular radius 0 (l1 = l2 + l3, …) is left out: the origin
     bounds the innermost sheet, and no path may pass through it anyway.
     """
-    return _coregular(np.asarray(links, dtype=float), tol)[0]
-
-
-def coincident_radii(coregular: tuple[CoregularValue, ...], *, tol: float = 1e-9
-                     ) -> tuple[float, ...]:
-    """Radii shared by two or more coregular values (several bifurcations at one instant)."""
-    r = [c.radius for c in coregular]
-    return tuple(sorted({a for i, a in enumerate(r) for b in r[i + 1:] if abs(a - b) < tol}))
-
-
-def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...], str | None]:
-    """The coregular values, and what is degenerate about the links (None: nothing)."""
+    links = np.asarray(links, dtype=float)
     total = links.sum()
     inner = max(0.0, 2 * links.max() - total)
     found = []
@@ -185,12 +174,14 @@ def _coregular(links: np.ndarray, tol: float) -> tuple[tuple[CoregularValue, ...
                 continue  # inner workspace boundary: a critical value, not coregular
             found.append(CoregularValue(float(r), tuple(int(s) for s in signs)))
     found.sort(key=lambda c: c.radius)
-    radii = [c.radius for c in found] + [float(total)]
-    if np.any(np.diff(radii) < tol):
-        i = int(np.argmin(np.diff(radii)))
-        return tuple(found), (f"two coregular radii coincide at r = {radii[i]:.6g} "
-                              "(two bifurcations at one instant)")
-    return tuple(found), None
+    return tuple(found)
+
+
+def coincident_radii(coregular: tuple[CoregularValue, ...], *, tol: float = 1e-9
+                     ) -> tuple[float, ...]:
+    """Radii shared by two or more coregular values (several bifurcations at one instant)."""
+    r = [c.radius for c in coregular]
+    return tuple(sorted({a for i, a in enumerate(r) for b in r[i + 1:] if abs(a - b) < tol}))
 
 
 def _generic_nearby(links: np.ndarray, tol: float, works: Callable[[np.ndarray], bool] | None = None
@@ -207,20 +198,17 @@ def _generic_nearby(links: np.ndarray, tol: float, works: Callable[[np.ndarray],
                 trial = np.array(links, dtype=float)
                 for i, sg in combo:
                     trial[i] *= 1.0 + sg * rel
-                if _coregular(trial, tol)[1] is None and _every_sheet_connects(trial, tol) \
-                        and (works is None or works(trial)):
+                if not coincident_radii(coregular_values(trial, tol=tol), tol=tol) \
+                        and _every_sheet_connects(trial) and (works is None or works(trial)):
                     shown = ", ".join(f"{v:.6g}" for v in trial)
                     return f"; a generic arm nearby works, e.g. links [{shown}]"
     return ""
 
 
-def _every_sheet_connects(links: np.ndarray, tol: float) -> bool:
-    """Whether every W-sheet of generic links has a reduced mechanism (a suggestion must run)."""
-    found, _ = _coregular(links, tol)
-    inner = max(0.0, 2 * float(links.max()) - float(links.sum()))
-    bounds = [inner] + [c.radius for c in found] + [float(links.sum())]
-    for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        sheet = Sheet(i, lo, hi, grashof_manifolds(0.5 * (lo + hi), links))
+def _every_sheet_connects(links: np.ndarray) -> bool:
+    """Whether every W-sheet of the links has a reduced mechanism (a suggestion must run)."""
+    found = coregular_values(links)
+    for sheet in sheets(links):
         bounding = bounding_values(sheet, found)
         try:
             if bounding:
