@@ -35,12 +35,13 @@ def ffmpeg_note() -> str | None:
     return "no ffmpeg on PATH, so no MP4: the GIF is written (install ffmpeg for an MP4 too)"
 
 
-def arm_points(task: Task, q: np.ndarray) -> np.ndarray:
-    """Joint and tool positions (frames, links + 1, 2) of bb's angles ``q`` (a pose task's
-    wrist angles get the fourth link back, so all four joints show)."""
+def arm_points(task: Task, q: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
+    """Joint and tool positions (frames, links + 1, 2) of bb's angles ``q`` at times ``t``
+    (a pose task's wrist angles get the fourth link back, so all four joints show; a
+    varying orientation needs the times)."""
     links = np.asarray(task.robot.links, dtype=float)
     if task.pose is not None:
-        q, links = task.pose.joints(q), np.asarray(task.pose.arm.links, dtype=float)
+        q, links = task.pose.joints(q, t), np.asarray(task.pose.arm.links, dtype=float)
     ang = np.cumsum(q, axis=1)
     seg = links[None, :, None] * np.stack([np.cos(ang), np.sin(ang)], axis=2)
     return np.concatenate([np.zeros((len(q), 1, 2)), np.cumsum(seg, axis=1)], axis=1)
@@ -49,7 +50,7 @@ def arm_points(task: Task, q: np.ndarray) -> np.ndarray:
 def tool_path(task: Task, t: np.ndarray) -> np.ndarray:
     """The path the end effector follows (a pose task's tool point, not its wrist)."""
     x = task.path.x(t)
-    return x + task.pose.wrist_offset() if task.pose is not None else x
+    return x + task.pose.wrist_offset(t) if task.pose is not None else x
 
 
 def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
@@ -69,7 +70,7 @@ def animation(task: Task, paths: list[dict], crossings: np.ndarray, out: Path,
     reach = float(np.sum(task.pose.arm.links if task.pose is not None else task.robot.links))
     arms, trails, points = [], [], []
     for ax, p, colour in zip(arm_axes, paths, ("k", "C1"), strict=False):
-        pts = arm_points(task, p["q"])[idx]
+        pts = arm_points(task, p["q"], p["t"])[idx]
         points.append(pts)
         ax.plot(tool[:, 0], tool[:, 1], "--", color="0.6", lw=1, label="task path")
         arms.append(ax.plot([], [], "-o", color=colour, lw=2.5, ms=4)[0])

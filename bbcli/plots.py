@@ -94,7 +94,7 @@ def arm(task: Task, rd: Path, out: Path, frames: int = 13) -> list[Path]:
     for ax, p in zip(axes[0], paths, strict=True):
         idx = np.linspace(0, len(p["t"]) - 1, frames).astype(int)
         cmap = plt.get_cmap("viridis")
-        for n, pts in enumerate(arm_points(task, p["q"][idx])):
+        for n, pts in enumerate(arm_points(task, p["q"][idx], p["t"][idx])):
             ax.plot(pts[:, 0], pts[:, 1], "-o", color=cmap(n / max(frames - 1, 1)), ms=2.5,
                     lw=1.2, alpha=0.85)
         ax.plot(xs[:, 0], xs[:, 1], "k--", lw=1, label="task path")

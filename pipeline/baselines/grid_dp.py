@@ -54,6 +54,10 @@ def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int,
 
     It shares nothing with Steps 2–5 beyond the kinematics.  On a fixed grid a path moves in
     whole grid steps, so its cost depends on the ratio of time to angle resolution.
+
+    A varying 4R orientation (``path.drift``): the states are measured as q − φ(t)·d, whose
+    chords are the cost's, and the unavoidable ½ c ∫ φ̇² is added
+    (:class:`~pipeline.model.pose.Drift`).
     """
     from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 
@@ -70,6 +74,9 @@ def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int,
             ok[layer] = np.arange(S) == 0
     W = robot.W
     diagonal = bool(np.all(W == np.diag(np.diag(W))))
+    drift = path.drift
+    B = np.zeros((steps + 1, 3)) if drift is None else drift.shift(t)
+    Q = Q - B[:, None, :]
     if periodic:
         closed = _closed_costs(Q, ok, t, W, diagonal, chunk, say=progress or silent)
         s = int(np.flatnonzero(ok[0])[np.argmin(closed)])
@@ -77,6 +84,9 @@ def grid_dp(robot: Manipulator, path: TaskPath, *, steps: int, phi_samples: int,
     cost, idx = _layered_dp(Q, ok, t, W, diagonal, chunk, say=progress or silent)
     q = Q[np.arange(steps + 1), idx]
     q = q[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(wrap(np.diff(q, axis=0)), axis=0)])
+    q = q + B
+    if drift is not None:
+        cost += drift.floor(0.0, 1.0)
     kind = "periodic" if periodic else ("fixed" if start is not None or end is not None
                                         else "free")
     return GridDP(cost, t, q, S, ok.sum(axis=1), kind)

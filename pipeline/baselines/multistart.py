@@ -147,7 +147,7 @@ def _run_starts(w: _StartWork) -> list[Start]:
     for n, (i, q_start) in enumerate(w.starts):
         t, q = res.t[n], res.q[n]
         v = qdot(robot, task.path, q, t)
-        st = Start(i, q_start, jointpath.cost(t, q, v, robot.W))
+        st = Start(i, q_start, jointpath.cost(t, q, v, robot.W, task.path.drift))
         sp = jointpath.hermite(t, q, v)
         classes = []
         for k in range(K):  # samples of the sub-task, its exact end instants included

@@ -51,6 +51,7 @@ from pipeline.certify.cells import (
     refine_to,
     split,
 )
+from pipeline.kinematics.jointpath import chord_costs
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.errors import InputError
 from pipeline.model.params import CertifyParams
@@ -71,9 +72,18 @@ class Metric:
     sqrt_lmin: float
     K: np.ndarray
     box: np.ndarray
+    # a varying 4R orientation (pipeline.model.pose.Drift): chords are measured between
+    # q − φ(t)·d, so every layer's cells are seen shifted by that (absolute angles)
+    drift: object | None = None
+
+    def offset(self, t: float | None) -> np.ndarray | None:
+        """The shift of the layer at time ``t`` (absolute angles), None without drift."""
+        if self.drift is None or t is None:
+            return None
+        return joint_to_absolute(self.drift.shift(float(t)))
 
     @staticmethod
-    def of(W: np.ndarray) -> Metric:
+    def of(W: np.ndarray, drift=None) -> Metric:
         W = np.asarray(W, float)
         Wp = absolute_metric(W)
         lmin = float(np.sqrt(np.linalg.eigvalsh(Wp)[0]))
@@ -85,7 +95,7 @@ class Metric:
             K, box = w[:, None] * M, TWO_PI * w
         else:
             K, box = lmin * np.eye(3), np.full(3, TWO_PI * lmin)
-        return Metric(Wp, np.linalg.cholesky(Wp).T, lmin, K, box)
+        return Metric(Wp, np.linalg.cholesky(Wp).T, lmin, K, box, drift)
 
     def embed(self, phi: np.ndarray) -> np.ndarray:
         return np.mod(phi @ self.K.T, self.box)
@@ -129,10 +139,14 @@ class Prepared:
     extent: np.ndarray  # largest coordinate extent about the centre (for far images)
 
     @staticmethod
-    def of(cells: Cells, metric: Metric) -> Prepared:
+    def of(cells: Cells, metric: Metric, t: float | None = None) -> Prepared:
+        """The cells of the layer at time ``t`` (which a varying orientation shifts)."""
         half = 0.5 * (cells.end - cells.start)
-        centre = cells.centre
-        return Prepared(cells, centre, cells.start @ metric.R.T, cells.end @ metric.R.T,
+        centre, start, end = cells.centre, cells.start, cells.end
+        off = metric.offset(t)
+        if off is not None:
+            centre, start, end = centre - off, start - off, end - off
+        return Prepared(cells, centre, start @ metric.R.T, end @ metric.R.T,
                         _norm(metric.R, half) + cells.eps,
                         np.abs(half).max(-1) + cells.eps / metric.sqrt_lmin)
 
@@ -609,7 +623,7 @@ def _new_time_cells(links, metric, x, t, before: Layer, after: Layer, upper: flo
     cells = cover(links, metric.W_phi, x, width=params.width, eps_target=eps,
                   s_box=params.s_box)
     while True:
-        prep = Prepared.of(cells, metric)
+        prep = Prepared.of(cells, metric, t)
         go = relax(after.cells, *after.go, prep, after.t - t, metric, upper,
                    src_rest=_floor(after.come))
         come = relax(before.cells, *before.come, prep, t - before.t, metric, upper,
@@ -679,6 +693,8 @@ def _bisection_gain(layers: list[Layer], metric: Metric, robot: Manipulator, pat
     q = absolute_to_joint(_cell_points(layers, metric))
     tm = 0.5 * (t[:-1] + t[1:])
     qm, _ = newton_project(robot, path.x(tm), 0.5 * (q[:-1] + q[1:]))
+    if metric.drift is not None:  # the chords a varying orientation's bound measures
+        q, qm = q - metric.drift.shift(t), qm - metric.drift.shift(tm)
     W = np.asarray(robot.W, float)
 
     def chord(a: np.ndarray, b: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -763,15 +779,15 @@ def _initial_layers(links: np.ndarray, metric: Metric, path, times: np.ndarray,
         x = path.x(tk)
         if kind == "fixed" and k in (0, len(times) - 1):
             q = ends[0] if k == 0 else ends[1]
-            layers.append(Layer(tk, x, Prepared.of(point_cells(joint_to_absolute(q)), metric),
-                                pinned=True))
+            layers.append(Layer(tk, x, Prepared.of(point_cells(joint_to_absolute(q)), metric,
+                                                   tk), pinned=True))
         elif kind == "periodic" and k == len(times) - 1:
             layers.append(Layer(tk, layers[0].x, Prepared.of(_mirror(layers[0].cells.cells),
-                                                             metric)))
+                                                             metric, tk)))
         else:
             layers.append(Layer(tk, x, Prepared.of(
                 cover(links, metric.W_phi, x, width=params.width,
-                      eps_target=params.eps_initial, s_box=params.s_box), metric)))
+                      eps_target=params.eps_initial, s_box=params.s_box), metric, tk)))
     return layers
 
 
@@ -844,12 +860,23 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     bc, ends = boundary_ends(boundary, robot, path)
     start = time.perf_counter()
     links = np.asarray(robot.links, float)
-    metric = Metric.of(robot.W)
+    drift = getattr(path, "drift", None)
+    metric = Metric.of(robot.W, drift)
     say = progress or silent
-    deficit = (ChordDeficit(best_q, robot.W, 8 * params.max_steps)
+    # A varying 4R orientation: every path pays ½ c ∫ φ̇² besides its shifted chords
+    # (pipeline.model.pose.Drift).  The program runs on the chords alone, against the best
+    # cost less that floor; reported bounds add it back.
+    best_cost = upper
+    floor = drift.floor(0.0, 1.0) if drift is not None else 0.0
+    upper = best_cost - floor
+    best_p = best_q
+    if drift is not None and best_q is not None:
+        def best_p(t: np.ndarray) -> np.ndarray:  # the best path as the chords see it
+            return best_q(t) - drift.shift(t)
+    deficit = (ChordDeficit(best_p, robot.W, 8 * params.max_steps)
                if best_q is not None and np.isfinite(upper) else None)
-    target = target_grid(deficit, upper, params)
-    momentum = _momentum(best_q, metric) if bc == "periodic" and best_q is not None else None
+    target = target_grid(deficit, best_cost, params)
+    momentum = _momentum(best_p, metric) if bc == "periodic" and best_q is not None else None
 
     eps_target = params.eps_initial
     layers = _initial_layers(links, metric, path,
@@ -868,9 +895,10 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         certified = max(certified, bound)
         ncells = sum(len(L.cells.cells) for L in layers)
         alive = sum(int(np.count_nonzero(L.through() <= upper)) for L in layers)
-        reports.append(LevelReport(level, kind, len(layers) - 1, ncells, eps_target, raw,
-                                   bound, certified, time.perf_counter() - start, alive))
-        gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
+        reports.append(LevelReport(level, kind, len(layers) - 1, ncells, eps_target,
+                                   raw + floor, bound + floor, certified + floor,
+                                   time.perf_counter() - start, alive))
+        gap = _gap(best_cost, certified + floor)
         say(f"levels (at most {params.max_levels}; the last: {kind}, {len(layers) - 1} steps, "
             f"{ncells:,} cells, gap {100 * gap:.3f} %)", done=level + 1,
             total=params.max_levels)  # the gap is duration-free; the bound is not
@@ -879,7 +907,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
             break
         if level + 1 >= params.max_levels:
             break
-        if stop_on_stall and _stalled(reports, upper, params):
+        if stop_on_stall and _stalled(reports, best_cost, params):
             stop = "stalled"
             break
         # the last level's cost: its refinement and its dynamic program
@@ -916,23 +944,29 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         try:
             cells_of = _next_cells(links, metric, layers, upper, bc, eps_target, divide)
             for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
-                new.append(Layer(L.t, L.x, Prepared.of(cells, metric), pinned=L.pinned))
+                new.append(Layer(L.t, L.x, Prepared.of(cells, metric, L.t), pinned=L.pinned))
                 for tm in add[k] if k < len(add) else ():
                     xm = path.x(tm)
                     mid = _new_time_cells(links, metric, xm, float(tm), L, layers[k + 1],
                                           upper, params, eps_target)
-                    new.append(Layer(float(tm), xm, Prepared.of(mid, metric)))
+                    new.append(Layer(float(tm), xm, Prepared.of(mid, metric, float(tm))))
         except MemoryError as exc:  # the next level would not fit: the last one's bound holds
             say(f"stopped: {exc}")
             stop = "cell_limit"
             break
         layers = new
-    gap = (upper - certified) / upper if np.isfinite(upper) and upper > 0 else np.inf
-    cert = Certificate(upper, certified, gap, reports, layers, stop,
-                       time.perf_counter() - start, boundary=bc, fixed_ends=ends)
+    cert = Certificate(best_cost, certified + floor, _gap(best_cost, certified + floor),
+                       reports, layers, stop, time.perf_counter() - start, boundary=bc,
+                       fixed_ends=ends)
     if best_q is not None and np.isfinite(upper):
         _tube_verdict(cert, robot, path, metric, best_q)
     return cert
+
+
+def _gap(best_cost: float, certified: float) -> float:
+    """(U − L)/U, infinite without a finite positive best cost."""
+    return (best_cost - certified) / best_cost if np.isfinite(best_cost) and best_cost > 0 \
+        else np.inf
 
 
 def _point_in(prep: Prepared, phi: np.ndarray, metric: Metric) -> tuple[bool, float]:
@@ -981,10 +1015,11 @@ def path_in_tube(cert: Certificate, robot, path, q_of_t: Callable[[np.ndarray], 
     be inside at every time."""
     ts = np.array([L.t for L in cert.layers])
     q, _ = newton_project(robot, path.x(ts), q_of_t(ts), tol=1e-13)
-    metric = Metric.of(robot.W)
+    metric = Metric.of(robot.W, getattr(path, "drift", None))
     inside, radius = [], []
     for L, phi in zip(cert.layers, joint_to_absolute(q), strict=True):
-        ok, rad = _point_in(L.cells, phi, metric)
+        off = metric.offset(L.t)  # the layer's cells are seen shifted (a varying orientation)
+        ok, rad = _point_in(L.cells, phi if off is None else phi - off, metric)
         inside.append(ok)
         radius.append(rad)
     return np.array(inside), np.array(radius)
@@ -997,12 +1032,11 @@ def _tube_verdict(cert: Certificate, robot, path, metric: Metric,
     cert.tube_components = np.array([tube_components(L.cells, metric) for L in cert.layers])
 
 
-def chord_cost(t: np.ndarray, q: np.ndarray, W: np.ndarray) -> float:
+def chord_cost(t: np.ndarray, q: np.ndarray, W: np.ndarray, drift=None) -> float:
     """Σ ½ Δqᵀ W Δq / Δt of joint samples q (K+1, n) at times t: the discrete cost (a lower
-    bound of the cost of any path through these samples, by Cauchy–Schwarz)."""
-    dq = np.diff(np.asarray(q, float), axis=0)
-    return float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, np.asarray(W, float), dq)
-                        / np.diff(np.asarray(t, float))))
+    bound of the cost of any path through these samples, by Cauchy–Schwarz; with a varying
+    4R orientation, :func:`~pipeline.kinematics.jointpath.chord_costs`' shifted chords)."""
+    return float(np.sum(chord_costs(np.asarray(t, float), q, np.asarray(W, float), drift)))
 
 
 def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_cost
 from pipeline.deform.spline import DeformParams, Problem, initial_nodes, node_spline
+from pipeline.kinematics.jointpath import cost_rate
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
@@ -125,8 +126,7 @@ def _start_cost(task: Task, problem: Problem) -> float:
     """The cost of the spline a deformation starts from (on a dense mesh)."""
     sp = node_spline(problem.t, problem.q, problem.bc)
     tt = np.linspace(problem.t[0], problem.t[-1], 20 * len(problem.t) + 1)
-    v = sp.derivative()(tt)
-    rate = 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)
+    rate = cost_rate(tt, sp.derivative()(tt), task.robot.W, task.path.drift)
     return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(tt)))
 
 
@@ -177,7 +177,7 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
             break
         repairs += 1
         t, q = cheapest_path(cert, robot, path)
-        rnd.seed_cost = chord_cost(t, q, robot.W)
+        rnd.seed_cost = chord_cost(t, q, robot.W, path.drift)
         say(f"repair {repairs}: gap {100 * cert.gap:.3f} %, deforming the certificate's "
             f"cheapest cell path (discrete cost {rnd.seed_cost:.6g})")
         key = ("repair", repairs)

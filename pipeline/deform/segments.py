@@ -118,13 +118,17 @@ def _deform_batch(b: _Batch) -> list[DeformResult]:
     return deform_many(b.task.robot, b.task.path, problems, b.params)
 
 
-def transversality(robot: Manipulator, res: DeformResult, ends: list[int]) -> float:
+def transversality(robot: Manipulator, res: DeformResult, ends: list[int], drift=None
+                   ) -> float:
     """|q̇ᵀ W n̂| / ‖q̇‖_W at the given free end nodes (0 when the end is W-orthogonal to its
-    self-motion: the transversality condition of free boundaries)."""
+    self-motion: the transversality condition of free boundaries; with a varying 4R
+    orientation the condition is on q̇ − φ̇·d, the velocity the cost measures)."""
     sp = res.spline().derivative()
     worst = 0.0
     for i in ends:
         v = sp(res.t[i])
+        if drift is not None:
+            v = v - drift.phidot(res.t[i]) * drift.d
         n = robot.null_vector(res.q[i])
         worst = max(worst, abs(float(v @ robot.W @ n)) / max(float(robot.w_norm(v)), 1e-300))
     return worst
@@ -195,7 +199,7 @@ def deform_segments(task: Task, space: SolutionSpace, records: list[PathRecord],
             continue
         unconverged += 0 if res.converged else 1
         # both ends are free (on a branch or on a regular endpoint manifold)
-        trans = transversality(robot, res, [0, len(res.t) - 1])
+        trans = transversality(robot, res, [0, len(res.t) - 1], task.path.drift)
         for seg in segments:
             if (seg.subtask == rec.subtask and seg.edge == rec.edge
                     and abs(seg.cost - res.cost) <= sp.same_cost * max(abs(seg.cost), 1e-300)

@@ -50,6 +50,7 @@ from pipeline.kinematics.selfmotion import (
     trace_fixed,
 )
 from pipeline.model.params import DeformSettings
+from pipeline.model.pose import Drift, gauss_points
 from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
@@ -148,9 +149,9 @@ class SplineCost:
     """Exact spline cost and its gradient for fixed node times (the matrix M of the docstring)."""
 
     def __init__(self, t: np.ndarray, W: np.ndarray, bc: str = "free",
-                 shift: np.ndarray | None = None) -> None:
+                 shift: np.ndarray | None = None, drift: Drift | None = None) -> None:
         k = len(t)
-        self.t, self.W, self.bc = t, W, bc
+        self.t, self.W, self.bc, self.drift = t, W, bc, drift
         # periodic 2π shift c (Q_last = Q_first + c); zero for free and fixed ends
         self.shift = np.zeros(len(W)) if shift is None else np.asarray(shift, dtype=float)
         self._shifted = bc == "periodic" and bool(np.any(self.shift != 0))
@@ -167,6 +168,16 @@ class SplineCost:
         self._basis = sp
         # M over all k nodes (periodic: the duplicated last node carries no weight of its own)
         self.M_full = self.M if bc != "periodic" else np.pad(self.M, ((0, 1), (0, 1)))
+        # a varying 4R orientation: G gains the linear term ∫ φ̇ gᵀ q̇ = Σ L_i·Q_i and a
+        # constant (pipeline.model.pose.Drift), exact on the nodes' and the orientation's knots
+        self.L, self._constant = None, 0.0
+        if drift is not None:
+            x, wq = gauss_points(float(t[0]), float(t[-1]), np.union1d(t, drift.breaks))
+            self.L = np.outer(sp.derivative()(x).T @ (wq * drift.phidot(x)), drift.g)
+            self._constant = drift.constant(float(t[0]), float(t[-1]))
+            if self._shifted:  # the ramp's slope c/(t1 − t0) meets φ̇ too
+                turn = float(drift.phi(t[-1]) - drift.phi(t[0]))
+                self._constant += float(drift.g @ self.shift) * turn / (t[-1] - t[0])
 
     def free(self, Q: np.ndarray) -> np.ndarray:
         """Node values the basis acts on (periodic: drop the duplicated last node, and
@@ -185,6 +196,9 @@ class SplineCost:
         G = 0.5 * float(np.sum(F * MF))
         if self._shifted:
             G += 0.5 * float(self.shift @ self.W @ self.shift) / (self.t[-1] - self.t[0])
+        if self.L is not None:
+            G += float(np.sum(F * self.L)) + self._constant
+            MF = MF + self.L
         if self.bc == "periodic":
             MF = np.vstack([MF, np.zeros((1, MF.shape[1]))])
         return G, MF
@@ -445,6 +459,7 @@ class _State:
     bc: str
     # periodic: Q_last = Q_first + shift (zeros otherwise)
     shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    drift: Drift | None = None  # a varying 4R orientation's cost terms (the task path's)
     history: list[float] = field(default_factory=list)
     rounds: int = 0
     iterations: int = 0
@@ -508,7 +523,7 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         if pr.bc == "periodic":
             shift = periodic_shift(Q) if pr.shift is None else np.asarray(pr.shift, float)
             Q[-1] = Q[0] + shift
-        st = _State(t, Q, dict(pr.branches), pr.bc, shift)
+        st = _State(t, Q, dict(pr.branches), pr.bc, shift, drift=path.drift)
         st.span = p.span
         st.reset(path)
         # the initial spline must already hold the task to the tolerance
@@ -540,7 +555,7 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
 
 def _cost(robot: Manipulator, st: _State) -> SplineCost:
     """The exact cost of a state's current nodes (its times, boundary condition and shift)."""
-    return SplineCost(st.t, robot.W, st.bc, st.shift)
+    return SplineCost(st.t, robot.W, st.bc, st.shift, st.drift)
 
 
 def _refine(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
@@ -688,9 +703,15 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
 
 
 def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free",
-                   shift: np.ndarray | None = None) -> np.ndarray:
+                   shift: np.ndarray | None = None, drift: Drift | None = None) -> np.ndarray:
     """Each interval's share of G for the spline through the nodes (exact, 3-point Gauss)."""
     v = node_spline(t, Q, bc, shift).derivative()
+    if drift is not None:  # cut at the orientation's knots as well, then summed per interval
+        x, w = gauss_points(float(t[0]), float(t[-1]), np.union1d(t, drift.breaks))
+        vx = v(x)
+        rate = 0.5 * np.einsum("ni,ij,nj->n", vx, W, vx) + drift.rate(x, vx)
+        k = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+        return np.bincount(k, weights=w * rate, minlength=len(t) - 1)
     mid, half = 0.5 * (t[1:] + t[:-1]), 0.5 * np.diff(t)
     d = v((mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()).reshape(len(mid), 3, -1)
     return 0.5 * np.einsum("kgi,ij,kgj,g->k", d, W, d, _GL_W) * half
@@ -708,8 +729,8 @@ def doubling_estimate(robot: Manipulator, path: TaskPath, t: np.ndarray, Q: np.n
     t2[0::2], t2[1::2] = t, tm
     Q2 = np.empty((len(t2), Q.shape[1]))
     Q2[0::2], Q2[1::2] = Q, qm
-    fine = interval_costs(t2, Q2, robot.W, bc, shift)
-    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc, shift)
+    fine = interval_costs(t2, Q2, robot.W, bc, shift, path.drift)
+    return fine[0::2] + fine[1::2] - interval_costs(t, Q, robot.W, bc, shift, path.drift)
 
 
 def _mark(est: np.ndarray, budget: float) -> np.ndarray:

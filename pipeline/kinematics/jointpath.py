@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
+from pipeline.model.pose import Drift, gauss_points
 from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
 
@@ -20,14 +21,25 @@ def hermite(t: np.ndarray, q: np.ndarray, qdot: np.ndarray) -> CubicHermiteSplin
     return CubicHermiteSpline(t, q, qdot, axis=0)
 
 
-def cost(t: np.ndarray, q: np.ndarray, qdot: np.ndarray, W: np.ndarray) -> float:
+def cost(t: np.ndarray, q: np.ndarray, qdot: np.ndarray, W: np.ndarray,
+         drift: Drift | None = None) -> float:
     """Exact G of the Hermite interpolant of (t, q, q̇)."""
-    return piecewise_cost(hermite(t, q, qdot).derivative(), t, W)
+    return piecewise_cost(hermite(t, q, qdot).derivative(), t, W, drift)
 
 
-def piecewise_cost(velocity, t: np.ndarray, W: np.ndarray) -> float:
+def piecewise_cost(velocity, t: np.ndarray, W: np.ndarray, drift: Drift | None = None
+                   ) -> float:
     """∫ ½ q̇ᵀ W q̇ dt over [t_0, t_-1] of a piecewise-quadratic velocity (the derivative of a
-    cubic spline with breakpoints t), exact by 3-point Gauss–Legendre on every interval."""
+    cubic spline with breakpoints t), exact by 3-point Gauss–Legendre on every interval.
+
+    With a varying 4R orientation (``drift``) the integrand gains φ̇ gᵀ q̇ + ½ w₄₄ φ̇²
+    (:class:`~pipeline.model.pose.Drift`); the intervals are then cut at the orientation
+    spline's knots too, which keeps the quadrature exact."""
+    if drift is not None:
+        x, w = gauss_points(float(t[0]), float(t[-1]), np.union1d(t, drift.breaks))
+        v = velocity(x)
+        rate = 0.5 * np.einsum("ni,ij,nj->n", v, W, v) + drift.rate(x, v)
+        return float(np.sum(w * rate))
     a, b = t[:-1], t[1:]
     mid, half = 0.5 * (a + b), 0.5 * (b - a)
     total = 0.0
@@ -35,6 +47,27 @@ def piecewise_cost(velocity, t: np.ndarray, W: np.ndarray) -> float:
         v = velocity(mid + half * x)
         total += float(np.sum(w * half * 0.5 * np.einsum("ni,ij,nj->n", v, W, v)))
     return total
+
+
+def cost_rate(t: np.ndarray, v: np.ndarray, W: np.ndarray, drift: Drift | None = None
+              ) -> np.ndarray:
+    """The integrand of G at times ``t`` for velocities ``v`` (n, 3)."""
+    rate = 0.5 * np.einsum("ni,ij,nj->n", v, W, v)
+    return rate if drift is None else rate + drift.rate(t, v)
+
+
+def chord_costs(t: np.ndarray, q: np.ndarray, W: np.ndarray, drift: Drift | None = None
+                ) -> np.ndarray:
+    """Σ-able lower bounds on G over each [t_k, t_{k+1}] of any path through q_k (Jensen):
+    ½ ‖Δq‖²_W / Δt, or with a varying orientation ½ ‖Δq − Δφ·d‖²_W / Δt + ½ c ∫ φ̇²."""
+    t = np.asarray(t, dtype=float)
+    dq = np.diff(np.asarray(q, dtype=float), axis=0)
+    if drift is not None:
+        dq = dq - np.diff(drift.shift(t), axis=0)
+    out = 0.5 * np.einsum("ni,ij,nj->n", dq, W, dq) / np.diff(t)
+    if drift is not None:
+        out = out + np.array([drift.floor(a, b) for a, b in zip(t[:-1], t[1:], strict=True)])
+    return out
 
 
 def task_error(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray,

@@ -52,6 +52,9 @@ class TaskPath:
         End condition, one of scipy's ``CubicSpline`` ``bc_type`` names.
     """
 
+    # the cost terms of a varying 4R orientation (pipeline.model.pose.Drift); None otherwise
+    drift = None
+
     def __init__(self, waypoints: np.ndarray, times: np.ndarray | None = None,
                  spline: str = "not-a-knot") -> None:
         self.waypoints = np.asarray(waypoints, dtype=float)
@@ -92,6 +95,81 @@ class TaskPath:
             py = np.poly1d(c[:, i, 1])
             polys.append(px * px + py * py)
         return polys
+
+    def radius_extrema(self) -> np.ndarray:
+        """Times of all local extrema of |x(t)| plus the endpoints and knots, sorted.
+
+        |x(t)|² is a degree-6 polynomial on each spline interval, so its extrema are the real
+        roots of a degree-5 polynomial: exact brackets for every crossing."""
+        times = [0.0, 1.0]
+        breaks = self.breaks
+        for i, poly in enumerate(self.radius_squared_pieces()):
+            h = breaks[i + 1] - breaks[i]
+            for root in poly.deriv().roots:
+                if abs(root.imag) < 1e-9 and -1e-12 <= root.real <= h + 1e-12:
+                    times.append(float(np.clip(breaks[i] + root.real, 0.0, 1.0)))
+            times.append(float(breaks[i]))
+        return np.unique(np.array(times))
+
+
+class WristPath(TaskPath):
+    """The wrist path w(t) = x(t) − l₄ (cos φ(t), sin φ(t)) of a 4R pose task whose
+    orientation φ(t) varies: no longer a spline of its waypoints, so its derivatives are
+    those of the composition, and its radius extrema are found numerically (64 samples per
+    knot interval, then the roots of d|w|²/dt between sign changes, to 1e-15)."""
+
+    SAMPLES = 64
+
+    def __init__(self, tool_path: TaskPath, phi: CubicSpline, tool: float, drift) -> None:
+        self.tool_path, self.phi, self.tool, self.drift = tool_path, phi, float(tool), drift
+        self.times = tool_path.times
+        self.spline_kind = tool_path.spline_kind
+        self.waypoints = self.x(self.times)
+        if self.spline_kind == "periodic":  # φ closes up to whole turns: the same point
+            self.waypoints[-1] = self.waypoints[0]
+        self._breaks = np.union1d(tool_path.breaks, phi.x)
+
+    def _dirs(self, t):
+        phi = np.asarray(self.phi(t))
+        return np.stack([np.cos(phi), np.sin(phi)], -1), np.stack([-np.sin(phi), np.cos(phi)], -1)
+
+    def x(self, t: np.ndarray | float) -> np.ndarray:
+        u, _ = self._dirs(t)
+        return self.tool_path.x(t) - self.tool * u
+
+    def xdot(self, t: np.ndarray | float) -> np.ndarray:
+        _, n = self._dirs(t)
+        return self.tool_path.xdot(t) - self.tool * np.asarray(self.phi(t, 1))[..., None] * n
+
+    def xddot(self, t: np.ndarray | float) -> np.ndarray:
+        u, n = self._dirs(t)
+        w1, w2 = np.asarray(self.phi(t, 1))[..., None], np.asarray(self.phi(t, 2))[..., None]
+        return self.tool_path.xddot(t) - self.tool * (w2 * n - w1 * w1 * u)
+
+    def radius(self, t: np.ndarray | float) -> np.ndarray:
+        return np.linalg.norm(self.x(t), axis=-1)
+
+    @property
+    def breaks(self) -> np.ndarray:
+        return self._breaks
+
+    def radius_squared_pieces(self) -> list[np.poly1d]:
+        raise TypeError("the wrist path of a varying orientation is not a polynomial spline")
+
+    def radius_extrema(self) -> np.ndarray:
+        from scipy.optimize import brentq
+
+        def slope(s):  # ½ d|w|²/dt
+            return float(np.dot(self.x(s), self.xdot(s)))
+
+        times = [0.0, 1.0, *self._breaks.tolist()]
+        for a, b in zip(self._breaks[:-1], self._breaks[1:], strict=True):
+            s = np.linspace(a, b, self.SAMPLES + 1)
+            f = np.einsum("ni,ni->n", self.x(s), self.xdot(s))
+            for i in np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0):
+                times.append(brentq(slope, s[i], s[i + 1], xtol=1e-15, rtol=1e-15))
+            times.extend(s[1:-1][f[1:-1] == 0].tolist())
+        return np.unique(np.clip(np.array(times), 0.0, 1.0))
 
 
 @dataclass(frozen=True)
@@ -420,10 +498,12 @@ def _parse_boundary(raw: Any, pose: PoseReduction | None = None,
         ends = [joints.to_bb(q) for q in ends]
     if pose is not None:  # the robot's four joints: their sum must be the orientation
         for key, q in zip(("start", "end"), ends, strict=True):
-            off = float((q.sum() - pose.orientation + np.pi) % (2 * np.pi) - np.pi)
+            phi = float(pose.phi(0.0 if key == "start" else 1.0))
+            off = float((q.sum() - phi + np.pi) % (2 * np.pi) - np.pi)
             if abs(off) > 1e-9:
+                at = "" if not pose.varying else f" at t={0 if key == 'start' else 1}"
                 raise InputError(f"boundary.{key}", f"q1 + q2 + q3 + q4 must equal "
-                                 f"path.orientation (mod 2π); it is {off:.3g} rad off")
+                                 f"path.orientation{at} (mod 2π); it is {off:.3g} rad off")
         ends = [q[:3] for q in ends]
     return Boundary("fixed", tuple(ends[0]), tuple(ends[1]))
 
@@ -452,17 +532,20 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
         raise InputError("description", "must be text")
     robot, joints = _parse_robot(raw["robot"], base_dir)
     path = _parse_path(raw["path"])
-    orientation = _parse_orientation(raw["path"].get("orientation"), robot)
+    orientation = _parse_orientation(raw["path"].get("orientation"), robot, path)
     pose = None
     if orientation is not None:  # a 4R pose task: plan for its wrist (pipeline.model.pose)
-        pose = PoseReduction(robot, orientation)
+        pose = PoseReduction(robot, *orientation)
         robot = pose.wrist_arm()
         given = isinstance(raw["robot"], dict) and raw["robot"].get("weights") not in (
             None, "transmission")
         if given:
             _check_scale(robot.W)
         _check_conditioning(robot.W, given)
-        path = TaskPath(pose.wrist_points(path.waypoints), path.times, path.spline_kind)
+        if pose.varying:
+            path = WristPath(path, pose.turn, pose.tool, pose.drift())
+        else:
+            path = TaskPath(pose.wrist_points(path.waypoints), path.times, path.spline_kind)
     boundary = _parse_boundary(raw.get("boundary"), pose, joints)
     if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
         raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
@@ -485,8 +568,12 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
                 duration)
 
 
-def _parse_orientation(raw: Any, robot: PlanarArm) -> float | None:
-    """``path.orientation``: the end effector's constant angle φ, for (and only for) 4R arms."""
+def _parse_orientation(raw: Any, robot: PlanarArm, path: TaskPath
+                       ) -> tuple[float, CubicSpline | None] | None:
+    """``path.orientation``: the end effector's angle φ, for (and only for) 4R arms: one
+    constant angle, or one per waypoint, splined like the position (a periodic spline's
+    orientation may close after whole turns, φ(1) = φ(0) + 2πk).  Returns (φ(0), the spline
+    or None)."""
     if robot.dof == 3:
         if raw is not None:
             raise InputError("path.orientation", "an orientation needs a 4R arm (give 4 link "
@@ -495,10 +582,35 @@ def _parse_orientation(raw: Any, robot: PlanarArm) -> float | None:
     if raw is None:
         raise InputError("path.orientation", "missing: a 4R arm tracks a pose; give the end "
                          "effector's angle in radians, e.g. orientation: -1.0472")
-    if isinstance(raw, list):
-        raise InputError("path.orientation", "one angle per waypoint (a varying orientation) "
-                         "is not supported yet: give one constant angle")
-    return float(_number("path.orientation", raw, -MAX_ANGLE, MAX_ANGLE))
+    if not isinstance(raw, list):
+        return float(_number("path.orientation", raw, -MAX_ANGLE, MAX_ANGLE)), None
+    n = len(path.times)
+    if len(raw) != n:
+        raise InputError("path.orientation", f"a varying orientation needs one angle per "
+                         f"waypoint: {n} angles, got {len(raw)}")
+    phi = np.array([_number(f"path.orientation[{i}]", v, -MAX_ANGLE, MAX_ANGLE)
+                    for i, v in enumerate(raw)], dtype=float)
+    if np.all(phi == phi[0]):
+        return float(phi[0]), None  # constant after all: the exact constant-orientation task
+    jumps = np.abs(np.diff(phi))
+    if jumps.max() > np.pi:
+        i = int(np.argmax(jumps))
+        raise InputError(f"path.orientation[{i + 1}]", f"turns {jumps[i]:.3g} rad from the "
+                         "previous waypoint (more than π): give the angles unwrapped, each "
+                         "within π of the one before")
+    if path.spline_kind != "periodic":
+        return float(phi[0]), CubicSpline(path.times, phi, bc_type=path.spline_kind)
+    turns = round((phi[-1] - phi[0]) / (2 * np.pi))
+    if abs(phi[-1] - phi[0] - 2 * np.pi * turns) > 1e-9:
+        raise InputError(f"path.orientation[{n - 1}]", "a periodic path's orientation must "
+                         f"close: the last angle must equal the first ({phi[0]:.6g}) plus whole "
+                         f"turns, got {phi[-1]:.6g}")
+    # φ(t) = ψ(t) + 2πk·t with ψ periodic: φ̇ is periodic, so the loop closes smoothly
+    sp = CubicSpline(path.times, phi - 2 * np.pi * turns * path.times, bc_type="periodic")
+    sp.c[2] += 2 * np.pi * turns
+    sp.c[3] += 2 * np.pi * turns * path.times[:-1]
+    sp.extrapolate = True  # φ(1) = φ(0) + 2πk, not φ(0): no periodic wrap of the argument
+    return float(phi[0]), sp
 
 
 def _not_a_task_file(path: Path) -> str:

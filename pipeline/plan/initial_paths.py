@@ -397,8 +397,9 @@ def _assemble(task: Task, space: SolutionSpace, params: PlanParams, a: Attempt,
         status, reason = "unclassified", measured.label
     elif err > params.task_tol:
         status, reason = "inaccurate", f"task error {err:.2e} above {params.task_tol:g}"
-    return InitialPath(a, status, reason, t, q, v, jointpath.cost(t, q, v, robot.W), err,
-                       gap_q, gap_v, measured)
+    return InitialPath(a, status, reason, t, q, v,
+                       jointpath.cost(t, q, v, robot.W, path.drift), err, gap_q, gap_v,
+                       measured)
 
 
 def _coverage(space: SolutionSpace, net: Network) -> None:

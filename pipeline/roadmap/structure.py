@@ -310,20 +310,9 @@ def _triangle_valid(lengths: np.ndarray, vertex: int, orientation: int, sheet: S
 
 
 def _radius_extrema(path: TaskPath) -> tuple[np.ndarray, np.ndarray]:
-    """Times and radii of all local extrema of |x(t)| plus the endpoints, sorted in t.
-
-    |x(t)|² is a degree-6 polynomial on each spline interval, so its extrema are the real roots
-    of a degree-5 polynomial: exact brackets for every crossing.
-    """
-    times = [0.0, 1.0]
-    breaks = path.breaks
-    for i, poly in enumerate(path.radius_squared_pieces()):
-        h = breaks[i + 1] - breaks[i]
-        for root in poly.deriv().roots:
-            if abs(root.imag) < 1e-9 and -1e-12 <= root.real <= h + 1e-12:
-                times.append(float(np.clip(breaks[i] + root.real, 0.0, 1.0)))
-        times.append(float(breaks[i]))
-    t = np.unique(np.array(times))
+    """Times and radii of all local extrema of |x(t)| plus the endpoints, sorted in t
+    (:meth:`~pipeline.model.task.TaskPath.radius_extrema`): brackets for every crossing."""
+    t = path.radius_extrema()
     return t, path.radius(t)
 
 

@@ -414,7 +414,8 @@ def block_alternatives(task: Task, space: SolutionSpace, net: RefinedNetwork,
                                pin=True)
         except Unpinnable:
             continue
-        out.append((pr, piecewise_cost(node_spline(pr.t, pr.q).derivative(), pr.t, robot.W)))
+        out.append((pr, piecewise_cost(node_spline(pr.t, pr.q).derivative(), pr.t, robot.W,
+                                        task.path.drift)))
     for c, a, b in _neighbour_options(space, net, block, numbers)[1:]:
         if len(out) >= n:
             break
@@ -718,10 +719,10 @@ def _feasible_pieces(space: SolutionSpace, value: Callable[[int, int, int, int],
     return feasible
 
 
-def restricted_cost(d: Deformed, t0: float, t1: float, W: np.ndarray) -> float:
+def restricted_cost(d: Deformed, t0: float, t1: float, W: np.ndarray, drift=None) -> float:
     """Exact cost of a deformed path's spline over [t0, t1] (both node times)."""
     i0, i1 = int(np.argmin(np.abs(d.t - t0))), int(np.argmin(np.abs(d.t - t1)))
-    return piecewise_cost(d.spline().derivative(), d.t[i0:i1 + 1], W)
+    return piecewise_cost(d.spline().derivative(), d.t[i0:i1 + 1], W, drift)
 
 
 def check_bounds(task: Task, space: SolutionSpace, complete: list[Deformed],
@@ -732,17 +733,17 @@ def check_bounds(task: Task, space: SolutionSpace, complete: list[Deformed],
     The restriction of the path to sub-task k must cost at least the sub-task optimum of its
     class, its restriction to a block at least the block optimum, and the whole path at least
     its search bound.  A violation means a class optimum was not the best local optimum."""
-    W = task.robot.W
+    W, drift = task.robot.W, task.path.drift
     lt = space.layer_times
     n = bad = 0
     worst = 0.0
     for d in complete:
         route = d.key[1:]
-        pairs = [(restricted_cost(d, lt[k], lt[k + 1], W), best[(k, e)])
+        pairs = [(restricted_cost(d, lt[k], lt[k + 1], W, drift), best[(k, e)])
                  for k, e in enumerate(route)]
         for (k0, *nums), c in block_opt.items():
             if tuple(route[k0:k0 + len(nums)]) == tuple(nums):
-                pairs.append((restricted_cost(d, lt[k0], lt[k0 + len(nums)], W), c))
+                pairs.append((restricted_cost(d, lt[k0], lt[k0 + len(nums)], W, drift), c))
         if route in search_lb:
             pairs.append((d.cost, search_lb[route]))
         for cost, bound in pairs:

@@ -106,10 +106,12 @@ def robot_view(task: Task, path_data: dict[str, Any]) -> dict[str, Any]:
     out = dict(path_data)
     if task.pose is not None:
         pose = task.pose
-        q = pose.joints(path_data["q"])
-        out.update(q=q, qdot=pose.joint_rates(path_data["qdot"]),
-                   qddot=pose.joint_rates(path_data["qddot"]), x=pose.arm.fk(q),
-                   wrist_x=path_data["x"], orientation=pose.orientation)
+        t = np.asarray(path_data["t"], dtype=float)
+        q = pose.joints(path_data["q"], t)
+        out.update(q=q, qdot=pose.joint_rates(path_data["qdot"], t),
+                   qddot=pose.joint_rates(path_data["qddot"], t, order=2), x=pose.arm.fk(q),
+                   wrist_x=path_data["x"], orientation=np.asarray(pose.phi(t)) if pose.varying
+                   else pose.orientation)
     if task.joints is not None:  # the robot's own zeros and directions (a URDF robot)
         rates = task.joints.rates_to_robot
         out.update(q=task.joints.to_robot(out["q"]), qdot=rates(out["qdot"]),
@@ -290,13 +292,13 @@ def compute_certify(ctx: Context) -> Computed:
     rep = certify_with_repair(task, space, upper, best_q, _certify_params(ctx),
                               deform_params(task.params.deform), progress=ctx.progress)
     seed = cheapest_path(rep.certificate, task.robot, task.path)
-    record = certificate_record(rep, seed, task.robot.W)
+    record = certificate_record(rep, seed, task.robot.W, task.path.drift)
     if rep.best is not None:
         record.best = best_path_record(task, space, rep.best, task.params.optimize.samples)
 
     def summarise(elapsed: float) -> dict[str, Any]:
         summary = certificate_summary(task, space, rep, elapsed)
-        summary["cheapest_cost"] = chord_cost(*seed, task.robot.W)
+        summary["cheapest_cost"] = chord_cost(*seed, task.robot.W, task.path.drift)
         return summary
 
     return record, summarise
@@ -360,8 +362,8 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
     return summary | {"statement": certified_statement(summary)}
 
 
-def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np.ndarray
-                       ) -> R.CertificateFile:
+def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np.ndarray,
+                       drift=None) -> R.CertificateFile:
     cert: Certificate = rep.certificate
     layers = cert.layers
     cells = [L.cells.cells for L in layers]
@@ -378,7 +380,7 @@ def certificate_record(rep: Repaired, seed: tuple[np.ndarray, np.ndarray], W: np
                     components=cert.tube_components, best_inside=cert.best_inside,
                     radius=cert.tube_radius),
         tube=R.TubeTable(time_index=np.repeat(np.arange(len(layers)), sizes), **tube),
-        cheapest=R.Cheapest(cost=chord_cost(*seed, W), boundary=R.Boundary(cert.boundary),
+        cheapest=R.Cheapest(cost=chord_cost(*seed, W, drift), boundary=R.Boundary(cert.boundary),
                             t=seed[0], q=seed[1]),
         repair=R.RepairTable.of([{k: getattr(r, k) for k in (
             "upper", "lower", "gap", "certify_s", "seed_cost", "deformed_cost", "task_error",
@@ -431,9 +433,7 @@ def compare(task: Task, run_dir: Path, times: dict[str, float]) -> dict[str, Any
         # sampled at the same times, which no grid path through on-task points can beat by
         # more than the angle grid's error
         bb_path = ranked_path(task, run_dir, 1, g["steps"] + 1)
-        dq = np.diff(bb_path["q"], axis=0)
-        bb_discrete = float(np.sum(0.5 * np.einsum("ni,ij,nj->n", dq, task.robot.W, dq))
-                            * g["steps"])
+        bb_discrete = chord_cost(bb_path["t"], bb_path["q"], task.robot.W, task.path.drift)
         rows.append({"method": f"DP {g['steps']}×{g['phi_samples']}", "best_cost":
                      g["best_cost"], "best_class": None, "time_s": g["elapsed_s"],
                      "bb_discrete": bb_discrete,

@@ -76,9 +76,9 @@ def task_error(task: Task, data: dict[str, Any]) -> float:
         q = task.joints.to_bb(q)
     t = np.asarray(data["t"]) / task.duration
     if task.pose is not None:
-        target = task.path.x(t) + task.pose.wrist_offset()
+        target = task.path.x(t) + task.pose.wrist_offset(t)
         reached = task.pose.arm.fk(q)
-        turn = np.abs(wrap_angles(q.sum(axis=1) - task.pose.orientation))
+        turn = np.abs(wrap_angles(q.sum(axis=1) - task.pose.phi(t)))
         return float(max(np.linalg.norm(reached - target, axis=1).max(),
                          task.pose.tool * turn.max()))
     return float(np.linalg.norm(task.robot.fk(q) - task.path.x(t), axis=1).max())

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from pipeline.deform.segments import PathRecord, SegmentSet, deform_params, deform_segments
+from pipeline.kinematics.jointpath import cost_rate
 from pipeline.kinematics.selfmotion import SelfMotionPath
 from pipeline.model.errors import ArtifactError, BBError, InputError
 from pipeline.model.robots import require_planar_3r
@@ -642,7 +643,7 @@ def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int | np
     t = np.linspace(*t_range, samples) if np.ndim(samples) == 0 else np.asarray(samples, float)
     q, v, a = sp(t), sp.derivative()(t), sp.derivative(2)(t)
     return {"t": t, "q": q, "qdot": v, "qddot": a, "x": task.robot.fk(q),
-            "cost_rate": 0.5 * np.einsum("ni,ij,nj->n", v, task.robot.W, v)}
+            "cost_rate": cost_rate(t, v, task.robot.W, task.path.drift)}
 
 
 def best_path_record(task: Task, space: SolutionSpace, d: Deformed, samples: int

@@ -76,8 +76,11 @@ def test_a_pose_task_plans_for_the_wrist():
 @pytest.mark.parametrize(("robot", "path", "field", "words"), [
     ({"links": LINKS4}, {}, "path.orientation", "missing"),
     ("paper-3r", {"orientation": 0.5}, "path.orientation", "needs a 4R arm"),
-    ({"links": LINKS4}, {"orientation": [0.1, 0.2, 0.3]}, "path.orientation",
-     "not supported yet"),
+    ({"links": LINKS4}, {"orientation": [0.1, 0.2]}, "path.orientation",
+     "one angle per waypoint: 3 angles, got 2"),
+    ({"links": LINKS4}, {"orientation": [0.1, 3.5, 0.3]}, "path.orientation[1]",
+     "more than π"),
+    ({"links": LINKS4}, {"orientation": [0.1, "x", 0.3]}, "path.orientation[1]", "number"),
     ({"links": LINKS4}, {"orientation": ".nan"}, "path.orientation", "finite"),
     ({"links": [0.4, 0.3, 0.2, 0.1, 0.05]}, {"orientation": 0}, "robot.links", "or 4"),
     ({"links": LINKS4, "weights": [1, 1, 1]}, {"orientation": 0}, "robot.weights",
