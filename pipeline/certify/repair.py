@@ -177,7 +177,7 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
             break
         repairs += 1
         t, q = cheapest_path(cert, robot, path)
-        rnd.seed_cost = chord_cost(t, q, robot.W, path.drift)
+        rnd.seed_cost = chord_cost(t, q, robot.W, getattr(path, "drift", None))
         say(f"repair {repairs}: gap {100 * cert.gap:.3f} %, deforming the certificate's "
             f"cheapest cell path (discrete cost {rnd.seed_cost:.6g})")
         key = ("repair", repairs)

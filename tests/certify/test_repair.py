@@ -39,7 +39,7 @@ def _setup(monkeypatch, costs, *, cert_s=10.0, lower=1.0):
     monkeypatch.setattr(repair, "certify", fake_certify)
     monkeypatch.setattr(repair, "cheapest_path", lambda c, r, p: (np.r_[0.0, 1.0],
                                                                    np.zeros((2, 3))))
-    monkeypatch.setattr(repair, "chord_cost", lambda t, q, W: 1.5)
+    monkeypatch.setattr(repair, "chord_cost", lambda t, q, W, drift=None: 1.5)
     monkeypatch.setattr(repair, "deform_and_measure", fake_deform)
     monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: None)
     task = SimpleNamespace(robot=SimpleNamespace(W=None), path=None, boundary=None)
