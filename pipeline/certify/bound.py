@@ -1052,7 +1052,7 @@ def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarra
     nearest the path; periodic, q_K the image of q_0 nearest the path (a multiple of 2π
     per joint may remain: the path may wind).  Returns the final grid's times t (K+1,) and
     q (K+1, 3); :func:`chord_cost` gives its discrete cost."""
-    metric = Metric.of(robot.W)
+    metric = Metric.of(robot.W, getattr(path, "drift", None))
     layers = cert.layers
     t = np.array([L.t for L in layers])
     phi = _cell_points(layers, metric)
@@ -1070,12 +1070,17 @@ def cheapest_path(cert: Certificate, robot, path) -> tuple[np.ndarray, np.ndarra
 
 
 def _cell_points(layers: list[Layer], metric: Metric) -> np.ndarray:
-    """The chord points (absolute angles, unwrapped) :func:`cheapest_path` follows."""
+    """The chord points (absolute angles, unwrapped) :func:`cheapest_path` follows: chosen
+    by the chords the bound measures (a varying orientation shifts each layer; the points
+    returned are the cells' own)."""
+    off = np.array([np.zeros(3) if metric.drift is None else metric.offset(L.t)
+                    for L in layers])
     phi = np.empty((len(layers), 3))
-    phi[0] = _first_point(layers[0])
+    phi[0] = _first_point(layers[0]) - off[0]
     for k in range(len(layers) - 1):
-        phi[k + 1] = _next_point(phi[k], layers[k + 1], layers[k + 1].t - layers[k].t, metric)
-    return phi
+        phi[k + 1] = _next_point(phi[k], layers[k + 1], layers[k + 1].t - layers[k].t, metric,
+                                 off[k + 1])
+    return phi + off
 
 
 def _seed_go(layer: Layer) -> Bound:
@@ -1100,13 +1105,16 @@ def _first_point(layer: Layer) -> np.ndarray:
     return 0.5 * (c.start[a] + c.end[a]) + lam * 0.5 * (c.end[a] - c.start[a])
 
 
-def _next_point(phi: np.ndarray, layer: Layer, dt: float, metric: Metric) -> np.ndarray:
+def _next_point(phi: np.ndarray, layer: Layer, dt: float, metric: Metric,
+                offset: np.ndarray | None = None) -> np.ndarray:
     """The chord point of ``layer`` minimising ½‖Δφ‖²_W/dt from φ (nearest 2π image of each
-    cell) plus the cell's cost-to-go bound, as an unwrapped continuation of φ."""
+    cell) plus the cell's cost-to-go bound, as an unwrapped continuation of φ (the layer's
+    cells seen shifted by ``offset``, as φ is)."""
     m, g = _seed_go(layer)
     c = layer.cells.cells
     half = 0.5 * (c.end - c.start)
-    d = c.centre - TWO_PI * np.round((c.centre - phi) / TWO_PI) - phi
+    centre = c.centre if offset is None else c.centre - offset
+    d = centre - TWO_PI * np.round((centre - phi) / TWO_PI) - phi
     w, u = d @ metric.R.T, half @ metric.R.T
     uu = (u * u).sum(-1)
     mu = np.clip(-((w * u).sum(-1) + dt * g) / np.maximum(uu, 1e-300), -1.0, 1.0)

@@ -133,6 +133,23 @@ def _sym_sqrt(W: np.ndarray, power: float) -> np.ndarray:
     return (vecs * vals**power) @ vecs.T
 
 
+def _jacobian3(links: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """:meth:`PlanarArm.jacobian` of a 3-link arm, written out: the same sums in the same
+    order (bit for bit the general code's result), without its cumsum and stack overheads,
+    which dominate on the small batches self-motion tracing works on."""
+    p1 = q[..., 0]
+    p2 = p1 + q[..., 1]
+    p3 = p2 + q[..., 2]
+    s3, c3 = links[2] * np.sin(p3), links[2] * np.cos(p3)
+    s2, c2 = s3 + links[1] * np.sin(p2), c3 + links[1] * np.cos(p2)
+    J = np.empty(q.shape[:-1] + (2, 3))
+    J[..., 0, 0] = -(s2 + links[0] * np.sin(p1))
+    J[..., 1, 0] = c2 + links[0] * np.cos(p1)
+    J[..., 0, 1], J[..., 1, 1] = -s2, c2
+    J[..., 0, 2], J[..., 1, 2] = -s3, c3
+    return J
+
+
 @dataclass(frozen=True, eq=False)
 class PlanarArm:
     """Planar serial arm with revolute joints; relative joint angles ``q``.
@@ -201,6 +218,8 @@ class PlanarArm:
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """J = ∂f/∂q, shape ``(..., 2, n)``; column i is the planar twist of joint i."""
+        if self.links.size == 3:
+            return _jacobian3(self.links, np.asarray(q, dtype=float))
         phi = self.absolute_angles(q)
         cx = self.links * np.cos(phi)
         sy = self.links * np.sin(phi)
@@ -239,7 +258,12 @@ class PlanarArm:
         if self.dof != 3:
             raise ValueError("null_vector needs one degree of redundancy (a 3-link planar arm)")
         J = self.jacobian(q)
-        return np.cross(J[..., 0, :], J[..., 1, :])
+        a, b = J[..., 0, :], J[..., 1, :]
+        out = np.empty(J.shape[:-2] + (3,))  # a × b, written out (np.cross: 4× the time)
+        out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+        out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+        out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        return out
 
     def manipulability(self, q: np.ndarray) -> np.ndarray:
         """Smallest singular value of J W^{-1/2}: the singularity measure of the planner.

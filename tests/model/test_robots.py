@@ -231,3 +231,19 @@ def test_vectorised_calls_agree_with_row_by_row(arm, shape):
         np.testing.assert_allclose(out, rows, rtol=1e-12, atol=1e-14, err_msg=name)
     rows = np.array([arm.w_norm(r) for r in flat]).reshape(shape)
     np.testing.assert_allclose(arm.w_norm(q), rows, rtol=1e-12)
+
+
+def test_the_written_out_3link_jacobian_and_null_vector_are_the_general_ones_bit_for_bit():
+    """The 3-link fast paths (no cumsum, stack or np.cross) change no result: the same sums
+    in the same order, so every artifact and golden figure stays as it was."""
+    Q = np.random.default_rng(7).uniform(-30, 30, (20000, 3))
+    for links in ([0.4, 1 / 3, 4 / 15], [7, 7, 4], [1, 1.2, 0.5]):
+        arm = PlanarArm(np.array(links))
+        phi = np.cumsum(Q, axis=-1)
+        cx, sy = arm.links * np.cos(phi), arm.links * np.sin(phi)
+        tail_s = np.cumsum(sy[..., ::-1], axis=-1)[..., ::-1]
+        tail_c = np.cumsum(cx[..., ::-1], axis=-1)[..., ::-1]
+        J = np.stack([-tail_s, tail_c], axis=-2)
+        assert np.array_equal(arm.jacobian(Q), J)
+        assert np.array_equal(arm.null_raw(Q), np.cross(J[..., 0, :], J[..., 1, :]))
+        assert arm.jacobian(Q[0]).shape == (2, 3) and arm.null_raw(Q[None, :5]).shape == (1, 5, 3)
