@@ -191,7 +191,11 @@ class SplineCost:
     def value_and_grad(self, Q: np.ndarray) -> tuple[float, np.ndarray]:
         """G and ∂G/∂Q (k, n) for node values Q (periodic with shift c: G_per(P) + the
         constant ½ cᵀWc/(t1 − t0); the derivatives are those in P)."""
+        # M (and L) annihilate constants, so the form is evaluated on F − F₀: on a short
+        # stretch (a sub-task of 10⁻⁵ between two close crossings, node spacing 10⁻⁷) M is
+        # ~10⁷ and angles ~3 rad made G's rounding ~10⁻⁴, larger than G itself
         F = self.free(Q)
+        F = F - F[0]
         MF = self.M @ F @ self.W
         G = 0.5 * float(np.sum(F * MF))
         if self._shifted:

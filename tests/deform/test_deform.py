@@ -245,3 +245,28 @@ def test_periodic_spline_with_a_2pi_shift_is_exact_and_closes_on_the_image(rng):
     assert np.all(dQ[-1] == 0)
     with pytest.raises(ValueError, match="2π image"):
         node_spline(t, Q + np.linspace(0, 0.1, len(t))[:, None], "periodic")
+
+
+@pytest.mark.parametrize("bc", ["free", "periodic"])
+def test_the_spline_cost_of_a_short_stretch_at_large_angles_is_accurate(bc):
+    """A sub-task of 1.2·10⁻⁵ between two close crossings (links [7, 7.0001, 4]) has nodes
+    10⁻⁷ apart at angles of a few radians: the quadratic form must not lose G to rounding
+    (it did: −1.2·10⁻⁴ for a true 1.1·10⁻⁴, and a negative Step 5 bound).  Against the
+    exact quadrature of the spline's own derivative, which differences first."""
+    from pipeline.kinematics.jointpath import piecewise_cost
+
+    rng = np.random.default_rng(11)
+    t = 0.5668885 + np.linspace(0.0, 1.2e-5, 121)
+    q = np.array([2.9, -3.1, 1.7]) + np.cumsum(rng.normal(scale=2e-7, size=(121, 3)), axis=0)
+    W = np.array([[3.0, 2.0, 1.0], [2.0, 2.0, 1.0], [1.0, 1.0, 1.0]])
+    if bc == "periodic":
+        q[-1] = q[0]
+    G, grad = SplineCost(t, W, bc).value_and_grad(q)
+    exact = piecewise_cost(node_spline(t, q, bc).derivative(), t, W)
+    assert G > 0 and G == pytest.approx(exact, rel=1e-9)
+    # the gradient is the form's own: G is quadratic, so a central difference is exact
+    e = np.zeros_like(q)
+    e[40, 1] = 1e-8
+    fd = (SplineCost(t, W, bc).value_and_grad(q + e)[0]
+          - SplineCost(t, W, bc).value_and_grad(q - e)[0]) / 2e-8
+    assert grad[40, 1] == pytest.approx(fd, rel=1e-5)
