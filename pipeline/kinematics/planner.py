@@ -37,16 +37,7 @@ class Resolution:
 
 def qdot(robot: Manipulator, path: TaskPath, q: np.ndarray, t: np.ndarray,
          preferred: np.ndarray | None = None, sign: np.ndarray | float = 1.0) -> np.ndarray:
-    """Eq. (2) for rows of q at times t; ``sign`` = −1 integrates backwards in time.
-
-    A varying 4R orientation (``path.drift``) adds φ̇·d to the preferred motion: then
-    J†ẋ + (I − J†J) φ̇d is the robot's own W₄-minimum-norm velocity, the one eq. (2) means
-    (:class:`~pipeline.model.pose.Drift`)."""
-    drift = getattr(path, "drift", None)
-    if drift is not None:
-        t_arr = np.asarray(t, dtype=float)
-        bdot = (np.asarray(sign) * drift.phidot(t_arr))[..., None] * drift.d
-        preferred = bdot if preferred is None else preferred + bdot
+    """Eq. (2) for rows of q at times t; ``sign`` = −1 integrates backwards in time."""
     J = robot.jacobian(q)
     Jp = robot.pinv_of(J)
     xd = np.asarray(sign)[..., None] * path.xdot(t)

@@ -166,20 +166,3 @@ def test_fixed_ends_check_the_orientation_at_each_end():
         parse_task(raw)
     assert exc.value.field == "boundary.end" and "at t=1" in str(exc.value)
 
-
-def test_eq2_with_a_varying_orientation_is_the_robots_own_minimum_norm_velocity():
-    """qdot's wrist velocity, completed by q̇₄ = φ̇ − Σq̇ᵢ, is the W₄-weighted minimum-norm
-    solution of the 4R arm's own task (tool velocity and turning rate)."""
-    from pipeline.kinematics.planner import qdot
-
-    task = _task(W4)
-    t, q = _on_task_path(task, n=9, seed=8)
-    v4 = task.pose.joint_rates(qdot(task.robot, task.path, q, t), t)
-    arm = task.pose.arm
-    for k in range(len(t)):
-        q4 = task.pose.joints(q[k:k + 1], t[k:k + 1])[0]
-        J = np.vstack([arm.jacobian(q4), np.ones(4)])  # tool velocity and φ̇ = Σ q̇
-        rhs = np.append(task.path.tool_path.xdot(t[k]), task.pose.turn(t[k], 1))
-        Wi = np.linalg.inv(arm.W)
-        best = Wi @ J.T @ np.linalg.solve(J @ Wi @ J.T, rhs)
-        assert np.abs(v4[k] - best).max() < 1e-9 * max(1.0, np.abs(best).max())
