@@ -318,6 +318,132 @@ def trace_branches(
     return out
 
 
+def _second_order_form(robot: PlanarThreeR, q_s: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The radial second-order term Q(v) = vᵀHv of f at a singular q_s, as a 3×3 matrix:
+    u·f(q_s + v) ≈ u·x + ½ Q(v) on null(J), with u the left null vector of J oriented away
+    from the base (so Q > 0 is where the self-motions of larger radii pass)."""
+    J = robot.jacobian(q_s)
+    u = np.linalg.svd(J)[0][:, -1]
+    if u @ x < 0:
+        u = -u
+    phi = robot.absolute_angles(q_s)
+    e = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * robot.links[:, None]
+    tail = np.cumsum((e @ u)[::-1])[::-1]
+    n = robot.dof
+    return -tail[np.maximum.outer(np.arange(n), np.arange(n))]
+
+
+def rays(robot: PlanarThreeR, q_s: np.ndarray) -> np.ndarray:
+    """The four rays of the self-motion crossing at a singular q_s: +d1, −d1, +d2, −d2
+    (:func:`singular_directions`), shape (4, 3)."""
+    d1, d2 = singular_directions(robot, q_s)
+    return np.array([d1, -d1, d2, -d2])
+
+
+def outer_pairs(robot: PlanarThreeR, q_s: np.ndarray, x: np.ndarray
+                ) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Which rays (indices into :func:`rays`) the self-motions just outside the coregular
+    radius join at q_s: the two that bound each sector where the radial second-order term
+    is positive.  The other two pairs are joined just inside.  (At a single bifurcation this
+    is the figure eight's two smoothings; at a double one it fixes the manifolds.)"""
+    H = _second_order_form(robot, q_s, x)
+    r = rays(robot, q_s)
+    # ray 0 (+d1) with ray 2 (+d2) or ray 3 (−d2): whichever sector between them has Q > 0
+    mid = r[0] + r[2]
+    if mid @ H @ mid > 0:
+        return (0, 2), (1, 3)
+    return (0, 3), (1, 2)
+
+
+def _other_pairing(pairs: tuple[tuple[int, int], tuple[int, int]]
+                   ) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The pairing of four rays that joins neither opposite rays nor ``pairs``."""
+    return ((0, 3), (1, 2)) if (0, 2) in pairs else ((0, 2), (1, 3))
+
+
+def double_crossing_cycles(robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray,
+                           q_b: np.ndarray, edges: list[SelfMotionPath]
+                           ) -> dict[str, list[tuple[int, ...]]]:
+    """The self-motion manifolds just inside and just outside a double coregular radius, as
+    cycles of the four edges of :func:`trace_edges`: each vertex joins its rays by
+    :func:`outer_pairs` on the outside and by the other pairing inside."""
+    edge_of = {ray: i for i, ray in enumerate(arrival_rays(robot, edges, q_b))}
+    out_a, out_b = outer_pairs(robot, q_a, x), outer_pairs(robot, q_b, x)
+
+    def at_b(pairs):  # rays of q_b to the edges arriving along them
+        return tuple(tuple(sorted(edge_of[r] for r in p)) for p in pairs)
+
+    return {"inner": edge_cycles(_other_pairing(out_a), at_b(_other_pairing(out_b))),
+            "outer": edge_cycles(out_a, at_b(out_b))}
+
+
+def trace_edges(
+    robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray, q_b: np.ndarray, *, step: float,
+    first_step: float, tol: float = 1e-12,
+) -> list[SelfMotionPath]:
+    """The four edges of a *double* coregular self-motion (two coregular radii coincide,
+    e.g. links l1 = l2): two singular configurations q_a and q_b on one task point x, joined
+    by four regular arcs.  Edge i leaves q_a along ray i of :func:`rays` and is traced until
+    it reaches q_b (a 2π image of it, kept in ``shift``).  Raises ValueError when a ray does
+    not arrive at q_b (the self-motion is not such a double one)."""
+    x = np.asarray(x, dtype=float)
+    q_a, q_b = np.asarray(q_a, dtype=float), np.asarray(q_b, dtype=float)
+    dirs = rays(robot, q_a)
+    xs = np.broadcast_to(x, (4, 2))
+    starts, _ = newton_project(robot, xs, q_a + first_step * dirs, tol=tol)
+    traced = trace_batch(robot, xs, starts, dirs, step=step, targets=np.tile(q_b, (4, 1)),
+                         tol=tol, max_length=200.0 * robot.w_norm(np.full(3, np.pi)))
+    out = []
+    for i, (psi, q, tang, err) in enumerate(traced):
+        gap = float(torus_distance(robot, q[-1], q_b))
+        if gap > 1e-9:
+            raise ValueError(f"ray {i} of the singular configuration {np.round(q_a, 6)} "
+                             f"does not reach {np.round(q_b, 6)} (stopped {gap:.3g} away)")
+        q = np.vstack([q_a, q])
+        first = robot.w_norm(q[1] - q[0])
+        psi = np.concatenate([[0.0], psi + first])
+        tang = np.vstack([(q[1] - q[0]) / first, tang])
+        tang[-1] = (q[-1] - q[-2]) / robot.w_norm(q[-1] - q[-2])
+        out.append(SelfMotionPath(t=np.nan, x=x.copy(), psi=psi, q=q, tangent=tang,
+                                  kind="branch", shift=q[-1] - q_b, max_error=err))
+    return out
+
+
+def arrival_rays(robot: PlanarThreeR, edges: list[SelfMotionPath], q_b: np.ndarray
+                 ) -> list[int]:
+    """For each edge, the ray of q_b (:func:`rays`) it arrives along (its direction out of q_b
+    when traced backwards): the ray nearest in angle."""
+    r = rays(robot, q_b)
+    out = []
+    for e in edges:
+        back = e.q[-max(2, len(e.q) // 50)] - e.q[-1]  # a little way back from q_b
+        back = back / robot.w_norm(back)
+        out.append(int(np.argmax(r @ robot.W @ back)))
+    if sorted(out) != [0, 1, 2, 3]:
+        raise ValueError(f"the four edges arrive along rays {out} of q_b, not all four")
+    return out
+
+
+def edge_cycles(pairs_a: tuple[tuple[int, int], ...], pairs_b: tuple[tuple[int, int], ...]
+                ) -> list[tuple[int, ...]]:
+    """The self-motion manifolds on one side of a double crossing as cycles of edges: edges
+    joined at q_a by ``pairs_a`` and at q_b by ``pairs_b`` (edge indices); each cycle is
+    sorted.  Two cycles of two edges, or one of all four."""
+    partner_a = {i: j for p in pairs_a for i, j in (p, p[::-1])}
+    partner_b = {i: j for p in pairs_b for i, j in (p, p[::-1])}
+    left, cycles = set(range(4)), []
+    while left:
+        e = min(left)
+        cycle, at_a = [], True
+        while e in left:
+            left.discard(e)
+            cycle.append(e)
+            e = partner_a[e] if at_a else partner_b[e]
+            at_a = not at_a
+        cycles.append(tuple(sorted(cycle)))
+    return sorted(cycles)
+
+
 def trace_manifolds(
     robot: Manipulator, x: np.ndarray, seeds: np.ndarray, *, step: float, tol: float = 1e-12,
 ) -> list[SelfMotionPath]:

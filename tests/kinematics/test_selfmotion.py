@@ -131,3 +131,59 @@ def test_trace_batch_stops_at_the_arc_length_budget(arm):
     assert psi[-1] == pytest.approx(0.237, abs=1e-6)
     assert np.linalg.norm(arm.fk(q) - x, axis=1).max() < 1e-12
     assert np.allclose(arm.w_norm(tang), 1.0)
+
+
+DOUBLE_ARMS = [
+    pytest.param([7, 7, 4], id="7-7-4 (l1 = l2, two manifolds a side)"),
+    pytest.param([1, 2, 1], id="1-2-1 (l1 = l3, one manifold a side)"),
+    pytest.param([4, 4, 7], marks=pytest.mark.slow, id="4-4-7"),
+    pytest.param([0.4, 0.3, 0.3], marks=pytest.mark.slow, id="0.4-0.3-0.3"),
+    pytest.param([0.3, 0.4, 0.4], marks=pytest.mark.slow, id="0.3-0.4-0.4"),
+    pytest.param([2, 1, 2], marks=pytest.mark.slow, id="2-1-2"),
+]
+
+
+@pytest.mark.parametrize("links", DOUBLE_ARMS)
+def test_a_double_crossing_is_four_edges_whose_pairings_are_the_manifolds(links):
+    """Two coregular radii coincide (docs/double-bifurcation-design.md): at that radius the
+    self-motion set is two singular configurations joined by four edges, and the manifolds
+    just inside and just outside are the cycles the vertices' second-order pairings predict.
+    Checked against manifolds found without any of that (sampling + IK + tracing at
+    r = d(1 ∓ 10⁻²)), each labelled by the edges its samples lie nearest."""
+    from pipeline.kinematics.selfmotion import (
+        double_crossing_cycles,
+        numeric_manifolds,
+        torus_distance,
+        trace_edges,
+    )
+    from pipeline.roadmap.structure import (
+        coincident_radii,
+        coregular_values,
+        singular_configuration,
+    )
+
+    links = np.array(links, float)
+    arm = PlanarArm(links, np.eye(3))
+    cv = coregular_values(links)
+    (d,) = coincident_radii(cv)
+    a, b = (c for c in cv if abs(c.radius - d) < 1e-9)
+    theta = 0.4
+    x = d * np.array([np.cos(theta), np.sin(theta)])
+    qa, qb = singular_configuration(a, theta), singular_configuration(b, theta)
+    edges = trace_edges(arm, x, qa, qb, step=0.03 * d / links.sum(), first_step=1e-3)
+    for e in edges:  # regular arcs on the task from one vertex to the other
+        assert e.max_error < 1e-10
+        assert np.abs(arm.fk(e.q[1:-1]) - x).max() < 1e-10
+        assert torus_distance(arm, e.q[-1], qb) < 1e-9
+    cycles = double_crossing_cycles(arm, x, qa, qb, edges)
+    for side, r in (("inner", d * (1 - 1e-2)), ("outer", d * (1 + 1e-2))):
+        xr = r * np.array([np.cos(theta), np.sin(theta)])
+        found = []
+        for m in numeric_manifolds(arm, xr, np.random.default_rng(5), samples=48):
+            near = [np.argmin([torus_distance(arm, e.q, q).min() for e in edges])
+                    for q in m.q[::5]]
+            found.append(tuple(sorted(set(int(i) for i in near))))
+        assert sorted(found) == cycles[side], side
+    # the two sides pair the edges differently whenever each has two manifolds
+    if len(cycles["inner"]) == 2:
+        assert cycles["inner"] != cycles["outer"]
