@@ -84,17 +84,38 @@ class SubtaskSpec:
 
     ``start_perm[i]`` / ``end_perm[i]`` is the physical node index of local branch ``i``
     (``a = 0``, ``b = 1``) in the start / end layer; ignored on a single-node side.
+
+    A *double* crossing end (two coregular radii coincide there;
+    ``docs/double-bifurcation-design.md``) has four nodes, the four edges between its two
+    singular configurations, and ``start_lobes`` / ``end_lobes`` give each edge's lobe
+    (0 = local ``a``, 1 = ``b``; two edges per lobe): the sub-task table's local name then
+    stands for both edges of its lobe, with the same crossings h.  None: a single end.
     """
 
     kind: str
     w: int
     start_perm: tuple[int, int] = (0, 1)
     end_perm: tuple[int, int] = (0, 1)
+    start_lobes: tuple[int, int, int, int] | None = None
+    end_lobes: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
         _check_kind_w(self.kind, self.w)
         object.__setattr__(self, "start_perm", _check_perm("start_perm", self.start_perm))
         object.__setattr__(self, "end_perm", _check_perm("end_perm", self.end_perm))
+        for side, at_crossing in (("start", self.starts_at_crossing),
+                                  ("end", self.ends_at_crossing)):
+            lobes = getattr(self, f"{side}_lobes")
+            if lobes is None:
+                continue
+            if not at_crossing:
+                raise ValueError(f"{side}_lobes only go with a crossing {side} "
+                                 f"({self.type_name} has a regular one)")
+            lobes = tuple(int(v) for v in lobes)
+            if sorted(lobes) != [0, 0, 1, 1]:
+                raise ValueError(f"{side}_lobes must give two of the four edges to each lobe "
+                                 f"(0 = a, 1 = b), got {lobes!r}")
+            object.__setattr__(self, f"{side}_lobes", lobes)
 
     @property
     def type_name(self) -> str:
@@ -112,14 +133,40 @@ class SubtaskSpec:
         return self.kind in _ENDS_AT_CROSSING
 
     @property
+    def double_start(self) -> bool:
+        """Whether the sub-task starts on a double crossing (four edge nodes)."""
+        return self.start_lobes is not None
+
+    @property
+    def double_end(self) -> bool:
+        """Whether the sub-task ends on a double crossing (four edge nodes)."""
+        return self.end_lobes is not None
+
+    @property
     def n_start(self) -> int:
         """Number of nodes in the sub-task's start layer."""
+        if self.double_start:
+            return 4
         return 2 if self.starts_at_crossing else self.w
 
     @property
     def n_end(self) -> int:
         """Number of nodes in the sub-task's end layer."""
+        if self.double_end:
+            return 4
         return 2 if self.ends_at_crossing else self.w
+
+    def physicals(self, local_name: str) -> tuple[int, ...]:
+        """Every physical node a local endpoint name stands for: one, or at a double
+        crossing the two edges of its lobe."""
+        side, _, branch = local_name.partition("_")
+        lobes = self.start_lobes if side == "S" else self.end_lobes
+        if lobes is None or side not in ("S", "T"):
+            return (self.physical(local_name),)
+        if branch not in ("a", "b"):
+            raise ValueError(f"a double crossing's endpoint needs its lobe: {local_name!r}")
+        want = 0 if branch == "a" else 1
+        return tuple(i for i, lobe in enumerate(lobes) if lobe == want)
 
     def physical(self, local_name: str) -> int:
         """Physical node index of a local endpoint name (``S``, ``S_a``, ``T_b``, ...)."""
@@ -181,6 +228,20 @@ def subtask_edges(kind: str, w: int) -> tuple[SubtaskEdge, ...]:
     return _EDGES[(kind, w)]
 
 
+def spec_edges(spec: SubtaskSpec) -> list[tuple[int, int, SubtaskEdge]]:
+    """The sub-task's bb-edges as (start node, end node, table edge), numbered by position.
+
+    A single crossing's table edge is one bb-edge; at a double crossing each local name
+    stands for the two edges of its lobe, so a table edge becomes two bb-edges per double
+    end, with its h unchanged (``docs/double-bifurcation-design.md``, §2)."""
+    out = []
+    for e in subtask_edges(spec.kind, spec.w):
+        for u in spec.physicals(e.start):
+            for v in spec.physicals(e.end):
+                out.append((u, v, e))
+    return out
+
+
 def classes_per_start_node(kind: str, w: int) -> int:
     """Sub-task homotopy classes per start node, :math:`N_h` of eq. (6).
 
@@ -220,15 +281,23 @@ def _validate_sequence(specs: Sequence[SubtaskSpec], alternate_w: bool) -> None:
         if k < last and not spec.ends_at_crossing:
             raise ValueError(f"specs[{k}] ({spec.type_name}) ends at a regular task end, "
                              f"so it can only be the last sub-task")
-        if alternate_w and k < last and specs[k + 1].w == spec.w:
+        if k < last and spec.double_end != specs[k + 1].double_start:
+            raise ValueError(f"specs[{k}] and specs[{k + 1}] disagree on whether the crossing "
+                             "between them is double")
+        if k < last and spec.double_end:  # two bifurcations at once: w is the same both sides
+            if specs[k + 1].w != spec.w:
+                raise ValueError(f"specs[{k}] and specs[{k + 1}] ({spec.type_name}, "
+                                 f"{specs[k + 1].type_name}) meet at a double crossing, where "
+                                 "w is the same on both sides")
+        elif alternate_w and k < last and specs[k + 1].w == spec.w:
             raise ValueError(f"specs[{k}] and specs[{k + 1}] ({spec.type_name}, "
                              f"{specs[k + 1].type_name}) both have w={spec.w}; w must alternate "
                              f"between 1 and 2 across a coregular crossing")
 
 
 def _node_name(layer: int, index: int, n_nodes: int, coregular: bool) -> str:
-    if coregular:
-        return f"{layer}{'ab'[index]}"
+    if coregular:  # a double crossing's four edge nodes are a–d
+        return f"{layer}{'abcd'[index]}"
     base = "S" if layer == 0 else "T"
     return base if n_nodes == 1 else f"{base}_{'ab'[index]}"
 
@@ -278,13 +347,27 @@ def build_bb_roadmap(specs: Sequence[SubtaskSpec], *, periodic: bool = False,
             G.add_node((layer, i), layer=layer, index=i, coregular=c,
                        name=_node_name(layer, i, n, c))
     for k, spec in enumerate(specs):
-        for e in subtask_edges(spec.kind, spec.w):
-            u = (k, spec.physical(e.start))
-            v = (k + 1, spec.physical(e.end))
-            G.add_edge(u, v, key=(k, e.number), subtask=k, number=e.number, label=e.label,
+        double = spec.double_start or spec.double_end
+        for number, (i, j, e) in enumerate(spec_edges(spec), start=1):
+            # single crossings keep the table's numbers and labels; at a double one the
+            # label names the edge nodes too (S_a → S_a:2, the lobe and its edge)
+            extra = {"table_number": e.number} if double else {}
+            label = e.label if not double else _double_label(e, i, j, spec)
+            G.add_edge((k, i), (k + 1, j), key=(k, number if double else e.number),
+                       subtask=k, number=number if double else e.number, label=label,
                        h_A=e.h[0], h_B=e.h[1], type_name=spec.type_name,
-                       start_name=e.start, end_name=e.end)
+                       start_name=e.start, end_name=e.end, **extra)
     return G
+
+
+def _double_label(e: SubtaskEdge, start: int, end: int, spec: SubtaskSpec) -> str:
+    """A table edge's label with the edge node of each double end: ``S_a:2,A+,T_b``."""
+    tokens = e.label.split(",")
+    if spec.double_start:
+        tokens[0] = f"{tokens[0]}:{start}"
+    if spec.double_end:
+        tokens[-1] = f"{tokens[-1]}:{end}"
+    return ",".join(tokens)
 
 
 def eq6_count(specs: Sequence[SubtaskSpec]) -> int:

@@ -367,3 +367,75 @@ def test_other_errors() -> None:
         route_from_numbers(G, (1, 7))
     with pytest.raises(ValueError, match="connected route"):
         route_from_numbers(G, (1, 2))
+
+
+# -- double crossings (docs/double-bifurcation-design.md, §2) ---------------------------------
+
+LOBES = (0, 1, 0, 1)  # edges 0 and 2 in lobe a, 1 and 3 in lobe b
+
+
+@pytest.mark.parametrize(("kind", "w", "start", "end", "per_start", "total"), [
+    ("C", 2, False, True, 6, 12), ("C", 2, True, False, 3, 12), ("C", 2, True, True, 6, 24),
+    ("C", 1, False, True, 10, 20), ("C", 1, True, False, 5, 20), ("C", 1, True, True, 10, 40),
+    ("S", 2, False, True, 2, 4), ("T", 2, True, False, 1, 4),
+    ("S", 1, False, True, 4, 4), ("T", 1, True, False, 1, 4),
+])
+def test_a_double_crossing_expands_each_lobe_into_its_two_edges(kind, w, start, end,
+                                                                 per_start, total):
+    """The design's table: every local name at a double end stands for the two edges of its
+    lobe, with the table edge's h; the counts per start node and in all."""
+    from pipeline.roadmap.combinatorics import SubtaskSpec, spec_edges, subtask_edges
+
+    spec = SubtaskSpec(kind, w, start_lobes=LOBES if start else None,
+                       end_lobes=LOBES if end else None)
+    edges = spec_edges(spec)
+    assert len(edges) == total
+    starts = {u for u, _, _ in edges}
+    assert len(starts) == spec.n_start and all(
+        sum(1 for u, _, _ in edges if u == s) == per_start for s in starts)
+    for u, v, e in edges:  # each bb-edge is its table edge between nodes of the right lobes
+        if start:
+            assert LOBES[u] == (0 if e.start.endswith("_a") else 1)
+        if end:
+            assert LOBES[v] == (0 if e.end.endswith("_a") else 1)
+    # and each table edge appears once per combination of edge nodes, nothing else
+    n = (2 if start else 1) * (2 if end else 1)
+    assert len(edges) == n * len(subtask_edges(kind, w))
+    assert len({(u, v, e.number) for u, v, e in edges}) == len(edges)
+
+
+def test_the_kazerounian_wrist_has_216_classes_across_its_double_crossings():
+    """S1 C2 C2 C2 T1 with double crossings between the C2s (r = 4 of links [7, 7, 4],
+    crossed twice): 2·6·6·3 routes = 216 (the design's count), where the generic arm
+    [7, 7.0001, 4] has 1350 (bb roadmap)."""
+    from pipeline.roadmap.combinatorics import SubtaskSpec, build_bb_roadmap, count_routes
+
+    specs = [SubtaskSpec("S", 1), SubtaskSpec("C", 2, end_lobes=LOBES),
+             SubtaskSpec("C", 2, start_lobes=LOBES, end_lobes=(1, 0, 0, 1)),
+             SubtaskSpec("C", 2, start_lobes=(1, 0, 0, 1)), SubtaskSpec("T", 1)]
+    G = build_bb_roadmap(specs)
+    assert [len([n for n in G if n[0] == k]) for k in range(6)] == [1, 2, 4, 4, 2, 1]
+    assert count_routes(G) == 216
+    names = {G.nodes[n]["name"] for n in G if n[0] == 2}
+    assert names == {"2a", "2b", "2c", "2d"}
+
+
+@pytest.mark.parametrize(("specs", "words"), [
+    (lambda S: [S("S", 1), S("C", 2, end_lobes=LOBES), S("T", 2)], "disagree"),
+    (lambda S: [S("S", 1), S("C", 2, end_lobes=LOBES), S("T", 1, start_lobes=LOBES)],
+     "same on both sides"),
+])
+def test_a_double_crossing_sequence_is_checked(specs, words):
+    from pipeline.roadmap.combinatorics import SubtaskSpec, build_bb_roadmap
+
+    with pytest.raises(ValueError, match=words):
+        build_bb_roadmap(specs(SubtaskSpec))
+
+
+def test_lobes_must_split_the_four_edges_two_and_two():
+    from pipeline.roadmap.combinatorics import SubtaskSpec
+
+    with pytest.raises(ValueError, match="two of the four edges"):
+        SubtaskSpec("C", 2, end_lobes=(0, 0, 0, 1))
+    with pytest.raises(ValueError, match="regular one"):
+        SubtaskSpec("S", 2, start_lobes=LOBES)
