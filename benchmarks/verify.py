@@ -140,8 +140,11 @@ def _resumed(path: Path | None, jobs: list[tuple[str, int]]) -> tuple[list[dict]
 
 
 def _timed_out(row: dict) -> bool:
-    """A time-out says nothing about the answer (it depends on the machine's load)."""
-    return row["verdict"] == "error" and row["reason"].startswith("timed out")
+    """A time-out says nothing about the answer (it depends on the machine's load), and
+    neither does a task the kernel killed (exit -9: on-circle seed 13 was killed by the OOM
+    killer at 23 GB, a tube-count bug fixed since): both run again on resume."""
+    return row["verdict"] == "error" and (row["reason"].startswith("timed out")
+                                          or row["reason"].startswith("exit -9"))
 
 
 def _to_run(jobs: list[tuple[str, int]], rows: list[dict]) -> list[tuple[str, int]]:

@@ -991,19 +991,44 @@ def tube_components(prep: Prepared, metric: Metric, tol: float = 1e-9) -> int:
     n = len(prep.cells)
     if n <= 1:
         return n
-    reach = 2.0 * float(prep.radius.max()) + tol
-    tree = cKDTree(metric.embed(prep.centre), boxsize=metric.box)
-    pairs = tree.query_pairs(reach, output_type="ndarray")
-    a, b = pairs[:, 0], pairs[:, 1]
-    delta = prep.centre[b] - prep.centre[a]
-    k = np.round(delta / TWO_PI)
-    delta -= TWO_PI * k
-    near = np.sqrt(((delta @ metric.R.T) ** 2).sum(-1)) - prep.radius[a] - prep.radius[b] <= tol
-    a, b, k = a[near], b[near], k[near]
-    image = (-TWO_PI * k) @ metric.R.T  # cell b moved to its image nearest cell a
-    d = segment_distance(prep.p[a], prep.q[a], prep.p[b] + image, prep.q[b] + image)
-    touch = d <= prep.cells.eps[a] + prep.cells.eps[b] + tol
-    graph = coo_matrix((np.ones(int(touch.sum())), (a[touch], b[touch])), shape=(n, n))
+    z = metric.embed(prep.centre)
+    # One large cell (a box round a singular configuration) must not set the search radius
+    # of all: with reach = 2·max radius, on-circle seed 13 of the campaign asked for 3.6·10⁸
+    # candidate pairs (8 GiB) in a layer of 27,000 cells.  Cells up to the 99th percentile
+    # radius search each other with twice that; the larger ones each search all cells with
+    # their own radius plus the largest.  Either way a touching pair is a candidate.
+    small_r = float(np.quantile(prep.radius, 0.99))
+    small = np.flatnonzero(prep.radius <= small_r)
+    tree = cKDTree(z[small], boxsize=metric.box)
+    pairs = small[tree.query_pairs(2.0 * small_r + tol, output_type="ndarray")]
+    parts_a, parts_b = [pairs[:, 0]], [pairs[:, 1]]
+    big = np.flatnonzero(prep.radius > small_r)
+    if big.size:
+        full = cKDTree(z, boxsize=metric.box)
+        top = float(prep.radius.max())
+        for i, found in zip(big, full.query_ball_point(z[big], prep.radius[big] + top + tol),
+                            strict=True):
+            other = np.asarray(found, dtype=np.int64)
+            other = other[(other != i) & ~((prep.radius[other] > small_r) & (other < i))]
+            parts_a.append(np.full(other.size, i, dtype=np.int64))
+            parts_b.append(other)
+    a, b = np.concatenate(parts_a), np.concatenate(parts_b)
+    keep_a, keep_b = [], []
+    for lo in range(0, a.size, 1 << 20):  # the exact tests in slices of a million pairs
+        sa, sb = a[lo:lo + (1 << 20)], b[lo:lo + (1 << 20)]
+        delta = prep.centre[sb] - prep.centre[sa]
+        k = np.round(delta / TWO_PI)
+        delta -= TWO_PI * k
+        near = (np.sqrt(((delta @ metric.R.T) ** 2).sum(-1)) - prep.radius[sa]
+                - prep.radius[sb] <= tol)
+        sa, sb, k = sa[near], sb[near], k[near]
+        image = (-TWO_PI * k) @ metric.R.T  # cell b moved to its image nearest cell a
+        d = segment_distance(prep.p[sa], prep.q[sa], prep.p[sb] + image, prep.q[sb] + image)
+        touch = d <= prep.cells.eps[sa] + prep.cells.eps[sb] + tol
+        keep_a.append(sa[touch])
+        keep_b.append(sb[touch])
+    a, b = np.concatenate(keep_a), np.concatenate(keep_b)
+    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(n, n))
     return int(connected_components(graph, directed=False)[0])
 
 

@@ -274,3 +274,12 @@ def test_tube_pieces_match_brute_force_across_the_2pi_seam(weights):
                       np.zeros((n, 2)))
         prep = Prepared.of(cells, metric)
         assert tube_components(prep, metric) == _brute_components(prep, metric), trial
+        # a few large cells (boxes round singular configurations) among small ones: they
+        # search with their own radius, the rest with the small ones' (on-circle seed 13 of
+        # the campaign asked for 8 GiB of candidate pairs when one radius set them all)
+        eps = cells.eps.copy()
+        eps[rng.choice(n, 2, replace=False)] = rng.uniform(0.5, 1.5, 2)
+        big = Cells(z.astype(int), z.astype(int), z, z, z, z, start, end, eps,
+                    np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 2)))
+        prep = Prepared.of(big, metric)
+        assert tube_components(prep, metric) == _brute_components(prep, metric), trial
