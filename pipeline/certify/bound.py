@@ -652,8 +652,7 @@ class ChordDeficit:
         self.cum = np.concatenate([[0.0], np.cumsum(rate)])
 
     def __call__(self, t: np.ndarray) -> np.ndarray:
-        d = np.diff(self.best_q(t), axis=0)
-        chord = 0.5 * np.einsum("ni,ij,nj->n", d, self.W, d) / np.diff(t)
+        chord = chord_costs(t, self.best_q(t), self.W)
         return np.maximum(np.diff(np.interp(t, self.fine, self.cum)) - chord, 0.0)
 
 

@@ -255,18 +255,9 @@ def singular_directions(robot: PlanarThreeR, q_s: np.ndarray) -> tuple[np.ndarra
     d1, d2 (each up to sign); d1 is signed so its first non-negligible entry is positive.
     """
     q_s = np.asarray(q_s, dtype=float)
-    J = robot.jacobian(q_s)
-    U, S, Vt = np.linalg.svd(J)
-    u = U[:, -1]
     # Null space of J in joint space: right singular vectors beyond rank one.
-    B = Vt[1:].T  # (3, 2)
-    phi = robot.absolute_angles(q_s)
-    e = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * robot.links[:, None]  # (n, 2)
-    tail = np.cumsum((e @ u)[::-1])[::-1]  # Σ_{k≥i} l_k uᵀ(cos φ_k, sin φ_k)
-    n = robot.dof
-    idx = np.maximum.outer(np.arange(n), np.arange(n))
-    H = -tail[idx]
-    M = B.T @ H @ B
+    B = np.linalg.svd(robot.jacobian(q_s))[2][1:].T  # (3, 2)
+    M = B.T @ _second_order_form(robot, q_s) @ B
     a, b, c = M[0, 0], M[0, 1], M[1, 1]
     disc = b * b - a * c
     if disc <= 0:
@@ -318,17 +309,18 @@ def trace_branches(
     return out
 
 
-def _second_order_form(robot: PlanarThreeR, q_s: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The radial second-order term Q(v) = vᵀHv of f at a singular q_s, as a 3×3 matrix:
-    u·f(q_s + v) ≈ u·x + ½ Q(v) on null(J), with u the left null vector of J oriented away
-    from the base (so Q > 0 is where the self-motions of larger radii pass)."""
-    J = robot.jacobian(q_s)
-    u = np.linalg.svd(J)[0][:, -1]
-    if u @ x < 0:
+def _second_order_form(robot: PlanarThreeR, q_s: np.ndarray, x: np.ndarray | None = None
+                       ) -> np.ndarray:
+    """The second-order term Q(v) = vᵀHv of u·f at a singular q_s, as a 3×3 matrix:
+    u·f(q_s + v) ≈ u·f(q_s) + ½ Q(v) on null(J), u the left null vector of J; oriented away
+    from the base when the task point ``x`` is given (Q > 0 is then where the self-motions
+    of larger radii pass), as the SVD gives it otherwise."""
+    u = np.linalg.svd(robot.jacobian(q_s))[0][:, -1]
+    if x is not None and u @ x < 0:
         u = -u
     phi = robot.absolute_angles(q_s)
-    e = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * robot.links[:, None]
-    tail = np.cumsum((e @ u)[::-1])[::-1]
+    e = np.stack([np.cos(phi), np.sin(phi)], axis=-1) * robot.links[:, None]  # (n, 2)
+    tail = np.cumsum((e @ u)[::-1])[::-1]  # Σ_{k≥i} l_k uᵀ(cos φ_k, sin φ_k)
     n = robot.dof
     return -tail[np.maximum.outer(np.arange(n), np.arange(n))]
 
