@@ -229,7 +229,9 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
     cr = summary["crossings"]
     typer.echo(f"  crossings        {len(cr)}")
     for c in cr:
-        typer.echo(f"    t = {c['t']:.6f}   r = {fmt_radius(c['radius'])}")
+        double = ("   (double: two coregular values, two singular configurations)"
+                  if c.get("singular", 1) == 2 else "")
+        typer.echo(f"    t = {c['t']:.6f}   r = {fmt_radius(c['radius'])}{double}")
     typer.echo(f"  sheet manifolds  {' '.join(str(s) for s in summary['sheets'])}")
     typer.echo(f"  sub-tasks        {' '.join(summary['subtasks'])}")
     for k, text in summary.get("connection_constraints", {}).items():

@@ -59,6 +59,22 @@ def _multistart_best(task: Task, rd: Path):
             "cost": units.cost(best.cost, task.duration)}
 
 
+def _dp_best(task: Task, rd: Path):
+    """The grid DP's best path of the finest dp-STEPSxPHI.h5 in the run directory."""
+    def size(p: Path) -> int:
+        steps, phi = p.stem.split("-")[1].split("x")
+        return int(steps) * int(phi)
+
+    files = sorted(rd.glob("dp-*x*.h5"), key=size)
+    if not files:
+        return None
+    info, rec = records.load_file(files[-1], "dp")
+    steps, phi = files[-1].stem.split("-")[1].split("x")
+    return {"label": f"grid DP best ({steps} steps × 2·{phi} states, discrete)",
+            "t": rec.path.t, "q": rec.path.q,
+            "cost": units.cost(info.summary["best_cost"], task.duration)}
+
+
 def _bb_best(task: Task, rd: Path):
     """The best path, over normalised t, with its cost for the task's duration (as every
     figure quotes costs)."""
@@ -142,7 +158,8 @@ def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
 
 def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Path]:
     """Figs. 11–13 (top view): the self-motion set over t, as the absolute angle φ3 of link 3
-    of every solution (both elbow branches), with the best path drawn in."""
+    of every solution (both elbow branches), with the best path drawn in (and the best
+    multi-start and grid-DP paths when their artifacts are in the run directory)."""
     fig, ax = plt.subplots(figsize=(9, 4.5))
     ts = np.linspace(0, 1, times)
     phi = np.linspace(-np.pi, np.pi, 721)
@@ -172,6 +189,10 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
     if ms is not None:
         wrapped_line(ms["t"], ms["q"].sum(axis=1), color="C1", lw=1.5, ls="--",
                      label=f"{ms['label']} (G = {ms['cost']:.4f})")
+    dp = _dp_best(task, rd)
+    if dp is not None:
+        wrapped_line(dp["t"], dp["q"].sum(axis=1), color="C2", lw=1.5, ls=":", marker=".",
+                     ms=3, label=f"{dp['label']} (G = {dp['cost']:.4f})")
     best = _bb_best(task, rd)
     wrapped_line(best["t"], best["q"].sum(axis=1), color="k", lw=2,
                  label=f"bb best path (G = {best['cost']:.4f})")

@@ -63,6 +63,44 @@ def _certificate_row(summary: dict, wall: float) -> dict:
             "target_gap": 0.005}
 
 
+KAZEROUNIAN = "tasks/examples/kazerounian.yaml"
+
+
+def kazerounian_head_to_head(out: Path) -> dict:
+    """Issue #11's benchmark: the Kazerounian and Wang 4R circle (180 waypoints, wrist links
+    [7, 7, 4] across their double coregular radius) by ``bb run`` (certified) and by the grid
+    DP at the benchmark's own 1440 redundancy samples, side by side in one run, and a figure
+    of both paths in the solution space."""
+    from pipeline.certify.bound import chord_cost
+    from pipeline.model.task import load_task
+    from pipeline.store import analysis, records
+
+    with tempfile.TemporaryDirectory() as tmp:
+        def bb(*cmd: str) -> tuple[float, dict]:
+            t0 = time.perf_counter()
+            res = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", tmp,
+                                  "--json"], cwd=ROOT, capture_output=True, text=True,
+                                 check=True)
+            return time.perf_counter() - t0, json.loads(res.stdout)
+
+        bb_wall, run = bb("run", KAZEROUNIAN)
+        dp_wall, dp = bb("dp", KAZEROUNIAN, "--steps", "180", "--phi", "1440")
+        task = load_task(ROOT / KAZEROUNIAN)
+        _, rec = records.load_file(Path(tmp) / "dp-180x1440.h5", "dp")
+        at_dp = analysis.ranked_path(task, Path(tmp), 1, rec.path.t)
+        bb_on_grid = chord_cost(at_dp["t"], at_dp["q"], task.robot.W, task.path.drift)
+        subprocess.run([sys.executable, "-m", "bbcli", "plot", tmp, "--figure",
+                        "solution-space", "--out", str(out / "kazerounian")], cwd=ROOT,
+                       capture_output=True, check=True)
+    cert = run["certificate"]
+    return {"task": KAZEROUNIAN, "bb_command": f"bb run {KAZEROUNIAN}", "bb_s": bb_wall,
+            "bb_cost": run["best_cost"], "bb_cost_on_dp_grid": bb_on_grid,
+            "homotopy_classes": run["homotopy_classes"], "lower_bound": cert["lower_bound"],
+            "gap": cert["gap"], "certified": cert["certified"],
+            "dp_command": f"bb dp {KAZEROUNIAN} --steps 180 --phi 1440", "dp_s": dp_wall,
+            "dp_cost": dp["best_cost"], "figure": "kazerounian/solution-space.png"}
+
+
 def main() -> None:
     from benchmarks.integrators import compare
 
@@ -149,6 +187,7 @@ def main() -> None:
     results["certify"] = dict(sorted(certificates.items()))
     for b in bench.values():
         b["ratio_to_calibration"] = b["wall_s"] / calib
+    results["kazerounian"] = kazerounian_head_to_head(args.out)
     results["integrators"] = compare(general)
     from benchmarks.deform_bench import run as deform_one
 
@@ -197,6 +236,7 @@ def main() -> None:
               f"bounds alone: ≥ {r['needed_with_subtask_bounds']:,}); best cost "
               f"{r['best_cost']:.6f}; bound checks: {r['bound_checks']['violations']} "
               f"violations in {r['bound_checks']['checked']}.", "",
+              *_kazerounian_lines(results["kazerounian"]),
               "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
               "| integrator | wall time [s] | task error before projection | after |",
               "|---|---|---|---|"]
@@ -217,6 +257,27 @@ def main() -> None:
               "(the paper reports about 250)."]
     (args.out / "bench.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+def _kazerounian_lines(k: dict) -> list[str]:
+    return [
+        "## Kazerounian and Wang's 4R benchmark: bb against the grid DP on its own grid", "",
+        "Links 7, 7, 4 and a 1.5 tool, the circle of centre (6, 4) and radius 4 at the constant "
+        "orientation −1.0472 rad, 180 waypoints, periodic spline, free ends, the squared "
+        "joint-velocity norm with unit weights (the benchmark's obstacle-distance term is a "
+        "different objective and is left out).  Its DP samples one redundancy parameter 1440 "
+        "times; ours samples the absolute angle φ3 of the wrist's third link 1440 times on "
+        "each of the two elbow branches (2,880 states per step, Δφ3 = 0.25°), at the 180 "
+        "waypoint times.", "",
+        "| method | command | wall time [s] | cost | certified |", "|---|---|---|---|---|",
+        f"| bb (all five stages + certificate) | `{k['bb_command']}` | {k['bb_s']:.1f} | "
+        f"{k['bb_cost']:.7f} (continuous); {k['bb_cost_on_dp_grid']:.7f} on the DP's 180 "
+        f"steps | within {100 * k['gap']:.3f} % of the bound {k['lower_bound']:.7f} "
+        f"({k['certified']}) |",
+        f"| grid DP, 180 × 2·1440 | `{k['dp_command']}` | {k['dp_s']:.1f} | "
+        f"{k['dp_cost']:.7f} (discrete, on its 180 steps) | no (a grid value) |", "",
+        f"{k['homotopy_classes']} homotopy classes.  Both paths in the solution space: "
+        f"`results/{k['figure']}`.", ""]
 
 
 if __name__ == "__main__":

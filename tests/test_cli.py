@@ -176,8 +176,9 @@ def test_roadmap_json(work):
     crossings = summary["crossings"]
     assert isinstance(crossings, list) and len(crossings) == 2
     for c in crossings:
-        assert set(c) == {"t", "radius"}
+        assert set(c) == {"t", "radius", "singular"}
         assert c["radius"] == pytest.approx(7 / 15, abs=1e-12)
+        assert c["singular"] == 1  # one singular configuration (2 at a double crossing)
     assert [c["t"] for c in crossings] == [0.0, 1.0]
     assert (work.run_dir / "roadmap.h5").is_file()
     assert (work.run_dir / "task.yaml").read_text() == (TASKS / "task3.yaml").read_text()
@@ -336,22 +337,30 @@ def test_out_of_reach_fails_cleanly(work):
     assert artifacts_in(work.dir / "runs" / "far") == []
 
 
-def test_a_path_across_coinciding_coregular_radii_is_a_one_line_error(work):
-    """Links [7, 7, 4] (l1 = l2: two coregular radii at r = 4) on a path across r = 4: refused
-    before anything is written, saying where and what works instead."""
+def test_a_path_across_three_coinciding_coregular_radii_is_a_one_line_error(work):
+    """Links [2, 2, 2] (three coregular radii at r = 2) on a path across r = 2: refused before
+    anything is written, saying where and what works instead; the grid DP, which needs no
+    sheet structure, solves it.  Two coinciding radii (l1 = l2 of [7, 7, 4] at r = 4) are a
+    double crossing that Step 1 labels, and the roadmap says so."""
+    (work.dir / "thrice.yaml").write_text(
+        "name: thrice\nrobot: {links: [2, 2, 2]}\npath:\n"
+        "  waypoints: [[1.5, 0.25], [3.0, 0.5]]\n")
+    res = bb("roadmap", "thrice.yaml", "--run-dir", "thrice_run")
+    one_line_error(res, "error: robot.links:", "three coregular radii at r = 2",
+                   "meets it at t=", "keep the path off r = 2", "e.g. links [")
+    assert artifacts_in(work.dir / "thrice_run") == []
+    res = bb("dp", "thrice.yaml", "--run-dir", "thrice_run", "--steps", "12", "--phi", "90",
+             "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["best_cost"] > 0
+    assert artifacts_in(work.dir / "thrice_run") == ["dp-12x90.h5"]
     (work.dir / "twice.yaml").write_text(
         "name: twice\nrobot: {links: [7, 7, 4]}\npath:\n"
         "  waypoints: [[3.0, 0.5], [6.0, 1.0]]\n")
     res = bb("roadmap", "twice.yaml", "--run-dir", "twice_run")
-    one_line_error(res, "error: robot.links:", "two coregular radii at r = 4",
-                   "meets it at t=", "keep the path off r = 4", "e.g. links [7.035, 7, 4]")
-    assert artifacts_in(work.dir / "twice_run") == []
-    # the grid DP needs no sheet structure: it solves the task Step 1 refuses
-    res = bb("dp", "twice.yaml", "--run-dir", "twice_run", "--steps", "12", "--phi", "90",
-             "--json")
     assert res.exit_code == 0, res.output
-    assert json.loads(res.stdout)["best_cost"] > 0
-    assert artifacts_in(work.dir / "twice_run") == ["dp-12x90.h5"]
+    assert "r = 4 (4.0000)   (double: two coregular values" in res.stdout
+    assert "sub-tasks        S2 T2" in res.stdout
 
 
 def test_a_task_seed_is_refused(work):

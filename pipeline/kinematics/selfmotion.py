@@ -353,11 +353,12 @@ def _other_pairing(pairs: tuple[tuple[int, int], tuple[int, int]]
     return ((0, 3), (1, 2)) if (0, 2) in pairs else ((0, 2), (1, 3))
 
 
-def double_crossing_cycles(robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray,
-                           q_b: np.ndarray, edges: list[SelfMotionPath]
-                           ) -> dict[str, list[tuple[int, ...]]]:
-    """The self-motion manifolds just inside and just outside a double coregular radius, as
-    cycles of the four edges of :func:`trace_edges`: each vertex joins its rays by
+def double_crossing_pairs(robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray,
+                          q_b: np.ndarray, edges: list[SelfMotionPath]
+                          ) -> dict[str, dict[str, tuple[tuple[int, int], ...]]]:
+    """Which edges of :func:`trace_edges` the self-motions just inside and just outside a
+    double coregular radius join at each vertex: ``out[side][vertex]`` with side "inner" or
+    "outer" and vertex "a" or "b", pairs of edge indices.  Each vertex joins its rays by
     :func:`outer_pairs` on the outside and by the other pairing inside."""
     edge_of = {ray: i for i, ray in enumerate(arrival_rays(robot, edges, q_b))}
     out_a, out_b = outer_pairs(robot, q_a, x), outer_pairs(robot, q_b, x)
@@ -365,8 +366,17 @@ def double_crossing_cycles(robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray,
     def at_b(pairs):  # rays of q_b to the edges arriving along them
         return tuple(tuple(sorted(edge_of[r] for r in p)) for p in pairs)
 
-    return {"inner": edge_cycles(_other_pairing(out_a), at_b(_other_pairing(out_b))),
-            "outer": edge_cycles(out_a, at_b(out_b))}
+    return {"inner": {"a": _other_pairing(out_a), "b": at_b(_other_pairing(out_b))},
+            "outer": {"a": out_a, "b": at_b(out_b)}}
+
+
+def double_crossing_cycles(robot: PlanarThreeR, x: np.ndarray, q_a: np.ndarray,
+                           q_b: np.ndarray, edges: list[SelfMotionPath]
+                           ) -> dict[str, list[tuple[int, ...]]]:
+    """The self-motion manifolds just inside and just outside a double coregular radius, as
+    cycles of the four edges of :func:`trace_edges` (:func:`double_crossing_pairs`)."""
+    pairs = double_crossing_pairs(robot, x, q_a, q_b, edges)
+    return {side: edge_cycles(p["a"], p["b"]) for side, p in pairs.items()}
 
 
 def trace_edges(

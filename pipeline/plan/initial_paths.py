@@ -207,14 +207,23 @@ def _net(robot: PlanarThreeR, c, piece: tuple[np.ndarray, np.ndarray, np.ndarray
     return sum(e.sign for e in find_crossings(robot, c, piece[0], piece[1]))
 
 
-def _cylinder(space: SolutionSpace, k: int, layer_side: str, node: int) -> int:
-    """Which strip-frame loop a node's paths run on: C1 has one; on C2, local a is cylinder 0."""
-    s = space.structure.subtasks[k]
-    if s.w == 1:
-        return 0
+def _local_end(space: SolutionSpace, k: int, layer_side: str, node: int) -> int:
+    """A node's local end name (0 = a, 1 = b) in sub-task k: its lobe at a double crossing
+    (the labels' lobe maps), else by the start (identity) or end permutation."""
+    lab = space.labels[k]
+    lobes = lab.start_lobes if layer_side == "start" else lab.end_lobes
+    if lobes is not None:
+        return lobes[node]
     if layer_side == "start":
         return node  # local S_a is physical start node 0
-    return 0 if space.labels[k].end_perm[0] == node else 1
+    return 0 if lab.end_perm[0] == node else 1
+
+
+def _cylinder(space: SolutionSpace, k: int, layer_side: str, node: int) -> int:
+    """Which strip-frame loop a node's paths run on: C1 has one; on C2, local a is cylinder 0."""
+    if space.structure.subtasks[k].w == 1:
+        return 0
+    return _local_end(space, k, layer_side, node)
 
 
 def _guide(task: Task, space: SolutionSpace, frames: dict[int, StripFrame],
@@ -259,7 +268,7 @@ def _guide(task: Task, space: SolutionSpace, frames: dict[int, StripFrame],
         c = space.structure.subtasks[k].constraint
         u0 = fr.to_u(robot, 0, c0, head[1][-1])
         u1 = fr.to_u(robot, len(fr.times) - 1, c1, tail[1][0])
-        start_strip = a.start_node if fr.w == 1 else 0
+        start_strip = _local_end(space, k, "start", a.start_node) if fr.w == 1 else 0
         end_strip = int(np.floor(u1)) + _net(robot, c, tail)
         head_strip = start_strip + _net(robot, c, head)
         u0 += head_strip - int(np.floor(u0))

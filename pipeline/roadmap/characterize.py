@@ -21,6 +21,7 @@ No I/O: the result is a :class:`SolutionSpace`; :mod:`pipeline.store.stages` sto
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import networkx as nx
@@ -30,10 +31,12 @@ from pipeline.kinematics.planner import resolve
 from pipeline.kinematics.selfmotion import (
     SelfMotionPath,
     analytic_configurations,
+    double_crossing_pairs,
     nearest_on,
     torus_distance,
     trace_batch,
     trace_branches,
+    trace_edges,
     trace_manifolds,
 )
 from pipeline.model.errors import InputError
@@ -60,12 +63,16 @@ class SubtaskLabels:
     """How a sub-task's local names map to physical objects.
 
     ``a_solution`` is the connection-path solution (0/1) named A (B is the other);
-    ``end_perm`` maps local end names (a, b) to physical end-layer indices.
+    ``end_perm`` maps local end names (a, b) to physical end-layer indices.  At a double
+    crossing end, ``start_lobes`` / ``end_lobes`` give each of the four edge nodes its lobe
+    (0 = local a, 1 = b; :class:`~pipeline.roadmap.combinatorics.SubtaskSpec`).
     """
 
     a_solution: int = 0
     end_perm: tuple[int, int] = (0, 1)
     probe_events: list[homotopy.CrossingEvent] = field(default_factory=list)
+    start_lobes: tuple[int, int, int, int] | None = None
+    end_lobes: tuple[int, int, int, int] | None = None
 
 
 @dataclass
@@ -192,6 +199,7 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
     # -- bb-node self-motions: all bifurcation branches in one batch ---------------------------
     nodes: dict[tuple[int, int], SelfMotionPath] = {}
     coreg_layers, xs, q_s = [], [], []
+    double_pairs: dict[int, dict[str, dict[str, tuple[tuple[int, int], ...]]]] = {}
     for layer in range(K + 1):
         t = layer_times[layer]
         x = path.x(t)
@@ -202,6 +210,16 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
                                                     tol=params.newton_tol)):
                 p.t = float(t)
                 nodes[(layer, i)] = p
+        elif crossing.double:
+            theta = float(np.arctan2(x[1], x[0]))
+            q_a, q_b = (singular_configuration(st.coregular[k], theta)
+                        for k in (crossing.coregular, crossing.partner))
+            edges = trace_edges(robot, x, q_a, q_b, step=params.step,
+                                first_step=params.singular_step, tol=params.newton_tol)
+            for i, p in enumerate(edges):
+                p.t = float(t)
+                nodes[(layer, i)] = p
+            double_pairs[layer] = double_crossing_pairs(robot, x, q_a, q_b, edges)
         else:
             coreg_layers.append(layer)
             xs.append(x)
@@ -225,9 +243,12 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
 
     # -- physical labelling by probe paths -----------------------------------------------------
     say("labelling sub-task roadmaps")
-    _order_regular_endpoints(robot, task, subs, nodes, K)
-    labels = _label_subtasks(robot, task, subs, nodes, params)
-    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm) for s in subs]
+    lobes = _default_lobes(st, double_pairs)
+    _order_regular_endpoints(robot, task, subs, nodes, K, lobes)
+    labels = _label_subtasks(robot, task, subs, nodes, params, lobes)
+    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm,
+                                 start_lobes=labels[s.index].start_lobes,
+                                 end_lobes=labels[s.index].end_lobes) for s in subs]
     periodic = task.boundary.kind == "periodic"
     G = roadmap.build_bb_roadmap(specs, periodic=periodic)
     n_classes = roadmap.count_routes(G, periodic=periodic)
@@ -245,12 +266,48 @@ def _probes(robot: PlanarThreeR, task: Task, q0: list[np.ndarray], t0: list[floa
     return res.t, res.q
 
 
+Lobes = dict[tuple[int, str], tuple[int, int, int, int]]
+"""(sub-task index, "start" or "end") -> the lobe (0/1) of each edge at a double end."""
+
+
+def _default_lobes(st: TaskStructure, double_pairs: dict[int, dict]) -> Lobes:
+    """Each double end's two lobes (``docs/double-bifurcation-design.md`` §2): an edge and the
+    edge the self-motions on the sub-task's side join it to at the vertex that is not the
+    anchor.  The lobe holding edge 0 is numbered 0; C sub-tasks renumber their end lobes by
+    measurement (:func:`_label_subtasks`), as a single crossing's ``end_perm``."""
+    out: Lobes = {}
+    for s in st.subtasks:
+        for end, c, anchor, layer in (("start", s.start, s.start_anchor, s.index),
+                                      ("end", s.end, s.end_anchor, s.index + 1)):
+            if c is None or not c.double:
+                continue
+            side = "outer" if abs(st.sheets[s.sheet].r_lo - c.radius) < 1e-9 else "inner"
+            pairs = double_pairs[layer][side]["b" if anchor == c.coregular else "a"]
+            first = next(p for p in pairs if 0 in p)
+            out[(s.index, end)] = tuple(0 if e in first else 1 for e in range(4))
+    return out
+
+
+def _end_nodes(nodes: dict[tuple[int, int], SelfMotionPath], layer: int, lobes: tuple | None
+               ) -> tuple[list[SelfMotionPath], Callable[[int], int]]:
+    """A layer's nodes and the map from a node to its local end (identity at a single
+    crossing or a regular layer; the node's lobe at a double crossing)."""
+    if lobes is None:
+        i, out = 0, []
+        while (layer, i) in nodes:
+            out.append(nodes[(layer, i)])
+            i += 1
+        return out, lambda k: k
+    return [nodes[(layer, i)] for i in range(4)], lambda k: lobes[k]
+
+
 def _order_regular_endpoints(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
-                             nodes: dict[tuple[int, int], SelfMotionPath], K: int) -> None:
+                             nodes: dict[tuple[int, int], SelfMotionPath], K: int,
+                             lobes: Lobes) -> None:
     """Number regular endpoint manifolds after the node they connect to (w = 2 only).
 
-    S2: start manifold k reaches branch k.  T2: branch k reaches end manifold k.  F2: start
-    manifold k reaches end manifold k.
+    S2: start manifold k reaches branch (or lobe) k.  T2: branch (or lobe) k reaches end
+    manifold k.  F2: start manifold k reaches end manifold k.
     """
     for s in (subs[0], subs[-1]):
         if s.w != 2 or s.kind == "C" or (s.kind == "F" and s is subs[-1] and K > 1):
@@ -258,10 +315,12 @@ def _order_regular_endpoints(robot: PlanarThreeR, task: Task, subs: tuple[Subtas
         if s.kind in ("S", "F"):
             starts = [nodes[(0, i)].q[0] for i in range(2)]
         else:
-            starts = [_branch_midpoint(nodes[(s.index, i)]) for i in range(2)]
-        ends = [nodes[(s.index + 1, i)] for i in range(2)]
+            start_lobes = lobes.get((s.index, "start"))
+            first = [0, 1] if start_lobes is None else [start_lobes.index(k) for k in (0, 1)]
+            starts = [_branch_midpoint(nodes[(s.index, i)]) for i in first]
+        ends, local = _end_nodes(nodes, s.index + 1, lobes.get((s.index, "end")))
         _, q = _probes(robot, task, starts, [s.t0] * 2, [s.t1] * 2)
-        reach = [nearest_node(robot, ends, q[i, -1]) for i in range(2)]
+        reach = [local(nearest_node(robot, ends, q[i, -1])) for i in range(2)]
         if sorted(reach) != [0, 1]:
             raise RuntimeError(f"sub-task {s.index}: both probes reach the same bb-node")
         if s.kind == "S":
@@ -272,8 +331,8 @@ def _order_regular_endpoints(robot: PlanarThreeR, task: Task, subs: tuple[Subtas
 
 
 def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
-                    nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams
-                    ) -> dict[int, SubtaskLabels]:
+                    nodes: dict[tuple[int, int], SelfMotionPath], params: RoadmapParams,
+                    lobes: Lobes) -> dict[int, SubtaskLabels]:
     """Measure the A/B naming and the end permutation of every C sub-task.
 
     A probe starts in the middle of start branch 0 (local S_a).  At mid-sub-task the
@@ -282,8 +341,11 @@ def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
     bounds the probe's strip on the + side, which is A when the probe has crossed an even
     number of connection paths so far (it is still in strip a) and B otherwise.  The end
     branch the probe reaches is T_a after an even number of crossings, T_b after an odd one.
+    At a double crossing the probe starts on edge 0 (in start lobe a) and the lobe of the
+    edge it reaches plays the end branch's part.
     """
-    labels = {s.index: SubtaskLabels() for s in subs}
+    labels = {s.index: SubtaskLabels(start_lobes=lobes.get((s.index, "start")),
+                                     end_lobes=lobes.get((s.index, "end"))) for s in subs}
     cs = [s for s in subs if s.kind == "C"]
     if not cs:
         return labels
@@ -296,7 +358,9 @@ def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
                         close=True, tol=params.newton_tol)
     for j, s in enumerate(cs):
         events = homotopy.find_crossings(robot, s.constraint, t[j], q[j])
-        arrival = nearest_node(robot, [nodes[(s.index + 1, i)] for i in range(2)], q[j, -1])
+        end_lobes = lobes.get((s.index, "end"))
+        ends, local = _end_nodes(nodes, s.index + 1, end_lobes)
+        arrival = local(nearest_node(robot, ends, q[j, -1]))
         loop = loops[j][1]
         if s.w == 2:
             sols = [homotopy.connection_configurations(robot, s.constraint, x_mid[j][None], k)[0]
@@ -305,7 +369,7 @@ def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
             if min(d) > 2 * params.step or max(d) < 2 * params.step:
                 raise RuntimeError(f"sub-task {s.index}: connection paths do not separate the "
                                    "two cylinders")
-            labels[s.index] = SubtaskLabels(int(np.argmin(d)), (arrival, 1 - arrival), events)
+            labels[s.index] = _measured(labels[s.index], int(np.argmin(d)), arrival, events)
             continue
         parity_mid = sum(1 for e in events if e.t <= t[j, i_mid]) % 2
         g = homotopy.constraint_value(robot, s.constraint, loop)
@@ -316,5 +380,15 @@ def _label_subtasks(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],
         first = 0 if homotopy.triangle_orientation(robot, s.constraint, loop[hits[0]]) > 0 else 1
         a_solution = first if parity_mid == 0 else 1 - first
         t_a = arrival if len(events) % 2 == 0 else 1 - arrival
-        labels[s.index] = SubtaskLabels(a_solution, (t_a, 1 - t_a), events)
+        labels[s.index] = _measured(labels[s.index], a_solution, t_a, events)
     return labels
+
+
+def _measured(default: SubtaskLabels, a_solution: int, t_a: int,
+              events: list[homotopy.CrossingEvent]) -> SubtaskLabels:
+    """A C sub-task's labels once measured: the A solution, and T_a the end branch (single
+    crossing) or lobe (double: the end lobes renumbered so T_a is lobe 0) ``t_a``."""
+    if default.end_lobes is None:
+        return SubtaskLabels(a_solution, (t_a, 1 - t_a), events, default.start_lobes)
+    end_lobes = tuple(v if t_a == 0 else 1 - v for v in default.end_lobes)
+    return SubtaskLabels(a_solution, (0, 1), events, default.start_lobes, end_lobes)

@@ -84,6 +84,12 @@ class Crossing:
     coregular: int  # index into the coregular list
     radius: float
     direction: int  # +1 outwards, −1 inwards, 0 for an endpoint lying on the circle
+    partner: int = -1  # a double crossing's second coincident value (−1: a single one)
+
+    @property
+    def double(self) -> bool:
+        """Whether two coregular values coincide here (two singular configurations)."""
+        return self.partner >= 0
 
 
 @dataclass(frozen=True)
@@ -126,6 +132,10 @@ class Subtask:
     start: Crossing | None  # coregular crossing at t0 (None for a regular task start)
     end: Crossing | None
     constraint: ConnectionConstraint | None  # for kind 'C' only
+    # at a double crossing end: the coregular value whose singular configuration the
+    # connection paths end at on this sub-task's side (the anchor; −1 at a single end)
+    start_anchor: int = -1
+    end_anchor: int = -1
 
     @property
     def type_name(self) -> str:
@@ -184,9 +194,48 @@ def coincident_radii(coregular: tuple[CoregularValue, ...], *, tol: float = 1e-9
     return tuple(sorted({a for i, a in enumerate(r) for b in r[i + 1:] if abs(a - b) < tol}))
 
 
+def coincident_groups(coregular: tuple[CoregularValue, ...], *, tol: float = 1e-9
+                      ) -> list[tuple[int, ...]]:
+    """Indices of the coregular values grouped by radius (sorted input): one group per
+    distinct radius, two or three indices where values coincide."""
+    groups: list[list[int]] = []
+    for k, c in enumerate(coregular):
+        if groups and abs(c.radius - coregular[groups[-1][0]].radius) < tol:
+            groups[-1].append(k)
+        else:
+            groups.append([k])
+    return [tuple(g) for g in groups]
+
+
+def double_anchor(links: np.ndarray, coregular: tuple[CoregularValue, ...], k: int,
+                  partner: int, *, outer: bool) -> int:
+    """The anchor of a double crossing on one side: the coregular value (k or partner) whose
+    singular configuration the connection paths of the sheet on that side end at.
+
+    The convention (``docs/double-bifurcation-design.md`` §2) is the limit of a generic arm:
+    lengthen the later of the two equal links by a little; the value whose radius then grows
+    anchors the outer sheet, the other the inner one (for l1 = l2: |−l1+l2+l3| outside and
+    l1−l2+l3 inside, the limit of [7, 7+ε, 4]).  It fixes which lifts count as classes, not
+    how many, and the certificate does not depend on it.
+    """
+    lengths = np.asarray(links, dtype=float)
+    equal = [(i, j) for i in range(3) for j in range(i + 1, 3)
+             if abs(lengths[i] - lengths[j]) < 1e-9 * max(1.0, float(lengths.max()))]
+    if len(equal) != 1:
+        raise ValueError(f"a double crossing needs exactly one pair of equal links, "
+                         f"got {lengths.tolist()}")
+    grown = lengths.copy()
+    grown[equal[0][1]] *= 1.0 + 1e-6
+    radius = {i: abs(float(np.dot(coregular[i].signs, grown))) for i in (k, partner)}
+    growing = max(radius, key=radius.__getitem__)
+    other = partner if growing == k else k
+    return growing if outer else other
+
+
 def _generic_nearby(links: np.ndarray, tol: float, works: Callable[[np.ndarray], bool] | None = None
                     ) -> str:
-    """A suggestion that works: the smallest change (0.5 % to 5 % of one link, then of two)
+    """A suggestion that works: the smallest change (0.5 % to 5 % of one link, then of two,
+    the second by half as much)
     after which the coregular radii are distinct and every sheet has connection paths, and
     ``works(trial)`` holds (the caller's own check: its path planned by the trial arm)."""
     steps = [(i, sg) for i in range(3) for sg in (1.0, -1.0)]
@@ -196,8 +245,8 @@ def _generic_nearby(links: np.ndarray, tol: float, works: Callable[[np.ndarray],
                 if len({i for i, _ in combo}) < changed:
                     continue
                 trial = np.array(links, dtype=float)
-                for i, sg in combo:
-                    trial[i] *= 1.0 + sg * rel
+                for n, (i, sg) in enumerate(combo):  # unequal changes: equal ones of equal
+                    trial[i] *= 1.0 + sg * rel / (n + 1)  # links keep a radius where it was
                 if not coincident_radii(coregular_values(trial, tol=tol), tol=tol) \
                         and _every_sheet_connects(trial) and (works is None or works(trial)):
                     shown = ", ".join(f"{v:.6g}" for v in trial)
@@ -274,7 +323,7 @@ def connection_constraint(
         if len(orientations) != 1:
             continue
         (orientation,) = orientations
-        if _triangle_valid(lengths, vertex, orientation, sheet):
+        if _triangle_valid(lengths, vertex, orientation, sheet, [c.radius for c in bounding]):
             return ConnectionConstraint(vertex, int(orientation))
     raise InputError(
         "robot.links", f"no reduced mechanism gives connection paths on the W-sheet "
@@ -298,12 +347,22 @@ def _triangle_sides(lengths: np.ndarray, vertex: int, orientation: int, r: np.nd
     return merged, rest[0], rest[1]
 
 
-def _triangle_valid(lengths: np.ndarray, vertex: int, orientation: int, sheet: Sheet) -> bool:
+def _triangle_valid(lengths: np.ndarray, vertex: int, orientation: int, sheet: Sheet,
+                    ends: list[float]) -> bool:
+    """Whether the reduced mechanism is a proper triangle inside the sheet and still has a
+    merged side at the coregular radii ``ends`` it must reach: a side that shrinks to nothing
+    there (e.g. q3 = π with l3 = r at a double radius l1 = l2 = …) would let the connection
+    path end anywhere on a circle of configurations rather than at the singular one."""
     r = np.linspace(sheet.r_lo, sheet.r_hi, 2001)[1:-1]
     m, p, q = _triangle_sides(lengths, vertex, orientation, r)
     p = np.broadcast_to(p, r.shape)
     q = np.broadcast_to(q, r.shape)
-    return bool(np.all((m < p + q) & (p < m + q) & (q < m + p)))
+    if not np.all((m < p + q) & (p < m + q) & (q < m + p)):
+        return False
+    if ends:
+        m_end = _triangle_sides(lengths, vertex, orientation, np.asarray(ends, float))[0]
+        return bool(np.all(m_end > 1e-9 * float(lengths.sum())))
+    return True
 
 
 # -- the task path against the structure -------------------------------------------------------
@@ -345,13 +404,16 @@ def find_crossings(
 ) -> tuple[Crossing, ...]:
     """Every instant the path meets a coregular circle, by bracketing between radius extrema.
 
-    Endpoints lying on a circle (within ``endpoint_tol``) are returned with direction 0.
-    A tangential touch or a run along a circle raises InputError saying where.
+    Coincident values (:func:`coincident_groups`) make one *double* crossing, with the second
+    value as its ``partner``.  Endpoints lying on a circle (within ``endpoint_tol``) are
+    returned with direction 0.  A tangential touch or a run along a circle raises InputError
+    saying where.
     """
     t_ext, r_ext = _radius_extrema(path)
     out: list[Crossing] = []
-    for k, c in enumerate(coregular):
-        d = c.radius
+    for group in coincident_groups(coregular):
+        k, partner = group[0], (group[1] if len(group) > 1 else -1)
+        d = coregular[k].radius
         on_start = abs(path.radius(0.0) - d) <= endpoint_tol
         on_end = abs(path.radius(1.0) - d) <= endpoint_tol
         interior = (t_ext > 0) & (t_ext < 1)
@@ -364,10 +426,10 @@ def find_crossings(
                              "across or away from the circle")
         if on_start:
             _check_leaves(path, d, 0.0, tangency_tol)
-            out.append(Crossing(0.0, k, d, 0))
+            out.append(Crossing(0.0, k, d, 0, partner))
         if on_end:
             _check_leaves(path, d, 1.0, tangency_tol)
-            out.append(Crossing(1.0, k, d, 0))
+            out.append(Crossing(1.0, k, d, 0, partner))
         for a, b in zip(t_ext[:-1], t_ext[1:], strict=True):
             lo = a + 1e-12 if (a == 0.0 and on_start) else a
             hi = b - 1e-12 if (b == 1.0 and on_end) else b
@@ -376,7 +438,7 @@ def find_crossings(
                 continue
             t = brentq(lambda s, d=d: path.radius(s) - d, lo, hi, xtol=1e-15, rtol=1e-15,
                        maxiter=200)
-            out.append(Crossing(float(t), k, d, 1 if fb > 0 else -1))
+            out.append(Crossing(float(t), k, d, 1 if fb > 0 else -1, partner))
     out.sort(key=lambda c: c.t)
     for a, b in zip(out[:-1], out[1:], strict=True):
         if b.t - a.t < 1e-9:
@@ -387,19 +449,34 @@ def find_crossings(
 def check_coincident(path: TaskPath, links: np.ndarray, coregular: tuple[CoregularValue, ...],
                      *, endpoint_tol: float, tangency_tol: float,
                      subject: str = "the path") -> None:
-    """Refuse a path that crosses, touches or ends on a radius where coregular values coincide:
-    bb labels the classes of one bifurcation at a time (Tables 1–2), and there two happen at
-    one instant.  The message says where, and what works instead (checked to work)."""
-    for d in coincident_radii(coregular):
+    """Refuse what bb cannot label where coregular values coincide: a path that meets a radius
+    of three (equal links; three bifurcations at one instant), or that starts or ends on a
+    radius of two (a double crossing is labelled only where the path crosses it; e.g. l1 = l2
+    puts two at r = l3).  The message says where, and what works instead (checked to work)."""
+    for group in coincident_groups(coregular):
+        if len(group) < 2:
+            continue
+        d = coregular[group[0]].radius
         probe = (CoregularValue(d, (1, 1, 1)),)
         try:
             met = find_crossings(path, probe, endpoint_tol=endpoint_tol, tangency_tol=tangency_tol)
-            where = f"meets it at t={met[0].t:.4f}" if met else ""
         except InputError as exc:  # a tangential touch: its message has the t
+            if len(group) == 2:
+                raise
             near = re.search(r"near t=([0-9.]+)", exc.message)
-            where = f"touches it near t={near.group(1)}" if near else "touches it"
+            met, where = (), f"touches it near t={near.group(1)}" if near else "touches it"
+        else:
+            ends = [c for c in met if c.direction == 0]
+            if len(group) == 2:
+                if ends:
+                    raise InputError(
+                        "path.waypoints", f"{subject} {'starts' if ends[0].t == 0 else 'ends'}"
+                        f" on r = {d:.6g}, where these links put two coregular radii (a double "
+                        "bifurcation, which bb labels only where a path crosses it); move that "
+                        "end of the path off the circle")
+                continue
+            where = f"meets it at t={met[0].t:.4f}" if met else ""
         if where:
-            many = sum(abs(c.radius - d) < 1e-9 for c in coregular)
 
             def plans(trial: np.ndarray) -> bool:
                 try:
@@ -409,24 +486,48 @@ def check_coincident(path: TaskPath, links: np.ndarray, coregular: tuple[Coregul
                 return True
 
             raise InputError(
-                "robot.links", f"these links put {NUMBER_WORDS.get(many, many)} coregular radii "
-                f"at r = {d:.6g} ({NUMBER_WORDS.get(many, many)} bifurcations at one instant, "
-                f"which bb does not label yet), and {subject} {where}; keep the path off "
-                f"r = {d:.6g}{_generic_nearby(links, 1e-9, plans)}")
+                "robot.links", f"these links put three coregular radii at r = {d:.6g} (three "
+                f"bifurcations at one instant, which bb does not label), and {subject} {where};"
+                f" keep the path off r = {d:.6g}{_generic_nearby(links, 1e-9, plans)}")
 
 
-NUMBER_WORDS = {2: "two", 3: "three"}
+def _value_at(links: np.ndarray, coregular: tuple[CoregularValue, ...], c: Crossing,
+              sheet: Sheet) -> int:
+    """The coregular value a sub-task in ``sheet`` reaches at crossing ``c``: the value itself,
+    or at a double crossing the anchor on the sheet's side (:func:`double_anchor`)."""
+    if not c.double:
+        return c.coregular
+    return double_anchor(links, coregular, c.coregular, c.partner,
+                         outer=abs(sheet.r_lo - c.radius) < 1e-9)
+
+
+def sheet_bounding(links: np.ndarray, sheet: Sheet, coregular: tuple[CoregularValue, ...]
+                   ) -> tuple[CoregularValue, ...]:
+    """The coregular values a connection path of the sheet must reach: those on its boundary,
+    a coincident pair replaced by its anchor on this side (:func:`double_anchor`)."""
+    out = []
+    for group in coincident_groups(coregular):
+        d = coregular[group[0]].radius
+        if abs(d - sheet.r_lo) >= 1e-12 and abs(d - sheet.r_hi) >= 1e-12:
+            continue
+        if len(group) == 2:
+            out.append(coregular[double_anchor(links, coregular, *group,
+                                               outer=abs(d - sheet.r_lo) < 1e-12)])
+        else:
+            out.extend(coregular[k] for k in group)
+    return tuple(out)
 
 
 def _subtask_constraint(links: np.ndarray, sheet: Sheet, coregular: tuple[CoregularValue, ...],
                         c0: Crossing, c1: Crossing) -> ConnectionConstraint:
     """The sheet's reduced mechanism (one for all its sub-tasks, the paper's choice); failing
-    that, one for the two circles this sub-task meets, which is all its connection paths must
+    that, one for the two values this sub-task reaches, which is all its connection paths must
     reach (a sheet bounded by a coinciding radius the path stays off, e.g.)."""
     try:
-        return connection_constraint(links, sheet, bounding_values(sheet, coregular))
+        return connection_constraint(links, sheet, sheet_bounding(links, sheet, coregular))
     except InputError:
-        own = tuple(coregular[k] for k in sorted({c0.coregular, c1.coregular}))
+        own = tuple(coregular[k] for k in sorted({_value_at(links, coregular, c0, sheet),
+                                                 _value_at(links, coregular, c1, sheet)}))
         return connection_constraint(links, sheet, own)
 
 
@@ -466,6 +567,8 @@ def analyse(path: TaskPath, links: np.ndarray, *, endpoint_tol: float = 1e-9,
         constraint = None
         if kind == "C":
             constraint = _subtask_constraint(links, sheet, coreg, c0, c1)
+        anchors = [_value_at(links, coreg, c, sheet) if c is not None and c.double else -1
+                   for c in (c0, c1)]
         subtasks.append(Subtask(k, t0, t1, kind, sheet.index, sheet.manifolds, c0, c1,
-                                constraint))
+                                constraint, *anchors))
     return TaskStructure(coreg, all_sheets, crossings, tuple(subtasks))

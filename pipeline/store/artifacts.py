@@ -48,7 +48,7 @@ from pipeline.store.digest import DIGEST_ATTR, content_digest
 # Version 3: a content digest and checksums (version 2, without them, cannot be verified, so
 # it is recomputed); version 2: every artifact is a typed record written by
 # pipeline.store.codec (version 1 was written group by group by hand).
-SCHEMA_VERSIONS = {"roadmap": 3, "plan": 3, "deform": 3, "refine": 3, "optimize": 3,
+SCHEMA_VERSIONS = {"roadmap": 4, "plan": 3, "deform": 3, "refine": 3, "optimize": 3,
                    "multistart": 3, "dp": 3, "certify": 3}
 DIGEST_SINCE = 3  # the first version with a content digest
 STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segments.h5",

@@ -55,7 +55,8 @@ class Structure:
 
 @dataclass
 class SubtaskTable(Table):
-    UNITS = "one row per sub-task; a_solution, end_perm: the measured A/B naming and ends"
+    UNITS = ("one row per sub-task; a_solution, end_perm: the measured A/B naming and ends; "
+             "start_lobes, end_lobes: each edge's lobe at a double crossing end (−1: single)")
     t0: np.ndarray = col()
     t1: np.ndarray = col()
     type: list[str] = col()
@@ -63,6 +64,8 @@ class SubtaskTable(Table):
     constraint: list[str] = col()
     a_solution: np.ndarray = col("i")
     end_perm: np.ndarray = col("i", 2)
+    start_lobes: np.ndarray = col("i", 2)
+    end_lobes: np.ndarray = col("i", 2)
 
 
 @dataclass

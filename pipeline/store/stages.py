@@ -202,7 +202,8 @@ def compute_roadmap(ctx: Context) -> Computed:
 def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
     st = space.structure
     return {
-        "crossings": [{"t": c.t, "radius": c.radius} for c in st.crossings],
+        "crossings": [{"t": c.t, "radius": c.radius, "singular": 2 if c.double else 1}
+                      for c in st.crossings],
         "sheets": [s.w for s in st.subtasks],
         "sheet_indices": [s.sheet for s in st.subtasks],
         "subtasks": [s.type_name for s in st.subtasks],
@@ -232,7 +233,9 @@ def roadmap_record(space: SolutionSpace) -> R.RoadmapFile:
             {"t0": s.t0, "t1": s.t1, "type": s.type_name, "sheet": s.sheet,
              "constraint": s.constraint.describe() if s.constraint else "",
              "a_solution": space.labels[s.index].a_solution,
-             "end_perm": space.labels[s.index].end_perm} for s in st.subtasks]),
+             "end_perm": space.labels[s.index].end_perm,
+             "start_lobes": space.labels[s.index].start_lobes or (-1,) * 4,
+             "end_lobes": space.labels[s.index].end_lobes or (-1,) * 4} for s in st.subtasks]),
         nodes=R.NodeTable.of([
             {"layer": layer, "index": i, "kind": p.kind, "t": p.t, "x": p.x, "shift": p.shift,
              "max_error": p.max_error, "psi": p.psi, "q": p.q, "tangent": p.tangent}
@@ -281,10 +284,16 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
             homotopy.ConnectionPath(int(c["solution"]), c["t"], c["q"]))
     connections = {k: sorted(v, key=lambda c: c.solution) for k, v in connections.items()}
     subs = rec.subtasks
-    labels = {i: SubtaskLabels(int(subs.a_solution[i]), tuple(int(v) for v in subs.end_perm[i]))
+    def lobes(row: np.ndarray) -> tuple[int, int, int, int] | None:
+        return None if row[0] < 0 else tuple(int(v) for v in row)
+
+    labels = {i: SubtaskLabels(int(subs.a_solution[i]), tuple(int(v) for v in subs.end_perm[i]),
+                               start_lobes=lobes(subs.start_lobes[i]),
+                               end_lobes=lobes(subs.end_lobes[i]))
               for i in range(len(st.subtasks))}
-    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm)
-             for s in st.subtasks]
+    specs = [roadmap.SubtaskSpec(s.kind, s.w, end_perm=labels[s.index].end_perm,
+                                 start_lobes=labels[s.index].start_lobes,
+                                 end_lobes=labels[s.index].end_lobes) for s in st.subtasks]
     periodic = task.boundary.kind == "periodic"
     G = roadmap.build_bb_roadmap(specs, periodic=periodic)
     n = roadmap.count_routes(G, periodic=periodic)

@@ -5,8 +5,11 @@
 # velocity cost with unit weights on the four joints (the benchmark's obstacle-distance term
 # is a different objective and is left out).
 #
-# bb refuses it today: its wrist links [7, 7, 4] put two coregular radii at r = 4 and the
-# wrist circle crosses r = 4 (README, "Degenerate link sets"; issue #11).  `bb dp` runs it.
+# Its wrist links [7, 7, 4] put two coregular radii at r = 4, and the wrist circle crosses
+# r = 4 twice: two double crossings, where the self-motion set is two singular
+# configurations joined by four edges (README, "Degenerate link sets";
+# docs/double-bifurcation-design.md).  `bb run` certifies it; `make bench` runs it against
+# `bb dp --steps 180 --phi 1440`, the benchmark's own grid.
 name: kazerounian
 robot: {urdf: ../robots/kazerounian-4r.urdf, tool: tool, weights: [1, 1, 1, 1]}
 path:

@@ -187,3 +187,58 @@ def test_a_double_crossing_is_four_edges_whose_pairings_are_the_manifolds(links)
     # the two sides pair the edges differently whenever each has two manifolds
     if len(cycles["inner"]) == 2:
         assert cycles["inner"] != cycles["outer"]
+
+
+@pytest.mark.parametrize("links", DOUBLE_ARMS)
+def test_the_lobes_of_a_double_crossing_are_the_manifolds_halves_between_anchor_passages(links):
+    """A sub-task beside a double radius names its end nodes by lobes
+    (docs/double-bifurcation-design.md §2): the two edges the self-motions on its side join at
+    the vertex that is not the anchor.  Checked without that rule on manifolds traced from
+    sampled IK just inside and just outside: a lone manifold (w = 1) is cut where it passes
+    the anchor's singular configuration, and each half runs along exactly one lobe's two
+    edges; two manifolds (w = 2) are one lobe each."""
+    from pipeline.kinematics.selfmotion import (
+        double_crossing_pairs,
+        numeric_manifolds,
+        torus_distance,
+        trace_edges,
+    )
+    from pipeline.roadmap.structure import (
+        coincident_groups,
+        coregular_values,
+        double_anchor,
+        singular_configuration,
+    )
+
+    links = np.array(links, float)
+    arm = PlanarArm(links, np.eye(3))
+    cv = coregular_values(links)
+    (ka, kb), = [g for g in coincident_groups(cv) if len(g) == 2]
+    d, theta = cv[ka].radius, 0.4
+    x = d * np.array([np.cos(theta), np.sin(theta)])
+    qa, qb = singular_configuration(cv[ka], theta), singular_configuration(cv[kb], theta)
+    edges = trace_edges(arm, x, qa, qb, step=0.03 * d / links.sum(), first_step=1e-3)
+    pairs = double_crossing_pairs(arm, x, qa, qb, edges)
+    for side, r in (("inner", d * (1 - 1e-2)), ("outer", d * (1 + 1e-2))):
+        anchor = double_anchor(links, cv, ka, kb, outer=side == "outer")
+        lobes = sorted(pairs[side]["b" if anchor == ka else "a"])
+        q_anchor = qa if anchor == ka else qb
+        xr = r * np.array([np.cos(theta), np.sin(theta)])
+        found = []
+        for m in numeric_manifolds(arm, xr, np.random.default_rng(5), samples=48):
+            q = m.q[:-1]
+            gap = torus_distance(arm, q, q_anchor)
+            pieces = [q]
+            near = np.flatnonzero(gap < 0.25 * gap.max())
+            runs = np.split(near, np.flatnonzero(np.diff(near) > 1) + 1)
+            if len(runs) > 1 and runs[0][0] == 0 and runs[-1][-1] == len(q) - 1:
+                runs = [np.concatenate([runs[-1], runs[0]])] + runs[1:-1]  # wraps round
+            cuts = sorted(int(run[np.argmin(gap[run])]) for run in runs)
+            if len(cuts) == 2:  # a lone manifold: two passages by the anchor
+                pieces = [q[cuts[0]:cuts[1]], np.vstack([q[cuts[1]:], q[:cuts[0]]])]
+            for piece in pieces:
+                away = piece[torus_distance(arm, piece, q_anchor) > 0.3 * gap.max()][::3]
+                near_edge = {int(np.argmin([torus_distance(arm, e.q, p).min() for e in edges]))
+                             for p in away}
+                found.append(tuple(sorted(near_edge)))
+        assert sorted(found) == lobes, side

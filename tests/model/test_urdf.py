@@ -151,29 +151,37 @@ def test_a_urdf_task_and_its_run_directory_copy(tmp_path):
     assert "urdf" not in yaml.safe_load((rd / "task.yaml").read_text())["robot"]
 
 
-def test_the_kazerounian_urdf_arm_is_refused_with_a_suggestion_that_works(tmp_path):
-    """Its wrist links [7, 7, 4] have coincident coregular radii at r = 4, and this piece of
-    the benchmark circle takes the wrist across r = 4.  The suggestion named the three wrist
-    links only ("links [7.035, 7, 4]"), which fails as the robot's links (4 weights, 3 links)
-    and which a URDF user never wrote; it must name four, and work.  (A path that keeps the
-    wrist off r = 4, [[10, 4], [8, 7], [5, 8]], is planned.)"""
+def test_a_urdf_arm_with_three_equal_wrist_links_is_refused_with_a_suggestion_that_works(
+        tmp_path):
+    """Wrist links [2, 2, 2] put three coregular radii at r = 2, and this path takes the wrist
+    across it.  The suggestion must name all four links (the robot's, not the wrist's), say
+    where a URDF arm's lengths come from, and work.  The Kazerounian arm's [7, 7, 4] (two at
+    r = 4, a double crossing) is planned on the same kind of path."""
     from pipeline.roadmap.characterize import task_structure
 
-    raw = {"name": "kaz", "robot": {"urdf": str(KAZ), "tool": "tool", "weights": [1, 1, 1, 1]},
-           "path": {"waypoints": [[10, 4], [8, 7], [5, 8]], "orientation": -1.0472}}
-    task = load_task(_write(tmp_path / "k0.yaml", raw))
-    task_structure(task, task.params.roadmap)  # planned: the wrist stays beyond r = 10
-    raw["path"]["waypoints"] = [[2.346, 2.373], [3.185, 1.158], [4.5, 0.6]]
-    task = load_task(_write(tmp_path / "k.yaml", raw))
+    joints = [_joint("j1", "base", "a", "0 0 0"), _joint("j2", "a", "b", "2 0 0"),
+              _joint("j3", "b", "c", "2 0 0"), _joint("j4", "c", "d", "2 0 0"),
+              _joint("t", "d", "tool", "1.5 0 0", kind="fixed")]
+    urdf = _urdf(tmp_path, joints, ["base", "a", "b", "c", "d", "tool"], "equal")
+    raw = {"name": "eq", "robot": {"urdf": str(urdf), "tool": "tool", "weights": [1, 1, 1, 1]},
+           "path": {"waypoints": [[1.5, 0.5], [2.5, 0.8], [3.5, 1.0]], "orientation": 0.3}}
+    task = load_task(_write(tmp_path / "eq.yaml", raw))
     with pytest.raises(InputError) as info:
         task_structure(task, task.params.roadmap)
     msg = info.value.message
     assert info.value.field == "robot.links" and "URDF's joint origins" in msg, msg
+    assert "three coregular radii at r = 2" in msg, msg
     links = yaml.safe_load(msg.split("e.g. links ")[1].split(" (")[0])
     assert len(links) == 4 and links[3] == 1.5
     raw["robot"] = {"links": links, "weights": [1, 1, 1, 1]}
-    again = load_task(_write(tmp_path / "k2.yaml", raw))
+    again = load_task(_write(tmp_path / "eq2.yaml", raw))
     task_structure(again, again.params.roadmap)  # the suggested arm runs
+    raw = {"name": "kaz", "robot": {"urdf": str(KAZ), "tool": "tool", "weights": [1, 1, 1, 1]},
+           "path": {"waypoints": [[2.346, 2.373], [3.185, 1.158], [4.5, 0.6]],
+                    "orientation": -1.0472}}
+    task = load_task(_write(tmp_path / "k.yaml", raw))
+    st = task_structure(task, task.params.roadmap)  # the wrist crosses r = 4: double
+    assert any(c.double for c in st.crossings)
 
 
 def _write(path: Path, raw: dict) -> Path:

@@ -189,22 +189,78 @@ def _across(d: float) -> TaskPath:
     return TaskPath(np.array([[0.8 * d, 0.1 * d], [1.0 * d, 0.3 * d], [1.2 * d, 0.2 * d]]))
 
 
-def test_coinciding_radii_refuse_only_a_path_that_meets_them():
-    """[0.4, 0.3, 0.3] has two coregular radii at 0.4 (l2 = l3): a path across r = 0.4 is
-    refused, one that stays off it is planned like any other."""
+def test_a_double_radius_is_one_double_crossing_and_a_triple_one_is_refused():
+    """[0.4, 0.3, 0.3] has two coregular radii at 0.4 (l2 = l3): a path across r = 0.4 meets
+    them as one double crossing (both values, w the same on both sides); a path that ends on
+    it is refused, and so is one across the triple radius of [2, 2, 2]."""
     links = np.array([0.4, 0.3, 0.3])
     cv = coregular_values(links)
     assert [round(c.radius, 12) for c in cv] == [0.2, 0.4, 0.4]
     sh = sheets(links)
     assert [s.manifolds for s in sh] == [2, 1, 1]
     assert np.allclose([(s.r_lo, s.r_hi) for s in sh], [(0.0, 0.2), (0.2, 0.4), (0.4, 1.0)])
-    with pytest.raises(InputError, match="robot.links: these links put two coregular radii at "
-                       "r = 0.4 .* meets it at t="):
-        analyse(_across(0.4), links)
-    with pytest.raises(InputError, match="three coregular radii at r = 2 "):
+    st = analyse(_across(0.4), links)
+    (c,) = st.crossings
+    assert c.double and {c.coregular, c.partner} == {1, 2} and c.direction == 1
+    assert [s.type_name for s in st.subtasks] == ["S1", "T1"]
+    assert st.subtasks[0].end_anchor in (1, 2) and st.subtasks[1].start_anchor in (1, 2)
+    ends_on = TaskPath(np.array([[0.3, 0.1], [0.35, 0.2], [0.4, 0.0]]))
+    with pytest.raises(InputError, match="path.waypoints: the path ends on r = 0.4, where "
+                       "these links put two coregular radii"):
+        analyse(ends_on, links)
+    with pytest.raises(InputError, match="three coregular radii at r = 2 .* meets it at t="):
         analyse(_across(2.0), np.array([2.0, 2.0, 2.0]))
     st = analyse(TaskPath(np.array([[0.15, 0.05], [0.25, 0.1], [0.33, 0.1]])), links)
     assert [c.radius for c in st.crossings] == pytest.approx([0.2])
+    assert not st.crossings[0].double
+
+
+def test_the_kazerounian_wrist_crosses_its_double_radius_twice():
+    """docs/double-bifurcation-design.md §2: links [7, 7, 4] on the benchmark's wrist circle
+    cross r = 10 and the double r = 4 twice each, S1 C2 C2 C2 T1 with w 1 2 2 2 1.  The
+    outer sheet's connection paths keep link 1 ∥ link 3 (v4−) and end at the anchor B, the
+    inner sheet's keep joint 2, base and end effector collinear (v0−) and end at A; v3
+    (q3 = π), whose merged side vanishes at r = 4, is rejected."""
+    from pipeline.roadmap.structure import ConnectionConstraint
+
+    task = load_task(task_file("examples/kazerounian"))
+    links = np.array(task.robot.links, float)
+    st = analyse(task.path, links)
+    assert [c.radius for c in st.crossings] == pytest.approx([10, 4, 4, 10])
+    assert [c.double for c in st.crossings] == [False, True, True, False]
+    assert [s.type_name for s in st.subtasks] == ["S1", "C2", "C2", "C2", "T1"]
+    a, b = (k for k, c in enumerate(st.coregular) if c.signs in ((1, -1, 1), (-1, 1, 1)))
+    assert st.coregular[a].signs == (1, -1, 1)  # A: l1 − l2 + l3; B: −l1 + l2 + l3
+    outer, inner = ConnectionConstraint(4, -1), ConnectionConstraint(0, -1)
+    assert [s.constraint for s in st.subtasks[1:4]] == [outer, inner, outer]
+    assert (st.subtasks[1].end_anchor, st.subtasks[2].start_anchor, st.subtasks[2].end_anchor,
+            st.subtasks[3].start_anchor) == (b, a, a, b)
+    inner_sheet = sheets(links)[0]
+    with pytest.raises(InputError, match="no reduced mechanism"):  # {A, B}: only v3, rejected
+        connection_constraint(links, inner_sheet, (st.coregular[a], st.coregular[b]))
+
+
+@pytest.mark.parametrize("links", [[7, 7, 4], [4, 4, 7], [0.4, 0.3, 0.3], [0.3, 0.4, 0.4],
+                                   [1, 2, 1], [2, 1, 2]])
+def test_every_sheet_beside_a_double_radius_has_point_ended_connection_paths(links):
+    """Each sheet that a double radius bounds gets a reduced mechanism for its anchor (and
+    the far value): its triangle is proper inside the sheet and keeps a merged side at the
+    end radii, so every connection path ends at the anchor's singular configuration."""
+    from pipeline.roadmap.structure import _triangle_sides, sheet_bounding
+
+    links = np.array(links, float)
+    cv = coregular_values(links)
+    (d,) = coincident_radii(cv)
+    for sheet in sheets(links):
+        if d not in (sheet.r_lo, sheet.r_hi) or not any(
+                r in (sheet.r_lo, sheet.r_hi) for r in [c.radius for c in cv]):
+            continue
+        bounding = sheet_bounding(links, sheet, cv)
+        assert sum(abs(c.radius - d) < 1e-9 for c in bounding) == 1  # the anchor only
+        c = connection_constraint(links, sheet, bounding)
+        merged = _triangle_sides(links, c.vertex, c.orientation,
+                                 np.array([v.radius for v in bounding]))[0]
+        assert np.all(merged > 1e-6)
 
 
 def test_crossings_are_exact_roots_of_the_radius():
@@ -240,10 +296,9 @@ def test_shipped_task_structures(name, types):
     assert [s.type_name for s in st.subtasks] == types
 
 
-@pytest.mark.parametrize("links", [[7, 7, 4], [2, 2, 2], [1, 1, 0.5], [0.4, 0.3, 0.3], [1, 2, 1]])
-def test_the_refusal_of_a_coinciding_radius_suggests_links_that_work(links):
-    """A suggestion in an error must work: on the same path, the suggested links are planned
-    (for [7, 7, 4], perturbing l3 would not do: l1 = l2 keeps two radii equal)."""
+@pytest.mark.parametrize("links", [[2, 2, 2], [0.5, 0.5, 0.5]])
+def test_the_refusal_of_a_triple_radius_suggests_links_that_work(links):
+    """A suggestion in an error must work: on the same path, the suggested links are planned."""
     import re
 
     links = np.array(links, float)
@@ -282,22 +337,24 @@ def test_counts_beside_a_coinciding_radius_by_numerical_tracing(links, below, ab
 
 
 def test_a_suggestion_is_checked_against_the_path_it_is_for():
-    """The line x = 4 is tangent to r = 4 of [7, 7, 4]: the error gives the t.  The line
-    x = 3.965 crosses r = 4 and is tangent to r = 3.965, a radius of [7.035, 7, 4], the
-    first arm nearby (a helper found that suggestion refused on this path): the suggestion
-    is now one that plans this very path."""
+    """The line x = 2 is tangent to the triple radius r = 2 of [2, 2, 2]: the error gives the
+    t and a nearby arm that plans this very path.  At a double radius a tangent path is
+    refused like at any coregular circle (x = 4 for [7, 7, 4]), and the line x = 3.965,
+    which crosses r = 4 twice, is two double crossings."""
     import re
 
-    links = np.array([7.0, 7.0, 4.0])
-    path = TaskPath(np.array([[4.0, -2.0], [4.0, 0.0], [4.0, 2.0]]))  # tangent to r = 4
+    path = TaskPath(np.array([[2.0, -1.0], [2.0, 0.0], [2.0, 1.0]]))
     with pytest.raises(InputError) as info:
-        analyse(path, links)
+        analyse(path, np.array([2.0, 2.0, 2.0]))
     assert "touches it near t=0.5" in info.value.message
     m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
     analyse(path, np.array([float(v) for v in m.group(1).split(",")]))  # planned
-    path = TaskPath(np.array([[3.965, -2.0], [3.965, 0.0], [3.965, 2.0]]))
-    with pytest.raises(InputError) as info:
+    links = np.array([7.0, 7.0, 4.0])
+    path = TaskPath(np.array([[4.0, -2.0], [4.0, 0.0], [4.0, 2.0]]))  # tangent to r = 4
+    with pytest.raises(InputError, match="path.waypoints: the path touches the coregular "
+                       "circle r=4 tangentially .* near t=0.5000"):
         analyse(path, links)
-    m = re.search(r"e\.g\. links \[([^\]]+)\]", info.value.message)
-    assert m and m.group(1) != "7.035, 7, 4", info.value.message
-    analyse(path, np.array([float(v) for v in m.group(1).split(",")]))
+    path = TaskPath(np.array([[3.965, -2.0], [3.965, 0.0], [3.965, 2.0]]))
+    st = analyse(path, links)
+    assert [c.double for c in st.crossings] == [True, True]
+    assert [s.type_name for s in st.subtasks] == ["S2", "C2", "T2"]
