@@ -435,15 +435,38 @@ def task_error(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.ndarr
                factor: int) -> tuple[float, float, np.ndarray]:
     """Eq. (14) on a mesh ``factor``× denser than the nodes; also the largest pointwise error
     and each interval's share of the integral (to decide where nodes are missing)."""
+    err, worst, per_interval, _ = _task_errors(robot, path, cost, Q, factor)
+    return err, worst, per_interval
+
+
+def _task_errors(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.ndarray,
+                 factor: int) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """:func:`task_error` and each interval's largest pointwise error."""
     t = cost.t
     m = factor * (len(t) - 1)
     tt = np.linspace(t[0], t[-1], m + 1)
     e2 = np.sum((path.x(tt) - robot.fk(cost.values(Q, tt))) ** 2, axis=1)
     w = np.full(m + 1, (t[-1] - t[0]) / m)
     w[[0, -1]] *= 0.5
-    per_interval = np.bincount(np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2),
-                               weights=w * e2, minlength=len(t) - 1)
-    return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval
+    which = np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2)
+    per_interval = np.bincount(which, weights=w * e2, minlength=len(t) - 1)
+    point = np.zeros(len(t) - 1)
+    np.maximum.at(point, which, e2)
+    return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval, np.sqrt(point)
+
+
+def _off_task(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
+              p: DeformParams) -> tuple[float, float, np.ndarray | None]:
+    """Eq. (14), the largest pointwise error, and the intervals that need a node (None when
+    both tolerances hold): those carrying at least a quarter of the worst interval's share
+    of eq. (14) when it is exceeded, and those whose pointwise error exceeds ``point_tol``."""
+    err, worst, per, point = _task_errors(robot, path, cost, st.Q, p.mesh_factor)
+    if err <= p.task_tol and worst <= p.point_tol:
+        return err, worst, None
+    need = point > p.point_tol
+    if err > p.task_tol:
+        need |= per >= 0.25 * per.max()
+    return err, worst, np.flatnonzero(need)
 
 
 @dataclass
@@ -533,10 +556,10 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         # the initial spline must already hold the task to the tolerance
         for _ in range(p.max_rounds):
             cost = _cost(robot, st)
-            err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
-            if err <= p.task_tol or st.node_limit:
+            _, _, need = _off_task(robot, path, st, cost, p)
+            if need is None or st.node_limit:
                 break
-            _refine(robot, path, st, cost, per, p)
+            _refine(robot, path, st, cost, need, p)
         st.history = [_cost(robot, st).value_and_grad(st.Q)[0]]
         states.append(st)
     while True:
@@ -563,16 +586,17 @@ def _cost(robot: Manipulator, st: _State) -> SplineCost:
 
 
 def _refine(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
-            per_interval: np.ndarray, p: DeformParams) -> None:
-    """Add a node in the middle of the intervals that carry most of eq. (14) (at least a
-    quarter of the worst interval's share), on the task (the spline there, projected)."""
-    worst = np.flatnonzero(per_interval >= 0.25 * per_interval.max())
+            need: np.ndarray, p: DeformParams) -> None:
+    """Add a node in the middle of the intervals ``need`` (:func:`_off_task`), on the task
+    (the spline there, projected); the ones with the largest eq. (14) share first when the
+    node limit leaves no room for all."""
     room = p.max_nodes - len(st.t)
     if room <= 0:
         st.node_limit = True
         return
-    worst = worst[np.argsort(-per_interval[worst])][:room]
-    _split(robot, path, st, cost, np.sort(worst))
+    per = task_error(robot, path, cost, st.Q, p.mesh_factor)[2]
+    need = need[np.argsort(-per[need])][:room]
+    _split(robot, path, st, cost, np.sort(need))
 
 
 def _split(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
@@ -664,9 +688,9 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
     # First the discretisation: a spline that strays from the task lets the optimiser cut
     # corners (and, across a hole of the solution surface, even change class), so nodes are
     # added wherever eq. (14) is exceeded before anything else.
-    err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
-    if err > p.task_tol and st.rounds < p.max_rounds and not st.node_limit:
-        _refine(robot, path, st, cost, per, p)
+    err, worst, need = _off_task(robot, path, st, cost, p)
+    if need is not None and st.rounds < p.max_rounds and not st.node_limit:
+        _refine(robot, path, st, cost, need, p)
         if not st.node_limit:
             return
     stalled = st.last_gain <= p.stall_tol * abs(st.history[-1])
@@ -677,9 +701,10 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
         # bifurcation point, which it may approach but never reach): the cost has stopped
         # moving, so this is the class's infimum to within stall_tol.
         st.limit = True
-    st.converged = (not np.any(at_bound) or st.limit) and err <= p.task_tol
-    if st.node_limit and err > p.task_tol:
-        st.message = f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e}"
+    st.converged = (not np.any(at_bound) or st.limit) and need is None
+    if st.node_limit and need is not None:
+        st.message = (f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e} and "
+                      f"a pointwise task error of {worst:.2e}")
     # Discretisation (cost_tol > 0).  Graded refinement first: every interval's share of the
     # cost change that doubling would cause is estimated (doubling_estimate) and the largest
     # shares are halved until the estimated total is below estimate_tol × cost_tol.  Then the

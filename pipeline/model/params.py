@@ -214,6 +214,11 @@ class DeformSettings(StageParams):
     """Arc-length step of the node self-motions."""
     task_tol: float = param(1e-9, positive, at_least(1e-16), at_most=1e-2)
     """Eq. (14) tolerance ∫ ‖x − f(q)‖² dt; nodes are added until it holds."""
+    point_tol: float = param(5e-7, positive, at_least(1e-12), at_most=1e-2)
+    """Largest ‖x − f(q)‖ allowed anywhere on the eq. (14) mesh; nodes are added until it holds.
+
+    Eq. (14) is an integral: alone it lets a short stretch of a path stray by ~1e-6 between
+    two nodes."""
     mesh_factor: int = param(20, at_least(20), at_most=1000)
     """Eq. (14) mesh density relative to the nodes (≥ 20)."""
     max_rounds: int = param(30, positive, at_most=1000)

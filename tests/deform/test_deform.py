@@ -90,11 +90,31 @@ def test_gradient_and_hessian_in_u_match_finite_differences(c2_problem):
 
 def test_cost_never_increases_on_a_fixed_discretisation(c2_problem):
     task, _, _, pr = c2_problem
-    p = DeformParams(task_tol=1e-2, cost_tol=0.0)  # largest allowed; no refinement, no doubling
+    p = DeformParams(task_tol=1e-2, point_tol=1e-2, cost_tol=0.0)  # largest allowed: no
+    # refinement, no doubling
     res = deform(task.robot, task.path, pr.t, pr.q, branches=pr.branches, params=p)
     assert len(res.t) == len(pr.t)
     assert np.all(np.diff(res.cost_history) <= 1e-12 * res.cost_history[0])
     assert res.cost < res.cost_history[0]
+
+
+def test_a_deformed_path_holds_the_task_pointwise_not_only_in_eq14(c2_problem):
+    """Eq. (14) is an integral: at its 1e-9 a short stretch between two nodes may stray by
+    1e-6 (a campaign task's repaired path did, at 1.4e-6).  The deformation also holds the
+    largest pointwise error on its mesh to point_tol, and an independent mesh ten times
+    denser, uniform in t, finds nothing much above it; with point_tol loose, the same
+    problem ends on fewer nodes and strays further."""
+    task, _, _, pr = c2_problem
+    robot, path = task.robot, task.path
+    tight = deform(robot, path, pr.t, pr.q, branches=pr.branches,
+                   params=DeformParams(point_tol=1e-8))
+    loose = deform(robot, path, pr.t, pr.q, branches=pr.branches,
+                   params=DeformParams(point_tol=1e-2))
+    assert tight.converged and tight.max_point_error <= 1e-8 and tight.task_error <= 1e-9
+    t = np.linspace(tight.t[0], tight.t[-1], 200 * len(tight.t))
+    off = np.linalg.norm(robot.fk(tight.spline()(t)) - path.x(t), axis=1).max()
+    assert off <= 2e-8
+    assert loose.max_point_error > 1e-8 and len(loose.t) < len(tight.t)
 
 
 @pytest.mark.parametrize("name", ["task2", "task3"])
