@@ -147,11 +147,21 @@ def _timed_out(row: dict) -> bool:
                                           or row["reason"].startswith("exit -9"))
 
 
-def _to_run(jobs: list[tuple[str, int]], rows: list[dict]) -> list[tuple[str, int]]:
-    """The tasks still to run: those without a row first, then those that timed out."""
+def _to_run(jobs: list[tuple[str, int]], rows: list[dict],
+            again: frozenset[tuple[str, int]] = frozenset()) -> list[tuple[str, int]]:
+    """The tasks still to run: those without a row first, then those that timed out and
+    those asked for ``again`` (``--rerun``: judged by older code than a fix)."""
     have = {(r["family"], r["seed"]): r for r in rows}
     return ([j for j in jobs if j not in have]
-            + [j for j in jobs if j in have and _timed_out(have[j])])
+            + [j for j in jobs if j in have and (_timed_out(have[j]) or j in again)])
+
+
+def _task_name(text: str) -> tuple[str, int]:
+    family, _, seed = text.rpartition(":")
+    if family not in FAMILIES or not seed.isdigit():
+        raise argparse.ArgumentTypeError(f"expected FAMILY:SEED with FAMILY one of "
+                                         f"{', '.join(FAMILIES)}, got {text!r}")
+    return family, int(seed)
 
 
 def _record(rows: list[dict], row: dict) -> list[dict]:
@@ -174,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "results")
     ap.add_argument("--resume", type=Path, metavar="VERIFY.json",
                     help="keep the tasks this earlier verify.json judged; run the rest")
+    ap.add_argument("--rerun", type=_task_name, action="append", default=[],
+                    metavar="FAMILY:SEED", help="(with --resume) run this judged task again, "
+                    "e.g. after fixing what it found; repeat for several")
     a = ap.parse_args(argv)
     if a.seed is not None:
         commit = _commit()  # the code this process imported, before the tree can move on
@@ -186,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(f, s) for s in range(a.first_seed, a.first_seed + a.per_family) for f in families]
     rows, before = _resumed(a.resume, jobs)
     planned = len(jobs)
-    jobs = _to_run(jobs, rows)
+    jobs = _to_run(jobs, rows, frozenset(a.rerun))
     start = time.perf_counter() - before
     a.out.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(a.jobs) as pool:

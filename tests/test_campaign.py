@@ -48,10 +48,17 @@ def test_resume_keeps_judged_tasks_of_the_same_campaign_only(tmp_path):
     # seed 9 is not in this campaign; the time-out stays in the table until its rerun ends
     assert kept == [rows[0], rows[2]] and elapsed == 12.5
     assert _to_run(jobs, kept) == [("open-free", 1), ("open-fixed", 0)]  # new tasks first
+    again = frozenset({("open-free", 0)})  # --rerun open-free:0: judged, but run again
+    assert _to_run(jobs, kept, again) == [("open-free", 1), ("open-free", 0), ("open-fixed", 0)]
     rerun = {"family": "open-fixed", "seed": 0, "verdict": "optimal", "reason": "certified"}
     assert _record(kept, rerun) == [rows[0], rerun]
     with pytest.raises(SystemExit, match="--resume"):
         _resumed(tmp_path / "missing.json", [])
+    from benchmarks.verify import _task_name
+
+    assert _task_name("closed-periodic:11") == ("closed-periodic", 11)
+    with pytest.raises(Exception, match="FAMILY:SEED"):
+        _task_name("open:3")
 
 
 @pytest.mark.slow
