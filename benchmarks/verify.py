@@ -149,11 +149,12 @@ def _timed_out(row: dict) -> bool:
 
 def _to_run(jobs: list[tuple[str, int]], rows: list[dict],
             again: frozenset[tuple[str, int]] = frozenset()) -> list[tuple[str, int]]:
-    """The tasks still to run: those without a row first, then those that timed out and
-    those asked for ``again`` (``--rerun``: judged by older code than a fix)."""
+    """The tasks still to run: those without a row first, then those asked for ``again``
+    (``--rerun``: judged by older code than a fix), then those that timed out."""
     have = {(r["family"], r["seed"]): r for r in rows}
     return ([j for j in jobs if j not in have]
-            + [j for j in jobs if j in have and (_timed_out(have[j]) or j in again)])
+            + [j for j in jobs if j in have and j in again]
+            + [j for j in jobs if j in have and j not in again and _timed_out(have[j])])
 
 
 def _task_name(text: str) -> tuple[str, int]:
