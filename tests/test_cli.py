@@ -287,7 +287,7 @@ def test_inspect_json(work):
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     assert info["stage"] == "roadmap"
-    assert info["schema_version"] == 3  # the record layout of issue #13, with a digest (#14)
+    assert info["schema_version"] == 4  # issue #13's layout with a digest (#14), lobe maps (#11)
     assert info["bb_version"] == __version__
     assert len(info["input_hash"]) == 64
     assert info["params"]["step"] == 0.005

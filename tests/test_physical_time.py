@@ -27,8 +27,8 @@ D = 2.5
 # duration unscaled
 NOT_COSTS = {
     "homotopy_classes", "promising_classes", "deformed_classes", "block_deformations",
-    "max_task_error", "elapsed_s", "t", "radius", "sheets", "sheet_indices", "bb_nodes",
-    "bb_edges", "max_selfmotion_error", "coverage", "covered_classes", "total_classes",
+    "max_task_error", "elapsed_s", "t", "radius", "singular", "sheets", "sheet_indices",
+    "bb_nodes", "bb_edges", "max_selfmotion_error", "coverage", "covered_classes", "total_classes",
     "paths", "attempts", "failed", "no-meet", "mismatched", "max_meeting_gap", "segments",
     "classes_with_several_optima", "subtask", "edge", "optima", "spread", "classes_covered",
     "classes_total", "deformed", "jumped", "unconverged", "on_class_boundary",

@@ -455,18 +455,11 @@ def _task_errors(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.nda
     return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval, np.sqrt(point)
 
 
-def _off_task(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
-              p: DeformParams) -> tuple[float, float, np.ndarray | None]:
-    """Eq. (14), the largest pointwise error, and the intervals that need a node (None when
-    both tolerances hold): those carrying at least a quarter of the worst interval's share
-    of eq. (14) when it is exceeded, and those whose pointwise error exceeds ``point_tol``."""
-    err, worst, per, point = _task_errors(robot, path, cost, st.Q, p.mesh_factor)
-    if err <= p.task_tol and worst <= p.point_tol:
-        return err, worst, None
-    need = point > p.point_tol
-    if err > p.task_tol:
-        need |= per >= 0.25 * per.max()
-    return err, worst, np.flatnonzero(need)
+def _share_intervals(per_interval: np.ndarray) -> np.ndarray:
+    """The intervals carrying at least a quarter of the worst interval's share of eq. (14),
+    largest share first (where nodes are missing)."""
+    need = np.flatnonzero(per_interval >= 0.25 * per_interval.max())
+    return need[np.argsort(-per_interval[need], kind="stable")]
 
 
 @dataclass
@@ -556,10 +549,10 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         # the initial spline must already hold the task to the tolerance
         for _ in range(p.max_rounds):
             cost = _cost(robot, st)
-            _, _, need = _off_task(robot, path, st, cost, p)
-            if need is None or st.node_limit:
+            err, _, per = task_error(robot, path, cost, st.Q, p.mesh_factor)
+            if err <= p.task_tol or st.node_limit:
                 break
-            _refine(robot, path, st, cost, need, p)
+            _refine(robot, path, st, cost, _share_intervals(per), p)
         st.history = [_cost(robot, st).value_and_grad(st.Q)[0]]
         states.append(st)
     while True:
@@ -587,16 +580,13 @@ def _cost(robot: Manipulator, st: _State) -> SplineCost:
 
 def _refine(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
             need: np.ndarray, p: DeformParams) -> None:
-    """Add a node in the middle of the intervals ``need`` (:func:`_off_task`), on the task
-    (the spline there, projected); the ones with the largest eq. (14) share first when the
-    node limit leaves no room for all."""
+    """Add a node in the middle of the intervals ``need`` (those first go in when the node
+    limit leaves no room for all), on the task (the spline there, projected)."""
     room = p.max_nodes - len(st.t)
     if room <= 0:
         st.node_limit = True
         return
-    per = task_error(robot, path, cost, st.Q, p.mesh_factor)[2]
-    need = need[np.argsort(-per[need])][:room]
-    _split(robot, path, st, cost, np.sort(need))
+    _split(robot, path, st, cost, np.sort(need[:room]))
 
 
 def _split(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
@@ -688,9 +678,9 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
     # First the discretisation: a spline that strays from the task lets the optimiser cut
     # corners (and, across a hole of the solution surface, even change class), so nodes are
     # added wherever eq. (14) is exceeded before anything else.
-    err, worst, need = _off_task(robot, path, st, cost, p)
-    if need is not None and st.rounds < p.max_rounds and not st.node_limit:
-        _refine(robot, path, st, cost, need, p)
+    err, worst, per, point = _task_errors(robot, path, cost, st.Q, p.mesh_factor)
+    if err > p.task_tol and st.rounds < p.max_rounds and not st.node_limit:
+        _refine(robot, path, st, cost, _share_intervals(per), p)
         if not st.node_limit:
             return
     stalled = st.last_gain <= p.stall_tol * abs(st.history[-1])
@@ -701,10 +691,9 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
         # bifurcation point, which it may approach but never reach): the cost has stopped
         # moving, so this is the class's infimum to within stall_tol.
         st.limit = True
-    st.converged = (not np.any(at_bound) or st.limit) and need is None
-    if st.node_limit and need is not None:
-        st.message = (f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e} and "
-                      f"a pointwise task error of {worst:.2e}")
+    st.converged = (not np.any(at_bound) or st.limit) and err <= p.task_tol
+    if st.node_limit and err > p.task_tol:
+        st.message = f"node limit {p.max_nodes} reached with eq. (14) = {err:.2e}"
     # Discretisation (cost_tol > 0).  Graded refinement first: every interval's share of the
     # cost change that doubling would cause is estimated (doubling_estimate) and the largest
     # shares are halved until the estimated total is below estimate_tol × cost_tol.  Then the
@@ -728,6 +717,18 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
             st.doublings += 1
             _split(robot, path, st, cost, np.arange(len(st.t) - 1))
             return
+    # Last, the task pointwise: eq. (14) is an integral, and at its 1e-9 a short stretch
+    # between two nodes may still stray by ~1e-6.  Checked only once all else has settled
+    # (early rounds stray more, and nodes added for them would stay), then optimised again.
+    if st.converged and worst > p.point_tol and st.rounds < p.max_rounds:
+        stray = np.flatnonzero(point > p.point_tol)
+        stray = stray[np.argsort(-point[stray], kind="stable")]
+        _refine(robot, path, st, cost, stray, p)
+        if not st.node_limit:
+            return
+        st.converged = False
+        st.message = (f"node limit {p.max_nodes} reached with a task error of {worst:.2e} "
+                      f"(point_tol {p.point_tol:g})")
     st.done = True
 
 

@@ -107,14 +107,14 @@ def test_a_deformed_path_holds_the_task_pointwise_not_only_in_eq14(c2_problem):
     task, _, _, pr = c2_problem
     robot, path = task.robot, task.path
     tight = deform(robot, path, pr.t, pr.q, branches=pr.branches,
-                   params=DeformParams(point_tol=1e-8))
+                   params=DeformParams(point_tol=1e-9))
     loose = deform(robot, path, pr.t, pr.q, branches=pr.branches,
                    params=DeformParams(point_tol=1e-2))
-    assert tight.converged and tight.max_point_error <= 1e-8 and tight.task_error <= 1e-9
+    assert tight.converged and tight.max_point_error <= 1e-9 and tight.task_error <= 1e-9
     t = np.linspace(tight.t[0], tight.t[-1], 200 * len(tight.t))
     off = np.linalg.norm(robot.fk(tight.spline()(t)) - path.x(t), axis=1).max()
-    assert off <= 2e-8
-    assert loose.max_point_error > 1e-8 and len(loose.t) < len(tight.t)
+    assert off <= 2e-9
+    assert loose.max_point_error > 1e-9 and len(loose.t) < len(tight.t)
 
 
 @pytest.mark.parametrize("name", ["task2", "task3"])

@@ -41,6 +41,7 @@ BAD = [
     ("roadmap", "singular_step", 1e-9, "at least 1e-6"),
     ("plan", "task_tol", 1e-15, "at least 1e-14"),
     ("deform", "task_tol", 1e-20, "at least 1e-16"),
+    ("deform", "point_tol", 1e-13, "at least 1e-12"),  # below what Newton projection holds
     ("deform", "gtol", 1e-300, "at least 1e-15"),
     ("deform", "trace_step", 1e-5, "at least 0.0001"),
     ("plan", "guide_step", 1e-5, "at least 0.0001"),
@@ -144,16 +145,17 @@ def test_task_params_is_a_typed_record():
 
 
 def test_deformation_settings_have_one_source():
-    """The nine settings a task sets for one deformation are declared once (DeformSettings);
+    """The ten settings a task sets for one deformation are declared once (DeformSettings);
     the stage's record and the algorithm's inherit them, and the mapping carries each."""
     shared = [f.name for f in dataclasses.fields(DeformSettings)]
-    assert len(shared) == 9
+    assert len(shared) == 10
     for cls in (DeformStageParams, DeformParams):
         assert issubclass(cls, DeformSettings)
         own = set(vars(cls).get("__annotations__", {}))
         assert not own & set(shared), f"{cls.__name__} redeclares {own & set(shared)}"
     assert deform_params(DeformStageParams()) == DeformParams()
-    changed = {"span": 1.5, "trace_step": 0.03, "task_tol": 1e-8, "mesh_factor": 25,
+    changed = {"span": 1.5, "trace_step": 0.03, "task_tol": 1e-8, "point_tol": 1e-6,
+               "mesh_factor": 25,
                "max_rounds": 7, "gtol": 1e-7, "solver": "lbfgsb", "branch_margin": 2e-3,
                "cost_tol": 1e-5}
     assert set(changed) == set(shared)
