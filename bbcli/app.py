@@ -520,14 +520,15 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
                f"class, costs less; ends: {s['boundary']})")
     if "cheapest_cost" in s:
-        typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (a path along the cells of "
-                   "least bound, discrete cost: a seed, not a bound)")
+        typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (of the final certificate: a "
+                   "path along its cells of least bound, discrete cost: a seed, not a bound)")
     typer.echo(f"  gap              {100 * s['gap']:.3f} % (target {100 * s['gap_target']:.2g} "
                f"%: {met}; stopped: {s['stop_reason']})")
     for i, r in enumerate(s["repair"]):
         if math.isfinite(r["deformed_cost"]):
-            typer.echo(f"  repair {i + 1}         gap {100 * r['gap']:.3f} %: cheapest cell path "
-                       f"{r['seed_cost']:.6g} deformed to {r['deformed_cost']:.8g}"
+            typer.echo(f"  repair {i + 1}         gap {100 * r['gap']:.3f} %: that certificate's "
+                       f"cheapest cell path {r['seed_cost']:.6g} deformed to "
+                       f"{r['deformed_cost']:.8g}"
                        + (" (new best)" if r["improved"] else ""))
     if s["repair"] and s["repair"][-1]["reason"]:
         typer.echo(f"  stopped because  {s['repair'][-1]['reason']}")
