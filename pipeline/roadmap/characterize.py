@@ -1,8 +1,9 @@
 """Step 1 (Section 3.1): characterise the solution space of a task and build the bb-roadmap.
 
 1. Crossings, W-sheets and sub-tasks from the geometry (:mod:`pipeline.roadmap.structure`).
-2. Self-motion paths of every bb-node: the closed manifolds of regular task endpoints and the
-   two bifurcation branches at each coregular crossing (:mod:`pipeline.kinematics.selfmotion`).
+2. Self-motion paths of every bb-node: the closed manifolds of regular task endpoints, the
+   two bifurcation branches at each coregular crossing, and the four edges between the two
+   singular configurations of a double crossing (:mod:`pipeline.kinematics.selfmotion`).
 3. Connection paths of every sub-task between two coregular values
 (:mod:`pipeline.roadmap.homotopy`).
 4. The local names of each sub-task roadmap (S_a, T_a, A, B of Tables 1–2) are tied to the
