@@ -177,7 +177,10 @@ def _pose_links_advice(message: str, task: Task) -> str:
     link list gains the tool link, and a URDF arm is told where its links come from."""
     tool = f"{task.pose.tool:g}"
     text = re.sub(r"links \[([^\]]*)\]", lambda m: f"links [{m.group(1)}, {tool}]", message)
-    text = "the first three links: " + text
+    if text.startswith("these links "):
+        text = "the first three links " + text[len("these links "):]
+    else:
+        text = "the first three links: " + text
     robot = task.source.get("robot")
     if isinstance(robot, dict) and "urdf" in robot:
         text += (" (the lengths come from the URDF's joint origins: change them there, or "
