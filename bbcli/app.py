@@ -593,7 +593,9 @@ def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
                   if failed.get("cannot-meet-boundary") else "") + ")")
     if summary.get("note"):
         typer.echo(f"  note             {summary['note']}")
-    typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation"
+    unmet = (" (of paths that need not meet the fixed end yet)"
+             if summary.get("boundary") == "fixed" else "")
+    typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation{unmet}"
                + ("" if not summary["cost_range_after"] else
                   f", {summary['cost_range_after'][0]:.4g}–{summary['cost_range_after'][1]:.4g}"
                   " after"))
