@@ -56,6 +56,14 @@ def time_command(args: list[str], repeats: int, setup: list[list[str]] = ()) -> 
     return statistics.median(walls), summary
 
 
+def bb_json(run_dir: str | Path, *cmd: str) -> tuple[float, dict]:
+    """Wall time and JSON summary of ``bb CMD --run-dir RUN_DIR --json`` (no repetitions)."""
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", str(run_dir),
+                          "--json"], cwd=ROOT, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t0, json.loads(out.stdout)
+
+
 def _certificate_row(summary: dict, wall: float) -> dict:
     keys = ("best_cost", "lower_bound", "gap", "gap_met", "tube_contains_only_best",
             "levels", "steps", "elapsed_s", "stop_reason")
@@ -76,15 +84,8 @@ def kazerounian_head_to_head(out: Path) -> dict:
     from pipeline.store import analysis, records
 
     with tempfile.TemporaryDirectory() as tmp:
-        def bb(*cmd: str) -> tuple[float, dict]:
-            t0 = time.perf_counter()
-            res = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", tmp,
-                                  "--json"], cwd=ROOT, capture_output=True, text=True,
-                                 check=True)
-            return time.perf_counter() - t0, json.loads(res.stdout)
-
-        bb_wall, run = bb("run", KAZEROUNIAN)
-        dp_wall, dp = bb("dp", KAZEROUNIAN, "--steps", "180", "--phi", "1440")
+        bb_wall, run = bb_json(tmp, "run", KAZEROUNIAN)
+        dp_wall, dp = bb_json(tmp, "dp", KAZEROUNIAN, "--steps", "180", "--phi", "1440")
         task = load_task(ROOT / KAZEROUNIAN)
         _, rec = records.load_file(Path(tmp) / "dp-180x1440.h5", "dp")
         at_dp = analysis.ranked_path(task, Path(tmp), 1, rec.path.t)
@@ -140,11 +141,7 @@ def main() -> None:
     # run directory, --force), for the speed-up of --executor processes over serial.
     with tempfile.TemporaryDirectory() as tmp:
         def bb(*cmd: str) -> tuple[float, dict]:
-            t0 = time.perf_counter()
-            out = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", tmp,
-                                  "--json"], cwd=ROOT, capture_output=True, text=True,
-                                 check=True)
-            return time.perf_counter() - t0, json.loads(out.stdout)
+            return bb_json(tmp, *cmd)
 
         # the five stages alone (bb run certifies by default; the certificate is timed next)
         wall, summary = bb("run", general, "--no-certify")

@@ -107,3 +107,18 @@ def optimized(name: str):
                                     deform_params(task.params.deform),
                                     task.params.optimize)
     return _OPTIMIZED[name]
+
+
+def certified_run(task_file: Path, run_dir: Path):
+    """``bb run`` of a task from nothing (serial, the certificate without a wall-clock budget),
+    asserted certified within 0.5 %: (task, run directory, certificate summary, best path)."""
+    from pipeline.store import analysis, runner, stages
+
+    task, rd = stages.resolve_target(task_file, run_dir)
+    for name in runner.STAGES:
+        runner.run_stage(name, task, rd, jobs=1, executor="serial")
+    cert = runner.run_stage("certify", task, rd, time_budget=1e5).summary
+    best = analysis.ranked_path(task, rd, 1, 2001)
+    assert cert["certified"], cert["statement"]
+    assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+    return task, rd, cert, best

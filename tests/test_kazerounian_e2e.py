@@ -11,7 +11,8 @@ import pytest
 
 from pipeline.baselines.grid_dp import grid_dp
 from pipeline.certify.bound import chord_cost
-from pipeline.store import analysis, runner, stages
+from pipeline.store import analysis, runner
+from tests.conftest import certified_run
 
 TASK = Path(__file__).resolve().parents[1] / "tasks" / "examples" / "kazerounian.yaml"
 NEAR_OPTIMUM = 8.6406822  # bb run --certify on kazerounian-near.yaml ([7, 7.0001, 4]), README
@@ -19,13 +20,7 @@ NEAR_OPTIMUM = 8.6406822  # bb run --certify on kazerounian-near.yaml ([7, 7.000
 
 @pytest.mark.slow
 def test_the_kazerounian_benchmark_is_certified_and_unbeaten(tmp_path):
-    task, rd = stages.resolve_target(TASK, tmp_path / "kaz")
-    for name in runner.STAGES:
-        runner.run_stage(name, task, rd, jobs=1, executor="serial")
-    cert = runner.run_stage("certify", task, rd, time_budget=1e5).summary
-    best = analysis.ranked_path(task, rd, 1, 2001)
-    assert cert["certified"], cert["statement"]
-    assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+    task, rd, cert, best = certified_run(TASK, tmp_path / "kaz")
     # continuity in the links: the arm 1e-4 away has its optimum within 1e-4 relative
     assert best["cost"] == pytest.approx(NEAR_OPTIMUM, rel=1e-4)
 

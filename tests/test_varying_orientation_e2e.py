@@ -11,20 +11,15 @@ import pytest
 
 from pipeline.baselines.grid_dp import grid_dp
 from pipeline.certify.bound import chord_cost
-from pipeline.store import analysis, runner, stages
+from pipeline.store import analysis, runner
+from tests.conftest import certified_run
 
 TASK = Path(__file__).resolve().parents[1] / "tasks" / "examples" / "varying-orientation.yaml"
 
 
 @pytest.mark.slow
 def test_a_varying_orientation_optimum_is_certified_and_unbeaten(tmp_path):
-    task, rd = stages.resolve_target(TASK, tmp_path / "vo")
-    for name in runner.STAGES:
-        runner.run_stage(name, task, rd, jobs=1, executor="serial")
-    cert = runner.run_stage("certify", task, rd, time_budget=1e5).summary
-    best = analysis.ranked_path(task, rd, 1, 2001)
-    assert cert["certified"], cert["statement"]
-    assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+    task, rd, cert, best = certified_run(TASK, tmp_path / "vo")
 
     ms = runner.run_stage("multistart", task, rd, starts=20).summary
     assert ms["best_cost"] >= best["cost"] * (1 - 1e-7)  # no start beats the certified path

@@ -455,11 +455,17 @@ def _task_errors(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.nda
     return float(np.sum(w * e2)), float(np.sqrt(e2.max())), per_interval, np.sqrt(point)
 
 
+def _largest_first(chosen: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """The indices where ``chosen`` holds, largest ``size`` first (the node limit may leave
+    room for only the first)."""
+    need = np.flatnonzero(chosen)
+    return need[np.argsort(-size[need], kind="stable")]
+
+
 def _share_intervals(per_interval: np.ndarray) -> np.ndarray:
     """The intervals carrying at least a quarter of the worst interval's share of eq. (14),
     largest share first (where nodes are missing)."""
-    need = np.flatnonzero(per_interval >= 0.25 * per_interval.max())
-    return need[np.argsort(-per_interval[need], kind="stable")]
+    return _largest_first(per_interval >= 0.25 * per_interval.max(), per_interval)
 
 
 @dataclass
@@ -721,9 +727,7 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
     # between two nodes may still stray by ~1e-6.  Checked only once all else has settled
     # (early rounds stray more, and nodes added for them would stay), then optimised again.
     if st.converged and worst > p.point_tol and st.rounds < p.max_rounds:
-        stray = np.flatnonzero(point > p.point_tol)
-        stray = stray[np.argsort(-point[stray], kind="stable")]
-        _refine(robot, path, st, cost, stray, p)
+        _refine(robot, path, st, cost, _largest_first(point > p.point_tol, point), p)
         if not st.node_limit:
             return
         st.converged = False

@@ -90,12 +90,16 @@ class SolutionSpace:
     homotopy_classes: int
 
     def layer_nodes(self, layer: int) -> list[SelfMotionPath]:
-        out = []
-        i = 0
-        while (layer, i) in self.nodes:
-            out.append(self.nodes[(layer, i)])
-            i += 1
-        return out
+        return _layer_paths(self.nodes, layer)
+
+
+def _layer_paths(nodes: dict[tuple[int, int], SelfMotionPath], layer: int
+                 ) -> list[SelfMotionPath]:
+    """The self-motion paths of one layer, by physical index."""
+    out = []
+    while (layer, len(out)) in nodes:
+        out.append(nodes[(layer, len(out))])
+    return out
 
 
 def regular_manifolds(robot: PlanarThreeR, x: np.ndarray, expected: int, *,
@@ -296,13 +300,7 @@ def _end_nodes(nodes: dict[tuple[int, int], SelfMotionPath], layer: int, lobes: 
                ) -> tuple[list[SelfMotionPath], Callable[[int], int]]:
     """A layer's nodes and the map from a node to its local end (identity at a single
     crossing or a regular layer; the node's lobe at a double crossing)."""
-    if lobes is None:
-        i, out = 0, []
-        while (layer, i) in nodes:
-            out.append(nodes[(layer, i)])
-            i += 1
-        return out, lambda k: k
-    return [nodes[(layer, i)] for i in range(4)], lambda k: lobes[k]
+    return _layer_paths(nodes, layer), (lambda k: k) if lobes is None else lobes.__getitem__
 
 
 def _order_regular_endpoints(robot: PlanarThreeR, task: Task, subs: tuple[Subtask, ...],

@@ -143,6 +143,30 @@ DOUBLE_ARMS = [
 ]
 
 
+def _double_crossing(links):
+    """The four traced edges of a double coregular self-motion (W = I, task point at angle
+    0.4 on the double radius) and what they were traced from."""
+    from types import SimpleNamespace
+
+    from pipeline.kinematics.selfmotion import trace_edges
+    from pipeline.roadmap.structure import (
+        coincident_groups,
+        coregular_values,
+        singular_configuration,
+    )
+
+    links = np.array(links, float)
+    arm = PlanarArm(links, np.eye(3))
+    cv = coregular_values(links)
+    (ka, kb), = [g for g in coincident_groups(cv) if len(g) == 2]
+    d, theta = cv[ka].radius, 0.4
+    x = d * np.array([np.cos(theta), np.sin(theta)])
+    qa, qb = singular_configuration(cv[ka], theta), singular_configuration(cv[kb], theta)
+    edges = trace_edges(arm, x, qa, qb, step=0.03 * d / links.sum(), first_step=1e-3)
+    return SimpleNamespace(links=links, arm=arm, cv=cv, ka=ka, kb=kb, d=d, theta=theta, x=x,
+                           qa=qa, qb=qb, edges=edges)
+
+
 @pytest.mark.parametrize("links", DOUBLE_ARMS)
 def test_a_double_crossing_is_four_edges_whose_pairings_are_the_manifolds(links):
     """Two coregular radii coincide (docs/double-bifurcation-design.md): at that radius the
@@ -154,23 +178,10 @@ def test_a_double_crossing_is_four_edges_whose_pairings_are_the_manifolds(links)
         double_crossing_cycles,
         numeric_manifolds,
         torus_distance,
-        trace_edges,
-    )
-    from pipeline.roadmap.structure import (
-        coincident_radii,
-        coregular_values,
-        singular_configuration,
     )
 
-    links = np.array(links, float)
-    arm = PlanarArm(links, np.eye(3))
-    cv = coregular_values(links)
-    (d,) = coincident_radii(cv)
-    a, b = (c for c in cv if abs(c.radius - d) < 1e-9)
-    theta = 0.4
-    x = d * np.array([np.cos(theta), np.sin(theta)])
-    qa, qb = singular_configuration(a, theta), singular_configuration(b, theta)
-    edges = trace_edges(arm, x, qa, qb, step=0.03 * d / links.sum(), first_step=1e-3)
+    dc = _double_crossing(links)
+    arm, x, qa, qb, edges, d, theta = dc.arm, dc.x, dc.qa, dc.qb, dc.edges, dc.d, dc.theta
     for e in edges:  # regular arcs on the task from one vertex to the other
         assert e.max_error < 1e-10
         assert np.abs(arm.fk(e.q[1:-1]) - x).max() < 1e-10
@@ -201,23 +212,12 @@ def test_the_lobes_of_a_double_crossing_are_the_manifolds_halves_between_anchor_
         double_crossing_pairs,
         numeric_manifolds,
         torus_distance,
-        trace_edges,
     )
-    from pipeline.roadmap.structure import (
-        coincident_groups,
-        coregular_values,
-        double_anchor,
-        singular_configuration,
-    )
+    from pipeline.roadmap.structure import double_anchor
 
-    links = np.array(links, float)
-    arm = PlanarArm(links, np.eye(3))
-    cv = coregular_values(links)
-    (ka, kb), = [g for g in coincident_groups(cv) if len(g) == 2]
-    d, theta = cv[ka].radius, 0.4
-    x = d * np.array([np.cos(theta), np.sin(theta)])
-    qa, qb = singular_configuration(cv[ka], theta), singular_configuration(cv[kb], theta)
-    edges = trace_edges(arm, x, qa, qb, step=0.03 * d / links.sum(), first_step=1e-3)
+    dc = _double_crossing(links)
+    arm, x, qa, qb, edges, d, theta = dc.arm, dc.x, dc.qa, dc.qb, dc.edges, dc.d, dc.theta
+    links, cv, ka, kb = dc.links, dc.cv, dc.ka, dc.kb
     pairs = double_crossing_pairs(arm, x, qa, qb, edges)
     for side, r in (("inner", d * (1 - 1e-2)), ("outer", d * (1 + 1e-2))):
         anchor = double_anchor(links, cv, ka, kb, outer=side == "outer")
