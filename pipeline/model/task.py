@@ -25,6 +25,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from pipeline.model.errors import InputError
+from pipeline.model.limits import JointLimits, build_limits, parse_limit_list
 from pipeline.model.params import TaskParams, params_dict, parse_params
 from pipeline.model.pose import PoseReduction
 from pipeline.model.robots import BUILTIN_ROBOTS, PlanarArm, transmission_weights
@@ -35,7 +36,7 @@ from pipeline.model.values import key_text, number_text, parse_number, shown
 SPLINE_ENDS = ("not-a-knot", "natural", "clamped", "periodic")
 TOP_KEYS = {"name", "description", "robot", "path", "boundary", "params"}
 PATH_KEYS = {"waypoints", "times", "spline", "orientation", "duration"}
-ROBOT_KEYS = {"links", "weights", "name", "urdf", "tool", "joints"}
+ROBOT_KEYS = {"links", "weights", "name", "urdf", "tool", "joints", "limits"}
 JOINT_KEYS = {"names", "offsets", "signs"}
 
 
@@ -194,6 +195,7 @@ class Task:
     source: dict[str, Any] = field(default_factory=dict)
     pose: PoseReduction | None = None  # a 4R pose task, planned as its wrist's position task
     joints: JointMap | None = None  # the robot's own joint names and zeros (URDF)
+    limits: JointLimits | None = None  # robot.limits (or the URDF's), None: no joint limited
     # seconds the task takes (path.duration): bb plans over t ∈ [0, 1], so the duration
     # scales the reported times and costs only (pipeline.model.units), and it is not part of
     # the canonical task: changing it reuses every artifact
@@ -215,6 +217,10 @@ class Task:
         }
         if self.pose is not None:
             data["pose"] = self.pose.canonical()
+        if self.limits is not None:  # only then: an unlimited task keeps its old hash
+            data["robot"].update(self.limits.canonical())
+            if self.joints is not None:  # the robot's own angles depend on its joint map
+                data["robot"]["joints"] = self.joints.canonical()
         # robot.joints (names, zeros, directions) only relabels what leaves the pipeline
         # (fixed ends are read into bb's angles above): like path.duration it is not hashed,
         # so adding or renaming joints reuses every artifact
@@ -230,6 +236,8 @@ class Task:
         arm = self.pose.arm if self.pose is not None else self.robot
         inline = {"links": arm.links.tolist(), "name": arm.name,
                   "joints": self.joints.canonical()}
+        if self.limits is not None:
+            inline["limits"] = self.limits.canonical()["limits"]
         if robot.get("weights", "transmission") != "transmission":
             inline["weights"] = arm.W.tolist()
         return {**self.source, "robot": inline}
@@ -337,18 +345,21 @@ def _rescale(top: float) -> str:
     return f"divide W by 1e{e}" if e > 0 else f"multiply W by 1e{-e}"
 
 
-def _parse_robot(raw: Any, base_dir: Path) -> tuple[PlanarArm, JointMap | None]:
-    """The robot (3 or 4 links) and, from a URDF or ``robot.joints``, its own joint names and
-    zero offsets; a relative ``urdf`` path is taken from ``base_dir`` (the task file's)."""
+def _parse_robot(raw: Any, base_dir: Path
+                 ) -> tuple[PlanarArm, JointMap | None, tuple | None]:
+    """The robot (3 or 4 links), from a URDF or ``robot.joints`` its own joint names and
+    zero offsets, and its joint limits (``robot.limits``, else the URDF's; None: no limit);
+    a relative ``urdf`` path is taken from ``base_dir`` (the task file's)."""
     if isinstance(raw, str):
         if raw not in BUILTIN_ROBOTS:
             raise InputError("robot", f"unknown built-in robot {shown(raw)}; known: "
                              f"{', '.join(BUILTIN_ROBOTS)} (or give links and weights)")
-        return BUILTIN_ROBOTS[raw](), None
+        return BUILTIN_ROBOTS[raw](), None, None
     if not isinstance(raw, dict):
         raise InputError("robot", "must be a built-in name like paper-3r or a mapping with links")
     _unknown("robot", raw, ROBOT_KEYS)
     joints = None
+    urdf_limits: tuple = ()
     if "urdf" in raw:
         for key in ("links", "joints"):
             if key in raw:
@@ -363,6 +374,7 @@ def _parse_robot(raw: Any, base_dir: Path) -> tuple[PlanarArm, JointMap | None]:
         from_urdf = read_planar_arm(f if f.is_absolute() else base_dir / f, tool)
         links_raw: Any = list(from_urdf.links)
         joints, default_name = from_urdf.joints, from_urdf.name
+        urdf_limits = from_urdf.limits
     else:
         if "tool" in raw:
             raise InputError("robot.tool", "names a URDF link: it goes with robot.urdf")
@@ -405,7 +417,13 @@ def _parse_robot(raw: Any, base_dir: Path) -> tuple[PlanarArm, JointMap | None]:
     except ValueError as exc:
         raise InputError("robot.weights", str(exc)) from None
     _check_conditioning(arm.W, given)
-    return arm, joints
+    if "limits" in raw:
+        limits = None if raw["limits"] is None else parse_limit_list(raw["limits"], n)
+    else:
+        limits = urdf_limits or None
+    if limits is not None and all(g is None for g in limits):
+        limits = None
+    return arm, joints, limits
 
 
 def _parse_joints(raw: Any, n: int) -> JointMap:
@@ -530,7 +548,7 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise InputError("description", "must be text")
-    robot, joints = _parse_robot(raw["robot"], base_dir)
+    robot, joints, given_limits = _parse_robot(raw["robot"], base_dir)
     path = _parse_path(raw["path"])
     orientation = _parse_orientation(raw["path"].get("orientation"), robot, path)
     pose = None
@@ -547,6 +565,7 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
         else:
             path = TaskPath(pose.wrist_points(path.waypoints), path.times, path.spline_kind)
     boundary = _parse_boundary(raw.get("boundary"), pose, joints)
+    limits = None if given_limits is None else _joint_limits(given_limits, joints, pose)
     if boundary.kind == "periodic" and np.linalg.norm(path.waypoints[0] - path.waypoints[-1]) > 0:
         raise InputError("boundary", "periodic needs a closed task path (last waypoint = first)")
     if boundary.kind == "periodic" and path.spline_kind != "periodic":
@@ -561,11 +580,38 @@ def parse_task(raw: Any, *, source: str = "task", base_dir: str | Path = ".") ->
             if err > 1e-9:
                 raise InputError(f"boundary.{key}", f"configuration is {err:.3g} away from the "
                                  "task path's endpoint; it must satisfy f(q) = x")
+    if limits is not None and boundary.kind == "fixed":
+        for key, q in (("start", boundary.start), ("end", boundary.end)):
+            _check_inside(limits, np.array(q), 0.0 if key == "start" else 1.0, key)
     params = parse_params(raw.get("params"))
     duration = float(_number("path.duration", raw["path"].get("duration", 1.0), MIN_DURATION,
                              MAX_DURATION))
     return Task(name, robot, path, boundary, params, description, dict(raw), pose, joints,
-                duration)
+                limits, duration)
+
+
+def _joint_limits(given: tuple, joints: JointMap | None, pose: PoseReduction | None
+                  ) -> JointLimits | None:
+    """The robot's own limits as rows on bb's coordinates (:mod:`pipeline.model.limits`)."""
+    n = len(given)
+    names = joints.names if joints is not None else tuple(f"q{i + 1}" for i in range(n))
+    offsets = joints.offsets if joints is not None else (0.0,) * n
+    signs = joints.signs if joints is not None else (1.0,) * n
+    phi = None if pose is None or not pose.varying else pose.turn
+    phi0 = 0.0 if pose is None else float(pose.orientation)
+    return build_limits(given, names, offsets, signs, phi, phi0)
+
+
+def _check_inside(limits: JointLimits, q: np.ndarray, t: float, key: str) -> None:
+    """A fixed end must lie inside the limits: joints 1–3 as given (the path starts or ends
+    at exactly this reading), a 4R arm's last joint mod 2π (only q1..q3 of it are kept)."""
+    v, margin = limits.values(q, t), limits.margin(q, t)
+    for k, j in enumerate(limits.joints):
+        literal = j < 3 and not limits.lo[k] - 1e-12 <= v[k] <= limits.hi[k] + 1e-12
+        if literal or margin[k] < -1e-12:
+            raise InputError(f"boundary.{key}", f"the configuration at t={t:g} is outside "
+                             f"robot.limits[{j}] ({limits.text(j)}): give a {key} inside the "
+                             "limits, or widen them")
 
 
 def _parse_orientation(raw: Any, robot: PlanarArm, path: TaskPath

@@ -64,6 +64,9 @@ class UrdfArm:
     name: str
     links: tuple[float, ...]
     joints: JointMap
+    # the robot's own joint limits [lower, upper] from <limit>; None for a continuous joint
+    # or a range of 2π or more (which limits nothing on a revolute joint)
+    limits: tuple[tuple[float, float] | None, ...] = ()
 
 
 def read_planar_arm(path: str | Path, tool: str | None = None) -> UrdfArm:
@@ -131,7 +134,7 @@ def _load(path: Path):
 def _planar(name: str, chain: list) -> UrdfArm:
     """Link lengths and the joint map of a chain of joints (root first)."""
     T = np.eye(4)
-    points, signs, names = [], [], []
+    points, signs, names, limits = [], [], [], []
     for j in chain:
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
         T = T @ origin
@@ -150,6 +153,7 @@ def _planar(name: str, chain: list) -> UrdfArm:
         points.append(T[:2, 3].copy())
         signs.append(1.0 if axis[2] > 0 else -1.0)
         names.append(j.name)
+        limits.append(_limit(j))
     if len(points) not in (3, 4):
         raise InputError(FIELD, f"the chain to the tool has {len(points)} revolute joints: bb "
                          "plans for 3 (a position task) or 4 (a pose task)")
@@ -167,4 +171,21 @@ def _planar(name: str, chain: list) -> UrdfArm:
     # bb's joint i turns everything beyond it the same way as the robot's (sign s_i); with
     # q_bb = c + s q_robot the offsets are the zero-angle link directions, relative.
     return UrdfArm(name, tuple(float(x) for x in lengths),
-                   JointMap(tuple(names), tuple(float(c) for c in offsets), tuple(signs)))
+                   JointMap(tuple(names), tuple(float(c) for c in offsets), tuple(signs)),
+                   tuple(limits))
+
+
+def _limit(joint) -> tuple[float, float] | None:
+    """A revolute joint's [lower, upper] when it limits something (a range below 2π)."""
+    lim = getattr(joint, "limit", None)
+    if joint.type != "revolute" or lim is None or lim.lower is None or lim.upper is None:
+        return None
+    lo, hi = float(lim.lower), float(lim.upper)
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise InputError(FIELD, f"joint {joint.name!r} has a <limit> that is not finite")
+    if hi < lo:
+        raise InputError(FIELD, f"joint {joint.name!r} has <limit lower={lo:g} upper={hi:g}>: "
+                         "lower must not exceed upper")
+    if hi == lo or hi - lo >= 2 * np.pi:  # URDF's "no limit" zeros, or a whole turn
+        return None
+    return lo, hi

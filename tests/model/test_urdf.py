@@ -29,9 +29,13 @@ def test_the_shipped_kazerounian_arm():
     assert read_planar_arm(KAZ).links == arm.links  # the one leaf link is the default tool
 
 
-def _joint(name, parent, child, xyz, rpy="0 0 0", axis="0 0 1", kind="revolute"):
+def _joint(name, parent, child, xyz, rpy="0 0 0", axis="0 0 1", kind="revolute",
+           limit="-3.2 3.2"):
+    """A URDF joint; ``limit`` "lower upper" (a range of 2π or more limits nothing)."""
     ax = f'<axis xyz="{axis}"/>' if kind != "fixed" else ""
-    lim = '<limit lower="-3" upper="3" effort="1" velocity="1"/>' if kind == "revolute" else ""
+    lo, hi = limit.split()
+    lim = (f'<limit lower="{lo}" upper="{hi}" effort="1" velocity="1"/>' if kind == "revolute"
+           else "")
     return (f'<joint name="{name}" type="{kind}"><parent link="{parent}"/>'
             f'<child link="{child}"/><origin xyz="{xyz}" rpy="{rpy}"/>{ax}{lim}</joint>')
 
@@ -187,3 +191,29 @@ def test_a_urdf_arm_with_three_equal_wrist_links_is_refused_with_a_suggestion_th
 def _write(path: Path, raw: dict) -> Path:
     path.write_text(yaml.safe_dump(raw))
     return path
+
+
+def test_urdf_limits_become_the_tasks_limits_and_robot_limits_overrides_them(tmp_path):
+    """<limit lower upper> of revolute joints (a range below 2π) limit the robot's own
+    joints, through its joint map; the shipped arm's ±3.1416 is a whole turn: no limit."""
+    limited = [_joint("j1", "base", "a", "0.1 0.2 0.3", "0 0 0.4", limit="-3 3"),
+               _joint("j2", "a", "b", "0.5 0.1 0", "0 0 -0.7", limit="-3 3"),
+               _joint("j3", "b", "c", "0.3 -0.2 0.05", "0 0 1.1", axis="0 0 -1", limit="-3 3"),
+               *ODD[3:]]
+    f = _urdf(tmp_path, limited, LINKS)
+    arm = read_planar_arm(f, "tool")
+    assert arm.limits == ((-3.0, 3.0),) * 3
+    assert read_planar_arm(_urdf(tmp_path, ODD, LINKS, "wide"), "tool").limits == (None,) * 3
+    task = tmp_path / "t.yaml"
+    base = {"name": "u", "path": {"waypoints": [[0.6, 0.2], [0.5, 0.4]]}}
+    task.write_text(yaml.safe_dump({**base, "robot": {"urdf": f.name, "tool": "tool"}}))
+    lim = load_task(task).limits
+    assert lim.joints == (0, 1, 2)
+    j = arm.joints
+    for k in range(3):  # θ = s (q − c): the bounds in bb's angles
+        assert sorted([lim.lo[k], lim.hi[k]]) == pytest.approx(
+            sorted([j.offsets[k] + j.signs[k] * -3.0, j.offsets[k] + j.signs[k] * 3.0]))
+    task.write_text(yaml.safe_dump({**base, "robot": {"urdf": f.name, "tool": "tool",
+                                                      "limits": None}}))
+    assert load_task(task).limits is None
+    assert read_planar_arm(KAZ, "tool").limits == (None,) * 4
