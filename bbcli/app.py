@@ -237,7 +237,48 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
     for k, text in summary.get("connection_constraints", {}).items():
         typer.echo(f"    connection paths of sub-task {k}: {text}")
     typer.echo(f"  bb-roadmap       {summary['bb_nodes']} nodes, {summary['bb_edges']} edges")
-    typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
+    typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}"
+               + ("  (without the joint limits)" if "limits" in summary else ""))
+    if "limits" in summary:
+        _print_limits(summary["limits"])
+
+
+REGIMES = {
+    "unbound": "touch no configuration the task can take: the unlimited problem",
+    "arcs": "cut every self-motion manifold into arcs",
+    "mixed": "cut some self-motion manifolds and leave others whole",
+}
+
+
+EVENT_WORDS = {
+    "born": "an arc is born", "dies": "an arc ends", "merge": "two arcs merge",
+    "split": "an arc splits in two", "opens": "a whole manifold opens into an arc",
+    "closes": "an arc closes into a whole manifold", "changes": "the arcs change",
+}
+
+
+def _print_limits(lim: dict) -> None:
+    """The holes the joint limits cut: events, arcs per sub-task, limited classes."""
+    joints = ", ".join(f"{j['joint']} ∈ [{j['lo']:.4g}, {j['hi']:.4g}]" for j in lim["joints"])
+    typer.echo(f"  joint limits     {joints}")
+    margin = lim["min_margin_rad"]
+    depth = ("" if margin is None else f" (closest approach {margin:.4f} rad)" if margin >= 0
+             else f" (up to {-margin:.4f} rad deep)")
+    typer.echo(f"    they {REGIMES[lim['regime']]}{depth}")
+    if lim["events"]:
+        typer.echo(f"    limit events   {len(lim['events'])} (located to Δt = "
+                   f"{lim['event_resolution_t']:g})")
+        for e in lim["events"]:
+            at = "" if e["joint"] is None else (
+                " at a singular configuration" if e["joint"] == "singular" else
+                f" at the {e['joint']} limit")
+            typer.echo(f"      t = {e['t']:.6f}   {EVENT_WORDS[e['kind']]}{at}")
+    if lim["regime"] != "unbound":
+        what = "arcs" if lim["regime"] == "arcs" else "arcs and whole manifolds"
+        typer.echo(f"    {what} per sub-task between events  "
+                   f"{' '.join(str(a) for a in lim['arcs_per_subtask'])}")
+    if "limited_classes" in lim:
+        typer.echo(f"    homotopy classes inside the limits {lim['limited_classes']:,}")
 
 
 def _check_executor(executor: str, scheduler: str | None) -> None:

@@ -47,6 +47,7 @@ from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
+from pipeline.roadmap.holes import LimitedStructure, analyse_limits
 from pipeline.roadmap.structure import (
     Subtask,
     TaskStructure,
@@ -88,6 +89,7 @@ class SolutionSpace:
     specs: list[roadmap.SubtaskSpec]
     graph: nx.MultiDiGraph
     homotopy_classes: int
+    limited: LimitedStructure | None = None  # the holes joint limits cut (None: no limits)
 
     def layer_nodes(self, layer: int) -> list[SelfMotionPath]:
         return _layer_paths(self.nodes, layer)
@@ -198,6 +200,9 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
     say = progress or silent
     robot, path = require_planar_3r(task.robot, STEP1), task.path
     st = task_structure(task, params)
+    if task.limits is not None:
+        say("joint limits: the holes they cut")
+    limited = analyse_limits(robot.links, task.limits, path)  # first: it may refuse the task
     subs = st.subtasks
     K = len(subs)
     layer_times = [subs[0].t0] + [s.t1 for s in subs]
@@ -260,7 +265,8 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
     periodic = task.boundary.kind == "periodic"
     G = roadmap.build_bb_roadmap(specs, periodic=periodic)
     n_classes = roadmap.count_routes(G, periodic=periodic)
-    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n_classes)
+    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n_classes,
+                         limited)
 
 
 PROBE_STEPS = 600

@@ -36,7 +36,8 @@ from pipeline.refine.network import (
     refine_network,
 )
 from pipeline.roadmap import combinatorics as roadmap
-from pipeline.roadmap import homotopy
+from pipeline.roadmap import holes, homotopy
+from pipeline.roadmap.holes import analyse_limits, require_unbound
 from pipeline.roadmap.characterize import (
     STEP1,
     SolutionSpace,
@@ -196,10 +197,11 @@ def class_labels(space: SolutionSpace, route: tuple[int, ...]) -> list[str]:
 def compute_roadmap(ctx: Context) -> Computed:
     """Step 1: solution-space structure and the bb-roadmap -> ``roadmap.h5``."""
     space = characterize(ctx.task, ctx.task.params.roadmap, ctx.progress)
-    return roadmap_record(space), lambda el: roadmap_summary(space, el)
+    return roadmap_record(space), lambda el: roadmap_summary(space, el, ctx.task)
 
 
-def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
+def roadmap_summary(space: SolutionSpace, elapsed: float, task: Task | None = None
+                    ) -> dict[str, Any]:
     st = space.structure
     return {
         "crossings": [{"t": c.t, "radius": c.radius, "singular": 2 if c.double else 1}
@@ -214,7 +216,17 @@ def roadmap_summary(space: SolutionSpace, elapsed: float) -> dict[str, Any]:
         "homotopy_classes": int(space.homotopy_classes),
         "max_selfmotion_error": max(float(p.max_error) for p in space.nodes.values()),
         "elapsed_s": round(elapsed, 4),
+        **_limits_summary(space, task),
     }
+
+
+def _limits_summary(space: SolutionSpace, task: Task | None) -> dict[str, Any]:
+    """``limits``: the holes the joint limits cut (nothing without limits)."""
+    if space.limited is None or task is None or task.limits is None:
+        return {}
+    return {"limits": holes.summary(space.limited, task.limits, task.boundary.kind,
+                                    task.boundary.start and np.array(task.boundary.start),
+                                    task.boundary.end and np.array(task.boundary.end))}
 
 
 def roadmap_record(space: SolutionSpace) -> R.RoadmapFile:
@@ -298,7 +310,13 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
     G = roadmap.build_bb_roadmap(specs, periodic=periodic)
     n = roadmap.count_routes(G, periodic=periodic)
     layer_times = [st.subtasks[0].t0] + [s.t1 for s in st.subtasks]
-    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n)
+    limited = analyse_limits(task.robot.links, task.limits, task.path)  # cheap: recomputed
+    return SolutionSpace(st, nodes, layer_times, connections, labels, specs, G, n, limited)
+
+
+def _inside_limits(space: SolutionSpace, task: Task, what: str) -> None:
+    """Steps 2–5 plan inside joint limits only where the limits touch nothing (today)."""
+    require_unbound(space.limited, task.limits, what)
 
 
 # -- Step 2 ------------------------------------------------------------------------------------
@@ -307,6 +325,7 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
 def compute_plan(ctx: Context) -> Computed:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
     space = load_solution_space(ctx.task, ctx.run_dir)
+    _inside_limits(space, ctx.task, "Step 2 (bb plan)")
     with ctx.executor() as ex:
         net = plan_network(ctx.task, space, ctx.task.params.plan, executor=ex,
                            progress=ctx.progress)
@@ -371,6 +390,7 @@ def node_samples(rec: R.NetworkFile) -> dict[tuple[int, int], np.ndarray]:
 def compute_deform(ctx: Context) -> Computed:
     """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
     space = load_solution_space(ctx.task, ctx.run_dir)
+    _inside_limits(space, ctx.task, "Step 3 (bb deform)")
     paths = path_records(R.load(ctx.run_dir, "plan")[1])
     with ctx.executor() as ex:
         segs = deform_segments(ctx.task, space, paths, ctx.task.params.deform, executor=ex,
@@ -461,6 +481,7 @@ def compute_refine(ctx: Context) -> Computed:
     """Step 4: the refined path network -> ``refined.h5``."""
     task = ctx.task
     space = load_solution_space(task, ctx.run_dir)
+    _inside_limits(space, task, "Step 4 (bb refine)")
     segs = R.load(ctx.run_dir, "deform")[1]
     samples = node_samples(R.load(ctx.run_dir, "plan")[1])
     with ctx.executor() as ex:
@@ -564,6 +585,7 @@ def compute_optimize(ctx: Context) -> Computed:
         raise RuntimeError("compute_optimize runs under pipeline.store.runner, which sets ctx.prov")
     save_every_s = checkpoint_every_s()
     space = load_solution_space(task, run_dir)
+    _inside_limits(space, task, "Step 5 (bb optimize)")
     net, best = load_refined(run_dir)
     done = {} if ctx.force else load_checkpoint(run_dir, prov)
     if done:

@@ -1,0 +1,406 @@
+"""Step 1 with joint limits: the holes the limits cut in the solution space (issue #12).
+
+At time t the self-motion set of the planar 3R arm is parametrised by the absolute angle φ3
+of link 3 and the elbow branch of links 1–2 (:func:`analytic_configurations`): over each
+interval of reachable φ3 the two branches are glued at the singular configurations where
+the wrist is at a coregular distance, so the unlimited set is a union of circles (the
+self-motion manifolds).  Joint limits keep the part where every limited joint is inside
+(:class:`~pipeline.model.limits.JointLimits`): a circle that a limit cuts becomes arcs.
+
+This module finds, on a grid of ``samples`` φ3 values per branch,
+
+* the *components* of the limited self-motion set at any t: arcs (with two ends where a
+  limit is active) or whole circles that no limit touches (:func:`fiber`);
+* the *limit events*: the instants where the components change in number or connectivity
+  (an arc born or dying where a self-motion touches a limit tangentially, two arcs merging or
+  one splitting where a singular configuration or a second limit meets a limit, a circle
+  opening into an arc), located by bisection to ``t_tol`` (:func:`limited_structure`);
+* the *roadmap* of arcs: one node per arc of every sub-task between events, edges where an
+  arc continues into the next sub-task's arc ("a joint path homotopy class splits in two when
+  its self-motion manifold splits in two"), and its class count by dynamic programming over
+  the layers (:func:`count_classes`).
+
+Arcs are contractible, so when every component at every t is an arc, a homotopy class of
+limited paths is exactly a route through this roadmap.  A whole circle inside the limits
+carries the winding classes of the unlimited bb-roadmap; where circles and arcs mix, this
+module reports it (``regime`` = "mixed") and leaves it to the caller to refuse.  When no
+limit touches the solution space anywhere (``regime`` = "unbound"), the limited problem *is*
+the unlimited one.
+
+No I/O.  Planar 3R (and pose tasks through their wrist) only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from pipeline.kinematics.selfmotion import analytic_configurations
+from pipeline.model.limits import JointLimits
+from pipeline.model.task import TaskPath
+
+REACH = -1  # "constraint" index of the wrist's reach (a singular configuration), not a joint
+
+
+@dataclass(frozen=True)
+class Fiber:
+    """The limited self-motion set at one time, on the φ3 grid.
+
+    ``feasible`` (2, N): grid node (branch, i) is reachable and inside the limits;
+    ``label`` (2, N): its component (−1 where infeasible); ``closed`` (n,): component c is a
+    whole circle (no end); ``size`` (n,): its grid nodes."""
+
+    t: float
+    feasible: np.ndarray
+    label: np.ndarray
+    closed: np.ndarray
+    size: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.closed.size)
+
+
+def _grid(samples: int) -> np.ndarray:
+    return 2 * np.pi * np.arange(samples) / samples
+
+
+def fiber_configurations(links: np.ndarray, x: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Configurations (2, N, 3) of both elbow branches at the φ3 grid (NaN: out of reach)."""
+    return analytic_configurations(links, x, phi).transpose(1, 0, 2)
+
+
+def fiber(links: np.ndarray, limits: JointLimits | None, x: np.ndarray, t: float,
+          samples: int) -> Fiber:
+    """Components of the limited self-motion set at the task point ``x`` (time ``t``).
+
+    Grid neighbours on one branch are joined when both are feasible; the two branches are
+    glued at a reach boundary (between a reachable and an unreachable φ3 sample) when both
+    branch samples on the reachable side are feasible."""
+    phi = _grid(samples)
+    Q = fiber_configurations(links, x, phi)  # (2, N, 3)
+    reach = ~np.isnan(Q[..., 0])
+    ok = reach.copy()
+    if limits is not None:
+        ok[reach] = limits.inside(Q[reach], np.full(int(reach.sum()), t))
+    n = 2 * samples
+    idx = np.arange(n).reshape(2, samples)
+    nxt = np.roll(idx, -1, axis=1)
+    ring = ok & np.roll(ok, -1, axis=1)
+    rows = [idx[ring]]
+    cols = [nxt[ring]]
+    both = ok[0] & ok[1]
+    for side in (1, -1):  # a reachable sample with an unreachable neighbour on that side:
+        glue = both & ~np.roll(reach[0], side)  # one gluing edge per side (a one-sample
+        rows.append(idx[0][glue])  # interval is glued twice: a small circle, not an arc)
+        cols.append(idx[1][glue])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    A = coo_matrix((np.ones(r.size), (r, c)), shape=(n, n))
+    _, lab = connected_components(A, directed=False)
+    lab = lab.reshape(2, samples)
+    # renumber the feasible components 0..k−1 in order of first grid node
+    lab = np.where(ok, lab, -1)
+    uniq, first = np.unique(lab[ok], return_index=True)
+    order = uniq[np.argsort(first)]
+    remap = np.full(n, -1)
+    remap[order] = np.arange(order.size)
+    label = np.where(ok, remap[np.maximum(lab, 0)], -1)
+    degree = np.zeros(n, dtype=int)
+    np.add.at(degree, r, 1)
+    np.add.at(degree, c, 1)
+    degree = degree.reshape(2, samples)
+    k = order.size
+    closed = np.ones(k, dtype=bool)
+    size = np.zeros(k, dtype=int)
+    np.add.at(size, label[ok], 1)
+    ends = ok & (degree < 2)
+    closed[np.unique(label[ends])] = False
+    return Fiber(float(t), ok, label, closed, size)
+
+
+def overlap(a: Fiber, b: Fiber) -> np.ndarray:
+    """(a.count, b.count) counts of grid nodes feasible in both, by component pair."""
+    both = a.feasible & b.feasible
+    M = np.zeros((a.count, b.count), dtype=int)
+    np.add.at(M, (a.label[both], b.label[both]), 1)
+    return M
+
+
+def same_structure(a: Fiber, b: Fiber) -> bool:
+    """Whether the components of ``a`` continue one to one into those of ``b``, each arc an
+    arc and each circle a circle (no event between the two times)."""
+    if a.count != b.count:
+        return False
+    M = overlap(a, b) > 0
+    if not (np.all(M.sum(axis=0) == 1) and np.all(M.sum(axis=1) == 1)):
+        return False
+    return bool(np.all(a.closed == b.closed[np.argmax(M, axis=1)]))
+
+
+@dataclass(frozen=True)
+class LimitEvent:
+    """An instant where the limited self-motion set changes: ``before``/``after`` the fibers
+    on either side (``t_tol`` apart), ``links`` the (before, after) component pairs that
+    continue into each other, ``kind`` a word for people (born, dies, merge, split, opens,
+    closes, changes) and ``joint`` the constraint active there (a robot joint index, or
+    :data:`REACH` for a singular configuration, or None when unclear)."""
+
+    t: float
+    before: Fiber
+    after: Fiber
+    links: tuple[tuple[int, int], ...]
+    kind: str
+    joint: int | None
+
+
+@dataclass(frozen=True)
+class LimitedStructure:
+    """The limited solution space of a task: fibers between events, events, and the regime.
+
+    ``layers[j]`` is the fiber of sub-task j (between ``events[j-1]`` and ``events[j]``),
+    sampled at its middle; its arcs are the roadmap's nodes of layer j.  ``regime`` is
+    "unbound" (no limit touches the solution space: the unlimited problem), "arcs" (every
+    component an arc at every time: routes are the classes) or "mixed" (some whole circle
+    inside the limits somewhere, beside cut ones)."""
+
+    events: tuple[LimitEvent, ...]
+    layers: tuple[Fiber, ...]
+    regime: str
+    min_slack: float  # smallest limit margin over the sampled solution space [rad]
+    samples: int
+    t_tol: float
+    empty_at: float | None = None  # a time with no configuration inside the limits
+    closed_at: float | None = None  # a time with a whole circle inside the limits (mixed)
+    times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    chain: tuple[Fiber, ...] = ()  # every sampled fiber, in time order (for tracking)
+
+    @property
+    def arcs(self) -> list[int]:
+        """Arcs (roadmap nodes) per sub-task."""
+        return [f.count for f in self.layers]
+
+
+def _slack(links: np.ndarray, limits: JointLimits, x: np.ndarray, t: float,
+           samples: int) -> float:
+    """The smallest limit margin over the (sampled) unlimited self-motion set at x."""
+    Q = fiber_configurations(links, x, _grid(samples))
+    reach = ~np.isnan(Q[..., 0])
+    if not reach.any():
+        return np.inf
+    return float(limits.slack(Q[reach], np.full(int(reach.sum()), t)).min())
+
+
+def _event(a: Fiber, b: Fiber, links: np.ndarray, limits: JointLimits,
+           path: TaskPath, samples: int) -> LimitEvent:
+    """The event between the fibers ``a`` and ``b`` (close in time)."""
+    M = overlap(a, b) > 0
+    pairs = tuple((int(i), int(j)) for i, j in zip(*np.nonzero(M), strict=True))
+    into = M.sum(axis=1)
+    outof = M.sum(axis=0)
+    if a.count < b.count and np.any(outof == 0):
+        kind = "born"
+    elif a.count > b.count and np.any(into == 0):
+        kind = "dies"
+    elif np.any(outof > 1):
+        kind = "merge"
+    elif np.any(into > 1):
+        kind = "split"
+    elif a.closed.sum() > b.closed.sum():
+        kind = "opens"
+    elif a.closed.sum() < b.closed.sum():
+        kind = "closes"
+    else:
+        kind = "changes"
+    return LimitEvent(0.5 * (a.t + b.t), a, b, pairs, kind,
+                      _active(links, limits, path, a, b, samples))
+
+
+def _active(links: np.ndarray, limits: JointLimits, path: TaskPath, a: Fiber, b: Fiber,
+            samples: int) -> int | None:
+    """The constraint active where ``a`` and ``b`` differ: the limited joint whose margin is
+    smallest at the grid nodes that changed, or :data:`REACH` when a reach boundary is
+    nearer."""
+    changed = a.feasible ^ b.feasible
+    if not changed.any():
+        changed = a.feasible & b.feasible
+    t = 0.5 * (a.t + b.t)
+    Q = fiber_configurations(links, path.x(t), _grid(samples))[changed]
+    reach = ~np.isnan(Q[:, 0])
+    if not reach.any():
+        return REACH
+    m = np.abs(limits.margin(Q[reach], np.full(int(reach.sum()), t)))
+    k = int(np.argmin(m.min(axis=0)))
+    grid_step = 2 * np.pi / samples
+    if m.min() > 4 * grid_step * (1 + np.abs(links).sum() / links[2]):
+        return REACH
+    return limits.joints[k]
+
+
+def limited_structure(links: np.ndarray, limits: JointLimits, path: TaskPath, *,
+                      samples: int = 1024, steps: int = 400, t_tol: float = 1e-6
+                      ) -> LimitedStructure:
+    """Fibers on ``steps`` + 1 times, events between them located by bisection to ``t_tol``.
+
+    Between two grid times whose fibers do not continue one to one, the interval is halved
+    until it is ``t_tol`` wide; the halves that do continue need no more work, so a change
+    that undoes itself inside one step is still found once the halves see it."""
+    links = np.asarray(links, dtype=float)
+    times = np.linspace(0.0, 1.0, steps + 1)
+    cache: dict[float, Fiber] = {}
+
+    def at(t: float) -> Fiber:
+        if t not in cache:
+            cache[t] = fiber(links, limits, path.x(t), t, samples)
+        return cache[t]
+
+    events: list[LimitEvent] = []
+
+    def scan(t0: float, t1: float) -> None:
+        a, b = at(t0), at(t1)
+        if same_structure(a, b):
+            return
+        if t1 - t0 <= t_tol:
+            events.append(_event(a, b, links, limits, path, samples))
+            return
+        tm = 0.5 * (t0 + t1)
+        scan(t0, tm)
+        scan(tm, t1)
+
+    for t0, t1 in zip(times[:-1], times[1:], strict=True):
+        scan(float(t0), float(t1))
+    events.sort(key=lambda e: e.t)
+    edges = [0.0] + [e.t for e in events] + [1.0]
+    middles = [float(0.5 * (lo + hi)) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
+    layers = tuple(at(t) for t in middles)
+    chain = tuple(sorted(cache.values(), key=lambda f: f.t))
+    empty = [f.t for f in chain if f.count == 0]
+    slack = min(_slack(links, limits, path.x(f.t), f.t, samples) for f in chain)
+    closed = [f.t for f in chain if f.closed.any()]
+    if slack > 0:  # every sampled configuration inside: the limited sets are the unlimited
+        regime = "unbound"  # ones (a limit that cut one between samples would be an event
+    elif not closed:  # where an arc opens, whose fibers are sampled: slack ≤ 0 there)
+        regime = "arcs"
+    else:
+        regime = "mixed"
+    return LimitedStructure(tuple(events), layers, regime, slack, samples, t_tol,
+                            empty[0] if empty else None,
+                            closed[0] if (closed and regime == "mixed") else None, times,
+                            chain)
+
+
+def transfer(s: LimitedStructure, t0: float, t1: float) -> np.ndarray:
+    """(components at t0, components at t1) route counts: the product of the overlaps of
+    consecutive sampled fibers from t0 to t1 (both sampled times).  Between events each
+    step continues one to one, so a pair's count is the number of ways one continues into
+    the other (0 or 1 without events; more across splits and merges)."""
+    ts = [f.t for f in s.chain]
+    i, j = ts.index(t0), ts.index(t1)
+    M = np.eye(s.chain[i].count, dtype=object)
+    for a, b in zip(s.chain[i:j], s.chain[i + 1:j + 1], strict=True):
+        M = M @ (overlap(a, b) > 0).astype(object)
+    return M
+
+
+def layer_links(s: LimitedStructure) -> list[np.ndarray]:
+    """For each event j, the (arcs of layer j, arcs of layer j+1) boolean matrix of arcs that
+    continue into each other across it (tracked through the sampled fibers)."""
+    return [transfer(s, a.t, b.t) > 0 for a, b in zip(s.layers[:-1], s.layers[1:], strict=True)]
+
+
+def end_mask(layer: Fiber, q: np.ndarray | None, samples: int) -> np.ndarray:
+    """Which components of an end fiber a path may start or end on: all of them, or with a
+    fixed end ``q`` the one holding it."""
+    if q is None:
+        return np.ones(layer.count, dtype=bool)
+    i, b = grid_node(q, samples)
+    mask = np.zeros(layer.count, dtype=bool)
+    c = layer.label[b, i]
+    if c >= 0:
+        mask[c] = True
+    return mask
+
+
+def grid_node(q: np.ndarray, samples: int) -> tuple[int, int]:
+    """The φ3 grid node (index, branch) nearest to configuration ``q``: φ3 = q1 + q2 + q3,
+    branch 0 for q2 ≥ 0."""
+    phi3 = float(np.sum(q)) % (2 * np.pi)
+    i = int(np.round(phi3 / (2 * np.pi) * samples)) % samples
+    return i, 0 if float(np.sin(q[1])) >= 0 else 1
+
+
+def count_classes(s: LimitedStructure, *, boundary: str = "free",
+                  start: np.ndarray | None = None, end: np.ndarray | None = None) -> int:
+    """Routes through the roadmap of arcs: the homotopy classes of limited paths when every
+    component is an arc (``regime`` "arcs").  Free ends: any arc at t = 0 to any arc at
+    t = 1; fixed: from the arc holding ``start`` to the one holding ``end``; periodic: from
+    each arc back to the same arc (the fibers at t = 0 and 1 coincide)."""
+    first, last = s.chain[0], s.chain[-1]
+    M = transfer(s, first.t, last.t)
+    if boundary == "periodic":
+        back = overlap(last, first) > 0  # arc at t = 1 ↔ the same arc at t = 0
+        return int(sum(M[a, b] for a in range(first.count) for b in np.flatnonzero(back[:, a])))
+    a = end_mask(first, start, s.samples)
+    b = end_mask(last, end, s.samples)
+    return int(a.astype(object) @ M @ b.astype(object))
+
+
+LIMIT_SAMPLES = 1024  # φ3 grid of the limited fibers (per elbow branch)
+LIMIT_STEPS = 400  # time grid before bisection
+LIMIT_T_TOL = 1e-6  # events are located to this width in t
+
+
+def analyse_limits(links: np.ndarray, limits: JointLimits | None, path: TaskPath
+                   ) -> LimitedStructure | None:
+    """Step 1's look at the joint limits of a task (None without limits); a time at which no
+    configuration lies inside them is an InputError that says when."""
+    from pipeline.model.errors import InputError
+
+    if limits is None:
+        return None
+    s = limited_structure(links, limits, path, samples=LIMIT_SAMPLES, steps=LIMIT_STEPS,
+                          t_tol=LIMIT_T_TOL)
+    if s.empty_at is not None:
+        where = {0.0: "the start (t=0)", 1.0: "the end (t=1)"}.get(
+            s.empty_at, f"t={s.empty_at:.6g}")
+        raise InputError("robot.limits", f"no configuration of the arm at {where} lies inside "
+                         "the joint limits: widen them, or change the path there")
+    return s
+
+
+def summary(s: LimitedStructure, limits: JointLimits, boundary: str = "free",
+            start: np.ndarray | None = None, end: np.ndarray | None = None) -> dict:
+    """What ``bb roadmap`` reports about the limits (JSON-ready)."""
+    out = {
+        "joints": limits.describe(),
+        "regime": s.regime,
+        "min_margin_rad": None if not np.isfinite(s.min_slack) else round(s.min_slack, 6),
+        "events": [{"t": round(e.t, 7), "kind": e.kind,
+                    "joint": ("singular" if e.joint == REACH else
+                              None if e.joint is None else limits.names[e.joint])}
+                   for e in s.events],
+        "arcs_per_subtask": s.arcs,
+        "event_resolution_t": s.t_tol,
+        "phi3_samples": s.samples,
+    }
+    if s.regime == "arcs":
+        out["limited_classes"] = count_classes(s, boundary=boundary, start=start, end=end)
+    if s.closed_at is not None:
+        out["whole_manifold_inside_at_t"] = round(s.closed_at, 6)
+    return out
+
+
+def require_unbound(s: LimitedStructure | None, limits: JointLimits | None, what: str) -> None:
+    """The door of the parts that do not plan inside cutting limits yet (Steps 2–5): pass
+    when there are no limits or they touch no configuration the task can take."""
+    from pipeline.model.errors import InputError
+
+    if s is None or s.regime == "unbound":
+        return
+    cut = ("cut the self-motion manifolds into arcs" if s.regime == "arcs" else
+           "cut some self-motion manifolds and leave others whole")
+    raise InputError("robot.limits", f"the joint limits {cut} ({len(s.events)} limit events; "
+                     f"`bb roadmap` reports them): {what} does not plan inside cutting limits "
+                     "yet (issue #12); `bb dp` and `bb multistart` honour them")
