@@ -265,9 +265,11 @@ def _print_limits(lim: dict) -> None:
     depth = ("" if margin is None else f" (closest approach {margin:.4f} rad)" if margin >= 0
              else f" (up to {-margin:.4f} rad deep)")
     typer.echo(f"    they {REGIMES[lim['regime']]}{depth}")
-    if lim["events"]:
+    dead = lim.get("dead_end_events", 0)
+    if lim["events"] or dead:
+        more = f"; {dead} more among dead-end arcs no path uses" if dead else ""
         typer.echo(f"    limit events   {len(lim['events'])} (located to Δt = "
-                   f"{lim['event_resolution_t']:g})")
+                   f"{lim['event_resolution_t']:g}{more})")
         for e in lim["events"]:
             at = "" if e["joint"] is None else (
                 " at a singular configuration" if e["joint"] == "singular" else
@@ -279,6 +281,56 @@ def _print_limits(lim: dict) -> None:
                    f"{' '.join(str(a) for a in lim['arcs_per_subtask'])}")
     if "limited_classes" in lim:
         typer.echo(f"    homotopy classes inside the limits {lim['limited_classes']:,}")
+
+
+def _print_limited_plan(summary: dict) -> None:
+    """Step 2 on the roadmap of arcs (joint limits that cut every manifold)."""
+    typer.echo(f"  tubes            {summary['paths']} initial paths, one through the middle "
+               f"of each arc of {summary['subtasks']} sub-tasks between limit events "
+               f"({' '.join(str(a) for a in summary['arcs_per_subtask'])})")
+    typer.echo(f"  task error       ≤ {summary['max_task_error']:.1e} (closed-form "
+               "self-motions)")
+
+
+def _print_limited_deform(summary: dict) -> None:
+    typer.echo(f"  tubes            {summary['tubes_with_optimum']}/{summary['tubes']} have a "
+               "free-end optimum inside the limits (their sub-task bounds)")
+    typer.echo(f"    on a limit     {summary['on_limit']}; off their tube "
+               f"{summary['off_tube']}; largest excursion outside the limits "
+               f"{summary['max_excursion_rad']:.1e} rad; task error ≤ "
+               f"{summary['max_task_error']:.1e}")
+
+
+def _print_limited_refine(summary: dict) -> None:
+    typer.echo(f"  kept tubes       {summary['kept_segments']} (no joins: a route's tubes meet "
+               "at their limit events, Step 5 builds its path whole)")
+
+
+def _print_limited_optimize(summary: dict) -> None:
+    typer.echo(f"  homotopy classes {summary['limited_classes']:,} inside the limits "
+               f"({summary['unlimited_classes']:,} without them)")
+    stop = summary["stop_bound"]
+    exact = "" if summary["promising_exact"] else "≥ "
+    typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "
+               f"first upper bound {summary['first_upper_bound']:.6g})")
+    typer.echo(f"  deformed         {summary['deformed_routes']} routes, cheapest sub-task "
+               f"bound first ({summary['not_built']} left the limits, the task or their route)")
+    if summary["best_cost"] is None:
+        typer.echo("  best             none: no route gave a path inside the limits")
+        return
+    typer.echo(f"  best             G = {summary['best_cost']:.10g}   {summary['best_route']}"
+               + ("" if summary["best_unlimited_class"] is None else
+                  f"   (unlimited class {' '.join(summary['best_unlimited_class'])})"))
+    typer.echo(f"    inside limits  largest excursion {summary['best_excursion_rad']:.1e} rad "
+               f"on a mesh 200× its {summary['best_nodes']} nodes")
+    if summary["capped"]:
+        typer.echo(f"  stopped          at {summary['deformed_routes']} deformations with "
+                   f"routes of bound {stop:.6g} below the best left: not a search to the end")
+    elif math.isfinite(stop):
+        typer.echo(f"  search ended     next route's bound {stop:.6g} ≥ the best cost "
+                   "(a heuristic bound: bb certify proves it)")
+    else:
+        typer.echo("  search ended     every route deformed (bb certify proves the optimum)")
 
 
 def _check_executor(executor: str, scheduler: str | None) -> None:
@@ -322,6 +374,8 @@ def _stage_command(stage: str, printer: Callable, target: str, run_dir: str | No
 
 def _print_plan(summary: dict, path: Path, cached: bool) -> None:
     _headline("plan", path, cached, summary)
+    if summary.get("limited"):
+        return _print_limited_plan(summary)
     typer.echo(f"  coverage         {summary['covered_classes']}/{summary['total_classes']} "
                f"sub-task classes ({100 * summary['coverage']:.1f} %)")
     typer.echo(f"    per sub-task   {' '.join(summary['subtask_coverage'])}")
@@ -364,6 +418,8 @@ def plan_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fal
 
 def _print_deform(summary: dict, path: Path, cached: bool) -> None:
     _headline("deform", path, cached, summary)
+    if summary.get("limited"):
+        return _print_limited_deform(summary)
     typer.echo(f"  segments         {summary['segments']} distinct locally optimal segments from "
                f"{summary['deformed']} initial paths")
     typer.echo(f"  classes          {summary['classes_covered']}/{summary['classes_total']} "
@@ -401,6 +457,8 @@ def deform_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 
 def _print_refine(summary: dict, path: Path, cached: bool) -> None:
     _headline("refine", path, cached, summary)
+    if summary.get("limited"):
+        return _print_limited_refine(summary)
     typer.echo(f"  kept sub-tasks   {summary['parity']}: {summary['kept_subtasks']} (best "
                f"segment of each of {summary['kept_segments']} classes); joins needed: even "
                f"{summary['joins_needed']['even']}, odd {summary['joins_needed']['odd']}")
@@ -418,6 +476,8 @@ def _print_refine(summary: dict, path: Path, cached: bool) -> None:
 
 def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
     _headline("optimize", path, cached, summary)
+    if summary.get("limited"):
+        return _print_limited_optimize(summary)
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}")
     feasible = summary.get("feasible_classes")
     if feasible is not None and feasible != summary["homotopy_classes"]:

@@ -49,6 +49,7 @@ from pipeline.kinematics.selfmotion import (
     newton_project,
     trace_fixed,
 )
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import DeformSettings
 from pipeline.model.pose import Drift, gauss_points
 from pipeline.model.robots import Manipulator
@@ -72,6 +73,8 @@ class DeformParams(DeformSettings):
     # change exceeds this fraction of cost_tol
     max_iter: int = 500
     bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
+    limit_margin: float = 1e-6  # joint limits: nodes keep this far inside [rad], so the
+    # spline between them has room to bulge before it leaves the limits
 
 
 @dataclass
@@ -94,6 +97,8 @@ class DeformResult:
     on_boundary: bool = False  # converged with a node pressing on its bound (class boundary)
     cost_change: float = np.nan  # relative change of G when the nodes were last doubled
     shift: np.ndarray | None = None  # periodic: q_last − q_first ∈ 2πℤⁿ (zeros otherwise)
+    limit_violation: float = 0.0  # joint limits: the largest excursion outside them on the
+    # eq. (14) mesh [rad] (0: inside everywhere there, or no limits)
 
     def spline(self) -> CubicSpline:
         return node_spline(self.t, self.q, self.bc, self.shift)
@@ -428,7 +433,51 @@ def _build_frames(robot: Manipulator, path: TaskPath, states: list[_State],
             fr.u[i] = s - psi_c
             fr.q[i] = br.path.at(s) + shift
             fr.d[i] = br.path.derivative(s)
+    for st, fr in zip(states, frames, strict=True):
+        if st.limits is not None:
+            _clip_to_limits(st, fr, p.limit_margin)
     return frames
+
+
+def _clip_to_limits(st: _State, fr: _Frame, margin: float) -> None:
+    """Narrow each node's bounds [lo, hi] on u to the stretch of its traced self-motion that
+    holds the joint limits with ``margin`` to spare and contains u = 0 (the node's arc).
+    A node outside that (a node just added between two others) gets the nearest such
+    stretch, so the optimiser moves it in."""
+    k, S = fr.u.shape
+    ok = st.limits.slack(fr.q, np.repeat(st.t[:, None], S, axis=1)) >= margin  # (k, S)
+    ok &= (fr.u >= fr.lo[:, None] - 1e-12) & (fr.u <= fr.hi[:, None] + 1e-12)
+    for i in range(k):
+        if not st.movable[i]:
+            continue
+        c = int(np.argmin(np.abs(fr.u[i])))
+        if not ok[i, c]:
+            good = np.flatnonzero(ok[i])
+            if good.size == 0:
+                continue  # nothing inside within reach: the final check will say so
+            c = int(good[np.argmin(np.abs(good - c))])
+        lo_j, hi_j = c, c
+        while lo_j > 0 and ok[i, lo_j - 1]:
+            lo_j -= 1
+        while hi_j < S - 1 and ok[i, hi_j + 1]:
+            hi_j += 1
+        fr.lo[i] = max(fr.lo[i], fr.u[i, lo_j])
+        fr.hi[i] = min(fr.hi[i], fr.u[i, hi_j])
+
+
+def _limit_excursion(st: _State, cost: SplineCost, factor: int) -> tuple[float, np.ndarray]:
+    """The largest excursion of the spline outside the joint limits on the eq. (14) mesh
+    [rad] (0 when inside, or without limits), and each interval's largest excursion."""
+    if st.limits is None:
+        return 0.0, np.zeros(len(st.t) - 1)
+    t = cost.t
+    m = factor * (len(t) - 1)
+    tt = np.linspace(t[0], t[-1], m + 1)
+    out = np.maximum(-st.limits.slack(cost.values(st.Q, tt), tt), 0.0)
+    which = np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2)
+    per = np.zeros(len(t) - 1)
+    np.maximum.at(per, which, out)
+    return float(out.max()), per
 
 
 def task_error(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.ndarray,
@@ -501,6 +550,7 @@ class _State:
     doublings: int = 0
     g_before_doubling: float | None = None
     cost_change: float = np.nan  # relative cost change of the last doubling
+    limits: JointLimits | None = None  # joint limits the nodes and the spline stay inside
 
     @property
     def x(self) -> np.ndarray:
@@ -524,22 +574,30 @@ class _State:
 def deform(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
            branches: dict[int, NodeBranch] | None = None, bc: str = "free",
            params: DeformParams | None = None,
-           shift: np.ndarray | None = None) -> DeformResult:
+           shift: np.ndarray | None = None, limits: JointLimits | None = None) -> DeformResult:
     """Deform the path through nodes (t, q) into a locally optimal one (Section 6).
 
     ``branches`` maps node indices at coregular instants to the bifurcation branch the node
     must stay on.  ``bc``: ``free`` (end nodes move on their self-motions), ``fixed`` (end
     nodes stay), ``periodic`` (last node = first node + ``shift`` ∈ 2πℤⁿ, equal end slopes;
     the first node moves, the last follows it; ``shift`` defaults to the nodes' own).
+    ``limits``: joint limits the path stays inside (see :func:`deform_many`).
     """
     return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc, shift)],
-                       params)[0]
+                       params, limits=limits)[0]
 
 
 def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
-                params: DeformParams | None = None) -> list[DeformResult]:
+                params: DeformParams | None = None, *,
+                limits: JointLimits | None = None) -> list[DeformResult]:
     """:func:`deform` for many paths at once: their self-motions are traced in one batch per
-    round (the expensive part), each optimisation runs on its own."""
+    round (the expensive part), each optimisation runs on its own.
+
+    Joint ``limits``: every node moves only within the stretch of its self-motion that is
+    inside them (with ``limit_margin`` to spare), so it stays on its arc of the limited
+    self-motion set, and once a deformation has settled the spline is checked on the eq.
+    (14) mesh: intervals where it leaves the limits get a node and the path is optimised
+    again.  ``limit_violation`` reports what is left."""
     p = params or DeformParams()
     states = []
     for pr in problems:
@@ -549,7 +607,7 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         if pr.bc == "periodic":
             shift = periodic_shift(Q) if pr.shift is None else np.asarray(pr.shift, float)
             Q[-1] = Q[0] + shift
-        st = _State(t, Q, dict(pr.branches), pr.bc, shift, drift=path.drift)
+        st = _State(t, Q, dict(pr.branches), pr.bc, shift, drift=path.drift, limits=limits)
         st.span = p.span
         st.reset(path)
         # the initial spline must already hold the task to the tolerance
@@ -575,7 +633,8 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         out.append(DeformResult(st.t, st.Q, cost.value_and_grad(st.Q)[0], err, worst,
                                 st.residual, st.rounds, st.iterations, st.history,
                                 st.refinements, st.converged, st.message, st.bc, st.limit,
-                                st.cost_change, st.shift))
+                                st.cost_change, st.shift,
+                                _limit_excursion(st, cost, p.mesh_factor)[0]))
     return out
 
 
@@ -733,6 +792,17 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
         st.converged = False
         st.message = (f"node limit {p.max_nodes} reached with a task error of {worst:.2e} "
                       f"(point_tol {p.point_tol:g})")
+    # And the joint limits between the nodes: where the spline bulges out of them, a node
+    # (kept inside by its bounds) pulls it back in.
+    if st.limits is not None and st.rounds < p.max_rounds:
+        out, per = _limit_excursion(st, cost, p.mesh_factor)
+        if out > 0:
+            _refine(robot, path, st, cost, _largest_first(per > 0, per), p)
+            if not st.node_limit:
+                return
+            st.converged = False
+            st.message = (f"node limit {p.max_nodes} reached {out:.2e} rad outside the "
+                          "joint limits")
     st.done = True
 
 

@@ -47,7 +47,7 @@ from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import homotopy
-from pipeline.roadmap.holes import LimitedStructure, analyse_limits
+from pipeline.roadmap.holes import LimitedStructure, analyse_limits, require_a_path
 from pipeline.roadmap.structure import (
     Subtask,
     TaskStructure,
@@ -203,6 +203,10 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
     if task.limits is not None:
         say("joint limits: the holes they cut")
     limited = analyse_limits(robot.links, task.limits, path)  # first: it may refuse the task
+    if limited is not None:
+        b = task.boundary
+        require_a_path(limited, b.kind, None if b.start is None else np.array(b.start),
+                       None if b.end is None else np.array(b.end))
     subs = st.subtasks
     K = len(subs)
     layer_times = [subs[0].t0] + [s.t1 for s in subs]

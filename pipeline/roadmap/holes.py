@@ -58,10 +58,37 @@ class Fiber:
     label: np.ndarray
     closed: np.ndarray
     size: np.ndarray
+    edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))  # (E, 2)
+    # flat grid nodes b·N + i joined in the fiber
 
     @property
     def count(self) -> int:
         return int(self.closed.size)
+
+    @property
+    def samples(self) -> int:
+        return int(self.feasible.shape[1])
+
+    def ordered(self, c: int) -> np.ndarray:
+        """The flat grid nodes of component ``c`` in order along it, from one end to the
+        other (a whole circle: from its first node round)."""
+        nodes = np.flatnonzero(self.label.ravel() == c)
+        inside = np.isin(self.edges[:, 0], nodes)
+        nbr: dict[int, list[int]] = {int(v): [] for v in nodes}
+        for a, b in self.edges[inside]:
+            if a != b and b not in nbr[int(a)]:
+                nbr[int(a)].append(int(b))
+                nbr[int(b)].append(int(a))
+        ends = [v for v, ns in nbr.items() if len(ns) < 2]
+        at = ends[0] if ends else int(nodes[0])
+        out, seen = [at], {at}
+        while True:
+            nxt = [v for v in nbr[at] if v not in seen]
+            if not nxt:
+                return np.array(out)
+            at = nxt[0]
+            out.append(at)
+            seen.add(at)
 
 
 def _grid(samples: int) -> np.ndarray:
@@ -118,7 +145,7 @@ def fiber(links: np.ndarray, limits: JointLimits | None, x: np.ndarray, t: float
     np.add.at(size, label[ok], 1)
     ends = ok & (degree < 2)
     closed[np.unique(label[ends])] = False
-    return Fiber(float(t), ok, label, closed, size)
+    return Fiber(float(t), ok, label, closed, size, np.stack([r, c], axis=1))
 
 
 def overlap(a: Fiber, b: Fiber) -> np.ndarray:
@@ -134,6 +161,8 @@ def same_structure(a: Fiber, b: Fiber) -> bool:
     arc and each circle a circle (no event between the two times)."""
     if a.count != b.count:
         return False
+    if a.count == 0:
+        return True
     M = overlap(a, b) > 0
     if not (np.all(M.sum(axis=0) == 1) and np.all(M.sum(axis=1) == 1)):
         return False
@@ -176,11 +205,17 @@ class LimitedStructure:
     closed_at: float | None = None  # a time with a whole circle inside the limits (mixed)
     times: np.ndarray = field(default_factory=lambda: np.zeros(0))
     chain: tuple[Fiber, ...] = ()  # every sampled fiber, in time order (for tracking)
+    live: tuple[np.ndarray, ...] = ()  # per chain fiber: components some full path uses
+    dead_end_events: int = 0  # events among arcs no path from t = 0 to 1 uses (dropped)
+
+    def live_at(self, f: Fiber) -> np.ndarray:
+        """Which components of a sampled fiber some path from t = 0 to t = 1 uses."""
+        return self.live[[g.t for g in self.chain].index(f.t)]
 
     @property
     def arcs(self) -> list[int]:
-        """Arcs (roadmap nodes) per sub-task."""
-        return [f.count for f in self.layers]
+        """Arcs (roadmap nodes) per sub-task that some path from t = 0 to 1 uses."""
+        return [int(self.live_at(f).sum()) for f in self.layers]
 
 
 def _slack(links: np.ndarray, limits: JointLimits, x: np.ndarray, t: float,
@@ -272,10 +307,13 @@ def limited_structure(links: np.ndarray, limits: JointLimits, path: TaskPath, *,
     for t0, t1 in zip(times[:-1], times[1:], strict=True):
         scan(float(t0), float(t1))
     events.sort(key=lambda e: e.t)
-    edges = [0.0] + [e.t for e in events] + [1.0]
+    live = live_components(tuple(sorted(cache.values(), key=lambda f: f.t)))
+    kept = [e for e in events if _essential(e, live)]
+    edges = [0.0] + [e.t for e in kept] + [1.0]
     middles = [float(0.5 * (lo + hi)) for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
     layers = tuple(at(t) for t in middles)
     chain = tuple(sorted(cache.values(), key=lambda f: f.t))
+    live = live_components(chain)
     empty = [f.t for f in chain if f.count == 0]
     slack = min(_slack(links, limits, path.x(f.t), f.t, samples) for f in chain)
     closed = [f.t for f in chain if f.closed.any()]
@@ -285,10 +323,34 @@ def limited_structure(links: np.ndarray, limits: JointLimits, path: TaskPath, *,
         regime = "arcs"
     else:
         regime = "mixed"
-    return LimitedStructure(tuple(events), layers, regime, slack, samples, t_tol,
+    return LimitedStructure(tuple(kept), layers, regime, slack, samples, t_tol,
                             empty[0] if empty else None,
                             closed[0] if (closed and regime == "mixed") else None, times,
-                            chain)
+                            chain, tuple(live[f.t] for f in chain), len(events) - len(kept))
+
+
+def live_components(chain: tuple[Fiber, ...]) -> dict[float, np.ndarray]:
+    """For every sampled fiber (by time), which components some path from t = 0 to t = 1
+    passes: reachable forwards from the first fiber and backwards from the last."""
+    fwd = [np.ones(chain[0].count, dtype=bool)]
+    for a, b in zip(chain[:-1], chain[1:], strict=True):
+        fwd.append((fwd[-1].astype(int) @ (overlap(a, b) > 0).astype(int)) > 0)
+    bwd = [np.ones(chain[-1].count, dtype=bool)]
+    for a, b in zip(chain[-2::-1], chain[:0:-1], strict=True):
+        bwd.append(((overlap(a, b) > 0).astype(int) @ bwd[-1].astype(int)) > 0)
+    bwd.reverse()
+    return {f.t: fw & bw for f, fw, bw in zip(chain, fwd, bwd, strict=True)}
+
+
+def _essential(e: LimitEvent, live: dict[float, np.ndarray]) -> bool:
+    """Whether an event changes the components paths can use: its live components do not
+    simply continue one to one (an arc born and dying between paths' arcs, say, does not)."""
+    a, b = live[e.before.t], live[e.after.t]
+    M = (overlap(e.before, e.after) > 0)[np.ix_(a, b)]
+    if not (np.all(M.sum(axis=0) == 1) and np.all(M.sum(axis=1) == 1)):
+        return True
+    return bool(np.any(e.before.closed[a] != e.after.closed[b][np.argmax(M, axis=1)])) \
+        if M.size else False
 
 
 def transfer(s: LimitedStructure, t0: float, t1: float) -> np.ndarray:
@@ -370,6 +432,33 @@ def analyse_limits(links: np.ndarray, limits: JointLimits | None, path: TaskPath
     return s
 
 
+def require_a_path(s: LimitedStructure, boundary: str, start: np.ndarray | None,
+                   end: np.ndarray | None) -> None:
+    """With arcs only, a task none of whose routes gets from t = 0 to t = 1 has no path
+    inside the limits at all: an InputError that says where the last arcs end."""
+    from pipeline.model.errors import InputError
+
+    if s.regime != "arcs" or count_classes(s, boundary=boundary, start=start, end=end):
+        return
+    reach = _furthest(s, start)
+    what = {"fixed": " from the fixed start to the fixed end",
+            "periodic": " that closes on itself"}.get(boundary, "")
+    raise InputError("robot.limits", f"no joint path{what} stays inside the joint limits: "
+                     f"every arc the task can start on ends by t={reach:.6g}; widen the limits")
+
+
+def _furthest(s: LimitedStructure, start: np.ndarray | None) -> float:
+    """The latest sampled time some arc reached from t = 0 is still alive."""
+    alive = end_mask(s.chain[0], start, s.samples).astype(int)
+    last = s.chain[0].t
+    for a, b in zip(s.chain[:-1], s.chain[1:], strict=True):
+        alive = (alive @ (overlap(a, b) > 0).astype(int) > 0).astype(int)
+        if not alive.any():
+            return last
+        last = b.t
+    return last
+
+
 def summary(s: LimitedStructure, limits: JointLimits, boundary: str = "free",
             start: np.ndarray | None = None, end: np.ndarray | None = None) -> dict:
     """What ``bb roadmap`` reports about the limits (JSON-ready)."""
@@ -382,6 +471,7 @@ def summary(s: LimitedStructure, limits: JointLimits, boundary: str = "free",
                               None if e.joint is None else limits.names[e.joint])}
                    for e in s.events],
         "arcs_per_subtask": s.arcs,
+        "dead_end_events": s.dead_end_events,
         "event_resolution_t": s.t_tol,
         "phi3_samples": s.samples,
     }

@@ -48,7 +48,7 @@ from pipeline.roadmap.characterize import (
 )
 from pipeline.roadmap.structure import TaskStructure
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
-from pipeline.store import artifacts
+from pipeline.store import artifacts, limited_stages
 from pipeline.store import records as R
 from pipeline.store.environment import require_creatable, require_writable
 
@@ -315,7 +315,9 @@ def load_solution_space(task: Task, run_dir: Path) -> SolutionSpace:
 
 
 def _inside_limits(space: SolutionSpace, task: Task, what: str) -> None:
-    """Steps 2–5 plan inside joint limits only where the limits touch nothing (today)."""
+    """Steps 2–5 of the bb-roadmap plan inside joint limits only where the limits touch
+    nothing; limits that cut every manifold go to :mod:`pipeline.store.limited_stages`, and
+    a mix of cut and whole manifolds is refused."""
     require_unbound(space.limited, task.limits, what)
 
 
@@ -325,6 +327,8 @@ def _inside_limits(space: SolutionSpace, task: Task, what: str) -> None:
 def compute_plan(ctx: Context) -> Computed:
     """Step 2: initial path network (configuration roadmap) -> ``network.h5``."""
     space = load_solution_space(ctx.task, ctx.run_dir)
+    if limited_stages.is_arcs(space):  # limits that cut every manifold: the roadmap of arcs
+        return limited_stages.compute_plan(ctx, space)
     _inside_limits(space, ctx.task, "Step 2 (bb plan)")
     with ctx.executor() as ex:
         net = plan_network(ctx.task, space, ctx.task.params.plan, executor=ex,
@@ -390,6 +394,8 @@ def node_samples(rec: R.NetworkFile) -> dict[tuple[int, int], np.ndarray]:
 def compute_deform(ctx: Context) -> Computed:
     """Step 3: locally optimal sub-task segments -> ``segments.h5``."""
     space = load_solution_space(ctx.task, ctx.run_dir)
+    if limited_stages.is_arcs(space):  # limits that cut every manifold: the roadmap of arcs
+        return limited_stages.compute_deform(ctx, space)
     _inside_limits(space, ctx.task, "Step 3 (bb deform)")
     paths = path_records(R.load(ctx.run_dir, "plan")[1])
     with ctx.executor() as ex:
@@ -481,6 +487,8 @@ def compute_refine(ctx: Context) -> Computed:
     """Step 4: the refined path network -> ``refined.h5``."""
     task = ctx.task
     space = load_solution_space(task, ctx.run_dir)
+    if limited_stages.is_arcs(space):  # limits that cut every manifold: the roadmap of arcs
+        return limited_stages.compute_refine(ctx, space)
     _inside_limits(space, task, "Step 4 (bb refine)")
     segs = R.load(ctx.run_dir, "deform")[1]
     samples = node_samples(R.load(ctx.run_dir, "plan")[1])
@@ -585,6 +593,8 @@ def compute_optimize(ctx: Context) -> Computed:
         raise RuntimeError("compute_optimize runs under pipeline.store.runner, which sets ctx.prov")
     save_every_s = checkpoint_every_s()
     space = load_solution_space(task, run_dir)
+    if limited_stages.is_arcs(space):  # limits that cut every manifold: the roadmap of arcs
+        return limited_stages.compute_optimize(ctx, space)
     _inside_limits(space, task, "Step 5 (bb optimize)")
     net, best = load_refined(run_dir)
     done = {} if ctx.force else load_checkpoint(run_dir, prov)
@@ -658,12 +668,23 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult,
         "unbuildable_reasons": [{"reason": why, "classes": len(routes),
                                  "examples": routes[:5]} for why, routes in reasons.items()],
         "max_task_error": max((d.task_error for d in complete), default=0.0),
+        **_best_inside_limits(task, best),
         "bound_checks": res.bound_checks,
         "resumed_deformations": res.resumed,
         "ranking": ranking,
         "stage_times": times,
         "elapsed_s": round(elapsed, 4),
     }
+
+
+def _best_inside_limits(task: Task, best: Deformed | None) -> dict[str, Any]:
+    """With joint limits the limits touch nowhere (else Step 5 ran on the arcs): the best
+    path's largest excursion outside them on a mesh 200× its nodes, which must be 0."""
+    if task.limits is None or best is None:
+        return {}
+    sp = best.spline()
+    tt = np.linspace(best.t[0], best.t[-1], 200 * (len(best.t) - 1) + 1)
+    return {"best_excursion_rad": float(max(0.0, -task.limits.slack(sp(tt), tt).min()))}
 
 
 def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int | np.ndarray
