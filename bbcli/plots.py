@@ -159,7 +159,10 @@ def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
 def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Path]:
     """Figs. 11–13 (top view): the self-motion set over t, as the absolute angle φ3 of link 3
     of every solution (both elbow branches), with the best path drawn in (and the best
-    multi-start and grid-DP paths when their artifacts are in the run directory)."""
+    multi-start and grid-DP paths when their artifacts are in the run directory).  With joint
+    limits: :func:`limited_solution_space`."""
+    if task.limits is not None:
+        return limited_solution_space(task, rd, out, times)
     fig, ax = plt.subplots(figsize=(9, 4.5))
     ts = np.linspace(0, 1, times)
     phi = np.linspace(-np.pi, np.pi, 721)
@@ -208,6 +211,64 @@ def solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Pa
                  "set)")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     return _save(fig, out)
+
+
+def limited_solution_space(task: Task, rd: Path, out: Path, times: int = 240) -> list[Path]:
+    """The self-motion set over t with the holes the joint limits cut: one panel per elbow
+    branch (φ3 of link 3 against t), grey where a configuration is inside the limits, red
+    where it exists but a limit forbids it, white where none exists; the limit events as
+    vertical lines, and the best paths (bb's, and the multi-start's and grid DP's when their
+    artifacts are there) on the panel of the branch they are on."""
+    from pipeline.roadmap.holes import analyse_limits
+
+    ts = np.linspace(0, 1, times)
+    phi = np.linspace(-np.pi, np.pi, 721)
+    lim = task.limits
+    Q = np.array([analytic_configurations(task.robot.links, task.path.x(t), phi) for t in ts])
+    reach = ~np.isnan(Q[..., 0])  # (T, Φ, 2)
+    inside = np.zeros_like(reach)
+    tq = np.broadcast_to(ts[:, None, None], reach.shape)
+    inside[reach] = lim.inside(Q[reach], tq[reach])
+    image = np.where(inside, 1, np.where(reach, 2, 0))  # 0 none, 1 inside, 2 forbidden
+    cmap = matplotlib.colors.ListedColormap(["white", "0.72", "#f4a6a6"])
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    s = analyse_limits(task.robot.links, lim, task.path)
+    paths = [p for p in (_multistart_best(task, rd), _dp_best(task, rd)) if p is not None]
+    styles = [dict(color="C1", lw=1.5, ls="--"), dict(color="C2", lw=1.5, ls=":")]
+    best = _bb_best(task, rd)
+    for b, ax in enumerate(axes):
+        ax.imshow(image[:, :, b].T, origin="lower", aspect="auto", extent=(0, 1, -np.pi, np.pi),
+                  cmap=cmap, vmin=0, vmax=2, interpolation="nearest")
+        for e in s.events:
+            ax.axvline(e.t, color="C0", lw=0.6)
+        for p, st in zip(paths, styles, strict=False):
+            _branch_line(ax, p, b, label=f"{p['label']} (G = {p['cost']:.4f})", **st)
+        _branch_line(ax, best, b, label=f"bb best path (G = {best['cost']:.4f})", color="k",
+                     lw=2)
+        ax.set_ylim(-np.pi, np.pi)
+        ax.set_ylabel(f"φ3 [rad], elbow {'q2 ≥ 0' if b == 0 else 'q2 < 0'}")
+    axes[0].plot([], [], "s", color="0.72", label="inside the joint limits")
+    axes[0].plot([], [], "s", color="#f4a6a6", label="cut out by a joint limit (a hole)")
+    axes[0].plot([], [], "-", color="C0", lw=0.6, label="limit events")
+    handles, labels = axes[0].get_legend_handles_labels()
+    seen = dict(zip(labels, handles, strict=True))
+    axes[0].legend(seen.values(), seen.keys(), loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                   fontsize=8)
+    joints = ", ".join(lim.text(j) for j in lim.joints)
+    axes[0].set_title(f"{task.name}: RIK solution space with joint limits ({joints})",
+                      fontsize=10)
+    axes[1].set_xlabel("normalised time t = time / duration")
+    fig.tight_layout()
+    return _save(fig, out)
+
+
+def _branch_line(ax, p: dict, branch: int, **kw) -> None:
+    """A path's φ3 on the panel of one elbow branch: only where it is on that branch."""
+    ph = np.angle(np.exp(1j * p["q"].sum(axis=1)))
+    on = (np.sin(p["q"][:, 1]) >= 0) == (branch == 0)
+    ph = np.where(on, ph, np.nan)
+    ph[1:][np.abs(np.diff(ph)) > np.pi] = np.nan  # no line across the ±π seam
+    ax.plot(p["t"], ph, **kw)
 
 
 def solution_space_3d(task: Task, rd: Path, out: Path, times: int = 80) -> list[Path]:

@@ -23,6 +23,8 @@ from pipeline.kinematics.selfmotion import analytic_configurations
 from pipeline.model.task import TaskPath
 from pipeline.roadmap.holes import Fiber, LimitedStructure, overlap
 
+MIN_DT = 1e-4  # sampled fibers crowd (to t_tol) next to events: an initial path keeps samples
+# at least this far apart, so its velocities come from steps of sensible length
 RAMP = 0.25  # fraction of a sub-task over which a route's path moves between the middle of
 # its arc and the node it shares with the neighbouring tube at an event
 
@@ -112,10 +114,22 @@ def fraction_of(order: np.ndarray, node: int) -> float:
     return k / max(len(order) - 1, 1)
 
 
+def thinned(t: np.ndarray) -> np.ndarray:
+    """Indices of samples at least :data:`MIN_DT` apart, the first and last kept."""
+    keep = [0]
+    for k in range(1, len(t) - 1):
+        if t[k] - t[keep[-1]] >= MIN_DT and t[-1] - t[k] >= MIN_DT:
+            keep.append(k)
+    if len(t) > 1:
+        keep.append(len(t) - 1)
+    return np.array(keep)
+
+
 def tube_path(links: np.ndarray, path: TaskPath, tube: Tube) -> tuple[np.ndarray, np.ndarray]:
-    """A tube's initial path: the middle of its arc at every sampled time (t, q)."""
-    nodes = np.array([at_fraction(o, 0.5) for o in tube.order])
-    t = tube.t
+    """A tube's initial path: the middle of its arc at the sampled times (t, q)."""
+    keep = thinned(tube.t)
+    nodes = np.array([at_fraction(tube.order[k], 0.5) for k in keep])
+    t = tube.t[keep]
     return t, configurations(links, path, t, nodes, tube.fibers[0].samples)
 
 
@@ -155,4 +169,6 @@ def route_path(links: np.ndarray, path: TaskPath, route: list[Tube]
             ts.append(tk)
             nodes.append(at_fraction(order, s))
     t = np.array(ts)
-    return t, configurations(links, path, t, np.array(nodes), route[0].fibers[0].samples)
+    keep = thinned(t)
+    return t[keep], configurations(links, path, t[keep], np.array(nodes)[keep],
+                                   route[0].fibers[0].samples)

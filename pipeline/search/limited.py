@@ -112,7 +112,8 @@ def measure_route(s: LimitedStructure, tb: list[list[Tube]], sp, subtasks: range
     it at every sampled fiber of the sub-task (−1 where no one tube does)."""
     out = []
     for j in subtasks:
-        layer = tb[j]
+        live = s.live_at(s.layers[j])
+        layer = [tube for tube in tb[j] if live[tube.arc]]
         fibers = layer[0].fibers if layer else ()
         seen = set()
         for k, f in enumerate(fibers):

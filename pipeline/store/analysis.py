@@ -89,6 +89,9 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndar
     cls = [int(e) for e in ranking.class_[k - 1]]
     paths = {**rec.deformed.deformed(), **rec.polished.deformed()}
     key = ("polish", *cls) if ("polish", *cls) in paths else ("class", *cls)
+    label = ranking.labels[k - 1]
+    if label.startswith("arcs "):  # inside cutting joint limits: keyed by its route of arcs
+        key = ("arcs", *(int(a) for a in label[5:].split("-")))
     d = paths[key]
     sp = node_spline(d.t, d.q, d.bc)
     return {**sampled_path(task, sp, (d.t[0], d.t[-1]), samples),

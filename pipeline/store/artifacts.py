@@ -87,9 +87,12 @@ class Provenance:
                           "upstream": self.upstream_hash, "code": self.code_hash})
 
 
-STAGE_ENTRY = {"roadmap": ("roadmap.characterize",), "plan": ("plan.initial_paths",),
-               "deform": ("deform.segments",), "refine": ("refine.network",),
-               "optimize": ("search.optimize",), "multistart": ("baselines.multistart",),
+# Steps 2–5 inside cutting joint limits run search.limited (and what it imports) instead.
+STAGE_ENTRY = {"roadmap": ("roadmap.characterize",),
+               "plan": ("plan.initial_paths", "search.limited"),
+               "deform": ("deform.segments", "search.limited"),
+               "refine": ("refine.network", "search.limited"),
+               "optimize": ("search.optimize", "search.limited"), "multistart": ("baselines.multistart",),
                "dp": ("baselines.grid_dp",), "certify": ("certify.repair", "certify.bound")}
 # Stage glue: the runner, the per-stage conversions and this store.  Their own code is part
 # of every stage's key; their imports are not followed (the glue imports every stage).
@@ -97,7 +100,7 @@ GLUE = {"roadmap": "store.stages", "plan": "store.stages", "deform": "store.stag
         "refine": "store.stages", "optimize": "store.stages", "multistart": "store.analysis",
         "dp": "store.analysis", "certify": "store.analysis"}
 STORE = ("store.runner", "store.records", "store.codec", "store.artifacts", "store.digest",
-         "store.seal")
+         "store.seal", "store.limited_stages")
 PACKAGE = Path(__file__).parents[1]  # the pipeline package
 
 
