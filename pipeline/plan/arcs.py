@@ -4,8 +4,8 @@ Between two limit events the arcs of the limited self-motion set move continuous
 followed over its sub-task is a *tube* (one node of the roadmap of arcs,
 :mod:`pipeline.roadmap.holes`), and every path inside a tube is in one class there.  A tube's
 initial path runs through the middle of its arc at every sampled time; a *route's* path
-(one tube per sub-task) runs from the middle towards the node its arc shares with the next
-tube at the event, so it is continuous, and back to the middle after it.
+(one tube per sub-task) runs along each arc from the node it shares with the previous tube at
+their event to the node it shares with the next, so it is continuous.
 
 A position along an arc is its fraction s ∈ [0, 1] from one end; consecutive fibers orient
 their arcs alike (:func:`_oriented`), so s(t) is continuous in t.
@@ -25,8 +25,6 @@ from pipeline.roadmap.holes import Fiber, LimitedStructure, overlap
 
 MIN_DT = 1e-4  # sampled fibers crowd (to t_tol) next to events: an initial path keeps samples
 # at least this far apart, so its velocities come from steps of sensible length
-RAMP = 0.25  # fraction of a sub-task over which a route's path moves between the middle of
-# its arc and the node it shares with the neighbouring tube at an event
 
 
 @dataclass(frozen=True)
@@ -125,12 +123,65 @@ def thinned(t: np.ndarray) -> np.ndarray:
     return np.array(keep)
 
 
-def tube_path(links: np.ndarray, path: TaskPath, tube: Tube) -> tuple[np.ndarray, np.ndarray]:
-    """A tube's initial path: the middle of its arc at the sampled times (t, q)."""
+STRIDE = 4  # the DP's states: every STRIDE-th grid node along an arc (and its ends)
+
+
+def _node_configurations(links: np.ndarray, path: TaskPath, t: float, nodes: np.ndarray,
+                         samples: int) -> np.ndarray:
+    """Configurations (m, 3) of flat grid nodes at one time (angles wrapped)."""
+    b, i = np.divmod(np.asarray(nodes), samples)
+    Q = analytic_configurations(links, path.x(float(t)), 2 * np.pi * i / samples)
+    return Q[np.arange(len(nodes)), b]
+
+
+def cheapest_nodes(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
+                   allowed: list[np.ndarray], samples: int) -> list[int]:
+    """One grid node per time ``t[k]`` out of ``allowed[k]`` (flat grid nodes), the sequence
+    of least Σ ½ Δqᵀ W Δq / Δt (joint differences to the nearest 2π image): a grid DP
+    restricted to one tube or route, whose answer is a good initial path inside it."""
+    Qs = [_node_configurations(links, path, tk, a, samples) for tk, a in zip(t, allowed,
+                                                                           strict=True)]
+    V = np.zeros(len(allowed[0]))
+    back = []
+    for k in range(len(t) - 1):
+        d = Qs[k + 1][None, :, :] - Qs[k][:, None, :]
+        d -= 2 * np.pi * np.round(d / (2 * np.pi))
+        C = 0.5 * np.einsum("abi,ij,abj->ab", d, W, d) / (t[k + 1] - t[k]) + V[:, None]
+        arg = np.argmin(C, axis=0)
+        V = C[arg, np.arange(C.shape[1])]
+        back.append(arg)
+    j = int(np.argmin(V))
+    idx = [j]
+    for arg in reversed(back):
+        idx.append(int(arg[idx[-1]]))
+    idx.reverse()
+    return [int(a[i]) for a, i in zip(allowed, idx, strict=True)]
+
+
+def _states(order: np.ndarray) -> np.ndarray:
+    """The DP's states on an ordered arc: every :data:`STRIDE`-th node and both ends."""
+    pick = np.unique(np.concatenate([np.arange(0, len(order), STRIDE), [len(order) - 1]]))
+    return order[pick]
+
+
+def tube_path(links: np.ndarray, W: np.ndarray, path: TaskPath, tube: Tube
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """A tube's initial path (t, q): the cheapest sequence of grid nodes on its arc over its
+    sampled times (free ends)."""
     keep = thinned(tube.t)
-    nodes = np.array([at_fraction(tube.order[k], 0.5) for k in keep])
     t = tube.t[keep]
-    return t, configurations(links, path, t, nodes, tube.fibers[0].samples)
+    nodes = cheapest_nodes(links, W, path, t, [_states(tube.order[k]) for k in keep],
+                           tube.fibers[0].samples)
+    return t, configurations(links, path, t, np.array(nodes), tube.fibers[0].samples)
+
+
+def shared_nodes(before: Tube, after: Tube) -> np.ndarray:
+    """The grid nodes the last fiber of ``before`` and the first fiber of ``after`` share
+    (the event between them), in order along ``before``'s arc."""
+    fa, fb = before.fibers[-1], after.fibers[0]
+    ca, cb = before.components[-1], after.components[0]
+    both = np.flatnonzero((fb.label.ravel() == cb) & (fa.label.ravel() == ca))
+    return before.order[-1][np.isin(before.order[-1], both)]
 
 
 def shared_node(before: Tube, after: Tube) -> int:
@@ -147,28 +198,32 @@ def shared_node(before: Tube, after: Tube) -> int:
     return int(both[both.size // 2])
 
 
-def route_path(links: np.ndarray, path: TaskPath, route: list[Tube]
+def route_path(links: np.ndarray, W: np.ndarray, path: TaskPath, route: list[Tube],
+               start: int | None = None, end: int | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
-    """A continuous path (t, q) through one tube per sub-task: in each tube from the node
-    it shares with the previous tube to the middle of its arc (over the first
-    :data:`RAMP` of the sub-task), along the middle, and on to the node it shares with the
-    next tube."""
-    links_at = [shared_node(a, b) for a, b in zip(route[:-1], route[1:], strict=True)]
-    ts, nodes = [], []
+    """A route's initial path (t, q): the cheapest sequence of grid nodes through its tubes,
+    on each tube's arc, and at each event on the nodes the two tubes share (so the path goes
+    from one to the next there); ``start``/``end``: grid nodes a fixed end must take."""
+    ts, allowed = [], []
     for j, tube in enumerate(route):
-        s_in = 0.5 if j == 0 else fraction_of(tube.order[0], links_at[j - 1])
-        s_out = 0.5 if j == len(route) - 1 else fraction_of(tube.order[-1], links_at[j])
-        span = max(tube.t1 - tube.t0, 1e-300)
-        for k, (tk, order) in enumerate(zip(tube.t, tube.order, strict=True)):
+        nxt = route[j + 1] if j + 1 < len(route) else None
+        for k in thinned(tube.t):
             if j > 0 and k == 0:
-                continue  # the event's shared node: the previous tube's last sample
-            u = (tk - tube.t0) / span
-            w_in = max(0.0, 1.0 - u / RAMP)
-            w_out = max(0.0, 1.0 - (1.0 - u) / RAMP)
-            s = 0.5 + w_in * (s_in - 0.5) + w_out * (s_out - 0.5)
-            ts.append(tk)
-            nodes.append(at_fraction(order, s))
+                continue  # the event's fiber: the previous tube's last sample stands for it
+            states = _states(tube.order[k])
+            if nxt is not None and k == len(tube.t) - 1:
+                states = shared_nodes(tube, nxt)
+                if states.size == 0:
+                    raise ValueError(f"tubes {tube.subtask}.{tube.arc} and {nxt.subtask}."
+                                     f"{nxt.arc} do not meet at their event")
+                states = _states(states)
+            ts.append(tube.t[k])
+            allowed.append(states)
+    if start is not None:
+        allowed[0] = np.array([start])
+    if end is not None:
+        allowed[-1] = np.array([end])
     t = np.array(ts)
-    keep = thinned(t)
-    return t[keep], configurations(links, path, t[keep], np.array(nodes)[keep],
-                                   route[0].fibers[0].samples)
+    samples = route[0].fibers[0].samples
+    nodes = cheapest_nodes(links, W, path, t, allowed, samples)
+    return t, configurations(links, path, t, np.array(nodes), samples)

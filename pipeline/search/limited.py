@@ -83,7 +83,7 @@ def plan_tubes(task: Task, s: LimitedStructure) -> tuple[list[list[Tube]], list[
         for tube in layer:
             if not live[tube.arc]:
                 continue
-            t, q = tube_path(task.robot.links, task.path, tube)
+            t, q = tube_path(task.robot.links, task.robot.W, task.path, tube)
             out.append(TubePath(tube.subtask, tube.arc, t, q))
     return tb, out
 
@@ -159,30 +159,51 @@ def deform_tubes(task: Task, s: LimitedStructure, tb: list[list[Tube]],
 
 def tube_costs(s: LimitedStructure, segments: list[TubePath], task_tol: float
                ) -> list[np.ndarray]:
-    """Each tube's optimum (inf: no valid segment: off the task, outside the limits or off
-    its tube), by sub-task and arc."""
-    costs = [np.full(f.count, np.inf) for f in s.layers]
+    """Each tube's sub-task bound, by sub-task and arc: its optimum when its deformation
+    held the task, the limits and its tube; 0 (a bound, if a useless one) for a live tube
+    whose deformation did not, so its routes are still searched; inf for dead tubes."""
+    costs = [np.where(s.live_at(f), 0.0, np.inf) for f in s.layers]
     for sg in segments:
-        ok = (sg.task_error <= task_tol and sg.excursion <= LIMIT_TOL
-              and sg.measured == (sg.arc,))
-        if ok:
-            costs[sg.subtask][sg.arc] = min(costs[sg.subtask][sg.arc], sg.cost)
+        if valid_segment(sg, task_tol):
+            costs[sg.subtask][sg.arc] = sg.cost
     return costs
+
+
+def valid_segment(sg: TubePath, task_tol: float) -> bool:
+    """A deformed tube path that holds the task, stays inside the limits and in its tube."""
+    return (sg.task_error <= task_tol and sg.excursion <= LIMIT_TOL
+            and sg.measured == (sg.arc,))
 
 
 def _route_problem(task: Task, tb: list[list[Tube]], route: tuple[int, ...],
                    params: DeformParams) -> Problem:
     """The deformation problem of a route's whole path, with the task's boundary
     condition."""
-    t, q = route_path(task.robot.links, task.path, [tb[j][a] for j, a in enumerate(route)])
-    tn, qn = _nodes(task, t, q, params)
     bc = task.boundary.kind
+    tubes_ = [tb[j][a] for j, a in enumerate(route)]
+    ends = (None, None)
+    if bc == "fixed":
+        ends = (_on_arc(tubes_[0], 0, np.array(task.boundary.start)),
+                _on_arc(tubes_[-1], -1, np.array(task.boundary.end)))
+    t, q = route_path(task.robot.links, task.robot.W, task.path, tubes_, *ends)
+    tn, qn = _nodes(task, t, q, params)
     if bc == "fixed":
         qn[0], qn[-1] = _near_image(task.boundary.start, qn[0]), _near_image(
             task.boundary.end, qn[-1])
     if bc == "periodic":
         qn[-1] = qn[0] + 2 * np.pi * np.round((qn[-1] - qn[0]) / (2 * np.pi))
     return Problem(tn, qn, bc=bc)
+
+
+def _on_arc(tube: Tube, k: int, q: np.ndarray) -> int:
+    """The grid node of a tube's arc at fiber ``k`` nearest to the configuration ``q``."""
+    f = tube.fibers[k]
+    i, b = grid_node(q, f.samples)
+    order = tube.order[k]
+    bb, ii = np.divmod(order, f.samples)
+    dist = np.where(bb == b, np.abs((ii - i + f.samples // 2) % f.samples - f.samples // 2),
+                    f.samples)
+    return int(order[int(np.argmin(dist))])
 
 
 def _near_image(q_end: tuple[float, ...], q: np.ndarray) -> np.ndarray:

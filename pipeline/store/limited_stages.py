@@ -29,6 +29,7 @@ from pipeline.search.limited import (
     plan_tubes,
     promising_routes,
     tube_costs,
+    valid_segment,
 )
 from pipeline.search.optimize import Deformed
 from pipeline.store import records as R
@@ -103,7 +104,7 @@ def compute_deform(ctx: Context, space: SolutionSpace) -> Computed:
                                  for j in range(len(costs)) for a in range(len(costs[j]))]))
 
     def summary(el: float) -> dict[str, Any]:
-        valid = sum(int(np.isfinite(c).sum()) for c in costs)
+        valid = sum(1 for g in segs if valid_segment(g, params.task_tol))
         return {"limited": True, "segments": len(segs), "tubes_with_optimum": valid,
                 "tubes": len(segs),
                 "tube_costs": [[None if not np.isfinite(v) else float(v) for v in c]
