@@ -294,7 +294,8 @@ def _print_limited_plan(summary: dict) -> None:
 
 def _print_limited_deform(summary: dict) -> None:
     typer.echo(f"  tubes            {summary['tubes_with_optimum']}/{summary['tubes']} have a "
-               "free-end optimum inside the limits (their sub-task bounds)")
+               "free-end optimum inside the limits (their sub-task bounds; the others "
+               "bound 0)")
     typer.echo(f"    on a limit     {summary['on_limit']}; off their tube "
                f"{summary['off_tube']}; largest excursion outside the limits "
                f"{summary['max_excursion_rad']:.1e} rad; task error ≤ "
