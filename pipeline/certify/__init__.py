@@ -10,5 +10,6 @@ __getattr__, __dir__, __all__ = attach(__name__, {
         "cheapest_path", "chord_cost", "path_in_tube"],
     "cells": ["BOX", "POINT", "TWO_PI", "absolute_metric", "configurations", "cover",
         "coverage_threshold", "joint_to_absolute", "point_cells", "split"],
+    "limited": ["LimitCut", "outside_limits", "path_violation", "value_ranges"],
     "repair": ["Repaired", "certify_with_repair"],
 })

@@ -24,6 +24,10 @@ cost-to-go bound is at most the best known cost U: every path cheaper than U pas
 surviving cells only, so later levels refine only those — the *tube*.  Cells inherit their
 parent's floors, so no level ends below the one before; each level's ``min(DP, U)`` is a
 valid bound and the certificate is the largest.
+
+With joint limits, cells wholly outside them leave every layer (:mod:`pipeline.certify.limited`):
+a path within the limits has its grid configurations in the cells kept, so the bound holds for
+every such path, and the tube (survivors of kept cells) holds no cell outside the limits.
 """
 
 from __future__ import annotations
@@ -51,9 +55,11 @@ from pipeline.certify.cells import (
     refine_to,
     split,
 )
+from pipeline.certify.limited import LimitCut
 from pipeline.kinematics.jointpath import chord_costs
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.errors import InputError
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import CertifyParams
 from pipeline.model.robots import Manipulator, require_planar_3r
 from pipeline.progress import Progress, silent
@@ -347,6 +353,7 @@ class LevelReport:
     certified: float  # max of lower_bound over levels so far
     elapsed_s: float
     survivors: int = 0  # cells a path cheaper than the best known one may pass
+    limit_removed: int = 0  # cells the joint limits removed while this level's were built
 
 
 @dataclass
@@ -363,6 +370,8 @@ class Certificate:
     tube_radius: np.ndarray | None = None  # per time, farthest tube point from the best path
     boundary: str = "free"  # free, fixed or periodic: the paths the bound holds for
     fixed_ends: tuple[np.ndarray, np.ndarray] | None = None  # fixed: joint start and end
+    limited: bool = False  # the bound holds for paths within the task's joint limits
+    limit_removed: int = 0  # cells wholly outside the limits removed, over all levels
 
     @property
     def tube_contains_only_best(self) -> bool | None:
@@ -615,13 +624,16 @@ def _closed_survivors(first: Layer, upper: float) -> Cells:
 
 
 def _new_time_cells(links, metric, x, t, before: Layer, after: Layer, upper: float,
-                    params: CertifyParams, eps_target: float) -> Cells:
+                    params: CertifyParams, eps_target: float,
+                    cut: LimitCut | None = None) -> Cells:
     """Cells at a new time between two layers: from a coarse cover, keep those a path cheaper
     than ``upper`` can pass (come of ``before`` + transition, transition + go of ``after``),
-    split them, and repeat until ``eps_target``.  Their hints: these come and go floors."""
+    split them, and repeat until ``eps_target``.  Their hints: these come and go floors.
+    ``cut``: joint limits, whose wholly outside cells leave every cover and split."""
     eps = params.eps_initial
-    cells = cover(links, metric.W_phi, x, width=params.width, eps_target=eps,
-                  s_box=params.s_box)
+    cells = _cut(cut, cover(links, metric.W_phi, x, width=params.width, eps_target=eps,
+                            s_box=params.s_box), t)
+    _require_cells(cells, cut, t)
     while True:
         prep = Prepared.of(cells, metric, t)
         go = relax(after.cells, *after.go, prep, after.t - t, metric, upper,
@@ -635,7 +647,7 @@ def _new_time_cells(links, metric, x, t, before: Layer, after: Layer, upper: flo
         if eps <= eps_target or len(cells) == 0:
             return cells
         eps = max(eps_target, eps / 4)
-        cells = refine_to(links, metric.W_phi, x, split(cells), eps_target=eps)
+        cells = _cut(cut, refine_to(links, metric.W_phi, x, split(cells), eps_target=eps), t)
 
 
 class ChordDeficit:
@@ -768,11 +780,27 @@ def _momentum(best_q: Callable[[np.ndarray], np.ndarray], metric: Metric,
     return metric.W_phi @ joint_to_absolute(dq)
 
 
+def _cut(cut: LimitCut | None, cells: Cells, t: float) -> Cells:
+    """The cells that may hold a configuration within the joint limits (all without)."""
+    return cells if cut is None else cut.keep(cells, t)
+
+
+def _require_cells(cells: Cells, cut: LimitCut | None, t: float) -> None:
+    """A whole cover that the limits emptied proves that no configuration at time ``t``
+    is within them: an :class:`~pipeline.model.errors.InputError` on ``robot.limits``."""
+    if cut is not None and len(cells) == 0:
+        raise InputError("robot.limits", f"no configuration on the task at t = {t:.6g} lies "
+                         "within the joint limits (every cell of the self-motion cover is "
+                         "wholly outside them): no joint path meets the task; widen them")
+
+
 def _initial_layers(links: np.ndarray, metric: Metric, path, times: np.ndarray,
                     params: CertifyParams, kind: str,
-                    ends: tuple[np.ndarray, np.ndarray] | None) -> list[Layer]:
+                    ends: tuple[np.ndarray, np.ndarray] | None,
+                    cut: LimitCut | None = None) -> list[Layer]:
     """The first level's layers: a cover per time; fixed ends are one point cell each, and a
-    periodic task's last layer is a copy of the first (same task point, same cells)."""
+    periodic task's last layer is a copy of the first (same task point, same cells).
+    ``cut``: joint limits, whose wholly outside cells leave each cover."""
     layers = []
     for k, tk in enumerate(times):
         x = path.x(tk)
@@ -784,9 +812,10 @@ def _initial_layers(links: np.ndarray, metric: Metric, path, times: np.ndarray,
             layers.append(Layer(tk, layers[0].x, Prepared.of(_mirror(layers[0].cells.cells),
                                                              metric, tk)))
         else:
-            layers.append(Layer(tk, x, Prepared.of(
-                cover(links, metric.W_phi, x, width=params.width,
-                      eps_target=params.eps_initial, s_box=params.s_box), metric, tk)))
+            cells = _cut(cut, cover(links, metric.W_phi, x, width=params.width,
+                                    eps_target=params.eps_initial, s_box=params.s_box), tk)
+            _require_cells(cells, cut, tk)
+            layers.append(Layer(tk, x, Prepared.of(cells, metric, tk)))
     return layers
 
 
@@ -807,10 +836,11 @@ def _program(layers: list[Layer], metric: Metric, upper: float, kind: str,
 
 
 def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: str,
-                eps_target: float, divide: bool = True) -> list[Cells]:
+                eps_target: float, divide: bool = True,
+                cut: LimitCut | None = None) -> list[Cells]:
     """Every layer's survivors, split (unless not ``divide``) and refined to ``eps_target``;
     point cells stay as they are, and a periodic task's last layer stays the copy of its
-    first."""
+    first.  ``cut``: joint limits, whose wholly outside children are removed."""
     out = []
     for k, L in enumerate(layers):
         if kind == "periodic" and k == len(layers) - 1:
@@ -818,8 +848,8 @@ def _next_cells(links, metric: Metric, layers: list[Layer], upper: float, kind: 
             continue
         s = _closed_survivors(L, upper) if kind == "periodic" and k == 0 else \
             _survivors(L, upper)
-        out.append(s if L.pinned or not divide else refine_to(
-            links, metric.W_phi, L.x, split(s), eps_target=eps_target))
+        out.append(s if L.pinned or not divide else _cut(cut, refine_to(
+            links, metric.W_phi, L.x, split(s), eps_target=eps_target), L.t))
     return out
 
 
@@ -841,7 +871,7 @@ CERTIFY = "bb certify (certified cells of the closed-form self-motions)"
 def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
             best_q: Callable[[np.ndarray], np.ndarray] | None = None,
             progress: Progress | None = None, boundary=None,
-            stop_on_stall: bool = False) -> Certificate:
+            stop_on_stall: bool = False, limits: JointLimits | None = None) -> Certificate:
     """Certified lower bound on ``min G`` over all joint paths of the task.
 
     ``upper`` is the best known cost (a path achieving it exists); cells that no path cheaper
@@ -854,6 +884,12 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     layers are one exact point cell each; ``periodic`` — q(1) ≡ q(0) on a closed task path
     (:func:`periodic_program`; the velocity condition is dropped, which only lowers the
     bound).  ``upper`` must then be the cost of a path meeting the boundary.
+
+    ``limits`` (the task's :class:`~pipeline.model.limits.JointLimits`, or None) restricts the
+    paths to those within the joint limits: cells wholly outside them leave every layer
+    (:mod:`pipeline.certify.limited`), so the bound holds for every limited path.  Each
+    level's ``min(DP, upper)`` stays a bound over them even if ``upper`` is the cost of a
+    path outside the limits (a pruned cell only holds paths dearer than ``upper``).
     """
     robot = require_planar_3r(robot, CERTIFY)
     bc, ends = boundary_ends(boundary, robot, path)
@@ -862,6 +898,7 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     drift = getattr(path, "drift", None)
     metric = Metric.of(robot.W, drift)
     say = progress or silent
+    cut = None if limits is None else LimitCut(limits, metric.W_phi)
     # A varying 4R orientation: every path pays ½ c ∫ φ̇² besides its shifted chords
     # (pipeline.model.pose.Drift).  The program runs on the chords alone, against the best
     # cost less that floor; reported bounds add it back.
@@ -880,7 +917,8 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     eps_target = params.eps_initial
     layers = _initial_layers(links, metric, path,
                              np.linspace(0.0, 1.0, _first_steps(metric, upper, params) + 1),
-                             params, bc, ends)
+                             params, bc, ends, cut)
+    removed = 0  # the cut's count when the last level's cells were done
     reports: list[LevelReport] = []
     certified = -np.inf
     gains = None  # the last level's bisection gains, when a stall chose its times
@@ -894,9 +932,11 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         certified = max(certified, bound)
         ncells = sum(len(L.cells.cells) for L in layers)
         alive = sum(int(np.count_nonzero(L.through() <= upper)) for L in layers)
+        now_removed = 0 if cut is None else cut.removed
         reports.append(LevelReport(level, kind, len(layers) - 1, ncells, eps_target,
                                    raw + floor, bound + floor, certified + floor,
-                                   time.perf_counter() - start, alive))
+                                   time.perf_counter() - start, alive, now_removed - removed))
+        removed = now_removed
         gap = _gap(best_cost, certified + floor)
         say(f"levels (at most {params.max_levels}; the last: {kind}, {len(layers) - 1} steps, "
             f"{ncells:,} cells, gap {100 * gap:.3f} %)", done=level + 1,
@@ -941,13 +981,13 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
                if gains is None else _worst_midpoints(t, gains))
         new = []
         try:
-            cells_of = _next_cells(links, metric, layers, upper, bc, eps_target, divide)
+            cells_of = _next_cells(links, metric, layers, upper, bc, eps_target, divide, cut)
             for k, (L, cells) in enumerate(zip(layers, cells_of, strict=True)):
                 new.append(Layer(L.t, L.x, Prepared.of(cells, metric, L.t), pinned=L.pinned))
                 for tm in add[k] if k < len(add) else ():
                     xm = path.x(tm)
                     mid = _new_time_cells(links, metric, xm, float(tm), L, layers[k + 1],
-                                          upper, params, eps_target)
+                                          upper, params, eps_target, cut)
                     new.append(Layer(float(tm), xm, Prepared.of(mid, metric, float(tm))))
         except MemoryError as exc:  # the next level would not fit: the last one's bound holds
             say(f"stopped: {exc}")
@@ -956,7 +996,8 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         layers = new
     cert = Certificate(best_cost, certified + floor, _gap(best_cost, certified + floor),
                        reports, layers, stop, time.perf_counter() - start, boundary=bc,
-                       fixed_ends=ends)
+                       fixed_ends=ends, limited=cut is not None,
+                       limit_removed=removed)
     if best_q is not None and np.isfinite(upper):
         _tube_verdict(cert, robot, path, metric, best_q)
     return cert
