@@ -517,8 +517,11 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     verdict = {True: "yes", False: "no", None: "unknown"}[s["tube_contains_only_best"]]
     source = {"optimize": "bb optimize", "repair": "certificate-guided repair"}
     typer.echo(f"  best cost        {s['best_cost']:.8g} ({source[s['best_source']]})")
-    typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task, in any "
-               f"class, costs less; ends: {s['boundary']})")
+    within = " within the joint limits" if s.get("limits") else ""
+    typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task{within}, in "
+               f"any class, costs less; ends: {s['boundary']})")
+    if s.get("limits"):
+        _print_limits(s["limits"])
     if "cheapest_cost" in s:
         typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (of the final certificate: a "
                    "path along its cells of least bound, discrete cost: a seed, not a bound)")
@@ -538,6 +541,20 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
                f"inside: {'yes' if s['best_path_in_tube'] else 'NO'}; only the best path's "
                f"basin: {verdict}")
     typer.echo(f"  verdict          {s['statement']}")
+
+
+def _print_limits(lim: dict) -> None:
+    """The certificate's joint-limit lines: the limits it honoured, the cells it removed as
+    wholly outside them, and whether the best path stays within them (on a dense mesh)."""
+    given = ", ".join(f"{j['joint']} ∈ [{j['lo']:.6g}, {j['hi']:.6g}]" for j in lim["joints"])
+    typer.echo(f"  joint limits     honoured: {given}; {lim['cells_removed']:,} cells wholly "
+               "outside them removed")
+    if lim["best_path_inside"]:
+        typer.echo(f"  best path        within the limits (at {lim['samples']:,} samples)")
+    elif lim["best_path_violation"] is not None:
+        typer.echo(f"  best path        LEAVES the limits: {lim['violation_joint']} by "
+                   f"{lim['best_path_violation']:.3g} rad at t = {lim['violation_t']:.4g} "
+                   "(Steps 2–5 do not honour joint limits yet)")
 
 
 @command("certify")
@@ -562,6 +579,10 @@ def certify_cmd(
     from below.  Cells and time steps are refined where a path cheaper than the best known
     one (bb optimize) could still pass: the surviving cells are the tube.  Prints the best
     cost, the bound, the gap and whether the tube holds only the best path's basin.
+
+    With joint limits (robot.limits), cells proven wholly outside them are removed, so the
+    bound holds for every path within the limits; the output says how many cells went and
+    whether the best path stays within the limits.
 
     Example:  bb certify runs/general --gap 0.005 --time-budget 60 --json
     """

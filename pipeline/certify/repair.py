@@ -10,6 +10,12 @@ lands in a new class, or in a new basin of a known one.  A cheaper result become
 upper bound and the task is certified again, with the tighter pruning that bound allows,
 until the gap closes or the rounds run out.
 
+With joint limits (``task.limits``) the certificate bounds the paths within them, and its
+tube holds no cell wholly outside them, so the seed runs through cells that may hold limited
+configurations.  The deformations do not honour limits yet, so a deformed seed is checked on
+a dense mesh (:func:`~pipeline.certify.limited.path_violation`) and not adopted if it leaves
+them; that check is on samples, not a proof.
+
 No I/O: the certify stage (:func:`pipeline.store.analysis.compute_certify`) stores what this
 returns.
 """
@@ -23,8 +29,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_cost
+from pipeline.certify.limited import path_violation
 from pipeline.deform.spline import DeformParams, Problem, initial_nodes, node_spline
 from pipeline.kinematics.jointpath import cost_rate
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
@@ -130,6 +138,19 @@ def _start_cost(task: Task, problem: Problem) -> float:
     return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(tt)))
 
 
+def _leaves_limits(limits: JointLimits | None, d: Deformed) -> str:
+    """Why a deformed seed is no path within the joint limits ('' when every sample of a
+    dense mesh is inside them, or there are none)."""
+    if limits is None:
+        return ""
+    size, t, joint = path_violation(limits, d.spline())
+    if size == 0:
+        return ""
+    return (f"the deformed seed ({d.cost:.6g}) leaves the joint limits ({limits.text(joint)} "
+            f"by {size:.3g} rad at t = {t:.4g}): not adopted (deformations do not honour "
+            "the limits yet)")
+
+
 def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
                         best_q: Callable[[np.ndarray], np.ndarray] | None,
                         params: CertifyParams, deform: DeformParams, *,
@@ -138,11 +159,14 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     certificate's cheapest cell path and certify again if it beat the best known cost.
 
     ``upper`` and ``best_q`` describe Step 5's best path (finite: the certificate's first
-    time grid is sized so that no jump to a far 2π image can beat it).
+    time grid is sized so that no jump to a far 2π image can beat it).  With joint limits
+    (``task.limits``) every certificate bounds the paths within them, and a deformed seed
+    that leaves them is not adopted.
     """
     say = progress or silent
     start = time.perf_counter()
     robot, path = task.robot, task.path
+    limits = getattr(task, "limits", None)
     best: Deformed | None = None
     rounds: list[RepairRound] = []
     fine = replace(deform, max_nodes=max(deform.max_nodes, 400 * len(space.structure.subtasks)))
@@ -157,7 +181,7 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
         # left, a certificate still makes its first level)
         left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 1e-6))
         cert = certify(robot, path, upper, left, best_q=best_q, progress=say,
-                       boundary=task.boundary, stop_on_stall=early)
+                       boundary=task.boundary, stop_on_stall=early, limits=limits)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)
         rounds.append(rnd)
         cert, _ = _with_best_bound(cert, rounds)
@@ -193,6 +217,11 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
                                fine)[0]
         rnd.deformed_cost, rnd.task_error, rnd.measured = d.cost, d.task_error, d.measured
         ok = d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)
+        outside = _leaves_limits(limits, d) if ok and d.cost < upper * (1 - 1e-9) else ""
+        if outside:
+            rnd.reason = outside
+            early = False  # certify again, to the full budget
+            continue
         if ok and d.cost < upper * (1 - 1e-9):
             rnd.improved = True
             gain = (upper - d.cost) / max(upper - cert.lower_bound, 1e-300)

@@ -17,6 +17,7 @@ from scipy.interpolate import PPoly
 from pipeline.baselines.grid_dp import GRID_DP, grid_dp, periodic_dp_work
 from pipeline.baselines.multistart import MultiStartResult, multistart
 from pipeline.certify.bound import CERTIFY, Certificate, cheapest_path, chord_cost
+from pipeline.certify.limited import path_violation
 from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
 from pipeline.model import units
@@ -296,8 +297,10 @@ def compute_certify(ctx: Context) -> Computed:
     if rep.best is not None:
         record.best = best_path_record(task, space, rep.best, task.params.optimize.samples)
 
+    final_q = rep.best.spline() if rep.best is not None else best_q
+
     def summarise(elapsed: float) -> dict[str, Any]:
-        summary = certificate_summary(task, space, rep, elapsed)
+        summary = certificate_summary(task, space, rep, elapsed, final_q)
         summary["cheapest_cost"] = chord_cost(*seed, task.robot.W, task.path.drift)
         return summary
 
@@ -309,10 +312,16 @@ def certified_statement(s: dict[str, Any]) -> str:
     the summary, so that it quotes the costs the user sees: see :func:`in_task_time`)."""
     ends = {"free": "", "fixed": " with the given end configurations",
             "periodic": " that is periodic"}[s["boundary"]]
-    bound = (f"no joint path of this task{ends}, in any homotopy class, costs less than "
-             f"{s['lower_bound']:.8g}")
+    lim = s.get("limits")
+    within = " within the joint limits" if lim else ""
+    bound = (f"no joint path of this task{ends}{within}, in any homotopy class, costs less "
+             f"than {s['lower_bound']:.8g}")
     if s["best_cost"] is None or not np.isfinite(s["best_cost"]):
         return f"not certified: no path was found; {bound}"
+    if lim and not lim["best_path_inside"]:
+        return (f"NOT certified: the best path ({s['best_cost']:.8g}) leaves the joint limits "
+                f"({lim['violation_joint']} by {lim['best_path_violation']:.3g} rad at t = "
+                f"{lim['violation_t']:.4g}), so it is no solution of this task; {bound}")
     if s["certified"]:
         return (f"certified: the best path ({s['best_cost']:.8g}) is within "
                 f"{100 * s['gap']:.3g} % of the global optimum; {bound}")
@@ -330,8 +339,29 @@ def in_task_time(task: Task, summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+PATH_SAMPLES = 20001  # the dense mesh a best path is checked against the limits on
+
+
+def limits_summary(task: Task, cert: Certificate, best_q) -> dict[str, Any]:
+    """What the certificate did with the task's joint limits: honoured (the bound is over
+    paths within them), the cells it removed as wholly outside them, and whether the best
+    path stays within them on a dense mesh (a check on samples; Steps 2–5 do not honour the
+    limits yet, so their best path may leave them)."""
+    lim = task.limits
+    size, t, joint = (path_violation(lim, best_q, PATH_SAMPLES) if best_q is not None
+                      else (math.inf, math.nan, -1))
+    return {"honoured": cert.limited, "joints": lim.describe(),
+            "cells_removed": cert.limit_removed, "best_path_inside": size == 0,
+            "best_path_violation": size if math.isfinite(size) else None,
+            "violation_t": t if math.isfinite(t) else None,
+            "violation_joint": lim.names[joint] if joint >= 0 else None,
+            "samples": PATH_SAMPLES}
+
+
 def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
-                        elapsed: float) -> dict[str, Any]:
+                        elapsed: float, best_q=None) -> dict[str, Any]:
+    """The certificate's summary (``best_q``: the best path, checked against the joint
+    limits when the task has them)."""
     cert = rep.certificate
     last = cert.levels[-1]
     comps = cert.tube_components
@@ -359,6 +389,9 @@ def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
         "statement": "",  # made from these figures, below
         "elapsed_s": round(elapsed, 4),
     }
+    if task.limits is not None:  # only then: an unlimited task's summary stays as it was
+        summary["limits"] = limits_summary(task, cert, best_q)
+        summary["certified"] = rep.certified and summary["limits"]["best_path_inside"]
     return summary | {"statement": certified_statement(summary)}
 
 
