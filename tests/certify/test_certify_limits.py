@@ -87,16 +87,16 @@ def test_a_limit_on_the_last_joint_of_a_4r_arm_moves_with_the_orientation():
     assert outside_limits(cells, lim, 0.5, W_PHI).tolist() == [False]  # θ₄ = 0.0
 
 
-def _in_capsules(phi, cells):
+def _in_capsules(phi, cells, w_phi=W_PHI):
     """Per point φ (n, 3): in some capsule of ``cells`` (nearest 2π image per cell)."""
     d = cells.end - cells.start
-    dd = np.maximum(np.einsum("ni,ij,nj->n", d, W_PHI, d), 1e-300)
+    dd = np.maximum(np.einsum("ni,ij,nj->n", d, w_phi, d), 1e-300)
     out = np.empty(len(phi), bool)
     for i, p in enumerate(phi):
         w = p + TWO_PI * np.round((cells.centre - p) / TWO_PI) - cells.start
-        lam = np.clip(np.einsum("ni,ij,nj->n", w, W_PHI, d) / dd, 0, 1)
+        lam = np.clip(np.einsum("ni,ij,nj->n", w, w_phi, d) / dd, 0, 1)
         v = w - lam[:, None] * d
-        out[i] = np.any(np.sqrt(np.einsum("ni,ij,nj->n", v, W_PHI, v)) <= cells.eps)
+        out[i] = np.any(np.sqrt(np.einsum("ni,ij,nj->n", v, w_phi, v)) <= cells.eps)
     return out
 
 
@@ -123,6 +123,30 @@ def test_the_cells_kept_hold_every_limited_configuration_and_some_straddle(x, gi
     assert _in_capsules(joint_to_absolute(q[~inside]), kept).any()  # straddling cells
 
 
+@pytest.mark.parametrize("t", [0.2, 0.8])
+def test_a_varying_orientation_moves_the_last_joints_limit_with_the_layer_time(t):
+    """A 4R pose task whose tool turns: θ₄ = φ(t) − Σq.  At each layer time the cells kept
+    hold every wrist configuration with θ₄ ∈ [−0.5, 0.5] at that time, and some are removed."""
+    task = parse_task({"name": "v", "robot": {"links": [0.4, 0.35, 0.25, 0.1],
+                                              "weights": [1, 1, 1, 1],
+                                              "limits": [None, None, None, [-0.5, 0.5]]},
+                       "path": {"waypoints": [[0.62, -0.1], [0.5, 0.12], [0.3, 0.3],
+                                              [0.12, 0.42]],
+                                "orientation": [-0.6, 0.0, 0.7, 1.2]}})
+    links, x, lim = task.robot.links, task.path.x(t), task.limits
+    w_phi = absolute_metric(task.robot.W)
+    cells = cover(links, w_phi, x, width=0.2, eps_target=2e-3)
+    out = outside_limits(cells, lim, t, w_phi)
+    q = analytic_configurations(links, x, np.linspace(-np.pi, np.pi, 4001)).reshape(-1, 3)
+    q = q[~np.isnan(q[:, 0])]
+    inside = lim.inside(q, np.full(len(q), t))
+    assert 0 < out.sum() < len(cells) and inside.any()
+    kept = cells.take(np.flatnonzero(~out))
+    assert _in_capsules(joint_to_absolute(q[inside]), kept, w_phi).all()
+    # the same cells judged at the other time would not be the same cut
+    assert not np.array_equal(out, outside_limits(cells, lim, 1.0 - t, w_phi))
+
+
 # -- the bound ---------------------------------------------------------------------------------
 
 
@@ -144,11 +168,17 @@ def _generated(seed):
     (4, [None, [0.2, 2.6], [-1.0, 1.0]]),
 ])
 def test_limits_only_raise_the_bound(seed, given):
-    """Removing cells can only raise a relaxation's minimum: on the same grid (space levels
-    only) and against the same upper bound, every level's raw bound with the limits is at
-    least the unlimited one's, on generated tasks whose manifolds the limits cut — and above
-    it somewhere (the limits bind).  Any upper bound U gives a bound min(DP, U); this one,
-    1.1 × a limited grid path's discrete cost, only sets the pruning."""
+    """On the same grid (space levels only) and against the same upper bound, every level's
+    raw bound with the limits is at least the unlimited one's, on generated tasks whose
+    manifolds the limits cut — and above it somewhere (the limits bind).
+
+    Fewer cells raise each step's minimum over source cells exactly, but the relaxation is
+    not exactly monotone beyond one step: a step folds in the *tangent* at μ = 0 of each
+    source's cost bound, and a higher bound can have a lower tangent at the chord ends.  So
+    the comparison allows 1e-4 relative (seen: 1.1e-5 on a 4R task after a time level; here
+    none).  Not a soundness condition either way (the unlimited bound is below the limited
+    optimum too): that is the feasible-path test's.  Any upper bound U gives a bound
+    min(DP, U); this one, 1.1 × a limited grid path's discrete cost, only sets the pruning."""
     free, lim = _task(_generated(seed), None), _task(_generated(seed), given)
     upper = 1.1 * _chord_sum(*_limited_grid_path(lim, 32, 180, 0.0), lim.robot.W)
     a = certify(free.robot, free.path, upper, SPACE)
@@ -156,9 +186,9 @@ def test_limits_only_raise_the_bound(seed, given):
     assert b.limited and b.limit_removed > 0 and not a.limited and a.limit_removed == 0
     assert [r.steps for r in a.levels] == [r.steps for r in b.levels]
     raw_a, raw_b = (np.array([r.raw_bound for r in c.levels]) for c in (a, b))
-    assert np.all(raw_b >= raw_a - 1e-12 * np.maximum(1.0, np.abs(raw_a)))
-    assert np.any(raw_b > raw_a * (1 + 1e-6)) and raw_a[-1] > 0
-    assert b.lower_bound >= a.lower_bound
+    assert np.all(raw_b >= raw_a * (1 - 1e-4))
+    assert np.any(raw_b > raw_a * (1 + 1e-3)) and raw_a[-1] > 0
+    assert b.lower_bound >= a.lower_bound * (1 - 1e-4)
     assert sum(r.limit_removed for r in b.levels) == b.limit_removed
 
 
