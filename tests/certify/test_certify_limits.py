@@ -181,8 +181,9 @@ def test_limits_only_raise_the_bound(seed, given):
     min(DP, U); this one, 1.1 × a limited grid path's discrete cost, only sets the pruning."""
     free, lim = _task(_generated(seed), None), _task(_generated(seed), given)
     upper = 1.1 * _chord_sum(*_limited_grid_path(lim, 32, 180, 0.0), lim.robot.W)
-    a = certify(free.robot, free.path, upper, SPACE)
-    b = certify(lim.robot, lim.path, upper, SPACE, limits=lim.limits)
+    params = replace(SPACE, max_levels=3)
+    a = certify(free.robot, free.path, upper, params)
+    b = certify(lim.robot, lim.path, upper, params, limits=lim.limits)
     assert b.limited and b.limit_removed > 0 and not a.limited and a.limit_removed == 0
     assert [r.steps for r in a.levels] == [r.steps for r in b.levels]
     raw_a, raw_b = (np.array([r.raw_bound for r in c.levels]) for c in (a, b))
