@@ -6,6 +6,7 @@ the limits, and the certificate's statement says which paths it bounds."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -389,3 +390,30 @@ def test_the_statement_says_the_bound_is_over_limited_paths_and_refuses_an_outsi
     del plain["limits"]
     assert "within the joint limits" not in certified_statement(plain)
 
+
+
+def test_bb_run_certifies_over_limited_paths_and_refuses_a_best_path_outside_them(tmp_path):
+    """End to end (Steps 1–5 know no limits yet): task 1 with q3 ∈ [−0.5, 3] — Step 5's best
+    path (q3 down to −0.93) is no solution; the certificate says so, says it honoured the
+    limits and how many cells it removed, and bounds the limited paths only."""
+    from typer.testing import CliRunner
+
+    from bbcli.app import app
+
+    task = tmp_path / "lim.yaml"
+    task.write_text("name: lim\nrobot:\n  links: [0.4, 0.3333333333333333, 0.26666666666666666]"
+                    "\n  limits: [null, null, [-0.5, 3.0]]\npath:\n  waypoints: "
+                    f"{TASK1}\n")
+    run = ["--run-dir", str(tmp_path / "run")]
+    res = CliRunner().invoke(app, ["run", str(task), *run, "--jobs", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    cert = json.loads(res.stdout)["certificate"]
+    lim = cert["limits"]
+    assert lim["honoured"] and lim["cells_removed"] > 0 and not lim["best_path_inside"]
+    assert lim["violation_joint"] == "q3" and lim["best_path_violation"] > 0.1
+    assert not cert["certified"] and "leaves the joint limits" in cert["statement"]
+    assert "no joint path of this task within the joint limits" in cert["statement"]
+    text = CliRunner().invoke(app, ["certify", str(tmp_path / "run")]).stdout
+    assert "joint limits     honoured: q3 ∈ [-0.5, 3]" in text
+    assert f"{lim['cells_removed']:,} cells wholly outside them removed" in text
+    assert "best path        LEAVES the limits: q3 by" in text
