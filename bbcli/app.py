@@ -671,6 +671,14 @@ def dp_cmd(target: TargetArg,
                f"(φ3 step {s['grid_step_phi']:.4f} rad)")
     typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt; "
                f"{s.get('boundary', 'free')} ends)")
+    if s.get("limits"):
+        typer.echo(f"  joint limits     {_limits_text(s['limits'])} "
+                   f"({s['states_outside_limits']} grid states outside them removed)")
+
+
+def _limits_text(limits: list[dict]) -> str:
+    """``q2 ∈ [-2.618, 2.618], q3 ∈ [-1, 1]``: a summary's joint limits."""
+    return ", ".join(f"{d['joint']} ∈ [{d['lo']:.4g}, {d['hi']:.4g}]" for d in limits)
 
 
 @command("plot")

@@ -220,11 +220,18 @@ def compute_dp(ctx: Context) -> Computed:
     res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
                   start=np.array(task.boundary.start) if fixed else None,
                   end=np.array(task.boundary.end) if fixed else None,
-                  periodic=kind == "periodic", progress=ctx.progress)
-    summary = lambda el: {"best_cost": res.cost, "boundary": res.boundary,  # noqa: E731
-                          "steps": steps, "phi_samples": phi, "states_per_step": res.states,
-                          "min_feasible_states": int(res.feasible.min()),
-                          "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+                  periodic=kind == "periodic", limits=task.limits, progress=ctx.progress)
+
+    def summary(el: float) -> dict[str, Any]:
+        out = {"best_cost": res.cost, "boundary": res.boundary, "steps": steps,
+               "phi_samples": phi, "states_per_step": res.states,
+               "min_feasible_states": int(res.feasible.min()),
+               "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+        if task.limits is not None:  # only then: an unlimited task's summary is as before
+            out.update(limits=task.limits.describe(),
+                       states_outside_limits=int(res.removed.sum()))
+        return out
+
     return R.DPFile(R.GridPath(res.t, res.q)), summary
 
 
