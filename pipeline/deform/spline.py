@@ -23,6 +23,11 @@ optimisation has one variable per node with simple bounds (eq. 13).
   nodes are added where it is largest, before anything else; when the optimum touches a
   bound, the self-motion paths are rebuilt around the new nodes and the optimisation goes
   on.
+* Joint limits (``limits``, default None: none): each node's bounds are clipped to the
+  stretch of its self-motion inside the limits (:func:`pipeline.deform.limits.inside_bounds`),
+  and once the rest has converged the spline is checked against them between nodes
+  (exactly, :func:`~pipeline.deform.limits.spline_violation`): nodes are added where it
+  strays past a limit by more than ``limit_tol``, and the optimisation goes on.
 * Discretisation (``cost_tol`` > 0): graded refinement by an a-posteriori estimate — each
   interval's change of cost when a node is added in its middle (:func:`doubling_estimate`)
   — halving the worst intervals (boundary layers next to near-singular ends) until the
@@ -42,6 +47,7 @@ from scipy.interpolate import CubicSpline
 from scipy.linalg import cho_solve
 from scipy.optimize import minimize
 
+from pipeline.deform.limits import inside_bounds, spline_violation
 from pipeline.kinematics.selfmotion import (
     TWO_PI,
     SelfMotionPath,
@@ -49,6 +55,7 @@ from pipeline.kinematics.selfmotion import (
     newton_project,
     trace_fixed,
 )
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import DeformSettings
 from pipeline.model.pose import Drift, gauss_points
 from pipeline.model.robots import Manipulator
@@ -72,6 +79,7 @@ class DeformParams(DeformSettings):
     # change exceeds this fraction of cost_tol
     max_iter: int = 500
     bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
+    limit_tol: float = 1e-9  # [rad] how far a joint limit may be exceeded (with limits)
 
 
 @dataclass
@@ -94,6 +102,7 @@ class DeformResult:
     on_boundary: bool = False  # converged with a node pressing on its bound (class boundary)
     cost_change: float = np.nan  # relative change of G when the nodes were last doubled
     shift: np.ndarray | None = None  # periodic: q_last − q_first ∈ 2πℤⁿ (zeros otherwise)
+    limit_violation: float = 0.0  # [rad] the spline's largest excursion past a joint limit
 
     def spline(self) -> CubicSpline:
         return node_spline(self.t, self.q, self.bc, self.shift)
@@ -335,6 +344,7 @@ class Problem:
     branches: dict[int, NodeBranch] = field(default_factory=dict)
     bc: str = "free"
     shift: np.ndarray | None = None  # periodic: q_last − q_first (default: from the nodes)
+    limits: JointLimits | None = None  # joint limits the path must keep (None: deform_many's)
 
 
 def chained_problem(node_sets: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -428,6 +438,10 @@ def _build_frames(robot: Manipulator, path: TaskPath, states: list[_State],
             fr.u[i] = s - psi_c
             fr.q[i] = br.path.at(s) + shift
             fr.d[i] = br.path.derivative(s)
+    for st, fr in zip(states, frames, strict=True):
+        if st.limits is not None:
+            fr.lo, fr.hi = inside_bounds(st.limits, st.t, fr.u, fr.q, st.Q, fr.lo, fr.hi,
+                                         lambda u, fr=fr: fr.eval(u)[0], st.movable)
     return frames
 
 
@@ -486,6 +500,7 @@ class _State:
     # periodic: Q_last = Q_first + shift (zeros otherwise)
     shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
     drift: Drift | None = None  # a varying 4R orientation's cost terms (the task path's)
+    limits: JointLimits | None = None  # joint limits the path keeps (None: none)
     history: list[float] = field(default_factory=list)
     rounds: int = 0
     iterations: int = 0
@@ -523,23 +538,26 @@ class _State:
 
 def deform(robot: Manipulator, path: TaskPath, t: np.ndarray, q: np.ndarray, *,
            branches: dict[int, NodeBranch] | None = None, bc: str = "free",
-           params: DeformParams | None = None,
-           shift: np.ndarray | None = None) -> DeformResult:
+           params: DeformParams | None = None, shift: np.ndarray | None = None,
+           limits: JointLimits | None = None) -> DeformResult:
     """Deform the path through nodes (t, q) into a locally optimal one (Section 6).
 
     ``branches`` maps node indices at coregular instants to the bifurcation branch the node
     must stay on.  ``bc``: ``free`` (end nodes move on their self-motions), ``fixed`` (end
     nodes stay), ``periodic`` (last node = first node + ``shift`` ∈ 2πℤⁿ, equal end slopes;
     the first node moves, the last follows it; ``shift`` defaults to the nodes' own).
+    ``limits``: joint limits the deformed path keeps (see the module docstring).
     """
-    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc, shift)],
+    return deform_many(robot, path, [Problem(t, q, dict(branches or {}), bc, shift, limits)],
                        params)[0]
 
 
 def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
-                params: DeformParams | None = None) -> list[DeformResult]:
+                params: DeformParams | None = None,
+                limits: JointLimits | None = None) -> list[DeformResult]:
     """:func:`deform` for many paths at once: their self-motions are traced in one batch per
-    round (the expensive part), each optimisation runs on its own."""
+    round (the expensive part), each optimisation runs on its own.  ``limits`` holds for every
+    problem that has none of its own (``Problem.limits``)."""
     p = params or DeformParams()
     states = []
     for pr in problems:
@@ -549,7 +567,8 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         if pr.bc == "periodic":
             shift = periodic_shift(Q) if pr.shift is None else np.asarray(pr.shift, float)
             Q[-1] = Q[0] + shift
-        st = _State(t, Q, dict(pr.branches), pr.bc, shift, drift=path.drift)
+        st = _State(t, Q, dict(pr.branches), pr.bc, shift, drift=path.drift,
+                    limits=pr.limits if pr.limits is not None else limits)
         st.span = p.span
         st.reset(path)
         # the initial spline must already hold the task to the tolerance
@@ -575,8 +594,22 @@ def deform_many(robot: Manipulator, path: TaskPath, problems: list[Problem],
         out.append(DeformResult(st.t, st.Q, cost.value_and_grad(st.Q)[0], err, worst,
                                 st.residual, st.rounds, st.iterations, st.history,
                                 st.refinements, st.converged, st.message, st.bc, st.limit,
-                                st.cost_change, st.shift))
+                                st.cost_change, st.shift, _excursion(st, p)))
     return out
+
+
+def _violations(st: _State, p: DeformParams) -> tuple[np.ndarray, np.ndarray]:
+    """A limited state's excursions past its limits: per interval and per node."""
+    sp = node_spline(st.t, st.Q, st.bc, st.shift)
+    return spline_violation(st.limits, sp, st.t, st.Q, p.mesh_factor)
+
+
+def _excursion(st: _State, p: DeformParams) -> float:
+    """The largest excursion of a state's spline past its limits (0 without limits)."""
+    if st.limits is None:
+        return 0.0
+    between, at_nodes = _violations(st, p)
+    return float(max(between.max(initial=0.0), at_nodes.max(initial=0.0)))
 
 
 def _cost(robot: Manipulator, st: _State) -> SplineCost:
@@ -733,7 +766,33 @@ def _optimise(robot: Manipulator, path: TaskPath, st: _State, frame: _Frame,
         st.converged = False
         st.message = (f"node limit {p.max_nodes} reached with a task error of {worst:.2e} "
                       f"(point_tol {p.point_tol:g})")
+    if st.converged and st.limits is not None and not _keep_inside(robot, path, st, cost, p):
+        return
     st.done = True
+
+
+def _keep_inside(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,
+                 p: DeformParams) -> bool:
+    """With limits, after all else has converged: whether the spline stays inside them (to
+    ``limit_tol``).  If not, and rounds are left, prepare another round — a node outside
+    (projection rounding) is pulled back in when its self-motion is rebuilt; where the spline
+    swings out between nodes a node is added — and return False; out of rounds or nodes,
+    mark the state not converged and return True."""
+    between, at_nodes = _violations(st, p)
+    worst = float(max(between.max(initial=0.0), at_nodes.max(initial=0.0)))
+    if worst <= p.limit_tol:
+        return True
+    if st.rounds < p.max_rounds:
+        if at_nodes.max() > p.limit_tol:
+            st.span = p.span
+            return False
+        _refine(robot, path, st, cost, _largest_first(between > p.limit_tol, between), p)
+        if not st.node_limit:
+            return False
+    st.converged = False
+    st.message = (f"a joint limit is exceeded by {worst:.2e} rad (limit_tol {p.limit_tol:g}) "
+                  f"with {len(st.t)} nodes after {st.rounds} rounds")
+    return True
 
 
 def interval_costs(t: np.ndarray, Q: np.ndarray, W: np.ndarray, bc: str = "free",
