@@ -593,6 +593,9 @@ def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
                   if failed.get("cannot-meet-boundary") else "") + ")")
     if summary.get("note"):
         typer.echo(f"  note             {summary['note']}")
+    if summary.get("limits"):
+        typer.echo(f"  joint limits     {_limits_text(summary['limits'])} "
+                   f"({summary['rejected_for_limits']} starts rejected for leaving them)")
     unmet = (" (of paths that need not meet the fixed end yet)"
              if summary.get("boundary") == "fixed" else "")
     typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation{unmet}"

@@ -14,6 +14,13 @@ along the end self-motion) and the path deformed with fixed ends.  ``periodic`` 
 equally spaced starts; each path's end is pinned to the nearest image of its start and the
 path deformed periodic.
 
+Joint limits (``task.limits``): the starts are equally spaced over the stretches of the start
+manifolds inside the limits; an instantaneous path (or its pinned ends) that leaves them is
+rejected (status ``outside-limits``: the planner of eq. 2 knows no limits), and the others
+are deformed with each node's self-motion bounds clipped to the limits
+(:mod:`pipeline.deform.limits`); a deformed path still past a limit on a dense mesh is
+rejected too.
+
 No I/O here.
 
 The multi-start's kinematics are generic (:class:`~pipeline.model.robots.Manipulator`); it
@@ -27,12 +34,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from pipeline.deform.limits import spline_violation
 from pipeline.deform.segments import same_path
 from pipeline.deform.spline import DeformParams, Problem, chained_problem, initial_nodes
 from pipeline.kinematics import jointpath
 from pipeline.kinematics.boundary import Unpinnable, blend_windows, pin_fixed, pin_periodic
 from pipeline.kinematics.planner import qdot, resolve
-from pipeline.kinematics.selfmotion import newton_project
+from pipeline.kinematics.selfmotion import SelfMotionPath, newton_project
+from pipeline.model.errors import InputError
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import OptimizeParams
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
@@ -51,7 +61,9 @@ class Start:
     initial_cost: float = np.nan
     initial_class: tuple[int, ...] = ()
     # ok | not-on-a-bb-node (the path crossed a layer away from its nodes) | cannot-meet-boundary
-    # (its end self-motion set does not hold the fixed end, or its start's image)
+    # (its end self-motion set does not hold the fixed end, or its start's image) |
+    # outside-limits (the instantaneous path, its pinned ends or its deformation leave the
+    # joint limits)
     status: str = "ok"
     reason: str = ""
     result: Deformed | None = None
@@ -78,9 +90,18 @@ class MultiStartResult:
     starts: list[Start]
     optima: list[Optimum]  # cheapest first
     note: str = ""  # how the boundary condition shaped the starts
+
     @property
     def best(self) -> Optimum | None:
         return self.optima[0] if self.optima else None
+
+    @property
+    def rejected_for_limits(self) -> int:
+        """Starts whose path left the joint limits (status ``outside-limits``)."""
+        return sum(s.status == OUTSIDE for s in self.starts)
+
+
+OUTSIDE = "outside-limits"
 
 
 def pinned_start_problem(task: Task, space: SolutionSpace, pr: Problem) -> Problem:
@@ -109,10 +130,18 @@ def pinned_start_problem(task: Task, space: SolutionSpace, pr: Problem) -> Probl
     return Problem(pinned.t, pinned.q, pr.branches, kind, pinned.shift)
 
 
-def start_configurations(space: SolutionSpace, n: int) -> np.ndarray:
+def start_configurations(space: SolutionSpace, n: int,
+                         limits: JointLimits | None = None) -> np.ndarray:
     """n configurations equally spaced in arc length over the start self-motion manifolds
-    (at (j + ½)·L/n of their total length L: never on the end of a bifurcation branch)."""
+    (at (j + ½)·L/n of their total length L: never on the end of a bifurcation branch).
+
+    With ``limits``: over the stretches of the manifolds inside them (the same starts when
+    the limits leave the manifolds whole)."""
     manifolds = space.layer_nodes(0)
+    if limits is not None:
+        arcs = [_inside_arc(m, limits, space.layer_times[0]) for m in manifolds]
+        if not all(inside.all() for _, inside in arcs):
+            return _inside_starts(manifolds, arcs, n)
     lengths = np.array([m.length for m in manifolds])
     edges = np.concatenate([[0.0], np.cumsum(lengths)])
     s = (np.arange(n) + 0.5) * edges[-1] / n
@@ -123,6 +152,41 @@ def start_configurations(space: SolutionSpace, n: int) -> np.ndarray:
         if np.any(rows):
             out[rows] = node.at(s[rows] - edges[m])
     return out
+
+
+def _inside_arc(node: SelfMotionPath, limits: JointLimits, t: float,
+                step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Arc-length samples of a start manifold about ``step`` apart and which are inside."""
+    s = np.linspace(0.0, node.length, max(257, int(np.ceil(node.length / step)) + 1))
+    return s, np.asarray(limits.inside(node.at(s), t))
+
+
+def _inside_starts(manifolds: list[SelfMotionPath],
+                   arcs: list[tuple[np.ndarray, np.ndarray]], n: int) -> np.ndarray:
+    """n configurations equally spaced in arc length over the parts of the manifolds inside
+    the limits (cells between two inside samples); an InputError when there are none."""
+    cells = [(m, s[:-1][ok[:-1] & ok[1:]], np.diff(s)[ok[:-1] & ok[1:]])
+             for m, (s, ok) in zip(manifolds, arcs, strict=True)]
+    start = np.concatenate([c[1] for c in cells])
+    width = np.concatenate([c[2] for c in cells])
+    owner = np.concatenate([np.full(len(c[1]), i) for i, c in enumerate(cells)])
+    if width.sum() <= 0:
+        raise InputError("robot.limits", "no configuration of the start self-motion manifolds "
+                         "(t=0) lies inside the limits: widen them")
+    edges = np.concatenate([[0.0], np.cumsum(width)])
+    target = (np.arange(n) + 0.5) * edges[-1] / n
+    c = np.clip(np.searchsorted(edges, target, side="right") - 1, 0, len(width) - 1)
+    psi = start[c] + (target - edges[c])
+    return np.array([manifolds[owner[i]].at(psi[i]) for i in range(n)])
+
+
+def _outside_reason(limits: JointLimits, what: str, t: np.ndarray, q: np.ndarray,
+                    tol: float) -> str:
+    """Why a path is rejected for the limits ('' when it keeps them to ``tol``)."""
+    size, i, joint = limits.worst(q, t)
+    if size <= tol:
+        return ""
+    return f"{what} leaves {limits.text(joint)} at t={t[i]:.4g} (by {size:.3g} rad)"
 
 
 @dataclass
@@ -138,6 +202,7 @@ class _StartWork:
 def _run_starts(w: _StartWork) -> list[Start]:
     """Resolve, discretise, deform and measure a chunk of starts."""
     task, space, robot = w.task, w.space, w.task.robot
+    limits = task.limits
     subs = space.structure.subtasks
     K = len(subs)
     q0 = np.array([q for _, q in w.starts])
@@ -157,6 +222,12 @@ def _run_starts(w: _StartWork) -> list[Start]:
             c = classify(robot, space, k, tk, qk, node_tol=1e-5)
             classes.append(-1 if c.edge is None else c.edge)
         st.initial_class = tuple(classes)
+        if limits is not None:
+            st.reason = _outside_reason(limits, "the instantaneous path", t, q, w.deform.limit_tol)
+            if st.reason:
+                st.status = OUTSIDE
+                out.append(st)
+                continue
         sets, ends = [], [None]
         for k, s in enumerate(subs):
             tk, qk = initial_nodes(t, q, v, robot.W, s.t0, s.t1,
@@ -183,12 +254,32 @@ def _run_starts(w: _StartWork) -> list[Start]:
         except Unpinnable as exc:
             st.status, st.reason = "cannot-meet-boundary", str(exc)
             continue
+        if limits is not None:
+            st.reason = _outside_reason(limits, "the path pinned to the boundary condition",
+                                        pr.t, pr.q, w.deform.limit_tol)
+            if st.reason:
+                st.status = OUTSIDE
+                continue
+            pr = replace(pr, limits=limits)
         items.append((("start", i), pr, st.initial_cost, list(range(K))))
     deformed = deform_and_measure(task, space, items, w.deform) if items else []
     by_key = {d.key: d for d in deformed}
     for st in out:
         st.result = by_key.get(("start", st.index))
+        if limits is not None and st.result is not None:
+            _check_deformed(limits, st, w.deform)
     return out
+
+
+def _check_deformed(limits: JointLimits, st: Start, p: DeformParams) -> None:
+    """Reject a start whose deformed path goes past the limits on the mesh of eq. (14) or at
+    the extremes of a limited joint between nodes (:func:`spline_violation`)."""
+    d = st.result
+    between, at_nodes = spline_violation(limits, d.spline(), d.t, d.q, p.mesh_factor)
+    size = float(max(between.max(initial=0.0), at_nodes.max(initial=0.0)))
+    if size > p.limit_tol:
+        st.status = OUTSIDE
+        st.reason = f"the deformed path exceeds the limits by {size:.3g} rad"
 
 
 def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
@@ -204,6 +295,8 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
     (rad) of each other are one optimum — the tolerances of Step 3's first merge.
 
     Fixed ends: one start, boundary.start (``n`` is ignored; see the module docstring).
+    Joint limits (``task.limits``): starts inside them, paths that leave them rejected
+    (:attr:`MultiStartResult.rejected_for_limits`), deformations bounded by them.
     """
     say = progress or silent
     executor = executor or SerialExecutor()
@@ -213,7 +306,7 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
         note = (f"boundary fixed: one start, boundary.start ({n} requested): the resolution "
                 "from a given configuration is unique, more starts would repeat it")
     else:
-        q0 = start_configurations(space, n)
+        q0 = start_configurations(space, n, task.limits)
         if task.boundary.kind == "periodic":
             note = ("boundary periodic: each path's end pinned to the nearest image of its "
                     "start, deformed periodic")
@@ -232,7 +325,8 @@ def multistart(task: Task, space: SolutionSpace, n: int, deform: DeformParams,
     for st in sorted(starts, key=lambda s: (np.inf if s.result is None else s.result.cost,
                                              s.index)):
         d = st.result
-        if d is None or d.task_error > deform.task_tol or -1 in d.measured:
+        if (d is None or st.status == OUTSIDE or d.task_error > deform.task_tol
+                or -1 in d.measured):
             continue
         for o in optima:
             if (o.route == tuple(d.measured)

@@ -21,6 +21,7 @@ from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
 from pipeline.model import units
 from pipeline.model.errors import InputError
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import CertifyParams, params_dict
 from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task
@@ -143,15 +144,15 @@ def compute_multistart(ctx: Context) -> Computed:
                          deform_params(task.params.deform), task.params.optimize,
                          executor=ex, progress=ctx.progress)
     return (multistart_record(space, res),
-            lambda el: multistart_summary(space, res, el, task.boundary.kind))
+            lambda el: multistart_summary(space, res, el, task.boundary.kind, task.limits))
 
 
 def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float,
-                       boundary: str = "free") -> dict:
+                       boundary: str = "free", limits: JointLimits | None = None) -> dict:
     ok = [s for s in res.starts if s.result is not None]
     before = [s.initial_cost for s in res.starts]
     after = [o.cost for o in res.optima]
-    return {
+    summary = {
         "starts": len(res.starts),
         "boundary": boundary,
         "note": res.note,
@@ -169,6 +170,9 @@ def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: flo
                    for o in res.optima],
         "elapsed_s": round(elapsed, 4),
     }
+    if limits is not None:  # only then: an unlimited task's summary is as before
+        summary.update(limits=limits.describe(), rejected_for_limits=res.rejected_for_limits)
+    return summary
 
 
 def multistart_record(space: SolutionSpace, res: MultiStartResult) -> R.MultistartFile:
