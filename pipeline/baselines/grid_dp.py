@@ -132,10 +132,14 @@ class _Differences:
         return np.where(self.plain, d, d - 2 * np.pi * np.round(d / (2 * np.pi)))
 
     def along(self, d: np.ndarray) -> np.ndarray:
-        """The same for the steps of the path found, to (−π, π] (as before limits existed)."""
+        """The same for the steps of the path found: to (−π, π] as before limits existed,
+        except a limited joint's step of π or more, which goes the long way (inside its
+        interval); so limits that do not bind leave the path as it was, bit for bit."""
         from pipeline.kinematics.selfmotion import wrap
 
-        return wrap(d) if self.plain is None else np.where(self.plain, d, wrap(d))
+        if self.plain is None:
+            return wrap(d)
+        return np.where(self.plain & (np.abs(d) >= np.pi), d, wrap(d))
 
     def gate(self, k: int, cols: slice = slice(None)) -> tuple | None:
         """The mixed rows' check of the transitions from layer k to states ``cols`` of k + 1."""
