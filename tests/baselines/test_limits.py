@@ -3,8 +3,9 @@ deformation they share keep the task's robot.limits.
 
 Tasks are random short paths of the paper arm inside its reachable annulus (fixed seeds).
 Besides fixed limits ([-5/6 π, 5/6 π] on joints 2–3), the binding ones are cut from each
-task's own unlimited optimum, so they are sure to matter: a narrow forbidden gap placed in
-the middle of the stretch a joint sweeps, or a bound halfway across a joint's range.
+task's own unlimited optimum, so they are sure to matter: a forbidden gap in the middle of
+the stretch a joint sweeps, a slit the optimum's largest grid step jumps over (a DP that
+took nearest 2π images would jump it too), or a bound across a joint's extreme.
 """
 
 from __future__ import annotations
@@ -70,9 +71,28 @@ def _gap_across_sweep(q: np.ndarray) -> list:
     return limits
 
 
+def _slit(values: np.ndarray) -> tuple[float, float]:
+    """[lo, hi] whose gap is a slit half as wide as the largest step of ``values`` (one
+    limited row along a grid path), in the middle of that step."""
+    d = np.diff(values)
+    k = int(np.argmax(np.abs(d)))
+    c, w = 0.5 * (values[k] + values[k + 1]), 0.5 * abs(d[k])
+    return float(c + w / 2), float(c + 2 * np.pi - w / 2)
+
+
+def _slit_across_a_step(q: np.ndarray) -> list:
+    """Limits with a slit (:func:`_slit`) in the largest step of joints 2–3 along ``q``."""
+    j = 1 + int(np.argmax(np.abs(np.diff(q[:, 1:], axis=0)).max(axis=0)))
+    limits = [None, None, None]
+    limits[j] = list(_slit(q[:, j]))
+    return limits
+
+
 def _limits(seed: int, kind: str) -> list:
     if kind == "wide":
         return [None, ["-5/6 pi", "5/6 pi"], ["-5/6 pi", "5/6 pi"]]
+    if kind == "slit":
+        return _slit_across_a_step(_free_dp(seed).q)
     return _gap_across_sweep(_free_dp(seed).q)
 
 
@@ -97,7 +117,8 @@ def _discrete_cost(robot, t: np.ndarray, q: np.ndarray) -> float:
     return float(np.sum(0.5 * np.einsum("ni,ij,nj->n", d, robot.W, d) / np.diff(t)))
 
 
-CASES = [(seed, kind) for seed in SEEDS for kind in ("wide", "gap")]
+CASES = [(seed, kind) for seed in SEEDS for kind in ("wide", "gap", "slit")]
+BINDING = ("gap", "slit")
 
 
 @pytest.mark.parametrize("seed, kind", CASES)
@@ -105,7 +126,7 @@ def test_dp_path_is_inside_the_limits_at_every_grid_time_without_jumping_a_gap(s
     task, res = _limited_dp(seed, kind)
     lim = task.limits
     assert res.removed.sum() > 0  # the limits removed grid states
-    if kind == "gap":  # the unlimited optimum crosses the gap: the limits bind
+    if kind in BINDING:  # the unlimited optimum crosses the gap: the limits bind
         assert not _in_one_image(lim, _free_dp(seed).q, res.t)
     assert np.abs(task.robot.fk(res.q) - task.path.x(res.t)).max() < 1e-9
     # inside at every grid time in one image of each interval (it never jumps across the
@@ -119,7 +140,7 @@ def test_dp_cost_with_limits_is_no_less_than_without(seed, kind):
     _, res = _limited_dp(seed, kind)
     free = _free_dp(seed)
     assert res.cost >= free.cost
-    if kind == "gap":
+    if kind in BINDING:
         assert res.cost > free.cost * (1 + 1e-6)  # the gap bound the optimum
 
 
@@ -195,16 +216,20 @@ def test_periodic_dp_with_limits_is_a_closed_path_inside_them():
     assert res.cost >= f.cost
 
 
-def test_dp_keeps_a_4r_arms_last_joint_inside_its_limits():
+@pytest.mark.parametrize("kind", ["fixed", "slit"])
+def test_dp_keeps_a_4r_arms_last_joint_inside_its_limits(kind):
     """A 4R pose task with a varying orientation: the last joint's row mixes q1..q3 and
-    φ(t), and its transitions must not cross that row's gap either."""
+    φ(t), and its transitions must not cross that row's gap either (``slit``: one the
+    unlimited optimum steps over)."""
     raw = yaml.safe_load((ROOT / "tasks/examples/varying-orientation.yaml").read_text())
     free = parse_task(raw)
-    raw["robot"]["limits"] = [None, None, None, [-0.6, 0.9]]
-    task = parse_task(raw)
     f = grid_dp(free.robot, free.path, steps=12, phi_samples=180)
+    q4 = free.pose.joints(f.q, f.t)[:, 3]
+    raw["robot"]["limits"] = [None, None, None, [-0.6, 0.9] if kind == "fixed"
+                              else list(_slit(q4))]
+    task = parse_task(raw)
     res = grid_dp(task.robot, task.path, steps=12, phi_samples=180, limits=task.limits)
-    assert not task.limits.inside(f.q, f.t).all()
+    assert not _in_one_image(task.limits, f.q, f.t)
     assert _in_one_image(task.limits, res.q, res.t)
     assert res.cost > f.cost
 
@@ -256,6 +281,26 @@ def test_multistart_with_limits_keeps_them_and_counts_the_rejected_starts():
     for o in res.optima:
         tt, q = _spaced(o.result)
         assert lim.worst(q, tt)[0] <= TOL
+    # the rejected starts are those whose instantaneous path (eq. 2) leaves the limits
+    path = resolve(task.robot, task.path, np.array([s.q0 for s in res.starts]), 0.0, 1.0,
+                   steps=2000, singular_threshold=0.0, grading=2.0)
+    leaves = [lim.worst(q, t)[0] > TOL for t, q in zip(path.t, path.q, strict=True)]
+    assert [s.status == OUTSIDE for s in res.starts] == leaves
+    assert [s.reason.startswith("the instantaneous path leaves") for s in res.starts] == leaves
+
+
+def test_a_deformed_multistart_path_past_the_limits_is_rejected():
+    from pipeline.baselines.multistart import Start, _check_deformed
+
+    _, free = _multistart(None)
+    task = _task(_waypoints(MS_SEED), _cut_at_the_best(free.best))
+    st = Start(0, free.best.result.q[0], result=free.best.result)
+    _check_deformed(task.limits, st, deform_params(task.params.deform))
+    assert st.status == OUTSIDE and "exceeds the limits" in st.reason
+    inside = Start(1, free.best.result.q[0], result=free.best.result)
+    _check_deformed(_task(_waypoints(MS_SEED), [[-3.1, 3.1], None, None]).limits, inside,
+                    deform_params(task.params.deform))
+    assert inside.status == "ok"
 
 
 def test_multistart_with_limits_that_do_not_bind_equals_the_unlimited_one():
@@ -269,45 +314,49 @@ def test_multistart_with_limits_that_do_not_bind_equals_the_unlimited_one():
         assert np.array_equal(a.result.q, b.result.q)
 
 
+DEFORM_SEED = 7  # its free optimum's q3 has an interior maximum 0.15 rad above its ends
+
+
 @cache
 def _deformed(limits_json: str | None):
-    """An instantaneous path of seed 6 (from a start away from the DP's), deformed."""
-    task = _task(_waypoints(6), None if limits_json is None else yaml.safe_load(limits_json))
-    r = resolve(task.robot, task.path, _free_dp(6).q[:1] + [0.0, 0.4, -0.8], 0.0, 1.0,
-                steps=400)
+    """An instantaneous path of DEFORM_SEED (from a start away from the DP's), deformed."""
+    task = _task(_waypoints(DEFORM_SEED),
+                 None if limits_json is None else yaml.safe_load(limits_json))
+    q0 = _free_dp(DEFORM_SEED).q[:1] + [0.0, 0.4, -0.8]
+    r = resolve(task.robot, task.path, q0, 0.0, 1.0, steps=400)
     idx = np.linspace(0, 400, 30).astype(int)
     d = deform(task.robot, task.path, r.t[0][idx], r.q[0][idx],
                params=deform_params(task.params.deform), limits=task.limits)
     return task, r, d
 
 
-def _cut_between(q_inside: np.ndarray, q_outside: np.ndarray) -> list:
-    """Limits the first path keeps and the second leaves: a bound halfway between the two
-    paths' extremes on the joint where they differ most."""
-    top = q_outside.max(axis=0) - q_inside.max(axis=0)
-    bottom = q_inside.min(axis=0) - q_outside.min(axis=0)
+def _cut_the_bump(q: np.ndarray) -> list:
+    """Limits that cut 30 % off the most prominent interior extreme of a joint along ``q``
+    (above or below both ends): the optimum must press on the bound along a stretch."""
+    ends_hi, ends_lo = np.maximum(q[0], q[-1]), np.minimum(q[0], q[-1])
+    top, bottom = q.max(axis=0) - ends_hi, ends_lo - q.min(axis=0)
     j = int(np.argmax(np.maximum(top, bottom)))
     limits = [None, None, None]
     if top[j] >= bottom[j]:
-        hi = 0.5 * (q_inside[:, j].max() + q_outside[:, j].max())
-        limits[j] = [float(hi - 3.0), float(hi)]
+        hi = float(q[:, j].max() - 0.3 * top[j])
+        limits[j] = [hi - 3.0, hi]
     else:
-        lo = 0.5 * (q_inside[:, j].min() + q_outside[:, j].min())
-        limits[j] = [float(lo), float(lo + 3.0)]
+        lo = float(q[:, j].min() + 0.3 * bottom[j])
+        limits[j] = [lo, lo + 3.0]
     return limits
 
 
 def test_a_deformed_path_with_limits_stays_inside_them_on_a_200x_denser_mesh():
     _, r, free = _deformed(None)
-    limits = _cut_between(r.q[0], _spaced(free)[1])
+    limits = _cut_the_bump(_spaced(free)[1])
     task, _, d = _deformed(yaml.safe_dump(limits))
     lim = task.limits
     assert lim.inside(r.q[0], r.t[0]).all()  # the initial path keeps the limits …
-    assert lim.worst(_spaced(free)[1], _spaced(free)[0])[0] > 1e-3  # … its free optimum not
+    assert lim.worst(_spaced(free)[1], _spaced(free)[0])[0] > 1e-2  # … its free optimum not
     tt, q = _spaced(d)
     assert d.converged and d.task_error <= task.params.deform.task_tol
     assert lim.worst(q, tt)[0] <= TOL and d.limit_violation <= TOL
-    assert lim.slack(d.q, d.t).min() < 1e-6  # the optimum presses on the limit
+    assert (lim.slack(d.q, d.t) < 1e-7).sum() >= 5  # a stretch of nodes on the bound
     assert d.cost > free.cost
 
 
