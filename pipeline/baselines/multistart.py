@@ -165,11 +165,10 @@ def _inside_starts(manifolds: list[SelfMotionPath],
                    arcs: list[tuple[np.ndarray, np.ndarray]], n: int) -> np.ndarray:
     """n configurations equally spaced in arc length over the parts of the manifolds inside
     the limits (cells between two inside samples); an InputError when there are none."""
-    cells = [(m, s[:-1][ok[:-1] & ok[1:]], np.diff(s)[ok[:-1] & ok[1:]])
-             for m, (s, ok) in zip(manifolds, arcs, strict=True)]
-    start = np.concatenate([c[1] for c in cells])
-    width = np.concatenate([c[2] for c in cells])
-    owner = np.concatenate([np.full(len(c[1]), i) for i, c in enumerate(cells)])
+    cells = [(s[:-1][ok[:-1] & ok[1:]], np.diff(s)[ok[:-1] & ok[1:]]) for s, ok in arcs]
+    start = np.concatenate([c[0] for c in cells])
+    width = np.concatenate([c[1] for c in cells])
+    owner = np.concatenate([np.full(len(c[0]), i) for i, c in enumerate(cells)])
     if width.sum() <= 0:
         raise InputError("robot.limits", "no configuration of the start self-motion manifolds "
                          "(t=0) lies inside the limits: widen them")
@@ -180,13 +179,18 @@ def _inside_starts(manifolds: list[SelfMotionPath],
     return np.array([manifolds[owner[i]].at(psi[i]) for i in range(n)])
 
 
-def _outside_reason(limits: JointLimits, what: str, t: np.ndarray, q: np.ndarray,
-                    tol: float) -> str:
-    """Why a path is rejected for the limits ('' when it keeps them to ``tol``)."""
+def _leaves_limits(st: Start, limits: JointLimits | None, what: str, t: np.ndarray,
+                   q: np.ndarray, tol: float) -> bool:
+    """Whether samples (t, q) of a start's path go past the limits by more than ``tol``; if
+    so the start is marked outside-limits, with where and by how much."""
+    if limits is None:
+        return False
     size, i, joint = limits.worst(q, t)
     if size <= tol:
-        return ""
-    return f"{what} leaves {limits.text(joint)} at t={t[i]:.4g} (by {size:.3g} rad)"
+        return False
+    st.status = OUTSIDE
+    st.reason = f"{what} leaves {limits.text(joint)} at t={t[i]:.4g} (by {size:.3g} rad)"
+    return True
 
 
 @dataclass
@@ -222,12 +226,9 @@ def _run_starts(w: _StartWork) -> list[Start]:
             c = classify(robot, space, k, tk, qk, node_tol=1e-5)
             classes.append(-1 if c.edge is None else c.edge)
         st.initial_class = tuple(classes)
-        if limits is not None:
-            st.reason = _outside_reason(limits, "the instantaneous path", t, q, w.deform.limit_tol)
-            if st.reason:
-                st.status = OUTSIDE
-                out.append(st)
-                continue
+        if _leaves_limits(st, limits, "the instantaneous path", t, q, w.deform.limit_tol):
+            out.append(st)
+            continue
         sets, ends = [], [None]
         for k, s in enumerate(subs):
             tk, qk = initial_nodes(t, q, v, robot.W, s.t0, s.t1,
@@ -254,13 +255,10 @@ def _run_starts(w: _StartWork) -> list[Start]:
         except Unpinnable as exc:
             st.status, st.reason = "cannot-meet-boundary", str(exc)
             continue
-        if limits is not None:
-            st.reason = _outside_reason(limits, "the path pinned to the boundary condition",
-                                        pr.t, pr.q, w.deform.limit_tol)
-            if st.reason:
-                st.status = OUTSIDE
-                continue
-            pr = replace(pr, limits=limits)
+        if _leaves_limits(st, limits, "the path pinned to the boundary condition", pr.t, pr.q,
+                          w.deform.limit_tol):
+            continue
+        pr = replace(pr, limits=limits)
         items.append((("start", i), pr, st.initial_cost, list(range(K))))
     deformed = deform_and_measure(task, space, items, w.deform) if items else []
     by_key = {d.key: d for d in deformed}
