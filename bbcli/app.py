@@ -716,6 +716,9 @@ def _print_multistart(summary: dict, path: Path, cached: bool) -> None:
                   if failed.get("cannot-meet-boundary") else "") + ")")
     if summary.get("note"):
         typer.echo(f"  note             {summary['note']}")
+    if summary.get("limits"):
+        typer.echo(f"  joint limits     {_limits_text(summary['limits'])} "
+                   f"({summary['rejected_for_limits']} starts rejected for leaving them)")
     unmet = (" (of paths that need not meet the fixed end yet)"
              if summary.get("boundary") == "fixed" else "")
     typer.echo(f"  cost range       {lo:.4g}–{hi:.4g} before deformation{unmet}"
@@ -794,6 +797,14 @@ def dp_cmd(target: TargetArg,
                f"(φ3 step {s['grid_step_phi']:.4f} rad)")
     typer.echo(f"  best cost        {s['best_cost']:.8g} (discrete Σ ½ Δqᵀ W Δq / Δt; "
                f"{s.get('boundary', 'free')} ends)")
+    if s.get("limits"):
+        typer.echo(f"  joint limits     {_limits_text(s['limits'])} "
+                   f"({s['states_outside_limits']} grid states outside them removed)")
+
+
+def _limits_text(limits: list[dict]) -> str:
+    """``q2 ∈ [-2.618, 2.618], q3 ∈ [-1, 1]``: a summary's joint limits."""
+    return ", ".join(f"{d['joint']} ∈ [{d['lo']:.4g}, {d['hi']:.4g}]" for d in limits)
 
 
 @command("plot")

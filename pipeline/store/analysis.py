@@ -22,6 +22,7 @@ from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
 from pipeline.model import units
 from pipeline.model.errors import InputError
+from pipeline.model.limits import JointLimits
 from pipeline.model.params import CertifyParams, params_dict
 from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task
@@ -147,15 +148,15 @@ def compute_multistart(ctx: Context) -> Computed:
                          deform_params(task.params.deform), task.params.optimize,
                          executor=ex, progress=ctx.progress)
     return (multistart_record(space, res),
-            lambda el: multistart_summary(space, res, el, task.boundary.kind))
+            lambda el: multistart_summary(space, res, el, task.boundary.kind, task.limits))
 
 
 def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: float,
-                       boundary: str = "free") -> dict:
+                       boundary: str = "free", limits: JointLimits | None = None) -> dict:
     ok = [s for s in res.starts if s.result is not None]
     before = [s.initial_cost for s in res.starts]
     after = [o.cost for o in res.optima]
-    return {
+    summary = {
         "starts": len(res.starts),
         "boundary": boundary,
         "note": res.note,
@@ -173,6 +174,9 @@ def multistart_summary(space: SolutionSpace, res: MultiStartResult, elapsed: flo
                    for o in res.optima],
         "elapsed_s": round(elapsed, 4),
     }
+    if limits is not None:  # only then: an unlimited task's summary is as before
+        summary.update(limits=limits.describe(), rejected_for_limits=res.rejected_for_limits)
+    return summary
 
 
 def multistart_record(space: SolutionSpace, res: MultiStartResult) -> R.MultistartFile:
@@ -224,11 +228,18 @@ def compute_dp(ctx: Context) -> Computed:
     res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
                   start=np.array(task.boundary.start) if fixed else None,
                   end=np.array(task.boundary.end) if fixed else None,
-                  periodic=kind == "periodic", progress=ctx.progress)
-    summary = lambda el: {"best_cost": res.cost, "boundary": res.boundary,  # noqa: E731
-                          "steps": steps, "phi_samples": phi, "states_per_step": res.states,
-                          "min_feasible_states": int(res.feasible.min()),
-                          "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+                  periodic=kind == "periodic", limits=task.limits, progress=ctx.progress)
+
+    def summary(el: float) -> dict[str, Any]:
+        out = {"best_cost": res.cost, "boundary": res.boundary, "steps": steps,
+               "phi_samples": phi, "states_per_step": res.states,
+               "min_feasible_states": int(res.feasible.min()),
+               "grid_step_phi": 2 * np.pi / phi, "elapsed_s": round(el, 4)}
+        if task.limits is not None:  # only then: an unlimited task's summary is as before
+            out.update(limits=task.limits.describe(),
+                       states_outside_limits=int(res.removed.sum()))
+        return out
+
     return R.DPFile(R.GridPath(res.t, res.q)), summary
 
 
