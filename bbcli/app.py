@@ -240,7 +240,7 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  homotopy classes {summary['homotopy_classes']:,}"
                + ("  (without the joint limits)" if "limits" in summary else ""))
     if "limits" in summary:
-        _print_limits(summary["limits"])
+        _print_roadmap_limits(summary["limits"])
 
 
 REGIMES = {
@@ -257,7 +257,7 @@ EVENT_WORDS = {
 }
 
 
-def _print_limits(lim: dict) -> None:
+def _print_roadmap_limits(lim: dict) -> None:
     """The holes the joint limits cut: events, arcs per sub-task, limited classes."""
     joints = ", ".join(f"{j['joint']} ∈ [{j['lo']:.4g}, {j['hi']:.4g}]" for j in lim["joints"])
     typer.echo(f"  joint limits     {joints}")

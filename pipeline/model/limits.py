@@ -173,8 +173,8 @@ def parse_limit_list(raw: object, n: int, field: str = "robot.limits"
             except ValueError as exc:
                 raise InputError(where, f"{side}: {exc}") from None
             if not math.isfinite(x) or abs(x) > MAX_LIMIT:
-                raise InputError(where, f"{side} must be finite and within ±{number_text(MAX_LIMIT)}"
-                                 f" rad, got {shown(value)}")
+                raise InputError(where, f"{side} must be finite and within "
+                                 f"±{number_text(MAX_LIMIT)} rad, got {shown(value)}")
             bounds.append(x)
         lo, hi = bounds
         if not lo < hi:

@@ -92,7 +92,8 @@ STAGE_ENTRY = {"roadmap": ("roadmap.characterize",),
                "plan": ("plan.initial_paths", "search.limited"),
                "deform": ("deform.segments", "search.limited"),
                "refine": ("refine.network", "search.limited"),
-               "optimize": ("search.optimize", "search.limited"), "multistart": ("baselines.multistart",),
+               "optimize": ("search.optimize", "search.limited"),
+               "multistart": ("baselines.multistart",),
                "dp": ("baselines.grid_dp",), "certify": ("certify.repair", "certify.bound")}
 # Stage glue: the runner, the per-stage conversions and this store.  Their own code is part
 # of every stage's key; their imports are not followed (the glue imports every stage).

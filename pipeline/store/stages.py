@@ -37,7 +37,6 @@ from pipeline.refine.network import (
 )
 from pipeline.roadmap import combinatorics as roadmap
 from pipeline.roadmap import holes, homotopy
-from pipeline.roadmap.holes import analyse_limits, require_unbound
 from pipeline.roadmap.characterize import (
     STEP1,
     SolutionSpace,
@@ -46,6 +45,7 @@ from pipeline.roadmap.characterize import (
     check_reach,
     task_structure,
 )
+from pipeline.roadmap.holes import analyse_limits, require_unbound
 from pipeline.roadmap.structure import TaskStructure
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts, limited_stages

@@ -392,10 +392,11 @@ def test_the_statement_says_the_bound_is_over_limited_paths_and_refuses_an_outsi
 
 
 
-def test_bb_run_certifies_over_limited_paths_and_refuses_a_best_path_outside_them(tmp_path):
-    """End to end (Steps 1–5 know no limits yet): task 1 with q3 ∈ [−0.5, 3] — Step 5's best
-    path (q3 down to −0.93) is no solution; the certificate says so, says it honoured the
-    limits and how many cells it removed, and bounds the limited paths only."""
+def test_bb_run_certifies_a_best_path_inside_the_limits_over_limited_paths(tmp_path):
+    """End to end: task 1 with q3 ∈ [−0.5, 3] — the unlimited optimum takes q3 down to −0.93,
+    so the limits cut; Steps 2–5 plan on the roadmap of arcs, the best path stays inside,
+    and the certificate says it honoured the limits, how many cells it removed, and bounds
+    the limited paths only (the refusal of a best path outside them: the test above)."""
     from typer.testing import CliRunner
 
     from bbcli.app import app
@@ -407,13 +408,14 @@ def test_bb_run_certifies_over_limited_paths_and_refuses_a_best_path_outside_the
     run = ["--run-dir", str(tmp_path / "run")]
     res = CliRunner().invoke(app, ["run", str(task), *run, "--jobs", "1", "--json"])
     assert res.exit_code == 0, res.output
-    cert = json.loads(res.stdout)["certificate"]
+    out = json.loads(res.stdout)
+    assert out["stages"]["optimize"]["limited"]
+    cert = out["certificate"]
     lim = cert["limits"]
-    assert lim["honoured"] and lim["cells_removed"] > 0 and not lim["best_path_inside"]
-    assert lim["violation_joint"] == "q3" and lim["best_path_violation"] > 0.1
-    assert not cert["certified"] and "leaves the joint limits" in cert["statement"]
+    assert lim["honoured"] and lim["cells_removed"] > 0 and lim["best_path_inside"]
+    assert cert["certified"] and cert["gap"] <= 0.005
     assert "no joint path of this task within the joint limits" in cert["statement"]
     text = CliRunner().invoke(app, ["certify", str(tmp_path / "run")]).stdout
     assert "joint limits     honoured: q3 ∈ [-0.5, 3]" in text
     assert f"{lim['cells_removed']:,} cells wholly outside them removed" in text
-    assert "best path        LEAVES the limits: q3 by" in text
+    assert "best path        within the limits" in text
