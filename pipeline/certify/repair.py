@@ -12,9 +12,9 @@ until the gap closes or the rounds run out.
 
 With joint limits (``task.limits``) the certificate bounds the paths within them, and its
 tube holds no cell wholly outside them, so the seed runs through cells that may hold limited
-configurations.  The deformations do not honour limits yet, so a deformed seed is checked on
-a dense mesh (:func:`~pipeline.certify.limited.path_violation`) and not adopted if it leaves
-them; that check is on samples, not a proof.
+configurations.  The seed's deformation keeps the limits (``Problem.limits``), and the
+result is checked on a dense mesh (:func:`~pipeline.certify.limited.path_violation`) and not
+adopted if it leaves them by more than ``LIMIT_TOL``; that check is on samples, not a proof.
 
 No I/O: the certify stage (:func:`pipeline.store.analysis.compute_certify`) stores what this
 returns.
@@ -32,7 +32,7 @@ from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_co
 from pipeline.certify.limited import path_violation
 from pipeline.deform.spline import DeformParams, Problem, initial_nodes, node_spline
 from pipeline.kinematics.jointpath import cost_rate
-from pipeline.model.limits import JointLimits
+from pipeline.model.limits import LIMIT_TOL, JointLimits
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
@@ -127,7 +127,7 @@ def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
                            max_nodes=max(600, 100 * n))
     if task.boundary.kind == "fixed":  # the ends exactly as the certificate's path has them
         qk[0], qk[-1] = q[0], q[-1]
-    return Problem(tk, qk, {}, task.boundary.kind)
+    return Problem(tk, qk, {}, task.boundary.kind, limits=task.limits)
 
 
 def _start_cost(task: Task, problem: Problem) -> float:
@@ -144,11 +144,10 @@ def _leaves_limits(limits: JointLimits | None, d: Deformed) -> str:
     if limits is None:
         return ""
     size, t, joint = path_violation(limits, d.spline())
-    if size == 0:
+    if size <= LIMIT_TOL:
         return ""
     return (f"the deformed seed ({d.cost:.6g}) leaves the joint limits ({limits.text(joint)} "
-            f"by {size:.3g} rad at t = {t:.4g}): not adopted (deformations do not honour "
-            "the limits yet)")
+            f"by {size:.3g} rad at t = {t:.4g}): not adopted")
 
 
 def certify_with_repair(task: Task, space: SolutionSpace, upper: float,

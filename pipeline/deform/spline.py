@@ -55,7 +55,7 @@ from pipeline.kinematics.selfmotion import (
     newton_project,
     trace_fixed,
 )
-from pipeline.model.limits import JointLimits
+from pipeline.model.limits import LIMIT_TOL, JointLimits
 from pipeline.model.params import DeformSettings
 from pipeline.model.pose import Drift, gauss_points
 from pipeline.model.robots import Manipulator
@@ -79,7 +79,7 @@ class DeformParams(DeformSettings):
     # change exceeds this fraction of cost_tol
     max_iter: int = 500
     bound_margin: float = 1e-6  # |u − bound| below this counts as touching the bound
-    limit_tol: float = 1e-9  # [rad] how far a joint limit may be exceeded (with limits)
+    limit_tol: float = LIMIT_TOL  # [rad] how far a joint limit may be exceeded (with limits)
 
 
 @dataclass

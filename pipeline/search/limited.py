@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.deform.spline import DeformParams, DeformResult, Problem, deform_many, initial_nodes
+from pipeline.model.limits import LIMIT_TOL
 from pipeline.model.params import DeformSettings
 from pipeline.model.task import Task
 from pipeline.plan.arcs import Tube, route_path, tube_path, tubes
@@ -39,7 +40,6 @@ from pipeline.roadmap.holes import (
 from pipeline.search.arc_routes import RouteSearch, periodic_routes, routes_by_bound, search
 
 LIMIT_CHECK = 200  # mesh density (per node interval) of the stored paths' limit check
-LIMIT_TOL = 1e-9  # [rad] an excursion below this counts as inside (rounding)
 
 
 @dataclass

@@ -22,7 +22,7 @@ from pipeline.certify.repair import Repaired, certify_with_repair
 from pipeline.deform.segments import deform_params
 from pipeline.model import units
 from pipeline.model.errors import InputError
-from pipeline.model.limits import JointLimits
+from pipeline.model.limits import LIMIT_TOL, JointLimits
 from pipeline.model.params import CertifyParams, params_dict
 from pipeline.model.robots import require_planar_3r
 from pipeline.model.task import Task
@@ -359,13 +359,13 @@ PATH_SAMPLES = 20001  # the dense mesh a best path is checked against the limits
 def limits_summary(task: Task, cert: Certificate, best_q) -> dict[str, Any]:
     """What the certificate did with the task's joint limits: honoured (the bound is over
     paths within them), the cells it removed as wholly outside them, and whether the best
-    path stays within them on a dense mesh (a check on samples; Steps 2–5 do not honour the
-    limits yet, so their best path may leave them)."""
+    path stays within them (to :data:`~pipeline.model.limits.LIMIT_TOL`) on a dense mesh (a
+    check on samples)."""
     lim = task.limits
     size, t, joint = (path_violation(lim, best_q, PATH_SAMPLES) if best_q is not None
                       else (math.inf, math.nan, -1))
     return {"honoured": cert.limited, "joints": lim.describe(),
-            "cells_removed": cert.limit_removed, "best_path_inside": size == 0,
+            "cells_removed": cert.limit_removed, "best_path_inside": size <= LIMIT_TOL,
             "best_path_violation": size if math.isfinite(size) else None,
             "violation_t": t if math.isfinite(t) else None,
             "violation_joint": lim.names[joint] if joint >= 0 else None,

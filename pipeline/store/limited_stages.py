@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pipeline.deform.segments import deform_params
+from pipeline.model.limits import LIMIT_TOL
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify
 from pipeline.roadmap.holes import count_classes
 from pipeline.search.limited import (
-    LIMIT_TOL,
     TubePath,
     deform_tubes,
     optimize_routes,
