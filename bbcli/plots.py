@@ -231,7 +231,7 @@ def limited_solution_space(task: Task, rd: Path, out: Path, times: int = 240) ->
     inside[reach] = lim.inside(Q[reach], tq[reach])
     image = np.where(inside, 1, np.where(reach, 2, 0))  # 0 none, 1 inside, 2 forbidden
     cmap = matplotlib.colors.ListedColormap(["white", "0.72", "#f4a6a6"])
-    fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    fig, axes = plt.subplots(2, 1, figsize=(12, 6.5), sharex=True)
     s = analyse_limits(task.robot.links, lim, task.path)
     paths = [p for p in (_multistart_best(task, rd), _dp_best(task, rd)) if p is not None]
     styles = [dict(color="C1", lw=1.5, ls="--"), dict(color="C2", lw=1.5, ls=":")]

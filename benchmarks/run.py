@@ -185,6 +185,7 @@ def main() -> None:
     for b in bench.values():
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["kazerounian"] = kazerounian_head_to_head(args.out)
+    results["limited"] = limited_tasks()
     results["integrators"] = compare(general)
     from benchmarks.deform_bench import run as deform_one
 
@@ -234,6 +235,7 @@ def main() -> None:
               f"{r['best_cost']:.6f}; bound checks: {r['bound_checks']['violations']} "
               f"violations in {r['bound_checks']['checked']}.", "",
               *_kazerounian_lines(results["kazerounian"]),
+              *_limited_lines(results["limited"]),
               "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
               "| integrator | wall time [s] | task error before projection | after |",
               "|---|---|---|---|"]
@@ -254,6 +256,69 @@ def main() -> None:
               "(the paper reports about 250)."]
     (args.out / "bench.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+
+
+LIMITED_PAIRS = (("tasks/examples/sweep.yaml", "tasks/examples/sweep-limited.yaml"),
+                 ("tasks/general.yaml", "tasks/examples/general-limited.yaml"))
+LIMITED_STARTS = 1000
+
+
+def limited_tasks() -> list[dict]:
+    """Issue #12's table: each limited task beside the same path without limits — bb run
+    (certified), classes, pruning and gap — and, on the limited one, the grid DP and a
+    1000-start multi-start that honour the limits, in one sitting."""
+    rows = []
+    for pair in LIMITED_PAIRS:
+        for task in pair:
+            limited = task != pair[0]
+            with tempfile.TemporaryDirectory() as tmp:
+                wall, run = bb_json(tmp, "run", task)
+                opt = run["stages"]["optimize"]
+                row = {"task": task, "limited": limited, "bb_s": wall,
+                       "classes": run["homotopy_classes"],
+                       "unlimited_classes": opt.get("unlimited_classes",
+                                                    run["homotopy_classes"]),
+                       "promising": run["promising_classes"],
+                       "deformed": run["deformed_classes"],
+                       "blocks": run["block_deformations"], "best_cost": run["best_cost"],
+                       "class": (opt.get("best_unlimited_class") if limited else
+                                 run["best_class"]),
+                       "gap": run["certificate"]["gap"],
+                       "certified": run["certificate"]["certified"]}
+                if limited:
+                    row["dp_s"], dp = bb_json(tmp, "dp", task, "--steps", "100", "--phi",
+                                              "720")
+                    row["dp_cost"] = dp["best_cost"]
+                    row["multistart_s"], ms = bb_json(tmp, "multistart", task, "--starts",
+                                                      str(LIMITED_STARTS))
+                    row["multistart_cost"] = ms["best_cost"]
+                rows.append(row)
+    return rows
+
+
+def _limited_lines(rows: list[dict]) -> list[str]:
+    lines = ["## Joint limits: limited tasks beside the same paths without limits", "",
+             "`bb run TASK` (with the certificate); on the limited tasks also `bb dp RUN "
+             "--steps 100 --phi 720` and `bb multistart RUN --starts "
+             f"{LIMITED_STARTS}`, both inside the limits.", "",
+             "| task | classes (unlimited) | promising | deformed | best cost | class | gap | "
+             "bb [s] | DP 100×2·720 | multi-start |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cls = " ".join(r["class"]) if r["class"] else "—"
+        base = (f"| `{r['task']}` | {r['classes']:,}"
+                + (f" ({r['unlimited_classes']:,})" if r["limited"] else "")
+                + f" | {r['promising']:,} | {r['deformed']} (+{r['blocks']}) | "
+                f"{r['best_cost']:.7f} | {cls} | {100 * r['gap']:.3f} % "
+                f"({'certified' if r['certified'] else 'NOT certified'}) | {r['bb_s']:.1f} |")
+        if r["limited"]:
+            ms = r["multistart_cost"]
+            base += (f" {r['dp_cost']:.6f} in {r['dp_s']:.1f} s | "
+                     + ("none inside" if ms is None else f"{ms:.6f}") +
+                     f" in {r['multistart_s']:.1f} s |")
+        else:
+            base += " — | — |"
+        lines.append(base)
+    return lines + [""]
 
 
 def _kazerounian_lines(k: dict) -> list[str]:
