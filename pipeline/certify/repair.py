@@ -12,9 +12,10 @@ until the gap closes or the rounds run out.
 
 With joint limits (``task.limits``) the certificate bounds the paths within them, and its
 tube holds no cell wholly outside them, so the seed runs through cells that may hold limited
-configurations.  The deformations do not honour limits yet, so a deformed seed is checked on
-a dense mesh (:func:`~pipeline.certify.limited.path_violation`) and not adopted if it leaves
-them; that check is on samples, not a proof.
+configurations.  The seed is deformed within the limits (``Problem.limits``: each node kept
+on its self-motion's stretch inside them, the spline checked between nodes), and the result
+is checked once more on a dense mesh (:func:`~pipeline.certify.limited.path_violation`): a
+path past a limit by more than the deformation's ``limit_tol`` is not adopted.
 
 No I/O: the certify stage (:func:`pipeline.store.analysis.compute_certify`) stores what this
 returns.
@@ -113,6 +114,8 @@ def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
     """The cheapest cell path as a deformation problem (no branch constraints: the deformed
     path may settle in any class, which is measured afterwards).
 
+    With joint limits (``task.limits``) the deformation keeps them.
+
     Its points (one per certificate time step) are resampled onto the nodes Step 5 gives a
     complete path (eq. 12's monitor over the whole task: denser where the seed moves fast).
     A spline through every point oscillates between the cells' chord points (open-fixed
@@ -127,7 +130,7 @@ def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
                            max_nodes=max(600, 100 * n))
     if task.boundary.kind == "fixed":  # the ends exactly as the certificate's path has them
         qk[0], qk[-1] = q[0], q[-1]
-    return Problem(tk, qk, {}, task.boundary.kind)
+    return Problem(tk, qk, {}, task.boundary.kind, limits=getattr(task, "limits", None))
 
 
 def _start_cost(task: Task, problem: Problem) -> float:
@@ -138,17 +141,16 @@ def _start_cost(task: Task, problem: Problem) -> float:
     return float(np.sum(0.5 * (rate[1:] + rate[:-1]) * np.diff(tt)))
 
 
-def _leaves_limits(limits: JointLimits | None, d: Deformed) -> str:
+def _leaves_limits(limits: JointLimits | None, d: Deformed, tol: float) -> str:
     """Why a deformed seed is no path within the joint limits ('' when every sample of a
-    dense mesh is inside them, or there are none)."""
+    dense mesh is inside them up to ``tol`` [rad], or there are none)."""
     if limits is None:
         return ""
     size, t, joint = path_violation(limits, d.spline())
-    if size == 0:
+    if size <= tol:
         return ""
     return (f"the deformed seed ({d.cost:.6g}) leaves the joint limits ({limits.text(joint)} "
-            f"by {size:.3g} rad at t = {t:.4g}): not adopted (deformations do not honour "
-            "the limits yet)")
+            f"by {size:.3g} rad at t = {t:.4g}): not adopted")
 
 
 def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
@@ -160,8 +162,9 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
 
     ``upper`` and ``best_q`` describe Step 5's best path (finite: the certificate's first
     time grid is sized so that no jump to a far 2π image can beat it).  With joint limits
-    (``task.limits``) every certificate bounds the paths within them, and a deformed seed
-    that leaves them is not adopted.
+    (``task.limits``) every certificate bounds the paths within them, seeds are deformed
+    within them, and a deformed seed past them by more than ``deform.limit_tol`` is not
+    adopted.
     """
     say = progress or silent
     start = time.perf_counter()
@@ -217,7 +220,8 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
                                fine)[0]
         rnd.deformed_cost, rnd.task_error, rnd.measured = d.cost, d.task_error, d.measured
         ok = d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)
-        outside = _leaves_limits(limits, d) if ok and d.cost < upper * (1 - 1e-9) else ""
+        outside = (_leaves_limits(limits, d, deform.limit_tol)
+                   if ok and d.cost < upper * (1 - 1e-9) else "")
         if outside:
             rnd.reason = outside
             early = False  # certify again, to the full budget

@@ -359,17 +359,18 @@ PATH_SAMPLES = 20001  # the dense mesh a best path is checked against the limits
 def limits_summary(task: Task, cert: Certificate, best_q) -> dict[str, Any]:
     """What the certificate did with the task's joint limits: honoured (the bound is over
     paths within them), the cells it removed as wholly outside them, and whether the best
-    path stays within them on a dense mesh (a check on samples; Steps 2–5 do not honour the
-    limits yet, so their best path may leave them)."""
+    path stays within them on a dense mesh, up to the deformation's ``limit_tol`` (a check
+    on samples, which the certified statement needs)."""
     lim = task.limits
+    tol = deform_params(task.params.deform).limit_tol
     size, t, joint = (path_violation(lim, best_q, PATH_SAMPLES) if best_q is not None
                       else (math.inf, math.nan, -1))
     return {"honoured": cert.limited, "joints": lim.describe(),
-            "cells_removed": cert.limit_removed, "best_path_inside": size == 0,
+            "cells_removed": cert.limit_removed, "best_path_inside": size <= tol,
             "best_path_violation": size if math.isfinite(size) else None,
             "violation_t": t if math.isfinite(t) else None,
             "violation_joint": lim.names[joint] if joint >= 0 else None,
-            "samples": PATH_SAMPLES}
+            "samples": PATH_SAMPLES, "tolerance_rad": tol}
 
 
 def certificate_summary(task: Task, space: SolutionSpace, rep: Repaired,
