@@ -623,7 +623,7 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task{within}, in "
                f"any class, costs less; ends: {s['boundary']})")
     if s.get("limits"):
-        _print_limits(s["limits"])
+        _print_certificate_limits(s["limits"])
     if "cheapest_cost" in s:
         typer.echo(f"  cheapest cells   {s['cheapest_cost']:.8g} (of the final certificate: a "
                    "path along its cells of least bound, discrete cost: a seed, not a bound)")
@@ -645,18 +645,18 @@ def _print_certify(summary: dict, path: Path, cached: bool) -> None:
     typer.echo(f"  verdict          {s['statement']}")
 
 
-def _print_limits(lim: dict) -> None:
+def _print_certificate_limits(lim: dict) -> None:
     """The certificate's joint-limit lines: the limits it honoured, the cells it removed as
     wholly outside them, and whether the best path stays within them (on a dense mesh)."""
     given = ", ".join(f"{j['joint']} ∈ [{j['lo']:.6g}, {j['hi']:.6g}]" for j in lim["joints"])
     typer.echo(f"  joint limits     honoured: {given}; {lim['cells_removed']:,} cells wholly "
                "outside them removed")
     if lim["best_path_inside"]:
-        typer.echo(f"  best path        within the limits (at {lim['samples']:,} samples)")
+        typer.echo(f"  best path        within the limits (at {lim['samples']:,} samples, to "
+                   f"{lim['tolerance_rad']:g} rad)")
     elif lim["best_path_violation"] is not None:
         typer.echo(f"  best path        LEAVES the limits: {lim['violation_joint']} by "
-                   f"{lim['best_path_violation']:.3g} rad at t = {lim['violation_t']:.4g} "
-                   "(Steps 2–5 do not honour joint limits yet)")
+                   f"{lim['best_path_violation']:.3g} rad at t = {lim['violation_t']:.4g}")
 
 
 @command("certify")

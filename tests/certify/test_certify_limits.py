@@ -392,10 +392,22 @@ def test_the_statement_says_the_bound_is_over_limited_paths_and_refuses_an_outsi
 
 
 
-def test_bb_run_certifies_over_limited_paths_and_refuses_a_best_path_outside_them(tmp_path):
-    """End to end (Steps 1–5 know no limits yet): task 1 with q3 ∈ [−0.5, 3] — Step 5's best
-    path (q3 down to −0.93) is no solution; the certificate says so, says it honoured the
-    limits and how many cells it removed, and bounds the limited paths only."""
+
+def test_the_repair_seed_is_deformed_within_the_limits():
+    """The cheapest cell path's deformation problem carries the task's limits."""
+    task = _task(TASK1, [None, None, [-0.5, 3.0]])
+    t = np.linspace(0.0, 1.0, 9)
+    q = np.outer(1 - t, [-1.0, 2.0, -0.4]) + np.outer(t, [-0.9, 2.2, 0.2])
+    problem = repair._seed_problem(task, SimpleNamespace(structure=SimpleNamespace(
+        subtasks=[0])), t, q)
+    assert problem.limits is task.limits
+
+
+def test_bb_run_certifies_a_limited_task_over_the_paths_within_its_limits(tmp_path):
+    """End to end: task 1 with q3 ∈ [−0.5, 3] (the unlimited optimum goes down to −0.93).
+    Steps 1–5 plan inside the limits; the certificate says it honoured them, how many cells
+    it removed, that the best path stays within them, and bounds the limited paths only —
+    in ``bb run``'s text (its roadmap lines for the limits too) and ``bb certify --json``."""
     from typer.testing import CliRunner
 
     from bbcli.app import app
@@ -404,16 +416,17 @@ def test_bb_run_certifies_over_limited_paths_and_refuses_a_best_path_outside_the
     task.write_text("name: lim\nrobot:\n  links: [0.4, 0.3333333333333333, 0.26666666666666666]"
                     "\n  limits: [null, null, [-0.5, 3.0]]\npath:\n  waypoints: "
                     f"{TASK1}\n")
-    run = ["--run-dir", str(tmp_path / "run")]
-    res = CliRunner().invoke(app, ["run", str(task), *run, "--jobs", "1", "--json"])
+    run = str(tmp_path / "run")
+    res = CliRunner().invoke(app, ["run", str(task), "--run-dir", run, "--jobs", "1"])
     assert res.exit_code == 0, res.output
-    cert = json.loads(res.stdout)["certificate"]
+    assert "they cut every self-motion manifold into arcs" in res.stdout  # bb roadmap's
+    assert "joint limits     honoured: q3 ∈ [-0.5, 3]" in res.stdout
+    assert "best path        within the limits (at 20,001 samples" in res.stdout
+    cert = json.loads(CliRunner().invoke(app, ["certify", run, "--json"]).stdout)
     lim = cert["limits"]
-    assert lim["honoured"] and lim["cells_removed"] > 0 and not lim["best_path_inside"]
-    assert lim["violation_joint"] == "q3" and lim["best_path_violation"] > 0.1
-    assert not cert["certified"] and "leaves the joint limits" in cert["statement"]
+    assert lim["honoured"] and lim["cells_removed"] > 0 and lim["best_path_inside"]
+    assert f"{lim['cells_removed']:,} cells wholly outside them removed" in res.stdout
+    assert cert["certified"] and cert["statement"].startswith("certified:")
     assert "no joint path of this task within the joint limits" in cert["statement"]
-    text = CliRunner().invoke(app, ["certify", str(tmp_path / "run")]).stdout
-    assert "joint limits     honoured: q3 ∈ [-0.5, 3]" in text
-    assert f"{lim['cells_removed']:,} cells wholly outside them removed" in text
-    assert "best path        LEAVES the limits: q3 by" in text
+    # above the unlimited optimum (certified 0.043994–0.044065): the limits bind
+    assert 0.0441 < cert["lower_bound"] <= cert["best_cost"]
