@@ -246,7 +246,8 @@ def _print_roadmap(summary: dict, path: Path, cached: bool) -> None:
 REGIMES = {
     "unbound": "touch no configuration the task can take: the unlimited problem",
     "arcs": "cut every self-motion manifold into arcs",
-    "mixed": "cut some self-motion manifolds and leave others whole",
+    "mixed": "cut some self-motion manifolds and leave others whole (a whole one is a node "
+             "of the roadmap of arcs too)",
 }
 
 
@@ -279,8 +280,12 @@ def _print_roadmap_limits(lim: dict) -> None:
         what = "arcs" if lim["regime"] == "arcs" else "arcs and whole manifolds"
         typer.echo(f"    {what} per sub-task between events  "
                    f"{' '.join(str(a) for a in lim['arcs_per_subtask'])}")
-    if "limited_classes" in lim:
+    if "limited_classes" in lim and lim["regime"] == "arcs":
         typer.echo(f"    homotopy classes inside the limits {lim['limited_classes']:,}")
+    elif "limited_classes" in lim:
+        typer.echo(f"    routes inside the limits {lim['limited_classes']:,} (each with every "
+                   "winding round a whole manifold: those are not told apart; the certificate "
+                   "bounds them all)")
 
 
 def _print_limited_plan(summary: dict) -> None:
@@ -308,8 +313,10 @@ def _print_limited_refine(summary: dict) -> None:
 
 
 def _print_limited_optimize(summary: dict) -> None:
-    typer.echo(f"  homotopy classes {summary['limited_classes']:,} inside the limits "
-               f"({summary['unlimited_classes']:,} without them)")
+    what = ("routes (windings round whole manifolds not told apart)"
+            if summary.get("whole_manifolds") else "homotopy classes")
+    typer.echo(f"  inside limits    {summary['limited_classes']:,} {what} "
+               f"({summary['unlimited_classes']:,} homotopy classes without the limits)")
     stop = summary["stop_bound"]
     exact = "" if summary["promising_exact"] else "≥ "
     typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "

@@ -20,12 +20,13 @@ This module finds, on a grid of ``samples`` φ3 values per branch,
   its self-motion manifold splits in two"), and its class count by dynamic programming over
   the layers (:func:`count_classes`).
 
-Arcs are contractible, so when every component at every t is an arc, a homotopy class of
-limited paths is exactly a route through this roadmap.  A whole circle inside the limits
-carries the winding classes of the unlimited bb-roadmap; where circles and arcs mix, this
-module reports it (``regime`` = "mixed") and leaves it to the caller to refuse.  When no
-limit touches the solution space anywhere (``regime`` = "unbound"), the limited problem *is*
-the unlimited one.
+Arcs are contractible, so when every component at every t is an arc (``regime`` "arcs"), a
+homotopy class of limited paths is exactly a route through this roadmap.  A whole circle
+inside the limits (``regime`` "mixed" where circles and arcs mix) is a node too, but the
+paths along it may wind round it: a route then stands for all its windings, which the
+roadmap does not tell apart (the cheapest is what a deformation finds; the certificate
+covers the others).  When no limit touches the solution space anywhere (``regime``
+"unbound"), the limited problem *is* the unlimited one.
 
 No I/O.  Planar 3R (and pose tasks through their wrist) only.
 """
@@ -434,11 +435,11 @@ def analyse_limits(links: np.ndarray, limits: JointLimits | None, path: TaskPath
 
 def require_a_path(s: LimitedStructure, boundary: str, start: np.ndarray | None,
                    end: np.ndarray | None) -> None:
-    """With arcs only, a task none of whose routes gets from t = 0 to t = 1 has no path
-    inside the limits at all: an InputError that says where the last arcs end."""
+    """A task none of whose routes gets from t = 0 to t = 1 (under its boundary condition)
+    has no path inside the limits at all: an InputError that says where the last arcs end."""
     from pipeline.model.errors import InputError
 
-    if s.regime != "arcs" or count_classes(s, boundary=boundary, start=start, end=end):
+    if s.regime == "unbound" or count_classes(s, boundary=boundary, start=start, end=end):
         return
     reach = _furthest(s, start)
     what = {"fixed": " from the fixed start to the fixed end",
@@ -475,7 +476,7 @@ def summary(s: LimitedStructure, limits: JointLimits, boundary: str = "free",
         "event_resolution_t": s.t_tol,
         "phi3_samples": s.samples,
     }
-    if s.regime == "arcs":
+    if s.regime != "unbound":
         out["limited_classes"] = count_classes(s, boundary=boundary, start=start, end=end)
     if s.closed_at is not None:
         out["whole_manifold_inside_at_t"] = round(s.closed_at, 6)

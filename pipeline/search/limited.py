@@ -1,8 +1,11 @@
-"""Steps 2–5 inside joint limits that cut every self-motion manifold into arcs.
+"""Steps 2–5 inside joint limits that cut the self-motion manifolds.
 
 The roadmap of arcs (:mod:`pipeline.roadmap.holes`) has one node per *tube* (an arc followed
 between two limit events); a homotopy class of limited paths is a route, one tube per
-sub-task.  The steps follow the paper's:
+sub-task.  Where some manifolds stay whole inside the limits, a whole one is a tube as well,
+and a route stands for every winding round it (the restricted DP of Steps 2 and 5 and the
+deformation take the cheapest they reach; ``bb certify`` bounds every path).  The steps
+follow the paper's:
 
 2. an initial path through the middle of every tube (:func:`plan_tubes`);
 3. every tube's path deformed with free ends, inside the limits: its cost is the tube's

@@ -7,7 +7,7 @@ the complete deformations (kind ``arcs``, numbers = the route's arcs) with, as `
 and ``class``, the class of the unlimited bb-roadmap each path lies in, so certify, export and
 the figures read it as they read any run.  Each summary says ``limited: true``.
 
-Called by :mod:`pipeline.store.stages` when the solution space's regime is "arcs"; the tubes
+Called by :mod:`pipeline.store.stages` when the limits cut the manifolds; the tubes
 are rebuilt from the limited structure (cheap and deterministic), not stored.
 """
 
@@ -41,8 +41,9 @@ MAX_ROUTES = 5000  # complete deformations Step 5 makes at most (then it says it
 
 
 def is_arcs(space: SolutionSpace) -> bool:
-    """Whether Steps 2–5 plan on the roadmap of arcs (limits that cut every manifold)."""
-    return space.limited is not None and space.limited.regime == "arcs"
+    """Whether Steps 2–5 plan on the roadmap of arcs: limits that cut the manifolds ("arcs";
+    "mixed" where some stay whole, which are nodes of it too: :mod:`pipeline.search.limited`)."""
+    return space.limited is not None and space.limited.regime in ("arcs", "mixed")
 
 
 def _label(j: int, a: int) -> str:
@@ -191,6 +192,7 @@ def compute_optimize(ctx: Context, space: SolutionSpace) -> Computed:
             "homotopy_classes": n_classes,  # of limited paths: routes of the roadmap of arcs
             "unlimited_classes": int(space.homotopy_classes),
             "limited_classes": n_classes,
+            "whole_manifolds": s.regime == "mixed",  # routes: windings not told apart
             "promising_classes": promising,
             "promising_exact": promising_exact,
             "first_upper_bound": first_ub,

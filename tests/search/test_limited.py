@@ -112,3 +112,12 @@ def test_limits_that_touch_nothing_change_nothing(tmp_path):
     assert wide[1]["best_cost"] == free[1]["best_cost"]
     assert wide[1]["best_class"] == free[1]["best_class"]
     assert wide[0].limits.inside(wide[2].best.q).all()
+
+
+def test_limits_that_leave_some_manifolds_whole_plan_on_routes(tmp_path):
+    """Elbow up only: some manifolds stay whole inside the limits ("mixed"); they are nodes of
+    the roadmap of arcs too, Step 5 says it counts routes, and its best path is inside."""
+    task, summary, rec = _run(_raw([None, [0.1, 2.8], None]), tmp_path)
+    assert summary["limited"] and summary["whole_manifolds"]
+    _check_best(task, rec)
+    _check_search(summary, rec)
