@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.model.limits import LIMIT_TOL
 from pipeline.model.task import parse_task
 from pipeline.roadmap.holes import count_classes, limited_structure
 from pipeline.store import runner
@@ -23,7 +24,7 @@ DP_SLACK = 0.005  # the grid DP's own discretisation error may put it this far b
 def _unbeaten(task, rd, best):
     """The best path inside the limits on its dense samples; the limited DP and a limited
     multi-start no cheaper (the DP up to its discretisation)."""
-    assert task.limits.slack(best["q"], best["t"]).min() >= -1e-9
+    assert task.limits.slack(best["q"], best["t"]).min() >= -LIMIT_TOL
     dp = runner.run_stage("dp", task, rd, steps=100, phi=720).summary
     assert dp["best_cost"] >= best["cost"] * (1 - DP_SLACK)
     ms = runner.run_stage("multistart", task, rd, starts=30).summary

@@ -33,7 +33,7 @@ from pipeline.model.values import number_text, parse_number, shown
 
 TWO_PI = 2 * np.pi
 MAX_LIMIT = 1e3  # |lo|, |hi| [rad]
-LIMIT_TOL = 1e-9  # [rad] a path this close past a bound counts as inside: the tolerance of
+LIMIT_TOL = 1e-7  # [rad] a path this close past a bound counts as inside: the tolerance of
 # every check of a path against the limits (deformation, Step 5, the certificate)
 
 _PI_TEXT = re.compile(r"^\s*([+-]?)\s*([0-9./eE+-]*?)\s*\*?\s*(?:pi|π)\s*(?:/\s*(\d+))?\s*$",

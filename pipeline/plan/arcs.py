@@ -123,7 +123,9 @@ def thinned(t: np.ndarray) -> np.ndarray:
     return np.array(keep)
 
 
-STRIDE = 4  # the DP's states: every STRIDE-th grid node along an arc (and its ends)
+STRIDE = 2  # the DP's states: every STRIDE-th grid node along an arc (and its ends)
+DP_DT = 0.01  # the DP's time step (events kept): a grid path's staircase costs about
+# ½ (2δ)²/Δt per step for a state spacing δ, so its steps must be long next to δ²
 
 
 def _node_configurations(links: np.ndarray, path: TaskPath, t: float, nodes: np.ndarray,
@@ -134,44 +136,115 @@ def _node_configurations(links: np.ndarray, path: TaskPath, t: float, nodes: np.
     return Q[np.arange(len(nodes)), b]
 
 
-def cheapest_nodes(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
-                   allowed: list[np.ndarray], samples: int) -> list[int]:
-    """One grid node per time ``t[k]`` out of ``allowed[k]`` (flat grid nodes), the sequence
-    of least Σ ½ Δqᵀ W Δq / Δt (joint differences to the nearest 2π image): a grid DP
-    restricted to one tube or route, whose answer is a good initial path inside it."""
-    Qs = [_node_configurations(links, path, tk, a, samples) for tk, a in zip(t, allowed,
+def _coarse(t: np.ndarray, anchors: set[int]) -> list[int]:
+    """Sample indices at least :data:`DP_DT` apart, with the first, the last and the
+    ``anchors`` (event samples) always in."""
+    keep = sorted({0, len(t) - 1, *anchors})
+    out = [keep[0]]
+    for k in range(1, len(t)):
+        if k in anchors or k == len(t) - 1:
+            out.append(k)
+        elif t[k] - t[out[-1]] >= DP_DT and min(
+                (t[a] - t[k] for a in keep if a > k), default=np.inf) >= 0.5 * DP_DT:
+            out.append(k)
+    return sorted(set(out))
+
+
+def _wrapped_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    return d - 2 * np.pi * np.round(d / (2 * np.pi))
+
+
+FILL_WINDOW = 24  # grid nodes either side of the straight line the fill DP may take
+
+
+def _dp_indices(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
+                states: list[np.ndarray], samples: int) -> list[int]:
+    """The layered DP over ``states[k]`` (flat grid nodes at ``t[k]``): the index in each
+    layer of the cheapest sequence, Σ ½ Δqᵀ W Δq / Δt with nearest-image differences."""
+    Qs = [_node_configurations(links, path, tk, a, samples) for tk, a in zip(t, states,
                                                                            strict=True)]
-    V = np.zeros(len(allowed[0]))
+    V = np.zeros(len(states[0]))
     back = []
     for k in range(len(t) - 1):
-        d = Qs[k + 1][None, :, :] - Qs[k][:, None, :]
-        d -= 2 * np.pi * np.round(d / (2 * np.pi))
+        d = _wrapped_diff(Qs[k][:, None, :], Qs[k + 1][None, :, :])
         C = 0.5 * np.einsum("abi,ij,abj->ab", d, W, d) / (t[k + 1] - t[k]) + V[:, None]
         arg = np.argmin(C, axis=0)
         V = C[arg, np.arange(C.shape[1])]
         back.append(arg)
-    j = int(np.argmin(V))
-    idx = [j]
+    idx = [int(np.argmin(V))]
     for arg in reversed(back):
         idx.append(int(arg[idx[-1]]))
-    idx.reverse()
-    return [int(a[i]) for a, i in zip(allowed, idx, strict=True)]
+    return idx[::-1]
 
 
-def _states(order: np.ndarray) -> np.ndarray:
-    """The DP's states on an ordered arc: every :data:`STRIDE`-th node and both ends."""
-    pick = np.unique(np.concatenate([np.arange(0, len(order), STRIDE), [len(order) - 1]]))
-    return order[pick]
+def _dp(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
+        states: list[np.ndarray], samples: int) -> list[int]:
+    """The nodes of :func:`_dp_indices`."""
+    return [int(a[i]) for a, i in zip(states, _dp_indices(links, W, path, t, states, samples),
+                                      strict=True)]
 
 
-def tube_path(links: np.ndarray, W: np.ndarray, path: TaskPath, tube: Tube
-              ) -> tuple[np.ndarray, np.ndarray]:
+def dense_nodes(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
+                allowed: list[np.ndarray], samples: int,
+                anchors: set[int] | None = None) -> list[int]:
+    """The DP of :func:`cheapest_nodes` on every sample, over every :data:`DENSE_STRIDE`-th
+    node: continuous wherever the arcs change fast, but its short steps make it prefer
+    paths that move in whole grid steps (a staircase's cost), which can pick a dearer
+    winding round a whole manifold."""
+    states = [a if len(a) <= 2 else a[np.unique(np.r_[np.arange(0, len(a), DENSE_STRIDE),
+                                                      len(a) - 1])] for a in allowed]
+    return _dp(links, W, path, t, states, samples)
+
+
+DENSE_STRIDE = 4
+
+
+def cheapest_nodes(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
+                   allowed: list[np.ndarray], samples: int,
+                   anchors: set[int] | None = None) -> list[int]:
+    """One grid node per time ``t[k]`` out of ``allowed[k]`` (flat grid nodes along an arc),
+    the sequence of least Σ ½ Δqᵀ W Δq / Δt (joint differences to the nearest 2π image):
+    a grid DP restricted to one tube or route, on steps of about :data:`DP_DT` (``anchors``
+    always among them), then between each two of its steps a DP over a window of the arc
+    round the straight line joining them, so the path follows the arc continuously.  A good
+    initial path inside the tube or route."""
+    coarse = _coarse(t, anchors or set())
+    states = [allowed[k] if len(allowed[k]) <= 2 else allowed[k][
+        np.unique(np.r_[np.arange(0, len(allowed[k]), STRIDE), len(allowed[k]) - 1])]
+        for k in coarse]
+    idx = _dp_indices(links, W, path, t[coarse], states, samples)
+    out = {k: int(a[i]) for k, a, i in zip(coarse, states, idx, strict=True)}
+    Qc = {k: _node_configurations(links, path, t[k], np.array([out[k]]), samples)[0]
+          for k in coarse}
+    for a, b in zip(coarse[:-1], coarse[1:], strict=True):
+        if b == a + 1:
+            continue
+        ks = list(range(a, b + 1))
+        step = _wrapped_diff(Qc[a], Qc[b])
+        cand = [np.array([out[a]])]
+        for k in ks[1:-1]:  # a window of the arc round the node nearest the straight line
+            target = Qc[a] + step * (t[k] - t[a]) / (t[b] - t[a])
+            Q = _node_configurations(links, path, t[k], allowed[k], samples)
+            d = _wrapped_diff(target[None, :], Q)
+            c = int(np.argmin(np.einsum("ni,ij,nj->n", d, W, d)))
+            cand.append(allowed[k][max(0, c - FILL_WINDOW):c + FILL_WINDOW + 1])
+        cand.append(np.array([out[b]]))
+        for k, node in zip(ks, _dp(links, W, path, t[ks], cand, samples), strict=True):
+            out[k] = node
+    return [out[k] for k in range(len(t))]
+
+
+DPS = {"dense": dense_nodes, "coarse": cheapest_nodes}  # the two initial-path DPs
+
+
+def tube_path(links: np.ndarray, W: np.ndarray, path: TaskPath, tube: Tube,
+              dp: str = "dense") -> tuple[np.ndarray, np.ndarray]:
     """A tube's initial path (t, q): the cheapest sequence of grid nodes on its arc over its
-    sampled times (free ends)."""
+    sampled times (free ends), by the DP ``dp`` ("dense" or "coarse", :data:`DPS`)."""
     keep = thinned(tube.t)
     t = tube.t[keep]
-    nodes = cheapest_nodes(links, W, path, t, [_states(tube.order[k]) for k in keep],
-                           tube.fibers[0].samples)
+    nodes = DPS[dp](links, W, path, t, [tube.order[k] for k in keep], tube.fibers[0].samples)
     return t, configurations(links, path, t, np.array(nodes), tube.fibers[0].samples)
 
 
@@ -199,24 +272,25 @@ def shared_node(before: Tube, after: Tube) -> int:
 
 
 def route_path(links: np.ndarray, W: np.ndarray, path: TaskPath, route: list[Tube],
-               start: int | None = None, end: int | None = None
+               start: int | None = None, end: int | None = None, dp: str = "dense"
                ) -> tuple[np.ndarray, np.ndarray]:
     """A route's initial path (t, q): the cheapest sequence of grid nodes through its tubes,
     on each tube's arc, and at each event on the nodes the two tubes share (so the path goes
-    from one to the next there); ``start``/``end``: grid nodes a fixed end must take."""
-    ts, allowed = [], []
+    from one to the next there); ``start``/``end``: grid nodes a fixed end must take;
+    ``dp``: which DP (:data:`DPS`)."""
+    ts, allowed, anchors = [], [], set()
     for j, tube in enumerate(route):
         nxt = route[j + 1] if j + 1 < len(route) else None
         for k in thinned(tube.t):
             if j > 0 and k == 0:
                 continue  # the event's fiber: the previous tube's last sample stands for it
-            states = _states(tube.order[k])
+            states = tube.order[k]
             if nxt is not None and k == len(tube.t) - 1:
                 states = shared_nodes(tube, nxt)
                 if states.size == 0:
                     raise ValueError(f"tubes {tube.subtask}.{tube.arc} and {nxt.subtask}."
                                      f"{nxt.arc} do not meet at their event")
-                states = _states(states)
+                anchors.add(len(ts))
             ts.append(tube.t[k])
             allowed.append(states)
     if start is not None:
@@ -225,5 +299,5 @@ def route_path(links: np.ndarray, W: np.ndarray, path: TaskPath, route: list[Tub
         allowed[-1] = np.array([end])
     t = np.array(ts)
     samples = route[0].fibers[0].samples
-    nodes = cheapest_nodes(links, W, path, t, allowed, samples)
+    nodes = DPS[dp](links, W, path, t, allowed, samples, anchors)
     return t, configurations(links, path, t, np.array(nodes), samples)

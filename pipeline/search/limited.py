@@ -23,7 +23,7 @@ No I/O.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -139,24 +139,85 @@ def _nearest_label(f, b: int, i: int, reach: int = 3) -> int:
     return -1
 
 
+MAX_NODES = 1500  # of a deformation inside the limits: a path pressing on a limit along a
+# stretch needs nodes close together at its ends for the spline not to swing past it
+
+
+def initial_dps(s: LimitedStructure) -> tuple[str, ...]:
+    """The initial-path DPs every tube and route starts from (pipeline.plan.arcs.DPS); the
+    cheapest valid deformation is kept.  Where whole manifolds are tubes ("mixed") the coarse
+    DP too: the dense one's short steps can pick a dearer winding round them."""
+    return ("dense", "coarse") if s.regime == "mixed" else ("dense",)
+
+
+def limited_params(params: DeformParams) -> DeformParams:
+    """The deformation settings inside the limits (:data:`MAX_NODES`)."""
+    return replace(params, max_nodes=max(params.max_nodes, MAX_NODES))
+
+
+def _deformed(task: Task, s: LimitedStructure, tb: list[list[Tube]], problems: list[Problem],
+              params: DeformParams, subtasks: range, keys: list[tuple[int, int]]
+              ) -> list[TubePath]:
+    """Deform ``problems`` inside the limits and measure each result: its cost, checks and
+    route over ``subtasks`` (a deformation that fails numerically is kept as invalid)."""
+    params = limited_params(params)
+    try:
+        results = deform_many(task.robot, task.path, problems, params, limits=task.limits)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+        results = []
+        for pr in problems:  # one by one: only the one that failed is lost
+            try:
+                results.append(deform_many(task.robot, task.path, [pr], params,
+                                           limits=task.limits)[0])
+            except (ValueError, FloatingPointError, np.linalg.LinAlgError):
+                results.append(None)
+    out = []
+    for (j, a), pr, res in zip(keys, problems, results, strict=True):
+        if res is None or not np.isfinite(res.q).all():
+            out.append(TubePath(j, a, pr.t, pr.q, np.inf, np.inf, np.inf, False, False,
+                                np.inf, (-1,) * len(subtasks)))
+            continue
+        out.append(TubePath(j, a, res.t, res.q, res.cost, res.task_error, res.residual,
+                            bool(res.converged), bool(res.on_boundary), excursion(task, res),
+                            measure_route(s, tb, res.spline(), subtasks)))
+    return out
+
+
+def _best(candidates: list[TubePath], want: tuple[int, ...], task_tol: float) -> TubePath:
+    """The cheapest candidate that holds the task, the limits and its route (else the
+    first)."""
+    ok = [c for c in candidates if c.task_error <= task_tol and c.excursion <= LIMIT_TOL
+          and tuple(c.measured) == tuple(want)]
+    return min(ok, key=lambda c: c.cost) if ok else candidates[0]
+
+
 def deform_tubes(task: Task, s: LimitedStructure, tb: list[list[Tube]],
                  initial: list[TubePath], params: DeformParams,
                  progress: Progress | None = None) -> list[TubePath]:
-    """Step 3: every tube's path deformed with free ends inside the limits."""
+    """Step 3: every tube's path deformed with free ends inside the limits, from the stored
+    initial path (the dense DP's) and from the coarse DP's; the cheaper valid one is the
+    tube's optimum."""
     say = progress or silent
-    problems = []
+    problems, keys = [], []
+    kinds = initial_dps(s)
     for tp in initial:
-        tn, qn = _nodes(task, tp.t, tp.q, params)
-        problems.append(Problem(tn, qn))
-    say("deforming tube paths", done=0, total=len(problems))
-    results = deform_many(task.robot, task.path, problems, params, limits=task.limits)
-    out = []
-    for tp, res in zip(initial, results, strict=True):
-        measured = measure_route(s, tb, res.spline(), range(tp.subtask, tp.subtask + 1))
-        out.append(TubePath(tp.subtask, tp.arc, res.t, res.q, res.cost, res.task_error,
-                            res.residual, bool(res.converged), bool(res.on_boundary),
-                            excursion(task, res), measured))
-    say("deforming tube paths", done=len(problems), total=len(problems))
+        tube = tb[tp.subtask][tp.arc]
+        for kind in kinds:
+            t, q = (tp.t, tp.q) if kind == "dense" else tube_path(
+                task.robot.links, task.robot.W, task.path, tube, dp=kind)
+            problems.append(Problem(*_nodes(task, t, q, params)))
+            keys.append((tp.subtask, tp.arc))
+    say("deforming tube paths", done=0, total=len(initial))
+    results = []
+    for j in sorted({k[0] for k in keys}):
+        idx = [i for i, k in enumerate(keys) if k[0] == j]
+        results += list(zip(idx, _deformed(task, s, tb, [problems[i] for i in idx], params,
+                                           range(j, j + 1), [keys[i] for i in idx]),
+                            strict=True))
+    results = [r for _, r in sorted(results, key=lambda e: e[0])]
+    out = [_best(results[n * len(kinds):(n + 1) * len(kinds)], (tp.arc,),
+                 params.task_tol) for n, tp in enumerate(initial)]
+    say("deforming tube paths", done=len(initial), total=len(initial))
     return out
 
 
@@ -179,16 +240,16 @@ def valid_segment(sg: TubePath, task_tol: float) -> bool:
 
 
 def _route_problem(task: Task, tb: list[list[Tube]], route: tuple[int, ...],
-                   params: DeformParams) -> Problem:
-    """The deformation problem of a route's whole path, with the task's boundary
-    condition."""
+                   params: DeformParams, dp: str = "dense") -> Problem:
+    """The deformation problem of a route's whole path from the initial-path DP ``dp``,
+    with the task's boundary condition."""
     bc = task.boundary.kind
     tubes_ = [tb[j][a] for j, a in enumerate(route)]
     ends = (None, None)
     if bc == "fixed":
         ends = (_on_arc(tubes_[0], 0, np.array(task.boundary.start)),
                 _on_arc(tubes_[-1], -1, np.array(task.boundary.end)))
-    t, q = route_path(task.robot.links, task.robot.W, task.path, tubes_, *ends)
+    t, q = route_path(task.robot.links, task.robot.W, task.path, tubes_, *ends, dp=dp)
     tn, qn = _nodes(task, t, q, params)
     if bc == "fixed":
         qn[0], qn[-1] = _near_image(task.boundary.start, qn[0]), _near_image(
@@ -255,18 +316,15 @@ def optimize_routes(task: Task, s: LimitedStructure, tb: list[list[Tube]],
     result = LimitedResult(RouteSearch())
 
     def deform_route(route: tuple[int, ...]) -> float:
-        pr = _route_problem(task, tb, route, params)
-        res = deform_many(task.robot, task.path, [pr], params, limits=task.limits)[0]
-        measured = measure_route(s, tb, res.spline(), range(len(tb)))
-        tp = TubePath(-1, -1, res.t, res.q, res.cost, res.task_error, res.residual,
-                      bool(res.converged), bool(res.on_boundary), excursion(task, res),
-                      measured)
+        problems = [_route_problem(task, tb, route, params, dp) for dp in initial_dps(s)]
+        tp = _best(_deformed(task, s, tb, problems, params, range(len(tb)),
+                             [(-1, -1)] * len(problems)), route, params.task_tol)
         result.paths[route] = tp
         say("deforming routes, cheapest bound first", done=len(result.paths))
         if on_path:
             on_path(tp)
         valid = (tp.task_error <= params.task_tol and tp.excursion <= LIMIT_TOL
-                 and measured == route)
+                 and tuple(tp.measured) == tuple(route))
         return tp.cost if valid else np.inf
 
     result.search = search(routes, deform_route, max_routes=max_routes)

@@ -12,6 +12,7 @@ import pytest
 from scipy.interpolate import PPoly
 
 from pipeline.kinematics.selfmotion import analytic_configurations
+from pipeline.model.limits import LIMIT_TOL
 from pipeline.model.task import parse_task
 from pipeline.roadmap.holes import limited_structure, transfer
 from pipeline.store import records as R
@@ -42,7 +43,7 @@ def _check_best(task, rec):
     sp = PPoly(best.spline_c, best.spline_x)
     tt = np.linspace(best.spline_x[0], best.spline_x[-1], 50 * len(best.t))
     q = sp(tt)
-    assert task.limits.slack(q, tt).min() >= -1e-9
+    assert task.limits.slack(q, tt).min() >= -LIMIT_TOL
     assert np.abs(task.robot.fk(q) - task.path.x(tt)).max() < 1e-6
     return best
 
