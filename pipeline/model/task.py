@@ -603,16 +603,14 @@ def _joint_limits(given: tuple, joints: JointMap | None, pose: PoseReduction | N
 
 
 def _check_inside(limits: JointLimits, q: np.ndarray, t: float, key: str) -> None:
-    """A fixed end must lie inside the limits: joints 1–3 as given (the path starts or ends
-    at exactly this reading), a 4R arm's last joint mod 2π (only q1..q3 of it are kept)."""
-    v, margin = limits.values(q, t), limits.margin(q, t)
+    """A fixed end must lie inside the limits, modulo 2π like the end itself (a joint whose
+    range is below 2π is inside it in one turn only, the one the path starts in)."""
+    margin = limits.margin(q, t)
     for k, j in enumerate(limits.joints):
-        literal = j < 3 and not limits.lo[k] - 1e-12 <= v[k] <= limits.hi[k] + 1e-12
-        if literal or margin[k] < -1e-12:
+        if margin[k] < -1e-12:
             raise InputError(f"boundary.{key}", f"the configuration at t={t:g} is outside "
-                             f"robot.limits[{j}] ({limits.text(j)}): give a {key} inside the "
-                             "limits, or widen them")
-
+                             f"robot.limits[{j}] ({limits.text(j)}): give an {key} inside "
+                             "the limits, or widen them")
 
 def _parse_orientation(raw: Any, robot: PlanarArm, path: TaskPath
                        ) -> tuple[float, CubicSpline | None] | None:

@@ -444,6 +444,12 @@ def require_a_path(s: LimitedStructure, boundary: str, start: np.ndarray | None,
     reach = _furthest(s, start)
     what = {"fixed": " from the fixed start to the fixed end",
             "periodic": " that closes on itself"}.get(boundary, "")
+    if reach >= 1.0:  # the start's arcs last, but none is (or comes back to) the end's
+        fix = ("give an end on an arc the start's reaches (elbow up or down as the start), or "
+               "widen the limits" if boundary == "fixed" else "widen the limits")
+        raise InputError("robot.limits", f"no joint path{what} stays inside the joint limits: "
+                         f"the arcs the task can start on last to t=1, but none of them "
+                         f"{'holds the fixed end' if boundary == 'fixed' else 'closes'}; {fix}")
     raise InputError("robot.limits", f"no joint path{what} stays inside the joint limits: "
                      f"every arc the task can start on ends by t={reach:.6g}; widen the limits")
 

@@ -222,9 +222,15 @@ def compute_dp(ctx: Context) -> Computed:
     Fixed ends: the first and last layers are boundary.start and boundary.end.  Periodic: the
     best closed grid path."""
     task, steps, phi = ctx.task, ctx.options["steps"], ctx.options["phi"]
-    ctx.say(f"dynamic programming over {steps} steps × {2 * phi} states")
     kind = task.boundary.kind
     fixed = kind == "fixed"
+    if task.limits is not None:  # a grid path may jump a gap no continuous path crosses
+        from pipeline.roadmap.holes import analyse_limits, require_a_path
+
+        s = analyse_limits(task.robot.links, task.limits, task.path)
+        require_a_path(s, kind, np.array(task.boundary.start) if fixed else None,
+                       np.array(task.boundary.end) if fixed else None)
+    ctx.say(f"dynamic programming over {steps} steps × {2 * phi} states")
     res = grid_dp(task.robot, task.path, steps=steps, phi_samples=phi,
                   start=np.array(task.boundary.start) if fixed else None,
                   end=np.array(task.boundary.end) if fixed else None,

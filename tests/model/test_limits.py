@@ -102,3 +102,17 @@ def test_a_joint_map_turns_the_robots_limits_into_bbs_angles():
     lim = parse_task(raw).limits
     # θ = −(q − 0.5) ∈ [0, 1] ⇔ q ∈ [−0.5, 0.5]
     assert lim.lo.tolist() == pytest.approx([-0.5]) and lim.hi.tolist() == pytest.approx([0.5])
+
+
+def test_a_fixed_end_a_whole_turn_away_is_inside_as_it_is_without_limits():
+    """Fixed ends hold modulo 2π, and so do the limits: q3 − 2π of an end inside is inside."""
+    from pipeline.model.robots import PlanarArm
+
+    arm = PlanarArm(np.array(PAPER))
+    q0, q1 = np.array([0.3, 1.2, 0.9]), np.array([0.9, 0.8, -0.6])
+    path = {"waypoints": [arm.fk(q0).tolist(), arm.fk(q1).tolist()]}
+    shifted = (q1 - np.array([0, 0, 2 * np.pi])).tolist()
+    task = parse_task({"name": "t", "path": path, "robot": {"links": PAPER,
+                                                            "limits": [None, [0, 2], [-1, 1]]},
+                       "boundary": {"type": "fixed", "start": q0.tolist(), "end": shifted}})
+    assert task.limits.inside(np.array([task.boundary.end])).all()

@@ -122,3 +122,31 @@ def test_limits_that_leave_some_manifolds_whole_plan_on_routes(tmp_path):
     assert summary["limited"] and summary["whole_manifolds"]
     _check_best(task, rec)
     _check_search(summary, rec)
+
+
+P4 = [[0.5, -0.3], [0.3, 0.1], [0.25, 0.3], [-0.2, 0.5], [-0.5, 0.2]]
+
+
+def test_the_grid_dp_refuses_limits_no_continuous_path_gets_through(tmp_path):
+    """A grid path can jump a gap that no continuous path crosses (a reviewer's task: its
+    cost grew with the number of steps); bb dp now says there is no path, as Step 1 does."""
+    from pipeline.model.errors import InputError
+
+    task = parse_task(_raw([[-1.386, 1.985], None, [-1.603, -0.003]], {"waypoints": P4}))
+    with pytest.raises(InputError, match="every arc the task can start on ends by t="):
+        runner.run_stage("dp", task, tmp_path / "run", steps=20, phi=60)
+
+
+def test_fixed_ends_on_arcs_that_never_meet_say_so():
+    """Elbow-up start, elbow-down end, q3 limited to ±0.3: the start's arc lasts to t = 1 but
+    never holds the end (a reviewer read "ends by t=1" as wrong)."""
+    from pipeline.model.errors import InputError
+
+    p1 = {"waypoints": [[0.75, 0.10], [0.55, 0.45], [0.10, 0.70]]}
+    ends = {"type": "fixed", "start": [-0.7709571568638715, 1.5248370659442987,
+                                       -0.15387990908042726],
+            "end": [2.430890242766514, -1.5006119209218944, -0.23027832184461983]}
+    task = parse_task(_raw([None, None, [-0.3, 0.3]], p1, boundary=ends))
+    with pytest.raises(InputError, match="none of them holds the fixed end"):
+        from pipeline.roadmap.characterize import characterize
+        characterize(task, task.params.roadmap)
