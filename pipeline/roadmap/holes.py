@@ -490,8 +490,9 @@ def summary(s: LimitedStructure, limits: JointLimits, boundary: str = "free",
 
 
 def require_unbound(s: LimitedStructure | None, limits: JointLimits | None, what: str) -> None:
-    """The door of the parts that do not plan inside cutting limits yet (Steps 2–5): pass
-    when there are no limits or they touch no configuration the task can take."""
+    """The door of the bb-roadmap's Steps 2–5, which know no limits: pass when there are no
+    limits or they touch no configuration the task can take (cutting limits go to the
+    roadmap of arcs before this is asked, so it guards against a caller that forgot)."""
     from pipeline.model.errors import InputError
 
     if s is None or s.regime == "unbound":
