@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.kinematics.selfmotion import analytic_configurations
+from pipeline.kinematics.selfmotion import analytic_configurations, wrap
 from pipeline.model.task import TaskPath
 from pipeline.roadmap.holes import Fiber, LimitedStructure, overlap
 
@@ -101,17 +101,6 @@ def configurations(links: np.ndarray, path: TaskPath, t: np.ndarray, nodes: np.n
     return np.unwrap(q, axis=0)
 
 
-def at_fraction(order: np.ndarray, s: float) -> int:
-    """The grid node a fraction ``s`` along an ordered arc."""
-    return int(order[int(round(np.clip(s, 0.0, 1.0) * (len(order) - 1)))])
-
-
-def fraction_of(order: np.ndarray, node: int) -> float:
-    """Where ``node`` lies along an ordered arc, as a fraction from its first node."""
-    k = int(np.flatnonzero(order == node)[0])
-    return k / max(len(order) - 1, 1)
-
-
 def thinned(t: np.ndarray) -> np.ndarray:
     """Indices of samples at least :data:`MIN_DT` apart, the first and last kept."""
     keep = [0]
@@ -150,11 +139,6 @@ def _coarse(t: np.ndarray, anchors: set[int]) -> list[int]:
     return sorted(set(out))
 
 
-def _wrapped_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = b - a
-    return d - 2 * np.pi * np.round(d / (2 * np.pi))
-
-
 FILL_WINDOW = 24  # grid nodes either side of the straight line the fill DP may take
 
 
@@ -167,7 +151,7 @@ def _dp_indices(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarray,
     V = np.zeros(len(states[0]))
     back = []
     for k in range(len(t) - 1):
-        d = _wrapped_diff(Qs[k][:, None, :], Qs[k + 1][None, :, :])
+        d = wrap(Qs[k + 1][None, :, :] - Qs[k][:, None, :])
         C = 0.5 * np.einsum("abi,ij,abj->ab", d, W, d) / (t[k + 1] - t[k]) + V[:, None]
         arg = np.argmin(C, axis=0)
         V = C[arg, np.arange(C.shape[1])]
@@ -221,12 +205,12 @@ def cheapest_nodes(links: np.ndarray, W: np.ndarray, path: TaskPath, t: np.ndarr
         if b == a + 1:
             continue
         ks = list(range(a, b + 1))
-        step = _wrapped_diff(Qc[a], Qc[b])
+        step = wrap(Qc[b] - Qc[a])
         cand = [np.array([out[a]])]
         for k in ks[1:-1]:  # a window of the arc round the node nearest the straight line
             target = Qc[a] + step * (t[k] - t[a]) / (t[b] - t[a])
             Q = _node_configurations(links, path, t[k], allowed[k], samples)
-            d = _wrapped_diff(target[None, :], Q)
+            d = wrap(Q - target[None, :])
             c = int(np.argmin(np.einsum("ni,ij,nj->n", d, W, d)))
             cand.append(allowed[k][max(0, c - FILL_WINDOW):c + FILL_WINDOW + 1])
         cand.append(np.array([out[b]]))
@@ -255,20 +239,6 @@ def shared_nodes(before: Tube, after: Tube) -> np.ndarray:
     ca, cb = before.components[-1], after.components[0]
     both = np.flatnonzero((fb.label.ravel() == cb) & (fa.label.ravel() == ca))
     return before.order[-1][np.isin(before.order[-1], both)]
-
-
-def shared_node(before: Tube, after: Tube) -> int:
-    """The grid node in the middle of what the last fiber of ``before`` and the first fiber
-    of ``after`` share (the event between them), along ``before``'s arc."""
-    fa, fb = before.fibers[-1], after.fibers[0]
-    ca, cb = before.components[-1], after.components[0]
-    both = before.order[-1][np.isin(before.order[-1],
-                                    np.flatnonzero((fb.label.ravel() == cb)
-                                                   & (fa.label.ravel() == ca)))]
-    if both.size == 0:
-        raise ValueError(f"tubes {before.subtask}.{before.arc} and {after.subtask}.{after.arc} "
-                         "do not meet at their event")
-    return int(both[both.size // 2])
 
 
 def route_path(links: np.ndarray, W: np.ndarray, path: TaskPath, route: list[Tube],

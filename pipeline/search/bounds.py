@@ -21,7 +21,8 @@ are never listed.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from typing import Any
 
 import networkx as nx
 
@@ -85,9 +86,16 @@ def ordered_classes(D: nx.MultiDiGraph) -> Iterator[tuple[float, tuple[int, ...]
 
 def count_below(D: nx.MultiDiGraph, limit_cost: float, limit_count: int) -> tuple[int, bool]:
     """Classes with bound ≤ ``limit_cost`` (at most ``limit_count`` counted; flag: exact)."""
+    return count_bounded(roadmap.best_first_routes(D, "lb"), limit_cost, limit_count)
+
+
+def count_bounded(ordered: Iterable[tuple[float, Any]], limit_cost: float, limit_count: int
+                  ) -> tuple[int, bool]:
+    """How many of ``ordered`` (bound, item) pairs, bounds nondecreasing, have a bound ≤
+    ``limit_cost``, counting at most ``limit_count`` (flag: the count is exact)."""
     n = 0
-    for lb, _ in roadmap.best_first_routes(D, "lb"):
-        if lb > limit_cost:
+    for bound, _ in ordered:
+        if bound > limit_cost:
             return n, True
         n += 1
         if n >= limit_count:

@@ -41,6 +41,7 @@ from pipeline.roadmap.holes import (
     overlap,
 )
 from pipeline.search.arc_routes import RouteSearch, periodic_routes, routes_by_bound, search
+from pipeline.search.bounds import count_bounded
 
 LIMIT_CHECK = 200  # mesh density (per node interval) of the stored paths' limit check
 
@@ -69,7 +70,6 @@ class LimitedResult:
 
     search: RouteSearch
     paths: dict[tuple[int, ...], TubePath] = field(default_factory=dict)  # route -> path
-    classes: int = 0
 
     @property
     def best(self) -> TubePath | None:
@@ -295,14 +295,7 @@ def promising_routes(task: Task, s: LimitedStructure, tb: list[list[Tube]],
                      costs: list[np.ndarray], upper: float, limit: int) -> tuple[int, bool]:
     """Routes whose bound is at most ``upper`` (the first upper bound), counted up to
     ``limit``: (count, exact)."""
-    n = 0
-    for bound, _ in _routes(task, s, tb, costs):
-        if bound > upper:
-            return n, True
-        n += 1
-        if n >= limit:
-            return n, False
-    return n, True
+    return count_bounded(_routes(task, s, tb, costs), upper, limit)
 
 
 def optimize_routes(task: Task, s: LimitedStructure, tb: list[list[Tube]],

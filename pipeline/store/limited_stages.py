@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pipeline.deform.segments import deform_params
+from pipeline.kinematics.jointpath import chord_costs
 from pipeline.model.limits import LIMIT_TOL
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.roadmap.classify import classify
@@ -65,7 +66,8 @@ def compute_plan(ctx: Context, space: SolutionSpace) -> Computed:
             "subtask": p.subtask, "start_node": p.arc, "start_sample": -1, "end_node": p.arc,
             "end_sample": -1, "kind": "arc", "planned_edge": p.arc, "edge": p.arc,
             "label": _label(p.subtask, p.arc), "h_A": 0, "h_B": 0, "status": "ok",
-            "reason": "", "cost": _sampled_cost(task, p.t, p.q), "task_error": err,
+            "reason": "", "cost": float(chord_costs(p.t, p.q, task.robot.W, task.path.drift).sum()),
+            "task_error": err,
             "gap_q": 0.0, "gap_qdot": 0.0, "t": p.t, "q": p.q,
             "qdot": np.gradient(p.q, p.t, axis=0)})
     record = R.NetworkFile(samples=R.SampleTable.of([]), paths=R.PathTable.of(rows))
@@ -76,12 +78,6 @@ def compute_plan(ctx: Context, space: SolutionSpace) -> Computed:
                 "max_task_error": max((r["task_error"] for r in rows), default=0.0),
                 "elapsed_s": round(el, 4)}
     return record, summary
-
-
-def _sampled_cost(task, t: np.ndarray, q: np.ndarray) -> float:
-    """½ Σ Δqᵀ W Δq / Δt of a sampled path (the chords' cost: a lower estimate)."""
-    d = np.diff(q, axis=0)
-    return float(0.5 * np.sum(np.einsum("ni,ij,nj->n", d, task.robot.W, d) / np.diff(t)))
 
 
 # -- Step 3 --------------------------------------------------------------------------------

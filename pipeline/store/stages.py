@@ -47,6 +47,7 @@ from pipeline.roadmap.characterize import (
 )
 from pipeline.roadmap.holes import analyse_limits, require_unbound
 from pipeline.roadmap.structure import TaskStructure
+from pipeline.search.limited import excursion
 from pipeline.search.optimize import Deformed, OptimizeResult, optimize
 from pipeline.store import artifacts, limited_stages
 from pipeline.store import records as R
@@ -682,9 +683,7 @@ def _best_inside_limits(task: Task, best: Deformed | None) -> dict[str, Any]:
     path's largest excursion outside them on a mesh 200× its nodes, which must be 0."""
     if task.limits is None or best is None:
         return {}
-    sp = best.spline()
-    tt = np.linspace(best.t[0], best.t[-1], 200 * (len(best.t) - 1) + 1)
-    return {"best_excursion_rad": float(max(0.0, -task.limits.slack(sp(tt), tt).min()))}
+    return {"best_excursion_rad": excursion(task, best)}
 
 
 def sampled_path(task: Task, sp, t_range: tuple[float, float], samples: int | np.ndarray

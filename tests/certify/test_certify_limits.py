@@ -33,6 +33,7 @@ from pipeline.model.limits import build_limits
 from pipeline.model.params import CertifyParams
 from pipeline.model.task import parse_task
 from pipeline.store.analysis import certified_statement
+from tests.certify.test_repair import patch_repair
 
 PAPER = [6 / 15, 5 / 15, 4 / 15]
 TASK1 = [[0.62, 0.05], [0.52, 0.22], [0.36, 0.28]]  # the paper's Task 1 waypoints
@@ -333,12 +334,7 @@ def _repair_once(monkeypatch, q_of_t, deformed_cost=1.2):
         return [SimpleNamespace(cost=deformed_cost, task_error=0.0, converged=True,
                                 measured=(0,), spline=lambda: q_of_t)]
 
-    monkeypatch.setattr(repair, "certify", fake_certify)
-    monkeypatch.setattr(repair, "cheapest_path", lambda c, r, p: (np.r_[0.0, 1.0],
-                                                                   np.zeros((2, 3))))
-    monkeypatch.setattr(repair, "chord_cost", lambda t, q, W, drift=None: 1.5)
-    monkeypatch.setattr(repair, "deform_and_measure", fake_deform)
-    monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: None)
+    patch_repair(monkeypatch, fake_certify, fake_deform)
     lim = _limits([None, (-1.0, 1.0), None])
     task = SimpleNamespace(robot=SimpleNamespace(W=None), path=None, boundary=None, limits=lim)
     space = SimpleNamespace(structure=SimpleNamespace(subtasks=[0]))

@@ -20,6 +20,17 @@ class Clock:
         return self.now
 
 
+def patch_repair(monkeypatch, fake_certify, fake_deform) -> None:
+    """Stand-ins for the certificate, the deformer and what lies between them in the repair
+    loop (a cell path, its chord cost, its deformation problem)."""
+    monkeypatch.setattr(repair, "certify", fake_certify)
+    monkeypatch.setattr(repair, "cheapest_path", lambda c, r, p: (np.r_[0.0, 1.0],
+                                                                   np.zeros((2, 3))))
+    monkeypatch.setattr(repair, "chord_cost", lambda t, q, W, drift=None: 1.5)
+    monkeypatch.setattr(repair, "deform_and_measure", fake_deform)
+    monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: None)
+
+
 def _setup(monkeypatch, costs, *, cert_s=10.0, lower=1.0):
     """Certificates that each take ``cert_s``; the k-th deformed seed costs ``costs[k]``."""
     clock, budgets, seeds = Clock(), [], iter(costs)
@@ -36,12 +47,7 @@ def _setup(monkeypatch, costs, *, cert_s=10.0, lower=1.0):
         return [SimpleNamespace(cost=c, task_error=0.0, converged=True, measured=(0,),
                                 spline=lambda: None)]
 
-    monkeypatch.setattr(repair, "certify", fake_certify)
-    monkeypatch.setattr(repair, "cheapest_path", lambda c, r, p: (np.r_[0.0, 1.0],
-                                                                   np.zeros((2, 3))))
-    monkeypatch.setattr(repair, "chord_cost", lambda t, q, W, drift=None: 1.5)
-    monkeypatch.setattr(repair, "deform_and_measure", fake_deform)
-    monkeypatch.setattr(repair, "_seed_problem", lambda task, space, t, q: None)
+    patch_repair(monkeypatch, fake_certify, fake_deform)
     task = SimpleNamespace(robot=SimpleNamespace(W=None), path=None, boundary=None)
     space = SimpleNamespace(structure=SimpleNamespace(subtasks=[0]))
     return task, space, budgets
