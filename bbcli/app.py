@@ -80,7 +80,42 @@ def _flags_without_a_type() -> None:
     TyperOption.display_type_rich = lambda self, ctx: None if self.is_flag else shown(self, ctx)
 
 
+def _long_words_fold() -> None:
+    """rich cuts a word wider than its column of typer's option tables with an ellipsis
+    (``trajectory_msgs/JointTrajec…`` in bb export's help at 80 columns, ``--no-certi…`` at
+    60), losing what it said: such a word folds onto the next line instead."""
+    from rich.columns import Columns
+    from rich.table import Table
+    from typer import rich_utils
+
+    def fold(table: Table) -> Table:
+        for column in table.columns:
+            column.overflow = "fold"
+        return table
+
+    class FoldingTable(Table):  # the options table
+        def add_row(self, *renderables: Any, **kwargs: Any) -> None:
+            super().add_row(*renderables, **kwargs)
+            fold(self)  # a header-less table makes its columns here
+
+    class FoldingColumns(Columns):  # an option's help cell: its own grid of text pieces
+        def __rich_console__(self, console, options):
+            for part in super().__rich_console__(console, options):
+                yield fold(part) if isinstance(part, Table) else part
+
+    parameter_help = rich_utils._get_parameter_help
+
+    def folding_help(**kwargs: Any) -> Columns:
+        cell = parameter_help(**kwargs)
+        if type(cell) is Columns:
+            cell.__class__ = FoldingColumns
+        return cell
+
+    rich_utils.Table, rich_utils._get_parameter_help = FoldingTable, folding_help
+
+
 _flags_without_a_type()
+_long_words_fold()
 
 app = typer.Typer(
     cls=OneLineErrors,

@@ -159,6 +159,22 @@ def test_help_reflows_whole_paragraphs_at_any_width(command, width, monkeypatch)
             assert len(line.rstrip()) + 1 + len(nxt[0]) > width - 2, (line, after)
 
 
+@pytest.mark.parametrize("width", [60, 80, 100])
+@pytest.mark.parametrize("command", [None, *_commands()])
+def test_help_cuts_no_word_short(command, width, monkeypatch):
+    """No option name or help word is cut off with an ellipsis where its column is too narrow
+    (``trajectory_msgs/JointTrajec…`` in bb export's help at 80 columns, ``--no-certi…`` at
+    60): a word wider than its column folds onto the next line."""
+    monkeypatch.setenv("COLUMNS", str(width))
+    monkeypatch.setenv("TERM", "dumb")
+    res = bb(*([command] if command else []), "--help")
+    assert res.exit_code == 0
+    cmd = typer.main.get_command(app)
+    cmd = cmd.commands[command] if command else cmd
+    written = (cmd.help or "") + "".join(getattr(p, "help", None) or "" for p in cmd.params)
+    assert res.stdout.count("…") == written.count("…"), res.stdout
+
+
 # -- roadmap ---------------------------------------------------------------------------------
 
 
