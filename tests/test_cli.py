@@ -175,6 +175,15 @@ def test_help_cuts_no_word_short(command, width, monkeypatch):
     assert res.stdout.count("…") == written.count("…"), res.stdout
 
 
+def test_plot_help_names_every_figure():
+    from bbcli.plots import FIGURES
+
+    option = next(p for p in typer.main.get_command(app).commands["plot"].params
+                  if p.name == "figure")
+    listed = {w.strip(",;()") for w in option.help.split()}
+    assert set(FIGURES) <= listed, set(FIGURES) - listed
+
+
 # -- roadmap ---------------------------------------------------------------------------------
 
 
