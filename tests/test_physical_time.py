@@ -153,11 +153,19 @@ def test_export_round_trips_in_seconds(runs, fmt, tmp_path):
         assert "joint1 velocity [rad/s]" in header and "joint3 acceleration [rad/s^2]" in header
         table = np.loadtxt(out, delimiter=",", skiprows=1)
         assert table.shape == (2001, 1 + 9 + 3)
-        assert np.array_equal(table[:, 0], data["t"]) and np.array_equal(table[:, 1:4], data["q"])
+        assert np.array_equal(table, np.column_stack([data[k] for k in (
+            "t", "q", "qdot", "qddot", "x", "cost_rate")]))  # every sample, every column
     elif fmt == "json":
         js = json.loads(out.read_text())
-        assert np.array_equal(np.array(js["qddot"]), data["qddot"])
+        assert set(js) == set(data)
+        for k, v in data.items():
+            assert np.array_equal(np.array(js[k]), v), k
         assert js["duration_s"] == D
+    elif fmt == "npz":
+        back = dict(np.load(out))
+        assert set(back) == set(data)
+        for k, v in data.items():
+            assert np.array_equal(back[k], v), k
     elif fmt == "joint-trajectory":
         msg = yaml.safe_load(out.read_text())
         assert list(msg) == ["header", "joint_names", "points"]
@@ -172,7 +180,9 @@ def test_export_round_trips_in_seconds(runs, fmt, tmp_path):
         ns = np.array([s["sec"] * 10**9 + s["nanosec"] for s in stamps])
         assert np.all(np.diff(ns) > 0) and ns[-1] == round(D * 1e9)
         assert np.array_equal(np.array([pt["positions"] for pt in p]), data["q"])
+        assert np.array_equal(np.array([pt["velocities"] for pt in p]), data["qdot"])
         assert np.array_equal(np.array([pt["accelerations"] for pt in p]), data["qddot"])
+        assert np.array_equal(ns, np.rint(data["t"] * 1e9).astype(np.int64))  # to the ns
 
 
 def test_export_by_period_wraps_on_request_and_reports_the_task_error(runs, tmp_path):
@@ -210,3 +220,23 @@ def test_a_period_ends_exactly_at_the_end():
         t = export_times(task, None, period) * task.duration
         assert len(t) == n and t[0] == 0.0 and t[-1] == 4.0, (period, t[-3:])
         assert np.all(np.diff(t) > 0.01 * min(period, 4.0))  # no near-duplicate last sample
+
+
+def test_the_readme_shows_what_bb_export_prints(runs, tmp_path):
+    """The README's export sample is bb export's output as it is now (its numbers aside): a
+    line bb added or reworded since shows up here."""
+    import re
+    from pathlib import Path
+
+    def shape(text: str) -> list[str]:
+        return [re.sub(r"[-+]?\d[\d.,e+-]*", "#", ln.replace("runs/task1", "RUN"))
+                for ln in text.strip().splitlines()]
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    sample = readme.split("$ bb export runs/task1 --format joint-trajectory --period 0.5")[1]
+    sample = sample.split("\n", 1)[1].split("\n$ ")[0]
+    out = tmp_path / "path-rank1.trajectory.yaml"
+    said = _bb("export", runs[D]["rd"], "--format", "joint-trajectory", "--period", "0.5",
+               "--out", out)
+    said = said.replace(str(out), "RUN/path-rank1.trajectory.yaml")
+    assert shape(sample) == shape(said)
