@@ -853,8 +853,8 @@ def _limits_text(limits: list[dict]) -> str:
 def plot_cmd(target: TargetArg,
              figure: Annotated[list[str] | None, typer.Option(
                  "--figure", help="cost-rate (Fig. 15), arm (Fig. 14, stroboscopic), pruning "
-                 "(bounds of the search), solution-space (Figs. 11-13, top view), solution-space-3d "
-                 "(the same as a surface over (t, φ3)), roadmap "
+                 "(bounds of the search), solution-space (Figs. 11-13, top view), "
+                 "solution-space-3d (the same as a surface over (t, φ3)), roadmap "
                  "(Figs. 5/8), certificate (gap by level and the tube; needs bb certify), "
                  "animation (the arm following the task: GIF, MP4 with ffmpeg, a PNG frame) "
                  "or all (default; certificate only if certificate.h5 exists); repeat for "
