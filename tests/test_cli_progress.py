@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 
+import pytest
 import yaml
 from rich.console import Console
 
@@ -58,3 +59,29 @@ def test_the_dp_counts_its_time_steps(tmp_path):
     runner.run_stage("dp", task, tmp_path, steps=6, phi=12, progress=listen)
     counts = [(d, t) for _m, d, t in heard if d is not None]
     assert counts == [(k, 6) for k in range(1, 7)]
+
+
+@pytest.mark.parametrize("args", [["dp", "--steps", "6", "--phi", "12"], ["roadmap"]])
+def test_the_commands_draw_a_bar_on_a_terminal_and_none_under_json(args, tmp_path,
+                                                                   monkeypatch):
+    """Through the CLI: stderr a terminal, the bar is drawn, unless --json is given."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from bbcli import app as cli
+
+    task = tmp_path / "progress.yaml"
+    task.write_text(TASK)
+    drawn = {}
+    for as_json in (False, True):
+        con, buf = _terminal()
+        monkeypatch.setattr(cli, "err_console", con)
+        res = CliRunner().invoke(cli.app, [args[0], str(task), "--run-dir", str(tmp_path / "r"),
+                                           *args[1:], *(["--json"] if as_json else [])])
+        assert res.exit_code == 0, res.output
+        drawn[as_json] = buf.getvalue()
+        if as_json:
+            json.loads(res.stdout)  # stdout is the JSON object alone
+    assert "elapsed" in drawn[False]
+    assert drawn[True] == ""
