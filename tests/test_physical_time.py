@@ -240,3 +240,27 @@ def test_the_readme_shows_what_bb_export_prints(runs, tmp_path):
                "--out", out)
     said = said.replace(str(out), "RUN/path-rank1.trajectory.yaml")
     assert shape(sample) == shape(said)
+
+
+def test_bb_plot_animation_draws_both_paths_in_the_tasks_time(runs, tmp_path, monkeypatch):
+    """``bb plot RUN --figure animation`` end to end (a few frames): bb's best beside the
+    multi-start's, their costs for the task's duration, a GIF and a PNG frame."""
+    from PIL import Image
+
+    from bbcli import animation as anim
+
+    drawn, animate = {}, anim.animation
+
+    def few_frames(task, paths, crossings, out, **_):
+        drawn.update(task=task, paths=paths)
+        return animate(task, paths, crossings, out, frames=4, fps=10)
+
+    monkeypatch.setattr(anim, "animation", few_frames)
+    said = _bb("plot", runs[D]["rd"], "--figure", "animation", "--out", tmp_path)
+    assert "animation.gif" in said and "animation-frame.png" in said
+    assert Image.open(tmp_path / "animation.gif").n_frames == 4
+    assert (tmp_path / "animation-frame.png").stat().st_size > 1000
+    bb_best, ms_best = drawn["paths"]
+    assert drawn["task"].duration == D and ms_best["label"].startswith("multi-start best")
+    assert bb_best["cost"] == pytest.approx(runs[D]["run"]["best_cost"], rel=1e-12)
+    assert ms_best["cost"] == pytest.approx(runs[D]["multistart"]["best_cost"], rel=1e-12)
