@@ -58,9 +58,11 @@ reproduce: $(STAMP)
 	  $(BIN)/bb run $$t --certify && $(BIN)/bb multistart runs/$$n --starts 100 && \
 	  $(BIN)/bb dp runs/$$n --steps 50 --phi 1440 && $(BIN)/bb plot runs/$$n && \
 	  $(BIN)/bb compare runs/$$n || exit 1; done
-	@# the paper's comparison on the general task: 1000 starts (100 ran above)
+	@# the paper's comparison on the general task: 1000 starts (100 ran above), and the
+	@# figures that draw the multi-start's best drawn again with it
 	$(BIN)/bb multistart runs/general --starts 1000 > /dev/null
-	$(BIN)/bb plot runs/general --figure arm --figure cost-rate > /dev/null
+	$(BIN)/bb plot runs/general --figure arm --figure cost-rate --figure solution-space \
+	  --figure animation > /dev/null
 	@# how the DP's cost moves with its grid (Task 1: bb's optimum is 0.04406)
 	@for g in "25 180" "25 720" "100 360" "100 1440"; do set -- $$g; \
 	  $(BIN)/bb dp runs/task1 --steps $$1 --phi $$2 > /dev/null || exit 1; done

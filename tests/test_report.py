@@ -26,3 +26,21 @@ def test_the_page_embeds_every_image_and_renders_tables(tmp_path):
     assert len(sources) == 2 and all(s.startswith("data:image/") for s in sources)
     gif = sources[1].split("base64,")[1]
     assert base64.b64decode(gif) == (figs / "animation.gif").read_bytes()
+
+
+def test_make_reproduce_redraws_every_figure_with_the_1000_start_multistart():
+    """After `bb multistart runs/general --starts 1000`, the report's figures of the general
+    task that draw the multi-start's best are drawn again, so they all show the same one."""
+    import inspect
+    from pathlib import Path
+
+    from bbcli import plots
+
+    make = (Path(__file__).resolve().parents[1] / "Makefile").read_text()
+    after = make.replace("\\\n", " ").split("bb multistart runs/general --starts 1000")[1]
+    redraw = next(ln for ln in after.splitlines() if "bb plot runs/general" in ln)
+    shown = set(re.findall(r"--figure ([\w-]+)", redraw))
+    draws_multistart = {name for name in plots.FIGURES
+                        if "_multistart_best(" in inspect.getsource(
+                            getattr(plots, name.replace("-", "_")))}
+    assert draws_multistart and draws_multistart <= shown, draws_multistart - shown
