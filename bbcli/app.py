@@ -528,6 +528,13 @@ def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
     exact = "" if summary["promising_exact"] else "≥ "
     typer.echo(f"  promising        {exact}{summary['promising_classes']:,} (sub-task bound ≤ "
                f"first upper bound {summary['first_upper_bound']:.6g})")
+    seed = summary.get("upper_bound_seed") or {}
+    if seed.get("cost") is not None:
+        typer.echo(f"  UB seed          {seed['cost']:.6g} (grid DP {seed['dp_grid']}, its path "
+                   f"deformed, {seed['elapsed_s']:.1f} s): the search prunes against the "
+                   f"lower of the two")
+    elif seed.get("reason"):
+        typer.echo(f"  UB seed          none: {seed['reason']}")
     typer.echo(f"  deformed         {summary['deformed_classes']:,} complete classes + "
                f"{summary['block_deformations']:,} blocks for bounds (level "
                f"{summary['block_level']}); sub-task bounds alone would need ≥ "

@@ -31,7 +31,7 @@ import numpy as np
 
 from pipeline.certify.bound import Certificate, certify, cheapest_path, chord_cost
 from pipeline.certify.limited import path_violation
-from pipeline.deform.spline import DeformParams, Problem, initial_nodes, node_spline
+from pipeline.deform.spline import DeformParams, Problem, node_spline
 from pipeline.kinematics.jointpath import cost_rate
 from pipeline.model.limits import JointLimits
 from pipeline.model.params import CertifyParams
@@ -39,6 +39,7 @@ from pipeline.model.task import Task
 from pipeline.progress import Progress, silent
 from pipeline.roadmap.characterize import SolutionSpace
 from pipeline.search.optimize import Deformed, deform_and_measure
+from pipeline.search.seed import seed_problem as _seed_problem
 
 MIN_GAIN = 0.05  # a repair that closes less of the gap than this ends the early rounds
 HOPELESS = 100.0  # a seed spline costing this many times the best path is not deformed
@@ -107,30 +108,6 @@ def _with_best_bound(cert: Certificate, rounds: list[RepairRound]) -> tuple[Cert
     gap = ((cert.best_cost - lower) / cert.best_cost
            if np.isfinite(cert.best_cost) and cert.best_cost > 0 else np.inf)
     return replace(cert, lower_bound=lower, gap=gap), k
-
-
-def _seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray
-                  ) -> Problem:
-    """The cheapest cell path as a deformation problem (no branch constraints: the deformed
-    path may settle in any class, which is measured afterwards).
-
-    With joint limits (``task.limits``) the deformation keeps them.
-
-    Its points (one per certificate time step) are resampled onto the nodes Step 5 gives a
-    complete path (eq. 12's monitor over the whole task: denser where the seed moves fast).
-    A spline through every point oscillates between the cells' chord points (open-fixed
-    seed 9 of the campaign: Newton's objective 5·10⁹ against a best path of 35), and that
-    repair was still in its dense Newton steps after 40 minutes."""
-    p = task.params.optimize
-    t, q = np.asarray(t, float), np.asarray(q, float)
-    n = len(space.structure.subtasks)
-    tk, qk = initial_nodes(t, q, np.gradient(q, t, axis=0), task.robot.W, float(t[0]),
-                           float(t[-1]), density=p.nodes_per_unit_time,
-                           min_nodes=p.min_nodes * n, max_step=p.max_node_step,
-                           max_nodes=max(600, 100 * n))
-    if task.boundary.kind == "fixed":  # the ends exactly as the certificate's path has them
-        qk[0], qk[-1] = q[0], q[-1]
-    return Problem(tk, qk, {}, task.boundary.kind, limits=getattr(task, "limits", None))
 
 
 def _start_cost(task: Task, problem: Problem) -> float:

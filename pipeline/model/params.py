@@ -317,6 +317,15 @@ class OptimizeParams(StageParams):
     """Largest W-arc length between two initial nodes of complete and block paths."""
     samples: int = param(2001, positive, at_most=1_000_000)
     """Dense samples of the best path in `optimal.h5`."""
+    seed_steps: int = param(4, non_negative, at_most=1000)
+    """Grid-DP time steps per sub-task (at least 26 in all) for a second first upper bound:
+    the DP's path, deformed (0: none, the paper's first upper bound only).
+
+    Any real path's cost bounds the optimum from above, so a cheaper one prunes more block
+    and complete classes and never one that could be cheaper; the promising count keeps the
+    paper's first upper bound."""
+    seed_phi: int = param(360, at_least(8), at_most=100_000)
+    """φ3 samples per elbow branch of that grid DP."""
 
 
 @dataclass(frozen=True)

@@ -564,6 +564,52 @@ def best_first_routes(G: nx.MultiDiGraph, weight: Weight, *,
         yield from heapq.merge(*gens, key=lambda item: item[0])
 
 
+
+def count_at_most(G: nx.MultiDiGraph, weight: Weight, limit_cost: float, limit_count: int, *,
+                  periodic: bool | None = None) -> tuple[int, bool]:
+    """Routes of cost ≤ ``limit_cost``, counting at most ``limit_count`` (flag: exact).
+
+    The same count as taking :func:`best_first_routes` until a cost exceeds the limit, but
+    by depth-first search with the least and the largest cost-to-go: a partial route that
+    cannot stay within the limit is dropped, and one whose every completion does is counted
+    whole (its number of completions, by DP), so only the partial routes near the limit are
+    expanded.  Millions of routes are counted in the time A* takes for thousands.  Within a
+    relative 1e-12 of the limit a partial route is expanded, so every borderline route is
+    judged by its own float sum in route order, as :func:`best_first_routes` sums it."""
+    periodic = _periodic_flag(G, periodic)
+    costs = _edge_costs(G, weight)
+    lay = layers(G)
+    lo_limit = limit_cost - 1e-12 * abs(limit_cost)
+    hi_limit = limit_cost + 1e-12 * abs(limit_cost)
+    total = 0
+    for source, targets in _sources_and_targets(G, periodic):
+        least = _cost_to_go(G, costs, targets)
+        most: dict[Node, float] = {}
+        ways: dict[Node, int] = {}
+        for layer in reversed(lay):
+            for u in layer:
+                hi, n = (0.0, 1) if u in targets else (-math.inf, 0)
+                for _, v, k in G.out_edges(u, keys=True):
+                    if ways[v]:
+                        hi, n = max(hi, costs[(u, v, k)] + most[v]), n + ways[v]
+                most[u], ways[u] = hi, n
+        adj = {u: [(v, costs[(u, v, key)]) for _, v, key, _ in _out_edges(G, u)] for u in G}
+        stack = [(source, 0.0)]
+        while stack:
+            u, prefix = stack.pop()
+            if not ways[u] or prefix + least[u] > hi_limit:
+                continue
+            if u in targets and not adj[u]:
+                total += prefix <= limit_cost
+            elif prefix + most[u] <= lo_limit:
+                total += ways[u]
+            else:
+                stack.extend((v, prefix + c) for v, c in adj[u])
+            if total >= limit_count:
+                return limit_count, False
+    return total, True
+
+
 # --------------------------------------------------------------------------------------------
 # Route helpers
 

@@ -86,7 +86,7 @@ def ordered_classes(D: nx.MultiDiGraph) -> Iterator[tuple[float, tuple[int, ...]
 
 def count_below(D: nx.MultiDiGraph, limit_cost: float, limit_count: int) -> tuple[int, bool]:
     """Classes with bound ≤ ``limit_cost`` (at most ``limit_count`` counted; flag: exact)."""
-    return count_bounded(roadmap.best_first_routes(D, "lb"), limit_cost, limit_count)
+    return roadmap.count_at_most(D, "lb", limit_cost, limit_count)
 
 
 def count_bounded(ordered: Iterable[tuple[float, Any]], limit_cost: float, limit_count: int

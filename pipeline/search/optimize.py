@@ -134,6 +134,7 @@ class OptimizeResult:
     # every valid optimum found in a block class with an optimum of its own: (key of the
     # deformation, cost), its own starts first (see block_minima); bound = the least
     block_optima: dict[tuple[int, ...], list[tuple[Key, float]]] = field(default_factory=dict)
+    seed: dict = field(default_factory=dict)  # the DP seed of UB (pipeline.search.seed)
 
     def blocks_with_several_optima(self, rel_tol: float = 1e-6
                                    ) -> list[tuple[float, tuple[int, ...], list[float]]]:
@@ -557,7 +558,14 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
                 "deforming the cheapest refined route")
             ub = ok_cost(done[key])
         upper.append(ub)  # (a class that cannot be built is filed by the search below)
-    first_ub = ub
+    first_ub = ub  # the paper's first UB: the promising count is measured against it
+    from pipeline.search.seed import dp_seed
+
+    say("seeding the upper bound: grid DP, its path deformed")
+    seed = dp_seed(task, space, p, coarse)
+    if seed.path is not None and seed.path.cost < ub:
+        ub = seed.path.cost
+        upper[-1:] = [ub]
     say("counting promising classes")
     promising, exact = bounds.count_below(D_sub, first_ub, p.count_limit)
 
@@ -644,7 +652,12 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     if pending is not None:
         stop = pending[0]
 
-    # 4. polish the best few
+    # 4. polish the best few; the seed's path is its class's result where that is cheaper
+    # than the search's own deformation of the class (or the search did not deform it)
+    if seed.path is not None:
+        mine = done.get(seed.path.key)
+        if mine is None or not (mine.in_class and seed.path.cost >= ok_cost(mine)):
+            done[seed.path.key] = seed.path
     complete = sorted((d for k, d in done.items() if k[0] == "class" and d.in_class
                        and np.isfinite(ok_cost(d))), key=lambda d: (d.cost, d.key))
     nodes = edge_nodes(space)
@@ -676,7 +689,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
                           {k: d for k, d in done.items() if k[0] != "polish"}, order,
                           best_path, polished, needed, needed_exact, unbuildable, block_opt,
                           float(stop), upper, top, D, checks, resumed, feasible, reasons,
-                          block_minima(done, deform.task_tol)[1])
+                          block_minima(done, deform.task_tol)[1], seed.summary())
 
 
 def block_minima(done: dict[Key, Deformed], task_tol: float

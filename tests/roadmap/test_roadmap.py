@@ -18,6 +18,7 @@ from pipeline.roadmap.combinatorics import (
     build_bb_roadmap,
     classes_per_start_node,
     cost_to_go,
+    count_at_most,
     count_routes,
     enumerate_routes,
     eq6_count,
@@ -266,6 +267,42 @@ def test_best_first_matches_sorted_brute_force(G, periodic: bool) -> None:
     assert all(costs.get(tuple(r)) == c for c, r in got)
     expected_min = got[0][0] if got else math.inf  # periodic roadmaps can have no route
     assert min_route_cost(G, "cost", periodic=periodic) == expected_min
+
+
+
+@settings(max_examples=80, deadline=None)
+@given(weighted_roadmap(), st.booleans(), st.integers(0, 40), st.integers(1, 400))
+def test_count_at_most_is_the_best_first_count(G, periodic: bool, limit: int, cap: int) -> None:
+    """The depth-first counter agrees with counting best_first_routes up to the limit (integer
+    costs: many routes exactly on it), capped counts included."""
+    if periodic and len(layers(G)[0]) != len(layers(G)[-1]):
+        periodic = False
+    n = 0
+    for c, _ in best_first_routes(G, "cost", periodic=periodic):
+        if c > limit:
+            expected = (n, True)
+            break
+        n += 1
+        if n >= cap:
+            expected = (n, False)
+            break
+    else:
+        expected = (n, True)
+    assert count_at_most(G, "cost", float(limit), cap, periodic=periodic) == expected
+
+
+def test_count_at_most_counts_millions_fast() -> None:
+    """On the paper task's roadmap (4,556,250 routes) an exact count of every route and of
+    those under a middle limit, against the DP count and the count by enumeration."""
+    G = build_bb_roadmap(subtask_sequence(PAPER_TASK))
+    rng = np.random.default_rng(3)
+    for u, v, key in G.edges(keys=True):
+        G.edges[u, v, key]["cost"] = float(rng.uniform(0.1, 5.0))
+    assert count_at_most(G, "cost", math.inf, 10**9) == (count_routes(G), True)
+    limit = min_route_cost(G, "cost") + 6.0
+    by_enumeration = sum(1 for _ in itertools.takewhile(
+        lambda e: e[0] <= limit, best_first_routes(G, "cost")))
+    assert count_at_most(G, "cost", limit, 10**9) == (by_enumeration, True)
 
 
 def test_best_first_float_weights_and_callable() -> None:

@@ -1,0 +1,114 @@
+"""A second first upper bound for Step 5: the grid DP's path, deformed (issue #13).
+
+Step 5 prunes a block or complete class when its (heuristic) lower bound exceeds the upper
+bound UB, the cost of the best real path known.  The paper's first UB is the cheapest route
+of the refined network, deformed.  On ``general.yaml`` that is 15.2466 against an optimum of
+15.0475; on the general path twice (24 crossings) it is 91.56 against about 65.6, and with
+so weak a UB Step 5 deforms thousands of block classes before its search can stop.
+
+A coarse grid DP (4 steps per sub-task, 2·360 states per step: 0.4 s on ``general``) finds
+the basin of a near-optimal path whatever its class, and deforming its path free of branch
+constraints (as the certificate's repair does with its cheapest cell path) settles in a
+local optimum of the class it lies in: 15.047502 on ``general``, 65.59 on the 24-crossing
+path.  Its cost is a real path's, so ``min(paper's UB, seed)`` is as valid an upper bound
+as the paper's, and every class whose bound is below the final best is still deformed.
+
+No I/O here.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from pipeline.baselines.grid_dp import grid_dp
+from pipeline.deform.spline import DeformParams, Problem, initial_nodes
+from pipeline.model.params import OptimizeParams
+from pipeline.model.robots import is_planar_3r
+from pipeline.model.task import Task
+from pipeline.roadmap.characterize import SolutionSpace
+from pipeline.search.optimize import Deformed, deform_and_measure
+
+MIN_STEPS = 26  # fewest DP steps in all: a one-sub-task task still needs its turns resolved
+
+
+@dataclass(frozen=True)
+class Seed:
+    """The DP seed of Step 5's upper bound, or why there is none."""
+
+    path: Deformed | None  # the deformed DP path, keyed ("class", *its measured class)
+    dp_cost: float  # the DP's discrete cost (nan when not run)
+    steps: int
+    phi: int
+    elapsed_s: float
+    reason: str = ""  # why there is no seed path ('' when there is one)
+
+    def summary(self) -> dict:
+        return {"cost": None if self.path is None else float(self.path.cost),
+                "class": None if self.path is None else list(self.path.key[1:]),
+                "dp_cost": None if not np.isfinite(self.dp_cost) else float(self.dp_cost),
+                "dp_grid": f"{self.steps} x 2*{self.phi}", "elapsed_s": round(self.elapsed_s, 4),
+                "reason": self.reason}
+
+
+def seed_problem(task: Task, space: SolutionSpace, t: np.ndarray, q: np.ndarray) -> Problem:
+    """A sampled path (t, q) of the whole task as a deformation problem without branch
+    constraints: the deformed path may settle in any class, which is measured afterwards.
+
+    With joint limits (``task.limits``) the deformation keeps them.
+
+    Its points are resampled onto the nodes Step 5 gives a complete path (eq. 12's monitor
+    over the whole task: denser where the path moves fast).  A spline through every point
+    of a jagged path (a certificate's cell path, a grid path) oscillates between them
+    (open-fixed seed 9 of the campaign: Newton's objective 5·10⁹ against a best path of 35,
+    still in its dense Newton steps after 40 minutes)."""
+    p = task.params.optimize
+    t, q = np.asarray(t, float), np.asarray(q, float)
+    n = len(space.structure.subtasks)
+    tk, qk = initial_nodes(t, q, np.gradient(q, t, axis=0), task.robot.W, float(t[0]),
+                           float(t[-1]), density=p.nodes_per_unit_time,
+                           min_nodes=p.min_nodes * n, max_step=p.max_node_step,
+                           max_nodes=max(600, 100 * n))
+    if task.boundary.kind == "fixed":  # the ends exactly as the given path has them
+        qk[0], qk[-1] = q[0], q[-1]
+    return Problem(tk, qk, {}, task.boundary.kind, limits=getattr(task, "limits", None))
+
+
+def dp_seed(task: Task, space: SolutionSpace, p: OptimizeParams,
+            deform: DeformParams) -> Seed:
+    """Step 5's second first upper bound: a coarse grid DP, its path deformed in this
+    process (so the result never depends on the executor) and its class measured.
+
+    None (with the reason) when switched off (``seed_steps`` 0), for periodic ends (the
+    closed grid DP costs (2N)³·T), a robot the DP does not model, or when the deformed path
+    is no valid complete path (it left every class, missed the task's tolerance, or did not
+    converge)."""
+    K = len(space.structure.subtasks)
+    steps = max(MIN_STEPS, p.seed_steps * K)
+    t0 = time.perf_counter()
+
+    def none(reason: str, dp_cost: float = float("nan")) -> Seed:
+        return Seed(None, dp_cost, steps, p.seed_phi, time.perf_counter() - t0, reason)
+
+    if p.seed_steps == 0:
+        return none("off (params.optimize.seed_steps = 0)")
+    kind = task.boundary.kind
+    if kind == "periodic":
+        return none("periodic ends (the closed grid DP is (2N)^3 T operations)")
+    if not is_planar_3r(task.robot):
+        return none("the grid DP models planar 3R arms only")
+    fixed = kind == "fixed"
+    dp = grid_dp(task.robot, task.path, steps=steps, phi_samples=p.seed_phi,
+                 start=np.array(task.boundary.start) if fixed else None,
+                 end=np.array(task.boundary.end) if fixed else None)
+    problem = seed_problem(task, space, dp.t, dp.q)
+    d = deform_and_measure(task, space, [(("seed",), problem, dp.cost, list(range(K)))],
+                           deform)[0]
+    if min(d.measured) < 0:
+        return none("its deformed path is in no class", dp.cost)
+    if not (d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)):
+        return none("its deformation did not converge on the task", dp.cost)
+    return Seed(replace(d, key=("class", *d.measured)), dp.cost, steps, p.seed_phi,
+                time.perf_counter() - t0)

@@ -1,0 +1,119 @@
+"""Step 5's DP seed of the upper bound (pipeline.search.seed): a real path, never below the
+best, and the same best path and class with and without it — on shipped tasks and on
+generated ones (the scaling family of benchmarks/scaling.py and the campaign's families)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.deform.segments import deform_params
+from pipeline.search.optimize import optimize
+from pipeline.search.seed import dp_seed
+from pipeline.store import runner, stages
+from tests.conftest import optimized, solution_space, task_file
+
+
+def _steps_1_to_4(task_path: Path, tmp: Path):
+    task, rd = stages.resolve_target(task_path, tmp / "run")
+    for name in ("roadmap", "plan", "deform", "refine"):
+        runner.run_stage(name, task, rd, jobs=1, executor="serial")
+    space = stages.load_solution_space(task, rd)
+    net, best = stages.load_refined(rd)
+    return task, space, net, best
+
+
+def _with_and_without(task, space, net, best):
+    return [optimize(task, space, net, best, deform_params(task.params.deform),
+                     replace(task.params.optimize, seed_steps=s)) for s in (0, 4)]
+
+
+# Costs of undoubled (coarse) deformations, like the seed's and every path Step 5's search
+# deforms, agree with the node-doubled best path only to the discretisation check's
+# tolerance, cost_tol = 1e-6 relative (task1: the seed's coarse 0.0440645258 is 4e-8 below
+# the polished optimum of the same class).
+COARSE = 1e-6
+
+
+def _same_best(without, with_seed) -> None:
+    """The seed may only find the same path or a cheaper one, and here it must be the same
+    class to 1e-6 (the issue's criterion)."""
+    assert without.best is not None and with_seed.best is not None
+    assert with_seed.best.key == without.best.key
+    assert with_seed.best.cost == pytest.approx(without.best.cost, rel=1e-6)
+    assert with_seed.best.cost <= without.best.cost * (1 + COARSE)
+    # the seed is a real path, so it is an upper bound; the search prunes against the lower
+    seed = with_seed.seed
+    if seed["cost"] is not None:
+        assert seed["cost"] >= with_seed.best.cost * (1 - COARSE)
+        assert with_seed.upper_bounds[0] == min(with_seed.first_upper_bound, seed["cost"])
+    # the paper's first UB and its promising count do not change
+    assert with_seed.first_upper_bound == without.first_upper_bound
+    assert with_seed.promising == without.promising
+    assert with_seed.bound_checks["violations"] == 0
+
+
+@pytest.mark.parametrize("name", ["task1", "task2"])
+def test_seed_is_a_real_path_in_a_class_and_changes_nothing_else(name):
+    task, space = solution_space(name)
+    res = optimized(name)
+    seed = res.seed
+    assert seed["reason"] == "" and seed["cost"] is not None
+    assert len(seed["class"]) == len(space.structure.subtasks) and min(seed["class"]) >= 0
+    assert seed["cost"] >= res.best.cost * (1 - COARSE)
+
+
+def test_seed_path_holds_the_task_and_its_measured_class(tmp_path):
+    task, space = solution_space("task2")
+    p = task.params.optimize
+    s = dp_seed(task, space, p, replace(deform_params(task.params.deform), cost_tol=0.0))
+    assert s.path is not None and s.path.in_class
+    tt = np.linspace(0, 1, 4001)
+    q = s.path.spline()(tt)
+    assert np.abs(task.robot.fk(q) - task.path.x(tt)).max() < 1e-6
+    assert s.steps == max(26, p.seed_steps * len(space.structure.subtasks))
+
+
+def test_seed_says_why_there_is_none():
+    task, space = solution_space("task1")
+    d = deform_params(task.params.deform)
+    off = dp_seed(task, space, replace(task.params.optimize, seed_steps=0), d)
+    assert off.path is None and "seed_steps = 0" in off.reason
+    periodic = replace(task, boundary=replace(task.boundary, kind="periodic"))
+    closed = dp_seed(periodic, space, task.params.optimize, d)
+    assert closed.path is None and "periodic" in closed.reason
+
+
+@pytest.mark.parametrize("name", ["task1", "task2", "task3"])
+def test_same_best_path_and_class_with_and_without_the_seed_on_shipped_tasks(name, tmp_path):
+    _same_best(*_with_and_without(*_steps_1_to_4(task_file(name), tmp_path)))
+
+
+def test_same_best_path_and_class_with_and_without_the_seed_on_a_generated_task(tmp_path):
+    from benchmarks.scaling import write_task
+
+    _same_best(*_with_and_without(*_steps_1_to_4(write_task(4, tmp_path), tmp_path)))
+
+
+CAMPAIGN = [(f, s) for f in ("open-free", "open-fixed", "closed-free", "other-arm")
+            for s in (1, 2)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family,seed", CAMPAIGN)
+def test_same_best_path_and_class_with_and_without_the_seed_on_random_tasks(family, seed,
+                                                                           tmp_path):
+    from benchmarks.campaign import generate
+
+    path = tmp_path / "task.yaml"
+    path.write_text(yaml.safe_dump(generate(family, seed, max_crossings=6)))
+    _same_best(*_with_and_without(*_steps_1_to_4(path, tmp_path)))
+
+
+@pytest.mark.slow
+def test_same_best_path_and_class_with_and_without_the_seed_on_general(tmp_path):
+    _same_best(*_with_and_without(*_steps_1_to_4(task_file("general"), tmp_path)))
