@@ -583,9 +583,10 @@ def refine_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = F
 def optimize_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = False,
                  jobs: JobsOpt = None, executor: ExecutorOpt = "processes",
                  scheduler: SchedulerOpt = None, as_json: JsonOpt = False) -> None:
-    """Step 5: deform the cheapest refined route (first upper bound), tighten the lower bounds
-    with block optima, then deform classes in increasing lower bound until the next bound
-    exceeds the best cost (-> optimal.h5).  Checkpoints as it goes; an interrupted run
+    """Step 5: deform the cheapest refined route (the paper's first upper bound) and a coarse
+    grid DP's path (a second one: the search prunes against the lower), tighten the lower
+    bounds with block optima, then deform classes in increasing lower bound until the next
+    bound exceeds the best cost (-> optimal.h5).  Checkpoints as it goes; an interrupted run
     resumes where it stopped.
 
     Needs refined.h5 (run `bb refine` first, or `bb run`).

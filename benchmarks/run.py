@@ -108,6 +108,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default="results", type=Path)
     ap.add_argument("--repeats", default=3, type=int)
+    ap.add_argument("--scaling-timeout", default=600.0, type=float,
+                    help="seconds per command of the scaling curve")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     calib = calibration_seconds()
@@ -143,9 +145,10 @@ def main() -> None:
         def bb(*cmd: str) -> tuple[float, dict]:
             return bb_json(tmp, *cmd)
 
-        # the five stages alone (bb run certifies by default; the certificate is timed next)
-        wall, summary = bb("run", general, "--no-certify")
-        bench["run_general"] = {"command": f"bb run {general} --no-certify", "wall_s": wall,
+        # bb run from nothing, certificate included (the issue #13 figure), then the
+        # certificate alone again on the same artifacts
+        wall, summary = bb("run", general)
+        bench["run_general"] = {"command": f"bb run {general}", "wall_s": wall,
                                 "stage_s": summary["elapsed_s"], "target_s": 120.0,
                                 "stage_times": summary["stage_times"],
                                 "homotopy_classes": summary["homotopy_classes"],
@@ -155,13 +158,18 @@ def main() -> None:
                                 "needed_with_subtask_bounds":
                                     summary["stages"]["optimize"]["needed_with_subtask_bounds"],
                                 "bound_checks": summary["stages"]["optimize"]["bound_checks"],
-                                "best_cost": summary["best_cost"]}
-        cert_wall, cert = bb("certify", general)
+                                "best_cost": summary["best_cost"],
+                                "gap": summary["certificate"]["gap"],
+                                "certified": summary["certificate"]["certified"],
+                                "upper_bound_seed":
+                                    summary["stages"]["optimize"].get("upper_bound_seed")}
+        cert_wall, cert = bb("certify", general, "--force")
         certificates = {"general": _certificate_row(cert, cert_wall)}
         ms_wall, ms = bb("multistart", general, "--starts", "1000")
         dp_wall, dp = bb("dp", general, "--steps", "50", "--phi", "1440")
         results["tasks"] = {"general": {
             "bb_s": bench["run_general"]["wall_s"], "bb_cost": summary["best_cost"],
+            "bb_gap": summary["certificate"]["gap"], "certify_s": cert_wall,
             "multistart1000_s": ms_wall, "multistart1000_cost": ms["best_cost"],
             "multistart1000_distinct_optima": ms["distinct_optima"],
             "dp_s": dp_wall, "dp_cost": dp["best_cost"], "dp_grid": "50 x 2*1440"}}
@@ -186,6 +194,9 @@ def main() -> None:
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["kazerounian"] = kazerounian_head_to_head(args.out)
     results["limited"] = limited_tasks()
+    from benchmarks import scaling
+
+    results["scaling"] = scaling.run(args.out, args.scaling_timeout)
     results["integrators"] = compare(general)
     from benchmarks.deform_bench import run as deform_one
 
@@ -210,8 +221,12 @@ def main() -> None:
               f"{opt_speedup:.2f}× (identical best cost: {same})",
               "", "## bb against the baselines (general.yaml, same run)", "",
               "| method | wall time [s] | best cost |", "|---|---|---|",
-              f"| bb run (all five stages) | {results['tasks']['general']['bb_s']:.1f} | "
-              f"{results['tasks']['general']['bb_cost']:.6f} |",
+              f"| bb run (all five stages and the certificate, from nothing) | "
+              f"{results['tasks']['general']['bb_s']:.1f} | "
+              f"{results['tasks']['general']['bb_cost']:.6f}, certified within "
+              f"{100 * results['tasks']['general']['bb_gap']:.3f} % |",
+              f"| bb certify alone (on bb's artifacts) | "
+              f"{results['tasks']['general']['certify_s']:.1f} | the bound |",
               f"| multi-start, 1000 starts | {results['tasks']['general']['multistart1000_s']:.1f}"
               f" | {results['tasks']['general']['multistart1000_cost']:.6f} |",
               f"| DP, 50 steps × 2·1440 states | {results['tasks']['general']['dp_s']:.1f} | "
@@ -236,6 +251,7 @@ def main() -> None:
               f"violations in {r['bound_checks']['checked']}.", "",
               *_kazerounian_lines(results["kazerounian"]),
               *_limited_lines(results["limited"]),
+              *scaling.lines(results["scaling"]),
               "## Integrator for eq. (2): fixed-step RK4 + Newton projection vs solve_ivp", "",
               "| integrator | wall time [s] | task error before projection | after |",
               "|---|---|---|---|"]

@@ -61,6 +61,8 @@ BAD = [
     ("optimize", "block_levels", -1, "zero or positive"),
     ("optimize", "block_starts", 0, "positive"),
     ("optimize", "item_size", 0, "positive"),
+    ("optimize", "seed_steps", -1, "zero or positive"),
+    ("optimize", "seed_phi", 4, "at least 8"),
     ("certify", "gap", 0.0, "between 0 and 1"),
     ("certify", "gap", 1.0, "between 0 and 1"),
     ("certify", "repair_rounds", -1, "zero or positive"),
