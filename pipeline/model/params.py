@@ -292,7 +292,9 @@ class OptimizeParams(StageParams):
     """Block bounds over 2, 4, 8 sub-tasks (up to 2^levels; 0: the paper's sub-task bounds
     only).
 
-    Each block is computed only where it can still matter."""
+    Each block is computed only where it can still matter.  A level whose block graph would
+    list more than 200,000 classes of one block is not built (16 sub-tasks at 24 crossings:
+    10⁹ classes, more than 20 GB)."""
     block_starts: int = param(2, positive, at_most=100)
     """Initial paths per block class, the bound being the least optimum found (1: one
     start); further starts only where the first start's optimum raised the bound and may

@@ -51,6 +51,22 @@ def subtask_routes(G: nx.MultiDiGraph, block: Block, start: tuple) -> list[list[
     return routes
 
 
+
+def block_classes(G: nx.MultiDiGraph, block: Block) -> int:
+    """How many block classes (edge sequences through ``block``'s sub-tasks, from any of its
+    start nodes) :func:`block_graph` would hold for ``block``: counted by DP, not listed."""
+    lay = roadmap.layers(G)
+    ways = {node: 1 for node in lay[block[0]]}
+    for k in block:
+        nxt: dict = {}
+        for u, n in ways.items():
+            for _, v, key in G.out_edges(u, keys=True):
+                if key[0] == k:
+                    nxt[v] = nxt.get(v, 0) + n
+        ways = nxt
+    return sum(ways.values())
+
+
 def block_graph(G: nx.MultiDiGraph, blocks: Sequence[Block],
                 weight: Callable[[Block, tuple[int, ...]], float]) -> nx.MultiDiGraph:
     """The layered graph whose edges are the classes of each block.

@@ -74,6 +74,7 @@ from pipeline.search import bounds
 from pipeline.store.executors import Executor, SerialExecutor
 
 Key = tuple  # ("class", e_0, …, e_{K−1}), ("block", start, k, e_k, …) or ("polish", e_0, …)
+MAX_BLOCK_CLASSES = 200_000  # most classes of one block a level lists (else it is not used)
 
 
 @dataclass
@@ -573,10 +574,10 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     level = 0
     for level in range(1, p.block_levels + 1):
         size = 2 ** level
-        if size >= K:
-            level -= 1
-            break
         blocks = bounds.block_partition(K, size)
+        if size >= K or max(bounds.block_classes(G, b) for b in blocks) > MAX_BLOCK_CLASSES:
+            level -= 1  # (the block graph of 16 sub-tasks at 24 crossings: > 20 GB)
+            break
         D_prev = bounds.block_graph(G, blocks, lambda b, n, L=level: bound(L - 1, b, n))
         through = bounds.through_bound(D_prev)
         items, wanted = [], []

@@ -65,3 +65,15 @@ def test_partitions():
     assert bounds.block_partition(13, 4) == [(0, 1, 2, 3), (4, 5, 6, 7), (8, 9, 10, 11), (12,)]
     assert bounds.block_partition(4, 2) == [(0, 1), (2, 3)]
     assert bounds.block_partition(3, 1) == [(0,), (1,), (2,)]
+
+
+@pytest.mark.parametrize("size", [1, 2, 4, 8])
+def test_block_classes_counts_what_block_graph_lists(size):
+    """The count that decides whether a block level is built (a level whose block graph
+    would hold more than MAX_BLOCK_CLASSES classes of one block is not), against the block
+    graph itself, on the paper task's roadmap (blocks of up to 20,250 classes)."""
+    G = roadmap.build_bb_roadmap(roadmap.subtask_sequence("S1 C2 C1 C2 C1 C2 C1 C2 C1 C2 C1 C2 T1"))
+    blocks = bounds.block_partition(13, size)
+    D = bounds.block_graph(G, blocks, lambda b, n: 0.0)
+    listed = [sum(1 for e in D.edges(keys=True) if e[2][0] == b) for b in range(len(blocks))]
+    assert [bounds.block_classes(G, b) for b in blocks] == listed
