@@ -19,7 +19,7 @@ No I/O here.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from pipeline.model.params import OptimizeParams
 from pipeline.model.robots import is_planar_3r
 from pipeline.model.task import Task
 from pipeline.roadmap.characterize import SolutionSpace
-from pipeline.search.optimize import Deformed, deform_and_measure
+from pipeline.search.optimize import Deformed, deform_and_measure, route_problem
 
 MIN_STEPS = 26  # fewest DP steps in all: a one-sub-task task still needs its turns resolved
 
@@ -110,5 +110,43 @@ def dp_seed(task: Task, space: SolutionSpace, p: OptimizeParams,
         return none("its deformed path is in no class", dp.cost)
     if not (d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost)):
         return none("its deformation did not converge on the task", dp.cost)
-    return Seed(replace(d, key=("class", *d.measured)), dp.cost, steps, p.seed_phi,
-                time.perf_counter() - t0)
+    c = class_path(task, space, d, p, deform)
+    if c is None:
+        return none("its path, deformed again within its class (nodes and branch "
+                    "constraints at the coregular instants), left the class or the task",
+                    dp.cost)
+    return Seed(c, dp.cost, steps, p.seed_phi, time.perf_counter() - t0)
+
+
+def class_path(task: Task, space: SolutionSpace, d: Deformed, p: OptimizeParams,
+               deform: DeformParams) -> Deformed | None:
+    """The free seed path ``d`` (measured in class ``d.measured``) as a path of that class
+    like the search's own: nodes per sub-task (eq. 12) with one at every coregular instant,
+    constrained to the class's bifurcation branch there, deformed again from ``d``.
+
+    Polishing (which puts branch constraints on the node at each coregular instant) and the
+    bound checks (which restrict a path to sub-tasks and blocks at its nodes) need those
+    nodes; the free seed's nodes are placed over the whole task and miss the instants (on a
+    closed 3-sub-task path by 0.007 in t: the polish then pinned the wrong node to the branch
+    and the bound checks reported 2 violations that the exact restrictions do not have).
+    None when the result leaves the class or misses the task's tolerance."""
+    K = len(space.structure.subtasks)
+    route = [int(e) for e in d.measured]
+    sp = d.spline()
+    dsp = sp.derivative()
+    lt = space.layer_times
+    pieces = []
+    for k in range(K):
+        inner = d.t[(d.t > lt[k]) & (d.t < lt[k + 1])]
+        tt = np.concatenate([[lt[k]], inner, [lt[k + 1]]])
+        pieces.append((tt, sp(tt), dsp(tt)))
+    pr = route_problem(task, space, pieces, list(range(K)), route, p, d.bc)
+    if task.boundary.kind == "fixed":  # the ends exactly as the seed has them
+        pr.q[0], pr.q[-1] = d.q[0], d.q[-1]
+    pr.limits = getattr(task, "limits", None)
+    c = deform_and_measure(task, space, [(("class", *route), pr, d.initial_cost,
+                                          list(range(K)))], deform)[0]
+    if not (c.in_class and c.converged and c.task_error <= deform.task_tol
+            and np.isfinite(c.cost)):
+        return None
+    return c

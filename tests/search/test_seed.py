@@ -76,6 +76,10 @@ def test_seed_path_holds_the_task_and_its_measured_class(tmp_path):
     q = s.path.spline()(tt)
     assert np.abs(task.robot.fk(q) - task.path.x(tt)).max() < 1e-6
     assert s.steps == max(26, p.seed_steps * len(space.structure.subtasks))
+    # a class path like the search's: a node at every coregular instant (polishing pins it
+    # to the class's branch there, and the bound checks restrict the path at its nodes)
+    for lt in space.layer_times:
+        assert np.min(np.abs(s.path.t - lt)) < 1e-12
 
 
 def test_seed_says_why_there_is_none():
@@ -117,3 +121,29 @@ def test_same_best_path_and_class_with_and_without_the_seed_on_random_tasks(fami
 @pytest.mark.slow
 def test_same_best_path_and_class_with_and_without_the_seed_on_general(tmp_path):
     _same_best(*_with_and_without(*_steps_1_to_4(task_file("general"), tmp_path)))
+
+
+CLOSED = """\
+name: closed-review
+description: closed path, free ends, crossing r = 7/15 twice (6 classes)
+robot: paper-3r
+path:
+  waypoints: [[0.55, 0.0], [0.30, 0.30], [0.38, 0.50], [0.62, 0.30], [0.55, 0.0]]
+  spline: periodic
+"""
+
+
+def test_seed_class_path_passes_the_bound_checks_and_polishes_down(tmp_path):
+    """Here the seed finds a class (2, 6, 2) the search alone deforms into a costlier local
+    optimum (1.889 against 1.0347), so it becomes that class's result and is polished.  Its
+    nodes must hit the coregular instants: with the free seed's own nodes the polish pinned
+    nodes 0.007 from them and ended costlier than the seed, and the bound checks (restrictions
+    at the nearest nodes) reported 2 violations the exact restrictions do not have."""
+    path = tmp_path / "closed.yaml"
+    path.write_text(CLOSED)
+    without, with_seed = _with_and_without(*_steps_1_to_4(path, tmp_path))
+    assert with_seed.best.key == ("class", 2, 6, 2)
+    assert with_seed.best.cost <= with_seed.seed["cost"] * (1 + COARSE)
+    assert with_seed.best.cost < without.best.cost
+    assert with_seed.bound_checks["violations"] == 0
+    assert with_seed.promising == without.promising
