@@ -555,6 +555,12 @@ def _print_optimize(summary: dict, path: Path, cached: bool) -> None:
                f"heuristic bound ≥ {summary['stop_bound']:.6g} or was deformed; heuristic: "
                "local optima stand in for class optima, bb certify proves)")
     typer.echo(f"  best class       {' '.join(summary['best_class'])}")
+    checks = summary.get("bound_checks") or {}
+    if checks.get("violations"):
+        typer.echo(f"  bound checks     {checks['violations']} of {checks['checked']:,} bounds "
+                   f"exceed a deformed path they bound (worst by "
+                   f"{checks['worst_excess']:.2%}): a class optimum was not the best local "
+                   "optimum, so Step 5's pruning is weaker than it says (bb certify decides)")
     typer.echo(f"  max eq. (14)     {summary['max_task_error']:.2e}")
     typer.echo("  ranking          " + ", ".join(
         f"{r['rank']}: {r['cost']:.5f}" for r in summary["ranking"][:5]) + " …")

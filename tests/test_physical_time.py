@@ -26,6 +26,7 @@ D = 2.5
 # units.COSTS they must cover every numeric field, so a new cost field cannot slip past the
 # duration unscaled
 NOT_COSTS = {
+    "worst_excess",  # bound_checks: (bound − cost)/cost, relative, so no unit
     "homotopy_classes", "promising_classes", "deformed_classes", "block_deformations",
     "max_task_error", "elapsed_s", "t", "radius", "singular", "sheets", "sheet_indices",
     "bb_nodes", "bb_edges", "max_selfmotion_error", "coverage", "covered_classes", "total_classes",

@@ -575,12 +575,13 @@ def count_at_most(G: nx.MultiDiGraph, weight: Weight, limit_cost: float, limit_c
     whole (its number of completions, by DP), so only the partial routes near the limit are
     expanded.  Millions of routes are counted in the time A* takes for thousands.  Within a
     relative 1e-12 of the limit a partial route is expanded, so every borderline route is
-    judged by its own float sum in route order, as :func:`best_first_routes` sums it."""
+    judged by its own float sum in route order.  A route of infinite cost (a class without a
+    Step 3 optimum) counts only under an infinite limit."""
     periodic = _periodic_flag(G, periodic)
     costs = _edge_costs(G, weight)
     lay = layers(G)
-    lo_limit = limit_cost - 1e-12 * abs(limit_cost)
-    hi_limit = limit_cost + 1e-12 * abs(limit_cost)
+    margin = 1e-12 * abs(limit_cost) if math.isfinite(limit_cost) else 0.0
+    lo_limit, hi_limit = limit_cost - margin, limit_cost + margin
     total = 0
     for source, targets in _sources_and_targets(G, periodic):
         least = _cost_to_go(G, costs, targets)

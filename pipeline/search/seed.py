@@ -49,7 +49,9 @@ class Seed:
         return {"cost": None if self.path is None else float(self.path.cost),
                 "class": None if self.path is None else list(self.path.key[1:]),
                 "dp_cost": None if not np.isfinite(self.dp_cost) else float(self.dp_cost),
-                "dp_grid": f"{self.steps} x 2*{self.phi}", "elapsed_s": round(self.elapsed_s, 4),
+                "dp_grid": (f"{self.steps} x 2*{self.phi}" if np.isfinite(self.dp_cost)
+                            else None),
+                "elapsed_s": round(self.elapsed_s, 4),
                 "reason": self.reason}
 
 

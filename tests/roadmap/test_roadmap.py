@@ -270,24 +270,21 @@ def test_best_first_matches_sorted_brute_force(G, periodic: bool) -> None:
 
 
 
-@settings(max_examples=80, deadline=None)
-@given(weighted_roadmap(), st.booleans(), st.integers(0, 40), st.integers(1, 400))
-def test_count_at_most_is_the_best_first_count(G, periodic: bool, limit: int, cap: int) -> None:
-    """The depth-first counter agrees with counting best_first_routes up to the limit (integer
-    costs: many routes exactly on it), capped counts included."""
+@settings(max_examples=120, deadline=None)
+@given(weighted_roadmap(), st.booleans(), st.one_of(st.integers(0, 40), st.just(math.inf)),
+       st.integers(1, 400), st.integers(-1, 30))
+def test_count_at_most_is_the_best_first_count(G, periodic: bool, limit: float, cap: int,
+                                               infinite: int) -> None:
+    """The depth-first counter agrees with brute force (every route's sum; integer costs put
+    many routes exactly on the limit), capped counts included; an edge of infinite cost (a
+    class without a Step 3 optimum) and an infinite limit (no first upper bound) too."""
     if periodic and len(layers(G)[0]) != len(layers(G)[-1]):
         periodic = False
-    n = 0
-    for c, _ in best_first_routes(G, "cost", periodic=periodic):
-        if c > limit:
-            expected = (n, True)
-            break
-        n += 1
-        if n >= cap:
-            expected = (n, False)
-            break
-    else:
-        expected = (n, True)
+    edges = sorted(G.edges(keys=True), key=lambda e: str(e))
+    if 0 <= infinite < len(edges):
+        G.edges[edges[infinite]]["cost"] = math.inf
+    n = sum(1 for c, _ in _brute(G, periodic) if c <= limit)
+    expected = (cap, False) if n >= cap else (n, True)
     assert count_at_most(G, "cost", float(limit), cap, periodic=periodic) == expected
 
 
