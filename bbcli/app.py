@@ -193,9 +193,31 @@ def handled():
     try:
         yield
     except BBError as exc:
+        _remove_new_run_dir()
         fail(exc)
     except OSError as exc:
         fail(environment.fault(exc))
+
+
+# The run directory (and the parents) this command made, deepest first: a command refused
+# after the task was copied in (Step 1 finding the task unplannable, say) removes them again
+# when they hold nothing else, so a refused task leaves nothing behind.
+_MADE: list[Path] = []
+
+
+def _remove_new_run_dir() -> None:
+    made, _MADE[:] = list(_MADE), []
+    if not made or not made[0].is_dir():
+        return
+    if {p.name for p in made[0].iterdir()} - {"task.yaml", ".lock"}:
+        return  # the command wrote something else: not ours to remove
+    for name in ("task.yaml", ".lock"):
+        (made[0] / name).unlink(missing_ok=True)
+    for d in made:
+        try:
+            d.rmdir()
+        except OSError:  # not empty: another run's directory
+            break
 
 
 def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str | None = None,
@@ -219,6 +241,7 @@ def resolve(target: str, run_dir: str | None, *, create: bool = True, stage: str
             runner.check_stage(stage, task, rd, force, **options)
         if create:
             stages.check_run_dir_task(task, rd)
+            _MADE[:] = stages.missing_dirs(rd)
 
     return stages.resolve_target(target, run_dir, create=create, structure=structure,
                                  before=before)

@@ -30,6 +30,10 @@ BAD = {  # the issue's probe cases that ended in tracebacks, hangs or a written 
     "nearly-singular-W": HEAD.replace("paper-3r", "{links: [6/15, 5/15, 4/15], weights: "
                                       "[[1, 1, 0], [1, 1.000000000001, 0], [0, 0, 1]]}"),
     "out-of-reach": HEAD.replace("0.55", "1.5", 1),  # refused by the geometry check
+    # an end 5e-6 inside the reach: its self-motion is too small to seed (was a traceback)
+    "end-on-the-rim": ("name: rim\nrobot: paper-3r\npath:\n  waypoints: "
+                       "[[0.6999733461449199, 0.006108574848861754], "
+                       "[0.999956923254556, 0.008726491865696443]]\n"),
 }
 
 

@@ -104,12 +104,17 @@ def _layer_paths(nodes: dict[tuple[int, int], SelfMotionPath], layer: int
     return out
 
 
+REACH_MARGIN = 1e-3  # how far inside the reach a task end must stay for its self-motion
+
+
 def regular_manifolds(robot: PlanarThreeR, x: np.ndarray, expected: int, *,
-                      step: float, tol: float) -> list[SelfMotionPath]:
+                      step: float, tol: float, t: float | None = None) -> list[SelfMotionPath]:
     """All self-motion manifolds at a regular task point, by tracing from analytic seeds.
 
     Seeds cover the analytic parametrisation (φ3 grid, both elbows); each traced manifold claims
-    the seeds it passes, and an unclaimed seed starts the next one.
+    the seeds it passes, and an unclaimed seed starts the next one.  A point within
+    ``REACH_MARGIN`` of the workspace's boundary has a self-motion too small for the seeds
+    (0.01 rad across at 4e-5 inside the reach): an InputError says so.
     """
     phi = np.linspace(-np.pi, np.pi, 73)[:-1]
     seeds = analytic_configurations(robot.links, x, phi).reshape(-1, 3)
@@ -127,6 +132,14 @@ def regular_manifolds(robot: PlanarThreeR, x: np.ndarray, expected: int, *,
             if d < 2 * step:
                 unclaimed[j] = False
     if len(found) != expected:
+        r, (inner, outer) = float(np.hypot(*x)), robot.reach
+        edge = min(outer - r, r - inner if inner > 0 else np.inf)
+        if edge < REACH_MARGIN:
+            when = "" if t is None else f" at t={t:g}"
+            raise InputError("path.waypoints",
+                             f"the path{when} is {edge:.2g} from the workspace boundary "
+                             f"(reach {inner:g} to {outer:g}), where the self-motion is too "
+                             f"small to trace: keep it at least {REACH_MARGIN:g} inside")
         raise RuntimeError(f"traced {len(found)} self-motion manifolds at x={x.tolist()}, "
                            f"but the W-sheet has {expected}")
     return found
@@ -224,7 +237,7 @@ def characterize(task: Task, params: RoadmapParams, progress: Progress | None = 
         if crossing is None:
             w = subs[0].w if layer == 0 else subs[-1].w
             for i, p in enumerate(regular_manifolds(robot, x, w, step=params.step,
-                                                    tol=params.newton_tol)):
+                                                    tol=params.newton_tol, t=float(t))):
                 p.t = float(t)
                 nodes[(layer, i)] = p
         elif crossing.double:

@@ -122,7 +122,7 @@ def _copy_task(task: Task, task_file: Path, out: Path) -> None:
         raise InputError(str(dest), f"is not a file (a directory, device or pipe) where the "
                          f"run's task file belongs: remove it (rm -r {dest}) and rerun")
     require_creatable(out)  # a full disk or read-only place: refused before anything is made
-    made = _missing_dirs(out)
+    made = missing_dirs(out)
     out.mkdir(parents=True, exist_ok=True)
     inline = task.self_contained()  # a URDF robot written out: the copy needs no other file
     text = (task_file.read_bytes() if inline is None  # the bytes load_task checked
@@ -148,7 +148,7 @@ def _copy_task(task: Task, task_file: Path, out: Path) -> None:
         raise
 
 
-def _missing_dirs(path: Path) -> list[Path]:
+def missing_dirs(path: Path) -> list[Path]:
     """The directories ``path.mkdir(parents=True)`` would make, deepest first."""
     out = []
     while not path.exists() and path != path.parent:
