@@ -1,17 +1,18 @@
-"""A second first upper bound for Step 5: the grid DP's path, deformed (issue #13).
+"""A second candidate for Step 5's first upper bound: the grid DP's path, deformed (#13).
 
 Step 5 prunes a block or complete class when its (heuristic) lower bound exceeds the upper
 bound UB, the cost of the best real path known.  The paper's first UB is the cheapest route
 of the refined network, deformed.  On ``general.yaml`` that is 15.2466 against an optimum of
-15.0475; on the general path twice (24 crossings) it is 91.56 against about 65.6, and with
-so weak a UB Step 5 deforms thousands of block classes before its search can stop.
+15.0475; on the general path twice (24 crossings) it is 91.56 against 65.5872 found, and
+with so weak a UB Step 5 deforms thousands of block classes before its search can stop.
 
-A coarse grid DP (4 steps per sub-task, 2·360 states per step: 0.4 s on ``general``) finds
-the basin of a near-optimal path whatever its class, and deforming its path free of branch
-constraints (as the certificate's repair does with its cheapest cell path) settles in a
-local optimum of the class it lies in: 15.047502 on ``general``, 65.59 on the 24-crossing
-path.  Its cost is a real path's, so ``min(paper's UB, seed)`` is as valid an upper bound
-as the paper's, and every class whose bound is below the final best is still deformed.
+A coarse grid DP (4 steps per sub-task, 2·360 states per step: 0.4 s on ``general``) is a
+cheap heuristic for a good basin.  Its path is deformed free of branch constraints (as the
+certificate's repair does with its cheapest cell path), settling in a local optimum of the
+class it lies in, and then once more as a path of that class (:func:`class_path`):
+15.047502 on ``general``, 65.5872 on the 24-crossing path.  Its cost is a real path's, so
+``min(paper's UB, seed)`` is as valid an upper bound as the paper's, and every class whose
+bound is below the final best is still deformed.
 
 No I/O here.
 """
