@@ -144,6 +144,9 @@ def pruning(task: Task, rd: Path, out: Path) -> list[Path]:
     ranked = len(rec.ranking)
     first, stop = s.first_upper_bound * per_s, s.stop_bound * per_s
     ax.axhline(first, color="C3", ls=":", label=f"first upper bound {first:.4f}")
+    seeded = float(s.upper_bounds[0]) * per_s if len(s.upper_bounds) else first
+    if seeded < first:  # the grid DP's path (params.optimize.seed_steps) was cheaper
+        ax.axhline(seeded, color="C3", ls="-.", label=f"with the DP seed {seeded:.4f}")
     if rec.best is not None:
         ax.axhline(rec.best.cost * per_s, color="C2",
                    label=f"best cost {rec.best.cost * per_s:.4f}")
