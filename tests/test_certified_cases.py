@@ -42,10 +42,12 @@ def _run(tmp_path: Path, raw: dict) -> tuple[dict, dict, dict, object]:
 
 @pytest.mark.slow
 def test_closed_path_free_ends_finds_the_class_step5_pruned(tmp_path):
-    """Step 5's block bound pruned class [1, 1, 1] (0.436568, found by a 50-start
-    multi-start); the certificate's gap exposes it and repair finds it."""
+    """Without the DP seed of its upper bound, Step 5's block bound pruned class [1, 1, 1]
+    (0.436568, found by a 50-start multi-start); the certificate's gap exposes it and repair
+    finds it.  (With the seed Step 5 finds it itself: the next test.)"""
     raw = {"name": "loop", "robot": "paper-3r",
-           "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "free"}
+           "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "free",
+           "params": {"optimize": {"seed_steps": 0}}}
     opt, cert, best, task = _run(tmp_path, raw)
     assert cert["certified"] and cert["statement"].startswith("certified: ")
     assert best["cost"] == pytest.approx(0.436568, abs=2e-6)
@@ -56,6 +58,18 @@ def test_closed_path_free_ends_finds_the_class_step5_pruned(tmp_path):
     assert second["source"] == "optimize" and second["optimize_rank"] == 1
     assert second["cost"] == pytest.approx(opt["best_cost"], rel=1e-12)
     assert cert["lower_bound"] <= best["cost"] <= cert["lower_bound"] / (1 - 0.005)
+
+
+@pytest.mark.slow
+def test_closed_path_free_ends_step5_with_the_seed_finds_the_class_itself(tmp_path):
+    """The same closed path with the DP seed (the default): Step 5's own best is class
+    [1, 1, 1] at 0.436568, so the certificate has nothing to repair."""
+    raw = {"name": "loop", "robot": "paper-3r",
+           "path": {"waypoints": LOOP, "spline": "periodic"}, "boundary": "free"}
+    opt, cert, best, _ = _run(tmp_path, raw)
+    assert cert["certified"] and cert["best_class_numbers"] is None  # no repaired path
+    assert opt["best_class_numbers"] == [1, 1, 1]
+    assert opt["best_cost"] == pytest.approx(0.436568, abs=2e-6) == best["cost"]
 
 
 @pytest.mark.slow
