@@ -197,6 +197,8 @@ def handled():
         fail(exc)
     except OSError as exc:
         fail(environment.fault(exc))
+    else:
+        _MADE.clear()  # the command succeeded: its run directory is its own
 
 
 # The run directory (and the parents) this command made, deepest first: a command refused

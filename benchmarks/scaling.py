@@ -117,7 +117,7 @@ def growth(rows: list[dict], key: str) -> float | None:
     """Least-squares slope of log(time) against log(1 + crossings), over the rows that
     finished: 1 is linear growth, 2 quadratic."""
     pts = [(np.log1p(r["crossings"]), np.log(r[key])) for r in rows
-           if r[key] is not None and not _timed_out(r, key)]
+           if not _timed_out(r, key)]
     if len(pts) < 3:
         return None
     x, y = np.array(pts).T

@@ -582,6 +582,7 @@ def count_at_most(G: nx.MultiDiGraph, weight: Weight, limit_cost: float, limit_c
     lay = layers(G)
     margin = 1e-12 * abs(limit_cost) if math.isfinite(limit_cost) else 0.0
     lo_limit, hi_limit = limit_cost - margin, limit_cost + margin
+    adj = {u: [(v, costs[(u, v, key)]) for _, v, key, _ in _out_edges(G, u)] for u in G}
     total = 0
     for source, targets in _sources_and_targets(G, periodic):
         least = _cost_to_go(G, costs, targets)
@@ -594,7 +595,6 @@ def count_at_most(G: nx.MultiDiGraph, weight: Weight, limit_cost: float, limit_c
                     if ways[v]:
                         hi, n = max(hi, costs[(u, v, k)] + most[v]), n + ways[v]
                 most[u], ways[u] = hi, n
-        adj = {u: [(v, costs[(u, v, key)]) for _, v, key, _ in _out_edges(G, u)] for u in G}
         stack = [(source, 0.0)]
         while stack:
             u, prefix = stack.pop()
