@@ -175,6 +175,7 @@ class SplineCost:
         D = sp.derivative()(gp)  # (3(k−1), k or k−1)
         self.M = D.T @ (w[:, None] * D)
         self._basis = sp
+        self._meshes: dict[int, _Mesh] = {}  # see :meth:`mesh`
         # M over all k nodes (periodic: the duplicated last node carries no weight of its own)
         self.M_full = self.M if bc != "periodic" else np.pad(self.M, ((0, 1), (0, 1)))
         # a varying 4R orientation: G gains the linear term ∫ φ̇ gᵀ q̇ = Σ L_i·Q_i and a
@@ -222,6 +223,45 @@ class SplineCost:
         if self._shifted:
             out = out + _ramp(self.t, tt)[..., None] * self.shift
         return out
+
+    def mesh_values(self, Q: np.ndarray, mesh: _Mesh) -> np.ndarray:
+        """:meth:`values` on a :meth:`mesh`: the spline's own coefficients (the basis'
+        applied to the nodes), evaluated by Horner's rule — O(k²) + O(mesh), where the
+        basis at every mesh point is O(k × mesh)."""
+        C = np.tensordot(self._basis.c, self.free(Q), axes=([2], [0]))  # (4, k − 1, n)
+        C = C[:, mesh.which]
+        dx = mesh.dx[:, None]
+        out = ((C[0] * dx + C[1]) * dx + C[2]) * dx + C[3]
+        if self._shifted:
+            out = out + _ramp(self.t, mesh.tt)[..., None] * self.shift
+        return out
+
+    def mesh(self, factor: int, path: TaskPath) -> _Mesh:
+        """The task-error mesh ``factor``× denser than the nodes, with the task path on it:
+        the same for every round on these node times, so built once."""
+        hit = self._meshes.get(factor)
+        if hit is None or hit.path is not path:
+            t = self.t
+            m = factor * (len(t) - 1)
+            tt = np.linspace(t[0], t[-1], m + 1)
+            w = np.full(m + 1, (t[-1] - t[0]) / m)
+            w[[0, -1]] *= 0.5
+            which = np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2)
+            hit = self._meshes[factor] = _Mesh(path, tt, path.x(tt), w, which, tt - t[which])
+        return hit
+
+
+@dataclass(frozen=True)
+class _Mesh:
+    """:meth:`SplineCost.mesh`: times, task points, trapezoid weights, the interval of every
+    mesh point and its offset in it."""
+
+    path: TaskPath
+    tt: np.ndarray
+    x: np.ndarray
+    w: np.ndarray
+    which: np.ndarray
+    dx: np.ndarray
 
 
 @dataclass
@@ -457,12 +497,9 @@ def _task_errors(robot: Manipulator, path: TaskPath, cost: SplineCost, Q: np.nda
                  factor: int) -> tuple[float, float, np.ndarray, np.ndarray]:
     """:func:`task_error` and each interval's largest pointwise error."""
     t = cost.t
-    m = factor * (len(t) - 1)
-    tt = np.linspace(t[0], t[-1], m + 1)
-    e2 = np.sum((path.x(tt) - robot.fk(cost.values(Q, tt))) ** 2, axis=1)
-    w = np.full(m + 1, (t[-1] - t[0]) / m)
-    w[[0, -1]] *= 0.5
-    which = np.clip(np.searchsorted(t, tt, side="right") - 1, 0, len(t) - 2)
+    mesh = cost.mesh(factor, path)
+    w, which = mesh.w, mesh.which
+    e2 = np.sum((mesh.x - robot.fk(cost.mesh_values(Q, mesh))) ** 2, axis=1)
     per_interval = np.bincount(which, weights=w * e2, minlength=len(t) - 1)
     point = np.zeros(len(t) - 1)
     np.maximum.at(point, which, e2)
@@ -516,6 +553,7 @@ class _State:
     doublings: int = 0
     g_before_doubling: float | None = None
     cost_change: float = np.nan  # relative cost change of the last doubling
+    cost_cache: tuple | None = None  # (node-time key, SplineCost) of :func:`_cost`
 
     @property
     def x(self) -> np.ndarray:
@@ -613,8 +651,14 @@ def _excursion(st: _State, p: DeformParams) -> float:
 
 
 def _cost(robot: Manipulator, st: _State) -> SplineCost:
-    """The exact cost of a state's current nodes (its times, boundary condition and shift)."""
-    return SplineCost(st.t, robot.W, st.bc, st.shift, st.drift)
+    """The exact cost of a state's current nodes (its times, boundary condition and shift).
+
+    Kept on the state until the node times change: a round asks for it several times, and
+    building M (a spline basis evaluated at every Gauss point) was a tenth of Step 3."""
+    key = (st.t.tobytes(), st.bc, st.shift.tobytes())
+    if st.cost_cache is None or st.cost_cache[0] != key:
+        st.cost_cache = (key, SplineCost(st.t, robot.W, st.bc, st.shift, st.drift))
+    return st.cost_cache[1]
 
 
 def _refine(robot: Manipulator, path: TaskPath, st: _State, cost: SplineCost,

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.kinematics import kernels
 from pipeline.kinematics.selfmotion import newton_project
 from pipeline.model.robots import Manipulator
 from pipeline.model.task import TaskPath
@@ -38,9 +39,15 @@ class Resolution:
 def qdot(robot: Manipulator, path: TaskPath, q: np.ndarray, t: np.ndarray,
          preferred: np.ndarray | None = None, sign: np.ndarray | float = 1.0) -> np.ndarray:
     """Eq. (2) for rows of q at times t; ``sign`` = −1 integrates backwards in time."""
+    xd = np.asarray(sign)[..., None] * path.xdot(t)
+    arm = kernels.arm_arrays(robot)
+    if arm is not None and np.ndim(q) == 2:  # the same formula, compiled (kernels)
+        pref = np.zeros_like(q) if preferred is None else preferred
+        return kernels.resolved_rates(arm[0], arm[2], np.ascontiguousarray(q, dtype=float),
+                                        np.ascontiguousarray(np.broadcast_to(xd, (len(q), 2))),
+                                        np.ascontiguousarray(pref, dtype=float))
     J = robot.jacobian(q)
     Jp = robot.pinv_of(J)
-    xd = np.asarray(sign)[..., None] * path.xdot(t)
     v = np.einsum("...ij,...j->...i", Jp, xd)
     if preferred is not None:
         # (I − J†J) q̇_N = q̇_N − J†(J q̇_N)

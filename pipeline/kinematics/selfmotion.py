@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
+from pipeline.kinematics import kernels
 from pipeline.model.robots import Manipulator, PlanarThreeR
 
 TWO_PI = 2.0 * np.pi
@@ -50,6 +51,12 @@ def newton_project(robot: Manipulator, x: np.ndarray, q: np.ndarray, *, tol: flo
     """
     q = np.array(q, dtype=float, copy=True)
     x = np.broadcast_to(x, q.shape[:-1] + (robot.task_dim,))
+    arm = kernels.arm_arrays(robot)
+    if arm is not None:  # the same loop, compiled (kernels)
+        flat, err = kernels.project(arm[0], arm[2], np.ascontiguousarray(x.reshape(-1, 2)),
+                                      np.ascontiguousarray(q.reshape(-1, 3)), float(tol),
+                                      int(max_iter))
+        return flat.reshape(q.shape), err.reshape(q.shape[:-1])
     err = np.linalg.norm(x - robot.fk(q), axis=-1)
     for _ in range(max_iter):
         active = err > tol
@@ -80,6 +87,7 @@ class SelfMotionPath:
     shift: np.ndarray = field(default_factory=lambda: np.zeros(3))
     max_error: float = 0.0
     _spline: CubicHermiteSpline | None = field(default=None, repr=False)
+    _dspline: object | None = field(default=None, repr=False)  # its derivative, built once
 
     @property
     def length(self) -> float:
@@ -107,7 +115,9 @@ class SelfMotionPath:
         psi = np.asarray(psi, dtype=float)
         if self.closed:
             psi = np.mod(psi, self.length)
-        return self.spline().derivative()(np.clip(psi, 0.0, self.length))
+        if self._dspline is None:
+            self._dspline = self.spline().derivative()
+        return self._dspline(np.clip(psi, 0.0, self.length))
 
 
 def _null_aligned(robot: Manipulator, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -226,6 +236,11 @@ def trace_fixed(robot: Manipulator, x: np.ndarray, q0: np.ndarray, direction: np
     hs = np.full(n_steps, step)
     hs[-1] = length - step * (n_steps - 1)
     prev = np.atleast_2d(np.asarray(direction, dtype=float)).copy()
+    arm = kernels.arm_arrays(robot)
+    if arm is not None:  # the same steps, compiled (kernels)
+        return kernels.trace(*arm, np.ascontiguousarray(np.broadcast_to(x, (N, 2))),
+                               np.ascontiguousarray(q), np.ascontiguousarray(prev), hs,
+                               float(tol), 30)
     qs = np.empty((N, n_steps + 1, q.shape[1]))
     ps = np.zeros((N, n_steps + 1))
     qs[:, 0] = q
@@ -238,11 +253,16 @@ def trace_fixed(robot: Manipulator, x: np.ndarray, q0: np.ndarray, direction: np
         q = q_new
         qs[:, j + 1] = q
         ps[:, j + 1] = ps[:, j] + d
+    return ps, qs, _travel_tangents(robot, qs)
+
+
+def _travel_tangents(robot: Manipulator, qs: np.ndarray) -> np.ndarray:
+    """Unit null vectors along traced rows qs (N, S, n), signed along the direction of travel."""
     tang = robot.null_vector(qs)
     chord = np.gradient(qs, axis=1)
     sgn = np.sign(np.einsum("nsi,ij,nsj->ns", tang, robot.W, chord))
     tang *= np.where(sgn == 0, 1.0, sgn)[..., None]
-    return ps, qs, tang
+    return tang
 
 
 def singular_directions(robot: PlanarThreeR, q_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -477,6 +497,18 @@ def nearest_on(robot: Manipulator, path: SelfMotionPath, q: np.ndarray) -> tuple
 def nearest_on_many(robot: Manipulator, path: SelfMotionPath, q: np.ndarray,
                     iterations: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """:func:`nearest_on` for many configurations at once, shape (N, 3) -> (N,), (N,)."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim == 2:  # the same steps, compiled (kernels)
+        return kernels.nearest(path.psi, np.ascontiguousarray(path.q, dtype=float),
+                               np.ascontiguousarray(path.tangent, dtype=float), path.closed,
+                               np.asarray(path.shift, dtype=float), robot.W,
+                               np.ascontiguousarray(q), iterations)
+    return _nearest_numpy(robot, path, q, iterations)
+
+
+def _nearest_numpy(robot: Manipulator, path: SelfMotionPath, q: np.ndarray, iterations: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`nearest_on_many` in numpy: the compiled kernel's reference (its test)."""
     d = torus_distance(robot, path.q[None, :, :], q[:, None, :])  # (N, K)
     i = np.argmin(d, axis=1)
     psi = path.psi[i].copy()
