@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import scaling
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -57,11 +59,11 @@ def time_command(args: list[str], repeats: int, setup: list[list[str]] = ()) -> 
 
 
 def bb_json(run_dir: str | Path, *cmd: str) -> tuple[float, dict]:
-    """Wall time and JSON summary of ``bb CMD --run-dir RUN_DIR --json`` (no repetitions)."""
-    t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "bbcli", *cmd, "--run-dir", str(run_dir),
-                          "--json"], cwd=ROOT, capture_output=True, text=True, check=True)
-    return time.perf_counter() - t0, json.loads(out.stdout)
+    """Wall time and JSON summary of ``bb CMD --run-dir RUN_DIR --json`` (no repetitions;
+    :func:`benchmarks.scaling.timed` without a time limit)."""
+    wall, summary = scaling.timed([*cmd, "--run-dir", str(run_dir)], None)
+    assert summary is not None  # only a time limit returns none
+    return wall, summary
 
 
 def _certificate_row(summary: dict, wall: float) -> dict:
@@ -194,8 +196,6 @@ def main() -> None:
         b["ratio_to_calibration"] = b["wall_s"] / calib
     results["kazerounian"] = kazerounian_head_to_head(args.out)
     results["limited"] = limited_tasks()
-    from benchmarks import scaling
-
     results["scaling"] = scaling.run(args.out, args.scaling_timeout)
     results["integrators"] = compare(general)
     from benchmarks.deform_bench import run as deform_one

@@ -12,8 +12,6 @@ such (its whole process group is stopped), never as a time it did not take.
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -22,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from benchmarks.procs import run_session
 
 ROOT = Path(__file__).resolve().parents[1]
 CROSSINGS = (0, 2, 4, 8, 12, 16, 24)
@@ -60,25 +60,22 @@ def dp_steps(n: int) -> int:
     return int(50 * max(1.0, n / 12))
 
 
-def timed(args: list[str], timeout_s: float) -> tuple[float, dict | None]:
+def timed(args: list[str], timeout_s: float | None) -> tuple[float, dict | None]:
     """Wall time and JSON output of ``bb ARGS --json``; (limit, None) past ``timeout_s``.
 
     The command runs in its own session, and on a time-out its whole process group is
-    killed, so no pool worker outlives it."""
+    killed, so no pool worker outlives it (:func:`benchmarks.procs.run_session`)."""
     cmd = [sys.executable, "-m", "bbcli", *args, "--json"]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
     try:
-        out, err = proc.communicate(timeout=timeout_s)
+        out = run_session(cmd, ROOT, timeout_s)
     except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        return timeout_s, None
+        return float(timeout_s), None
     wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(args)} failed ({proc.returncode}): {err.strip()[-400:]}")
-    return wall, json.loads(out)
+    if out.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} failed ({out.returncode}): "
+                           f"{out.stderr.strip()[-400:]}")
+    return wall, json.loads(out.stdout)
 
 
 def _size_mb(folder: Path) -> float:

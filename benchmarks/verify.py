@@ -26,6 +26,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from .campaign import FAMILIES, Outcome, as_row, generate, run_one
+from .procs import run_session
 
 ROOT = Path(__file__).resolve().parents[1]
 VERDICTS = ("optimal", "repaired", "within-gap", "gave-up", "beaten", "wrong", "error")
@@ -57,7 +58,8 @@ def _run_child(family: str, seed: int, starts: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.verify", "--family", family, "--seed", str(seed),
            "--starts", str(starts), "--json"]
     try:
-        out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+        # its own session: a time-out kills bb's pool workers with it, not just the child
+        out = run_session(cmd, ROOT, timeout)
     except subprocess.TimeoutExpired:
         raw = generate(family, seed)  # what the task was, for the report
         b = raw.get("boundary", "free")
