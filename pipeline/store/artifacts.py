@@ -160,7 +160,28 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
 def module_code(path: Path) -> str:
     """A module's code without comments, docstrings or layout: ``ast.dump`` of its syntax
     tree, docstrings removed (so editing prose never invalidates a cached result)."""
-    return ast.dump(_strip_docstrings(ast.parse(path.read_text(), str(path))))
+    return _module_code(str(path), *_stamp(path))
+
+
+def _stamp(path: Path) -> tuple[int, int]:
+    """(mtime in ns, size) of a file: the key of the per-process parse caches below, so an
+    edited module is parsed again."""
+    st = path.stat()
+    return st.st_mtime_ns, st.st_size
+
+
+@functools.lru_cache(maxsize=1024)
+def _module_code(path: str, mtime_ns: int, size: int) -> str:
+    """:func:`module_code`, parsed once per process and version of the file (``bb run`` hashes
+    six stages whose closures share most modules: parsing them again and again was 3 s)."""
+    return ast.dump(_strip_docstrings(ast.parse(Path(path).read_text(), path)))
+
+
+@functools.lru_cache(maxsize=1024)
+def _module_imports(path: str, mtime_ns: int, size: int, package: str, here: str,
+                    package_dir: Path) -> frozenset[str]:
+    """:func:`_imports` of a module file, once per process and version of the file."""
+    return frozenset(_imports(ast.parse(Path(path).read_text()), package, here, package_dir))
 
 
 def closure(roots: tuple[str, ...], package_dir: Path = PACKAGE,
@@ -176,7 +197,7 @@ def closure(roots: tuple[str, ...], package_dir: Path = PACKAGE,
             continue
         seen.add(m)
         if follow:
-            todo.extend(_imports(ast.parse(f.read_text()), package_dir.name, m, package_dir))
+            todo.extend(_module_imports(str(f), *_stamp(f), package_dir.name, m, package_dir))
     return sorted(seen)
 
 

@@ -25,6 +25,10 @@ import numpy as np
 import yaml
 
 from pipeline.model import units
+
+# libyaml's safe dumper where PyYAML was built with it (the same YAML, ~10× faster on a
+# JointTrajectory of thousands of points), else the pure-Python one
+_SAFE_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 from pipeline.model.errors import InputError
 from pipeline.model.task import Task
 
@@ -157,6 +161,7 @@ def _write(data: dict[str, Any], tmp: Path, fmt: str, suffix: str) -> None:
     elif fmt == "joint-trajectory":
         msg = joint_trajectory(data)
         tmp.write_text(json.dumps(msg, indent=1) if suffix == ".json"
-                       else yaml.safe_dump(msg, sort_keys=False, default_flow_style=None))
+                       else yaml.dump(msg, Dumper=_SAFE_DUMPER, sort_keys=False,
+                                      default_flow_style=None))
     else:
         raise InputError("--format", f"must be one of {', '.join(FORMATS)}, got {fmt!r}")
