@@ -48,6 +48,7 @@ from scipy.linalg import cho_solve
 from scipy.optimize import minimize
 
 from pipeline.deform.limits import inside_bounds, spline_violation
+from pipeline.kinematics import kernels
 from pipeline.kinematics.selfmotion import (
     TWO_PI,
     SelfMotionPath,
@@ -276,7 +277,14 @@ class _Frame:
     hi: np.ndarray
 
     def eval(self, u: np.ndarray, curvature: bool = False):
-        """Node configurations q_i(u_i) and tangents dq_i/du_i (and d²q_i/du_i²)."""
+        """Node configurations q_i(u_i) and tangents dq_i/du_i (and d²q_i/du_i²); compiled
+        (:func:`pipeline.kinematics.kernels.frame_eval`, the formulas of :meth:`eval_numpy`)."""
+        q, dq, ddq = kernels.frame_eval(self.u, self.q, self.d,
+                                        np.ascontiguousarray(u, dtype=float), curvature)
+        return (q, dq, ddq) if curvature else (q, dq)
+
+    def eval_numpy(self, u: np.ndarray, curvature: bool = False):
+        """:meth:`eval` in numpy (the kernel's reference in its test)."""
         k, S = self.u.shape
         r = np.arange(k)
         # grids are nearly uniform: guess the cell from the mean spacing, then fix it up

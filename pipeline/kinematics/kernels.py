@@ -294,3 +294,39 @@ def _on_path(knots, pq, pd, closed, shift, L, psi, at, der):  # pragma: no cover
             _hermite(knots, pq, pd, min(max(m, 0.0), L), tmp, der)
     else:
         _hermite(knots, pq, pd, min(max(psi, 0.0), L), at, der)
+
+
+@njit(cache=True)
+def frame_eval(grid, q, d, u, curvature):  # pragma: no cover - compiled
+    """``_Frame.eval`` of path deformation: node i's cubic Hermite self-motion on its grid
+    ``grid[i]`` (k, S) with values q and slopes d (k, S, n), at u[i] — the cell guessed from
+    the mean spacing and moved at most twice, as the numpy code does.  Returns q(u), dq/du and
+    (with ``curvature``; zeros otherwise) d²q/du²."""
+    k, S = grid.shape
+    n = q.shape[2]
+    out = np.empty((k, n))
+    dout = np.empty((k, n))
+    ddout = np.zeros((k, n))
+    for i in range(k):
+        h_mean = (grid[i, S - 1] - grid[i, 0]) / (S - 1)
+        j = min(max(int((u[i] - grid[i, 0]) / h_mean), 0), S - 2)
+        for _ in range(2):
+            if grid[i, j] > u[i]:
+                j = max(j - 1, 0)
+            if grid[i, j + 1] < u[i]:
+                j = min(j + 1, S - 2)
+        u0, u1 = grid[i, j], grid[i, j + 1]
+        h = u1 - u0
+        s = (u[i] - u0) / (u1 - u0)
+        s2, s3 = s * s, s * s * s
+        for c in range(n):
+            p0, p1 = q[i, j, c], q[i, j + 1, c]
+            m0, m1 = h * d[i, j, c], h * d[i, j + 1, c]
+            out[i, c] = ((2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0
+                         + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1)
+            dout[i, c] = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0
+                          + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1) / h
+            if curvature:
+                ddout[i, c] = ((12 * s - 6) * p0 + (6 * s - 4) * m0 + (6 - 12 * s) * p1
+                               + (6 * s - 2) * m1) / (h * h)
+    return out, dout, ddout

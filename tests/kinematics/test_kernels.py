@@ -111,3 +111,20 @@ def test_nearest_point_agrees_with_numpy(closed):
     assert np.abs(fast[0] - slow[0]).max() < 1e-9
     assert np.abs(fast[1] - slow[1]).max() < 1e-12
     assert np.all(fast[1] < 0.1)  # every row found its stretch of the path
+
+
+@pytest.mark.parametrize("curvature", [False, True])
+def test_frame_evaluation_agrees_with_numpy(curvature):
+    from pipeline.deform.spline import _Frame
+
+    rng = np.random.default_rng(6)
+    k, S = 40, 25
+    u = np.sort(rng.uniform(-1, 1, (k, S)), axis=1)
+    u[:, 0], u[:, -1] = -1.0, 1.0
+    fr = _Frame(u, rng.normal(size=(k, S, 3)), rng.normal(size=(k, S, 3)), -np.ones(k),
+                np.ones(k))
+    at = rng.uniform(-1.2, 1.2, k)  # beyond the grid too: both extrapolate the end cells
+    fast, slow = fr.eval(at, curvature), fr.eval_numpy(at, curvature)
+    assert len(fast) == len(slow) == (3 if curvature else 2)
+    for a, b in zip(fast, slow, strict=True):
+        assert np.abs(a - b).max() <= 1e-9 * max(1.0, np.abs(b).max())
