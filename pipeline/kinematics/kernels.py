@@ -33,7 +33,7 @@ def arm_arrays(robot: object) -> tuple[np.ndarray, np.ndarray, np.ndarray] | Non
     return robot.links, robot.W, robot.W_inv
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _fk(links, q0, q1, q2):  # pragma: no cover - compiled
     p1 = q0
     p2 = p1 + q1
@@ -43,7 +43,7 @@ def _fk(links, q0, q1, q2):  # pragma: no cover - compiled
     return x, y
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _jac(links, q, J):  # pragma: no cover - compiled
     p1 = q[0]
     p2 = p1 + q[1]
@@ -56,7 +56,7 @@ def _jac(links, q, J):  # pragma: no cover - compiled
     J[0, 2], J[1, 2] = -s3, c3
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _project_row(links, Winv, x0, x1, q, tol, max_iter, J, WiJt):  # pragma: no cover
     """Newton on one row in place (the loop of ``newton_project``); its final task error."""
     fx, fy = _fk(links, q[0], q[1], q[2])
@@ -101,7 +101,7 @@ def project(links, Winv, x, q, tol, max_iter):  # pragma: no cover - compiled
     return out, err
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _null_aligned(links, W, q, ref, J, out):  # pragma: no cover - compiled
     """The W-unit null vector at q, signed to agree with ``ref`` in the W inner product."""
     _jac(links, q, J)
@@ -172,7 +172,7 @@ def trace(links, W, Winv, x, q0, direction, hs, tol, max_iter):  # pragma: no co
     return ps, qs, tang
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def resolved_rates(links, Winv, q, xd, pref):  # pragma: no cover - compiled
     """Eq. (2), q̇ = J†ẋ + q̇_N − J†(J q̇_N), for rows q (N, 3), ẋ (N, 2) and q̇_N (N, 3)
     (zeros: the weighted minimum-norm motion)."""
@@ -202,12 +202,12 @@ def resolved_rates(links, Winv, q, xd, pref):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _wrap(a):  # pragma: no cover - compiled
     return np.pi - (np.pi - a) % TWO_PI
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _hermite(knots, q, d, x, out, dout):  # pragma: no cover - compiled
     """The cubic Hermite spline through (knots, q, d) and its derivative at x (scipy's
     interval rule: the last interval is closed)."""
@@ -225,7 +225,7 @@ def _hermite(knots, q, d, x, out, dout):  # pragma: no cover - compiled
                    + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1) / h
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def nearest(knots, pq, pd, closed, shift, W, q, iterations):  # pragma: no cover - compiled
     """``nearest_on_many`` on a path sampled at arc lengths ``knots`` (K,) with configurations
     ``pq`` and unit tangents ``pd`` (K, n): per row of q (N, n), the nearest sample (W-distance
@@ -279,7 +279,7 @@ def nearest(knots, pq, pd, closed, shift, W, q, iterations):  # pragma: no cover
     return psi_out, dist_out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _on_path(knots, pq, pd, closed, shift, L, psi, at, der):  # pragma: no cover - compiled
     """q(ψ) and dq/dψ of a traced path as :class:`SelfMotionPath` evaluates them (a closed
     manifold continues with its 2π shift; ψ is clipped to [0, L] otherwise)."""
@@ -296,7 +296,7 @@ def _on_path(knots, pq, pd, closed, shift, L, psi, at, der):  # pragma: no cover
         _hermite(knots, pq, pd, min(max(psi, 0.0), L), at, der)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def frame_eval(grid, q, d, u, curvature):  # pragma: no cover - compiled
     """``_Frame.eval`` of path deformation: node i's cubic Hermite self-motion on its grid
     ``grid[i]`` (k, S) with values q and slopes d (k, S, n), at u[i] — the cell guessed from

@@ -128,3 +128,22 @@ def test_frame_evaluation_agrees_with_numpy(curvature):
     assert len(fast) == len(slow) == (3 if curvature else 2)
     for a, b in zip(fast, slow, strict=True):
         assert np.abs(a - b).max() <= 1e-9 * max(1.0, np.abs(b).max())
+
+
+def test_exactly_singular_configurations_give_nan_not_an_exception():
+    """A zero determinant divides by zero: numpy's rule (inf/NaN), as the numpy code had,
+    never a ZeroDivisionError (the bifurcation points are exactly such configurations)."""
+    from pipeline.kinematics.planner import qdot
+    from pipeline.model.task import TaskPath
+
+    arm = paper_arm()
+    path = TaskPath(np.array([[0.5, 0.1], [0.3, 0.4]]))
+    singular = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, np.pi], [0.0, np.pi, 0.0]])
+    v = qdot(arm, path, singular, np.full(3, 0.5), np.ones((3, 3)))
+    assert v.shape == (3, 3)
+    q, err = selfmotion.newton_project(arm, path.x(np.full(3, 0.5)), singular)
+    assert q.shape == (3, 3) and err.shape == (3,)
+    fr_q = np.zeros((1, 3, 3))
+    from pipeline.deform.spline import _Frame
+    fr = _Frame(np.zeros((1, 3)), fr_q, fr_q.copy(), np.zeros(1), np.zeros(1))  # h = 0
+    assert np.all(~np.isfinite(fr.eval(np.zeros(1))[1]) | (fr.eval(np.zeros(1))[1] == 0))
