@@ -655,10 +655,18 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
 
     # 4. polish the best few; the seed's path is its class's result where that is cheaper
     # than the search's own deformation of the class (or the search did not deform it)
+    seed_summary = seed.summary()
     if seed.path is not None:
         mine = done.get(seed.path.key)
-        if mine is None or not (mine.in_class and seed.path.cost >= ok_cost(mine)):
+        taken = mine is None or not (mine.in_class and seed.path.cost >= ok_cost(mine))
+        if taken:
             done[seed.path.key] = seed.path
+        # what the counts need: a class only the seed deformed is not one the search did,
+        # and a class that holds the seed's path is not unbuildable
+        seed_summary.update(searched=mine is not None, taken=taken)
+        route = tuple(seed.path.key[1:])
+        unbuildable = [u for u in unbuildable if tuple(u[1]) != route]
+        reasons.pop(route, None)
     complete = sorted((d for k, d in done.items() if k[0] == "class" and d.in_class
                        and np.isfinite(ok_cost(d))), key=lambda d: (d.cost, d.key))
     nodes = edge_nodes(space)
@@ -690,7 +698,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
                           {k: d for k, d in done.items() if k[0] != "polish"}, order,
                           best_path, polished, needed, needed_exact, unbuildable, block_opt,
                           float(stop), upper, top, D, checks, resumed, feasible, reasons,
-                          block_minima(done, deform.task_tol)[1], seed.summary())
+                          block_minima(done, deform.task_tol)[1], seed_summary)
 
 
 def block_minima(done: dict[Key, Deformed], task_tol: float

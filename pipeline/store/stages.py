@@ -631,7 +631,9 @@ def optimize_summary(task: Task, space: SolutionSpace, res: OptimizeResult,
     """Step 5's summary; ``times`` are the other steps' compute times."""
     complete = res.complete()
     blocks = sum(1 for k in res.deformed if k[0] == "block")
-    deformed = sum(1 for k in res.deformed if k[0] == "class")
+    # classes the search deformed (a class only the DP seed's path was deformed in is not one)
+    deformed = sum(1 for k in res.deformed if k[0] == "class") - int(
+        res.seed.get("taken", False) and not res.seed.get("searched", True))
     best = res.best
     ranking = [{"rank": i + 1, "cost": d.cost, "class": list(d.key[1:]),
                 "heuristic_exact": bool(d.cost <= res.stop_bound)}

@@ -179,3 +179,15 @@ def test_seed_class_path_passes_the_bound_checks_and_polishes_down(tmp_path):
     assert with_seed.best.cost < without.best.cost
     assert with_seed.bound_checks["violations"] == 0
     assert with_seed.promising == without.promising
+    # the search deformed (2, 6, 2) too, so it counts once, as the search's; and a class
+    # that only the seed's path was deformed in would not count as the search's at all
+    assert with_seed.seed["searched"] and with_seed.seed["taken"]
+    task = stages.resolve_target(path, tmp_path / "run")[0]
+    space = stages.load_solution_space(task, tmp_path / "run")
+    classes = sum(1 for k in with_seed.deformed if k[0] == "class")
+    summary = stages.optimize_summary(task, space, with_seed, {}, 0.0)
+    assert summary["deformed_classes"] == classes
+    only_seed = replace(with_seed, seed={**with_seed.seed, "searched": False})
+    assert stages.optimize_summary(task, space, only_seed, {}, 0.0)["deformed_classes"] == (
+        classes - 1)
+    assert not any(tuple(u[1]) == (2, 6, 2) for u in with_seed.unbuildable)
