@@ -746,9 +746,14 @@ def certify_cmd(
     gap: Annotated[float | None, typer.Option(
         "--gap", help="Stop at this relative gap (best − bound)/best (default: the task's "
         "params.certify.gap, 0.005).")] = None,
+    cell_budget: Annotated[int | None, typer.Option(
+        "--cell-budget", help="Cells summed over all levels at most; no level starts that is "
+        "predicted to go beyond (deterministic: the same certificate on any machine) "
+        "(default: params.certify.cell_budget, 1000000).")] = None,
     time_budget: Annotated[float | None, typer.Option(
-        "--time-budget", help="Seconds; no level starts that is predicted to end later "
-        "(default: params.certify.time_budget_s, 60).")] = None,
+        "--time-budget", help="Seconds, a safety net; no level starts that is predicted to "
+        "end later (a certificate it stops may differ under another load) (default: "
+        "params.certify.time_budget_s, 600).")] = None,
     max_levels: Annotated[int | None, typer.Option(
         "--max-levels", help="Refinement levels at most (deterministic, unlike the time "
         "budget) (default: params.certify.max_levels).")] = None,
@@ -767,14 +772,15 @@ def certify_cmd(
     bound holds for every path within the limits; the output says how many cells went and
     whether the best path stays within the limits.
 
-    Example:  bb certify runs/general --gap 0.005 --time-budget 60 --json
+    Example:  bb certify runs/general --gap 0.005 --cell-budget 2000000 --json
     """
     with handled():
         task, rd = resolve(target, run_dir, stage="certify", gap=gap, time_budget=time_budget,
-                           max_levels=max_levels)
+                           max_levels=max_levels, cell_budget=cell_budget)
         with progress_line(not as_json) as say:
             res = runner.run_stage("certify", task, rd, gap=gap, time_budget=time_budget,
-                                   max_levels=max_levels, force=force, progress=say)
+                                   max_levels=max_levels, cell_budget=cell_budget,
+                                   force=force, progress=say)
     if as_json:
         print_json(res.summary)
         return

@@ -33,6 +33,7 @@ FAMILIES = ("open-free", "open-fixed", "closed-free", "closed-periodic", "on-cir
 MAX_CROSSINGS = 8
 PAPER_LINKS = np.array([6, 5, 4]) / 15
 CERTIFY_BUDGET_S = 1e5  # no wall-clock limit in practice: params.certify.max_levels decides
+CERTIFY_CELLS = 10**12  # nor a cell budget: the campaign of record ran without one
 
 
 def _annulus(links: np.ndarray) -> tuple[float, float]:
@@ -130,7 +131,8 @@ def generate(family: str, seed: int, max_crossings: int = MAX_CROSSINGS) -> dict
                                  f"{crossings} crossings"
             # the certificate stops at its level limit, not at a wall-clock budget, so a
             # verdict depends on (family, seed) alone and not on how loaded the machine is
-            raw["params"] = {"certify": {"time_budget_s": CERTIFY_BUDGET_S}}
+            raw["params"] = {"certify": {"time_budget_s": CERTIFY_BUDGET_S,
+                                         "cell_budget": CERTIFY_CELLS}}
             return raw
     raise RuntimeError(f"no valid task for {family} seed {seed}")
 

@@ -877,7 +877,8 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
     ``upper`` is the best known cost (a path achieving it exists); cells that no path cheaper
     than it can visit are pruned.  ``best_q(t)`` (joint angles of that path, vectorised over
     t) tells where the time grid needs to be fine and gives the tube verdict.  Stops at
-    ``params.gap``, ``params.time_budget_s`` or ``params.max_levels``.
+    ``params.gap``, ``params.max_levels``, ``params.cell_budget`` (cells summed over levels:
+    the same on any machine) or the wall-clock safety net ``params.time_budget_s``.
 
     ``boundary`` (a task's :class:`~pipeline.model.task.Boundary`, or None: free) restricts the
     paths: ``fixed`` — q(0) ≡ start and q(1) ≡ end (mod 2π per joint), the first and last
@@ -949,7 +950,11 @@ def certify(robot: Manipulator, path, upper: float, params: CertifyParams, *,
         if stop_on_stall and _stalled(reports, best_cost, params):
             stop = "stalled"
             break
-        # the last level's cost: its refinement and its dynamic program
+        # the last level's cost, counted (its cells) and timed (its refinement and dynamic
+        # program): the next one is predicted to cost growth × that
+        if sum(r.cells for r in reports) + params.growth * ncells > params.cell_budget:
+            stop = "cell_budget"
+            break
         level_s = reports[-1].elapsed_s - (reports[-2].elapsed_s if len(reports) > 1 else 0.0)
         if time.perf_counter() - start + params.growth * level_s > params.time_budget_s:
             stop = "time_budget"

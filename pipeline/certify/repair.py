@@ -81,7 +81,8 @@ class Repaired:
 def _open_gap_reason(cert: Certificate, repair: str) -> str:
     """Why the gap stayed open: the certificate's own limit when it hit one, else what the
     last repair found."""
-    limit = {"time_budget": "its time budget (params.certify.time_budget_s, --time-budget)",
+    limit = {"cell_budget": "its cell budget (params.certify.cell_budget, --cell-budget)",
+             "time_budget": "its time budget (params.certify.time_budget_s, --time-budget)",
              "max_levels": "its level limit (params.certify.max_levels, --max-levels)",
              "cell_limit": "its cell limit (2,000,000 cells in one layer: the next level "
                            "would not fit in memory)"}
@@ -155,13 +156,16 @@ def certify_with_repair(task: Task, space: SolutionSpace, upper: float,
     # a seed that found nothing cheaper), one certificate runs to its full budget
     early = params.repair_rounds > 0
     repairs = 0
+    cells_used = 0  # over all rounds' levels, against params.cell_budget
     while True:
         t0 = time.perf_counter()
-        # one wall-clock budget for the whole repair loop, not one per certificate (with none
-        # left, a certificate still makes its first level)
-        left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 1e-6))
+        # one cell budget and one wall-clock budget for the whole repair loop, not one per
+        # certificate (with none left, a certificate still makes its first level)
+        left = replace(params, time_budget_s=max(params.time_budget_s - (t0 - start), 1e-6),
+                       cell_budget=max(params.cell_budget - cells_used, 1))
         cert = certify(robot, path, upper, left, best_q=best_q, progress=say,
                        boundary=task.boundary, stop_on_stall=early, limits=limits)
+        cells_used += sum(r.cells for r in cert.levels)
         rnd = RepairRound(upper, cert.lower_bound, cert.gap, time.perf_counter() - t0)
         rounds.append(rnd)
         cert, _ = _with_best_bound(cert, rounds)

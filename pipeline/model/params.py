@@ -338,10 +338,20 @@ class CertifyParams(StageParams):
 
     gap: float = param(0.005, fraction)
     """Stop once (best − bound)/best is at most this (`--gap`)."""
-    time_budget_s: float = param(60.0, positive, at_most=1e9)
-    """No level starts that is predicted to end later (`--time-budget`); one budget for the
-    whole of `bb certify`, repair rounds included.  Not part of the certificate's cache key:
-    a certificate made under another budget is reused (`--force` makes a new one)."""
+    cell_budget: int = param(1_000_000, positive, at_most=10**12)
+    """Cells summed over all levels at most (`--cell-budget`): no level starts whose cells are
+    predicted (`growth` × the last level's) to take the sum beyond it; one budget for the
+    whole of `bb certify`, repair rounds included.
+
+    Counted, not timed: the certificate stops at the same level on any machine under any
+    load, so its verdict does not depend on how busy the machine was."""
+    time_budget_s: float = param(600.0, positive, at_most=1e9)
+    """A wall-clock safety net (`--time-budget`): no level starts that is predicted to end
+    later; one budget for the whole of `bb certify`, repair rounds included.
+
+    A certificate stopped by it (stop reason `time_budget`) may differ on a busier machine;
+    `cell_budget` and `max_levels` are the limits that do not.  Not part of the cache key: a
+    certificate made under another budget is reused (`--force` makes a new one)."""
     max_levels: int = param(14, positive, at_most=40)
     """Refinement levels at most (`--max-levels`; a given number of levels gives the same
     result on any machine, a time budget may not)."""

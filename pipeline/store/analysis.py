@@ -269,12 +269,16 @@ def check_certify(ctx: Context) -> None:
         raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
     if max_levels is not None and max_levels < 1:
         raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
+    cells = o.get("cell_budget")
+    if cells is not None and cells < 1:
+        raise InputError("--cell-budget", f"must be at least 1, got {cells} (e.g. "
+                         "--cell-budget 1000000)")
 
 
 def _certify_params(ctx: Context) -> CertifyParams:
     o = ctx.options
     overrides = {"gap": o.get("gap"), "time_budget_s": o.get("time_budget"),
-                 "max_levels": o.get("max_levels")}
+                 "max_levels": o.get("max_levels"), "cell_budget": o.get("cell_budget")}
     return dataclasses.replace(ctx.task.params.certify,
                                **{k: v for k, v in overrides.items() if v is not None})
 

@@ -173,7 +173,7 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
     """Reuse the stage's fresh artifact, or compute it and write it atomically.
 
     ``options`` are the stage's own (``starts`` of multistart; ``steps``, ``phi`` of dp;
-    ``gap``, ``time_budget``, ``max_levels`` of certify)."""
+    ``gap``, ``time_budget``, ``max_levels``, ``cell_budget`` of certify)."""
     stage = REGISTRY[name]
     ctx = Context(task, Path(run_dir), force, progress, jobs, executor, scheduler, options)
     if stage.check:

@@ -224,6 +224,37 @@ def test_a_level_too_big_for_memory_ends_the_certificate_with_the_last_bound(mon
     assert cert.lower_bound == cert.levels[-1].certified <= best.cost
 
 
+def test_the_default_certificate_stops_on_counts_not_on_the_clock(monkeypatch):
+    """`bb run`'s verdict must not depend on how busy the machine is.  Under the old 60 s
+    default time budget, a clock 20× slower (a loaded machine) stopped task1's certificate
+    levels early; now the limits that bind by default are counted (gap, levels, cells), the
+    clock is only a 600 s safety net, and the certificate is the same.  A cell budget stops
+    it where the count says, with the bound proved so far."""
+    from pipeline.certify import bound
+
+    task = load_task(task_file("task1"))
+    best = optimized("task1").best
+    normal = certify(task.robot, task.path, best.cost, CertifyParams(), best_q=best.spline())
+    real = bound.time.perf_counter
+    monkeypatch.setattr(bound.time, "perf_counter", lambda: 20.0 * real())
+    slow = certify(task.robot, task.path, best.cost, CertifyParams(), best_q=best.spline())
+    monkeypatch.setattr(bound.time, "perf_counter", real)
+    assert slow.levels[-1].elapsed_s > 60.0  # the old default budget would have stopped it
+    assert slow.stop_reason == normal.stop_reason == "gap"
+    assert [r.cells for r in slow.levels] == [r.cells for r in normal.levels]
+    assert slow.lower_bound == normal.lower_bound
+
+    cells = [r.cells for r in normal.levels]
+    budget = cells[0] + cells[1]  # the third level cannot fit after the second
+    capped = certify(task.robot, task.path, best.cost, CertifyParams(cell_budget=budget),
+                     best_q=best.spline())
+    used = [r.cells for r in capped.levels]
+    assert capped.stop_reason == "cell_budget" and 1 <= len(used) <= 2
+    assert used == cells[:len(used)]  # the same levels, up to where the budget stopped them
+    assert sum(used) + CertifyParams().growth * used[-1] > budget
+    assert capped.lower_bound == capped.levels[-1].certified <= best.cost
+
+
 def test_a_stalled_bound_bisects_the_intervals_of_largest_gain_and_their_neighbours():
     """The intervals chosen make up half the gain, largest first, with their neighbours."""
     from pipeline.certify.bound import _worst_midpoints

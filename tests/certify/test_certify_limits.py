@@ -328,7 +328,7 @@ def _repair_once(monkeypatch, q_of_t, deformed_cost=1.2):
     def fake_certify(robot, path, upper, params, **kw):
         calls.append(kw.get("limits"))
         return SimpleNamespace(lower_bound=1.0, gap=(upper - 1.0) / upper,
-                               stop_reason="time_budget", best_cost=upper)
+                               stop_reason="time_budget", best_cost=upper, levels=[])
 
     def fake_deform(task, space, problems, params):
         return [SimpleNamespace(cost=deformed_cost, task_error=0.0, converged=True,

@@ -40,7 +40,7 @@ def _setup(monkeypatch, costs, *, cert_s=10.0, lower=1.0):
         budgets.append(params.time_budget_s)
         clock.now += cert_s
         gap = (upper - lower) / upper
-        return SimpleNamespace(lower_bound=lower, gap=gap, stop_reason="time_budget")
+        return SimpleNamespace(lower_bound=lower, gap=gap, stop_reason="time_budget", levels=[])
 
     def fake_deform(task, space, problems, params):
         c = next(seeds)
@@ -60,6 +60,31 @@ def test_one_time_budget_for_the_whole_repair_loop(monkeypatch):
                                      DeformParams())
     assert budgets[:4] == [35.0, 25.0, 15.0, 5.0]  # what is left, not 35 s each
     assert min(budgets) >= 0.0 and not rep.certified
+
+
+def test_one_cell_budget_for_the_whole_repair_loop(monkeypatch):
+    """Each round spends its levels' cells from one budget, like the time budget, so the
+    repair loop as a whole stops where a count (not a clock) says."""
+    budgets, seeds = [], iter([1.8, 1.6, 1.4, 1.2])
+
+    def fake_certify(robot, path, upper, params, **kw):
+        budgets.append(params.cell_budget)
+        return SimpleNamespace(lower_bound=1.0, gap=(upper - 1.0) / upper,
+                               stop_reason="cell_budget",
+                               levels=[SimpleNamespace(cells=300), SimpleNamespace(cells=100)])
+
+    def fake_deform(task, space, problems, params):
+        return [SimpleNamespace(cost=next(seeds), task_error=0.0, converged=True,
+                                measured=(0,), spline=lambda: None)]
+
+    patch_repair(monkeypatch, fake_certify, fake_deform)
+    task = SimpleNamespace(robot=SimpleNamespace(W=None), path=None, boundary=None)
+    space = SimpleNamespace(structure=SimpleNamespace(subtasks=[0]))
+    rep = repair.certify_with_repair(task, space, 2.0, None,
+                                     CertifyParams(cell_budget=1000, repair_rounds=4,
+                                                   time_budget_s=1e9), DeformParams())
+    assert budgets[:4] == [1000, 600, 200, 1]  # what is left (at least 1), not 1000 each
+    assert not rep.certified and "cell budget" in rep.rounds[-1].reason
 
 
 def test_a_repair_that_barely_helps_ends_the_early_rounds(monkeypatch):
