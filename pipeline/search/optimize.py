@@ -532,6 +532,14 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     # Block bounds: level 0 is the sub-task bound; a block of level L (2^L sub-tasks) is
     # bounded by the larger of its deformed optimum and the sum of its level L−1 halves.
     block_opt: dict[tuple[int, ...], float] = {}  # (first sub-task, *edge numbers) -> cost
+    # bound() of a block is a function of block_opt alone: memoised until block_opt changes
+    # (the search asks for the same halves hundreds of thousands of times; 2–3 s of Step 5)
+    memo: dict[tuple, float] = {}
+
+    def new_block_opt() -> None:
+        block_opt.clear()
+        block_opt.update(block_minima(done, deform.task_tol)[0])
+        memo.clear()
 
     def halves(level: int, block: tuple[int, ...], numbers: tuple[int, ...]) -> float:
         half = 2 ** (level - 1)
@@ -541,8 +549,12 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     def bound(level: int, block: tuple[int, ...], numbers: tuple[int, ...]) -> float:
         if level == 0 or len(block) == 1:
             return sum(best[(k, e)] for k, e in zip(block, numbers, strict=True))
-        parts = halves(level, block, numbers)
-        return max(parts, block_opt.get((block[0], *numbers), parts))
+        key = (level, block, numbers)
+        got = memo.get(key)
+        if got is None:
+            parts = halves(level, block, numbers)
+            got = memo[key] = max(parts, block_opt.get((block[0], *numbers), parts))
+        return got
 
     D_sub = bounds.block_graph(G, bounds.block_partition(K, 1), lambda b, n: bound(0, b, n))
 
@@ -599,8 +611,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
         # the cheapest route through it would be within UB.
         more = []
         if p.block_starts > 1 and wanted:
-            block_opt.clear()
-            block_opt.update(block_minima(done, deform.task_tol)[0])
+            new_block_opt()
             D_now = bounds.block_graph(G, blocks, lambda b, n, L=level: bound(L, b, n))
             through_now = {(blocks[e[2][0]][0], *D_now.edges[e]["numbers"]): lb
                            for e, lb in bounds.through_bound(D_now).items()}
@@ -615,8 +626,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
                         task, space, net, block, numbers, p, p.block_starts - 1), start=1):
                     more.append((("block", s, block[0], *numbers), pr, c, list(block)))
         run(more, f"bounds of level {level}: {len(more)} further starts of block classes")
-        block_opt.clear()
-        block_opt.update(block_minima(done, deform.task_tol)[0])
+        new_block_opt()
     top = max(level, 0)
     D = bounds.block_graph(G, bounds.block_partition(K, 2 ** top), lambda b, n: bound(top, b, n))
 
