@@ -636,6 +636,11 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
                 "--certify/--no-certify", help="Afterwards certify the result (bb certify "
                 "with the task's defaults, repairing while the gap is open); --no-certify "
                 "stops after Step 5, whose bounds are heuristic.")] = True,
+            quick: Annotated[bool, typer.Option(
+                "--quick", help="After Step 1, certify the grid DP's path deformed in its "
+                "class (bb quick); when that meets the gap it is the result and Steps 2-5 "
+                "are not run (their counts are then absent), otherwise they run as "
+                "usual.")] = False,
             as_json: JsonOpt = False) -> None:
     """Run all five stages in order, skipping fresh ones, and print a summary.
 
@@ -649,16 +654,33 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
     under "certificate" (with "certified" and "statement"); with the certificate,
     best_cost and best_class are the best known path's (repair may have found it).
 
+    With --quick, "quick" says whether the quick path settled it (true: the counts of
+    Steps 2-5 are null, "stages" holds Step 1 only and "certificate" is quick.h5's).
+
     Example:  bb run tasks/task2.yaml
     """
     _check_executor(executor, scheduler)
     with handled():
+        if quick and not certify:
+            from pipeline.model.errors import InputError
+
+            raise InputError("--quick", "needs the certificate (it decides whether Steps 2-5 "
+                             "can be skipped): drop --no-certify")
         task, rd = resolve(target, run_dir)
         with progress_line(not as_json) as say:
-            report = runner.run_all(task, rd, certify=certify, force=force, jobs=jobs,
-                                    executor=executor, scheduler=scheduler, progress=say)
+            if quick:
+                from pipeline.store.quick_run import run_quick_first
+
+                report = run_quick_first(task, rd, force=force, jobs=jobs, executor=executor,
+                                         scheduler=scheduler, progress=say)
+            else:
+                report = runner.run_all(task, rd, certify=certify, force=force, jobs=jobs,
+                                        executor=executor, scheduler=scheduler, progress=say)
     if as_json:
         print_json(report.summary)
+        return
+    if report.summary.get("quick"):
+        _print_quick_run(task, rd, report)
         return
     results, cert, elapsed = report.results, report.certificate, report.elapsed_s
     opt, times = results["optimize"].summary, report.summary["stage_times"]
@@ -693,12 +715,44 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
            if cert else "") + f"   total {elapsed:.1f} s")
 
 
-def _print_certify(summary: dict, path: Path, cached: bool) -> None:
-    _headline("certify", path, cached, summary)
+def _print_quick_run(task, rd: Path, report) -> None:
+    """``bb run --quick`` when the quick path settled the task."""
+    road, q = report.results["roadmap"], report.certificate
+    PRINTERS["roadmap"](road.summary, road.path, road.cached)
+    _print_quick(q.summary, q.path, q.cached)
+    c, times = q.summary, report.summary["stage_times"]
+    typer.echo("")
+    typer.echo(f"summary  {rd}")
+    if task.duration != 1.0:
+        typer.echo(f"  costs are for the task's duration, {task.duration:g} s (path.duration)")
+    cls = " ".join(c["best_class"]) if c["best_class"] else "(no roadmap class)"
+    typer.echo(f"  classes {c['homotopy_classes']:,}   Steps 2-5 not run: the quick path's "
+               "certificate met the gap")
+    typer.echo(f"  best cost {c['best_cost']:.8g}   class {cls}   ({c['best_source']})")
+    typer.echo(f"  certified lower bound {c['lower_bound']:.8g}   gap {100 * c['gap']:.3f} %")
+    typer.echo(f"  {c['statement']}")
+    typer.echo("  time    " + "   ".join(
+        f"{n} {'cached' if n in report.summary['cached'] else f'{t:.1f} s'}"
+        for n, t in times.items()) + f"   total {report.elapsed_s:.1f} s")
+
+
+def _print_quick(summary: dict, path: Path, cached: bool) -> None:
+    q = summary["quick"]
+    seed = q["seed"]
+    _print_certify(summary, path, cached, headline="quick")
+    typer.echo(f"  quick path       grid DP {seed['dp_grid']} (discrete "
+               f"{seed['dp_cost']:.8g}), deformed in its class to {seed['cost']:.8g}"
+               + (f", polished to {q['quick_cost']:.8g}" if q["polished"] else
+                  " (its polish did not hold: kept unpolished)"))
+
+
+def _print_certify(summary: dict, path: Path, cached: bool, headline: str = "certify") -> None:
+    _headline(headline, path, cached, summary)
     s = summary
     met = "met" if s["gap_met"] else "not met"
     verdict = {True: "yes", False: "no", None: "unknown"}[s["tube_contains_only_best"]]
-    source = {"optimize": "bb optimize", "repair": "certificate-guided repair"}
+    source = {"optimize": "bb optimize", "repair": "certificate-guided repair",
+              "quick": "bb quick: the grid DP's path deformed in its class"}
     typer.echo(f"  best cost        {s['best_cost']:.8g} ({source[s['best_source']]})")
     within = " within the joint limits" if s.get("limits") else ""
     typer.echo(f"  lower bound      {s['lower_bound']:.8g} (no joint path of the task{within}, in "
@@ -852,6 +906,35 @@ def multistart_cmd(target: TargetArg,
         _print_multistart(res.summary, res.path, res.cached)
 
 
+@command("quick")
+def quick_cmd(
+    target: TargetArg,
+    gap: Annotated[float | None, typer.Option(
+        "--gap", help="The certificate's target gap (default: params.certify.gap, "
+        "0.005).")] = None,
+    run_dir: RunDirOpt = None, force: ForceOpt = False, as_json: JsonOpt = False,
+) -> None:
+    """The grid DP's path, deformed in its class and polished, and its certificate ->
+    quick.h5 (after Step 1 only).
+
+    The certificate's bound holds for every joint path of the task, in every homotopy
+    class, so when the quick path is within the target gap of it, it is certified exactly
+    as Step 5's best path would be: often in seconds, against minutes for Steps 2-5.  When
+    it is not, or there is no seed (periodic ends, a robot the grid DP does not model), run
+    the five steps (bb run); bb run --quick does this choice for you.
+
+    Example:  bb roadmap tasks/general.yaml && bb quick tasks/general.yaml --json
+    """
+    with handled():
+        task, rd = resolve(target, run_dir, stage="quick", gap=gap)
+        with progress_line(not as_json) as say:
+            res = runner.run_stage("quick", task, rd, gap=gap, force=force, progress=say)
+    if as_json:
+        print_json(res.summary)
+        return
+    _print_quick(res.summary, res.path, res.cached)
+
+
 @command("dp")
 def dp_cmd(target: TargetArg,
            steps: Annotated[int, typer.Option("--steps", "-T", min=2,
@@ -1000,9 +1083,13 @@ def export_cmd(target: TargetArg,
     dest_fmt = _export_checks(fmt, samples, period, angles, out)
     with handled():
         task, rd = resolve(target, run_dir, create=False)
+        source = "optimize"  # Step 5's ranking, or a quick run's one path
         if not artifacts.stage_path(rd, "optimize").exists():
-            raise InputError(str(artifacts.stage_path(rd, "optimize")),
-                             "missing: run `bb optimize` first (or `bb run`)")
+            if not artifacts.stage_path(rd, "quick").exists():
+                raise InputError(str(artifacts.stage_path(rd, "optimize")),
+                                 "missing: run `bb optimize` first (or `bb run`, or `bb run "
+                                 "--quick`)")
+            source = "quick"
         dest = out or rd / f"path-rank{rank}.{dest_fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")
@@ -1014,14 +1101,14 @@ def export_cmd(target: TargetArg,
             raise InputError("--out", f"{dest} is the run's own {dest.name}: give another "
                              "file name")
         environment.require_writable(dest.parent)  # cheap checks first, then the reading
-        runner.require_fresh("optimize", task, rd)  # this task's results, not another's
+        runner.require_fresh(source, task, rd)  # this task's results, not another's
         times = export.export_times(task, samples, period)
         data = export.in_seconds(task, analysis.robot_view(
-            task, analysis.ranked_path(task, rd, rank, times)))
+            task, analysis.ranked_path(task, rd, rank, times, source)))
         if angles == "wrap":
             data["q"] = export.wrap_angles(data["q"])
         dense = export.in_seconds(task, analysis.robot_view(  # peaks between the samples too
-            task, analysis.ranked_path(task, rd, rank, export.PEAK_SAMPLES)))
+            task, analysis.ranked_path(task, rd, rank, export.PEAK_SAMPLES, source)))
         error, top = export.task_error(task, data), export.peaks(dense)
         export.write_export(data, dest, fmt)
     grid = "evenly spaced" if period is None else f"every {period:g} s" + (

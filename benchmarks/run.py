@@ -165,6 +165,16 @@ def main() -> None:
                                 "certified": summary["certificate"]["certified"],
                                 "upper_bound_seed":
                                     summary["stages"]["optimize"].get("upper_bound_seed")}
+        with tempfile.TemporaryDirectory() as quick_dir:  # bb run --quick from nothing
+            q_wall, q = bb_json(quick_dir, "run", general, "--quick")
+        bench["run_general_quick"] = {
+            "command": f"bb run {general} --quick", "wall_s": q_wall, "stage_s": q["elapsed_s"],
+            "target_s": 15.0, "stage_times": q["stage_times"], "quick": q["quick"],
+            "best_cost": q["best_cost"], "best_class": q["best_class"],
+            "gap": q["certificate"]["gap"], "certified": q["certificate"]["certified"],
+            "same_class_as_run": q["best_class"] == summary["best_class"],
+            "cost_rel_diff_to_run": abs(q["best_cost"] - summary["best_cost"])
+            / summary["best_cost"]}
         cert_wall, cert = bb("certify", general, "--force")
         certificates = {"general": _certificate_row(cert, cert_wall)}
         ms_wall, ms = bb("multistart", general, "--starts", "1000")
@@ -225,6 +235,15 @@ def main() -> None:
               f"{results['tasks']['general']['bb_s']:.1f} | "
               f"{results['tasks']['general']['bb_cost']:.6f}, certified within "
               f"{100 * results['tasks']['general']['bb_gap']:.3f} % |",
+              f"| bb run --quick (Step 1, the grid DP seed polished in its class, its "
+              f"certificate; from nothing) | {bench['run_general_quick']['wall_s']:.1f} | "
+              f"{bench['run_general_quick']['best_cost']:.6f}, "
+              + ("certified within "
+                 f"{100 * bench['run_general_quick']['gap']:.3f} %, Steps 2-5 not run"
+                 if bench["run_general_quick"]["quick"] else
+                 "the quick certificate missed the gap: the five steps ran")
+              + f"; same class as bb run: {bench['run_general_quick']['same_class_as_run']}, "
+              f"cost {bench['run_general_quick']['cost_rel_diff_to_run']:.1e} apart |",
               f"| bb certify alone (on bb's artifacts) | "
               f"{results['tasks']['general']['certify_s']:.1f} | the bound |",
               f"| multi-start, 1000 starts | {results['tasks']['general']['multistart1000_s']:.1f}"

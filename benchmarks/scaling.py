@@ -82,14 +82,20 @@ def _size_mb(folder: Path) -> float:
     return sum(f.stat().st_size for f in folder.glob("*.h5")) / 1e6
 
 
-def measure(n: int, timeout_s: float, starts: int = STARTS) -> dict:
-    """One row of the scaling table."""
+METHODS = ("bb", "quick", "multistart", "dp")
+
+
+def measure(n: int, timeout_s: float, starts: int = STARTS,
+            methods: tuple[str, ...] = METHODS) -> dict:
+    """One row of the scaling table (``methods``: which commands run; the others' cells say
+    "not run")."""
     with tempfile.TemporaryDirectory() as tmp:
         rd = Path(tmp) / "run"
         task_file = write_task(n, Path(tmp))
-        wall, run = timed(["run", str(task_file), "--run-dir", str(rd)], timeout_s)
-        row: dict = {"crossings": n, "bb_s": wall, "bb_timed_out": run is None,
-                     "artifacts_mb": _size_mb(rd)}
+        wall, run = (timed(["run", str(task_file), "--run-dir", str(rd)], timeout_s)
+                     if "bb" in methods else (None, None))
+        row: dict = {"crossings": n, "bb_s": wall, "bb_timed_out": run is None and wall is not None,
+                     "artifacts_mb": _size_mb(rd) if rd.exists() else None}
         if run is not None:
             cert = run["certificate"]
             row.update(classes=run["homotopy_classes"], best_cost=run["best_cost"],
@@ -98,23 +104,39 @@ def measure(n: int, timeout_s: float, starts: int = STARTS) -> dict:
                        deformed=run["deformed_classes"], blocks=run["block_deformations"])
         else:
             row["classes"] = None
+        if "quick" in methods:  # from nothing too, in a run directory of its own
+            quick_rd = Path(tmp) / "quick"
+            row["quick_s"], q = timed(["run", str(task_file), "--run-dir", str(quick_rd),
+                                       "--quick"], timeout_s)
+            row["quick_mb"] = _size_mb(quick_rd)
+            row["quick_cost"] = None if q is None else q["best_cost"]
+            if q is not None:  # settled: its certificate met the gap (else the five steps ran)
+                row.update(quick_settled=q["quick"], quick_gap=q["certificate"]["gap"],
+                           quick_class=q["best_class"], quick_same_class=run is not None
+                           and q["best_class"] == run["best_class"])
         steps = dp_steps(n)
         row["dp_grid"] = f"{steps} x 2*{PHI}"
-        row["dp_s"], dp = timed(["dp", str(task_file), "--run-dir", str(rd), "--steps",
-                                 str(steps), "--phi", str(PHI)], timeout_s)
-        row["dp_cost"] = None if dp is None else dp["best_cost"]
-        row["multistart_s"], ms = timed(["multistart", str(task_file), "--run-dir", str(rd),
-                                         "--starts", str(starts)], timeout_s)
         row["multistart_starts"] = starts
-        row["multistart_cost"] = None if ms is None else ms["best_cost"]
+        if "dp" in methods:
+            row["dp_s"], dp = timed(["dp", str(task_file), "--run-dir", str(rd), "--steps",
+                                     str(steps), "--phi", str(PHI)], timeout_s)
+            row["dp_cost"] = None if dp is None else dp["best_cost"]
+        if "multistart" in methods:
+            row["multistart_s"], ms = timed(["multistart", str(task_file), "--run-dir",
+                                             str(rd), "--starts", str(starts)], timeout_s)
+            row["multistart_cost"] = None if ms is None else ms["best_cost"]
     return row
+
+
+def _ran(r: dict, key: str) -> bool:
+    return r.get(key) is not None
 
 
 def growth(rows: list[dict], key: str) -> float | None:
     """Least-squares slope of log(time) against log(1 + crossings), over the rows that
     finished: 1 is linear growth, 2 quadratic."""
     pts = [(np.log1p(r["crossings"]), np.log(r[key])) for r in rows
-           if not _timed_out(r, key)]
+           if _ran(r, key) and not _timed_out(r, key)]
     if len(pts) < 3:
         return None
     x, y = np.array(pts).T
@@ -123,19 +145,23 @@ def growth(rows: list[dict], key: str) -> float | None:
 
 def _timed_out(r: dict, key: str) -> bool:
     other = {"bb_s": r.get("bb_timed_out"), "dp_s": r.get("dp_cost") is None,
-             "multistart_s": r.get("multistart_cost") is None}
+             "multistart_s": r.get("multistart_cost") is None,
+             "quick_s": r.get("quick_cost") is None}
     return bool(other[key])
 
 
 def run(out: Path, timeout_s: float, crossings: tuple[int, ...] = CROSSINGS,
-        starts: int = STARTS) -> dict:
+        starts: int = STARTS, methods: tuple[str, ...] = METHODS) -> dict:
     """Every row, the growth exponents, and the figure ``out/scaling.png``."""
     rows = []
     for n in crossings:
-        rows.append(measure(n, timeout_s, starts))
-        print(f"scaling: {n} crossings: bb {rows[-1]['bb_s']:.1f} s", flush=True)
+        rows.append(measure(n, timeout_s, starts, methods))
+        print(f"scaling: {n} crossings: " + ", ".join(
+            f"{k} {rows[-1][k]:.1f} s" for k in ("bb_s", "quick_s", "multistart_s", "dp_s")
+            if _ran(rows[-1], k)), flush=True)
     result = {"timeout_s": timeout_s, "rows": rows,
-              "growth": {k: growth(rows, k) for k in ("bb_s", "multistart_s", "dp_s")}}
+              "growth": {k: growth(rows, k) for k in ("bb_s", "quick_s", "multistart_s",
+                                                      "dp_s")}}
     figure(result, out / "scaling.png")
     return result
 
@@ -151,11 +177,15 @@ def figure(result: dict, path: Path) -> None:
     rows = result["rows"]
     starts = rows[0]["multistart_starts"] if rows else STARTS
     for key, label, colour in (("bb_s", "bb run (certified)", "C0"),
+                               ("quick_s", "bb run --quick", "C3"),
                                ("multistart_s", f"multi-start, {starts} starts", "C1"),
                                ("dp_s", "grid DP", "C2")):
-        x = [r["crossings"] for r in rows]
-        y = [r[key] for r in rows]
-        out = [_timed_out(r, key) for r in rows]
+        mine = [r for r in rows if _ran(r, key)]
+        if not mine:
+            continue
+        x = [r["crossings"] for r in mine]
+        y = [r[key] for r in mine]
+        out = [_timed_out(r, key) for r in mine]
         ax.plot(x, y, "-", color=colour, label=label)
         done = np.array([not o for o in out])
         xs, ys = np.array(x, float), np.array(y, float)
@@ -177,10 +207,15 @@ def figure(result: dict, path: Path) -> None:
 def lines(result: dict) -> list[str]:
     """The scaling table in Markdown."""
     def t(r: dict, key: str) -> str:
+        if not _ran(r, key):
+            return "not run"
         return f"> {r[key]:.0f} (stopped)" if _timed_out(r, key) else f"{r[key]:.1f}"
 
     def c(v: float | None) -> str:
         return "—" if v is None else f"{v:.6f}"
+
+    def mb(v: float | None) -> str:
+        return "—" if v is None else f"{v:.1f}"
 
     g = result["growth"]
     out = ["## Scaling: time against coregular crossings", "",
@@ -188,24 +223,37 @@ def lines(result: dict) -> list[str]:
            "`tasks/general.yaml`'s waypoints (`benchmarks/scaling.py`), time limit "
            f"{result['timeout_s']:.0f} s per command.", "",
            "| crossings | classes | bb run [s] | bb best cost | gap | artifacts [MB] | "
-           "multi-start [s] | its cost | DP grid | DP [s] | DP cost |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "bb run --quick [s] | its cost, gap | multi-start [s] | its cost | DP grid | DP [s] "
+           "| DP cost |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         gap = ("—" if r.get("gap") is None else
                f"{100 * r['gap']:.3f} %" + ("" if r["certified"] else " (NOT certified)"))
         classes = "—" if r["classes"] is None else f"{r['classes']:,}"
         out.append(f"| {r['crossings']} | {classes} | {t(r, 'bb_s')} | "
-                   f"{c(r.get('best_cost'))} | {gap} | {r['artifacts_mb']:.1f} | "
-                   f"{t(r, 'multistart_s')} | {c(r['multistart_cost'])} | {r['dp_grid']} | "
-                   f"{t(r, 'dp_s')} | {c(r['dp_cost'])} |")
+                   f"{c(r.get('best_cost'))} | {gap} | {mb(r['artifacts_mb'])} | "
+                   f"{t(r, 'quick_s')} | {_quick_text(r)} | "
+                   f"{t(r, 'multistart_s')} | {c(r.get('multistart_cost'))} | {r['dp_grid']} | "
+                   f"{t(r, 'dp_s')} | {c(r.get('dp_cost'))} |")
 
     def e(v: float | None) -> str:
         return "—" if v is None else f"{v:.2f}"
 
     out += ["", "Growth exponent p of time ∝ (1 + crossings)^p (least squares over the finished "
-            f"rows; 1 is linear): bb {e(g['bb_s'])}, multi-start {e(g['multistart_s'])}, "
-            f"DP {e(g['dp_s'])}.  Figure: `results/scaling.png`.", ""]
+            f"rows; 1 is linear): bb {e(g['bb_s'])}, bb --quick {e(g.get('quick_s'))}, "
+            f"multi-start {e(g['multistart_s'])}, DP {e(g['dp_s'])}.  `bb run --quick` "
+            "settled means its certificate met the gap and Steps 2-5 did not run; \"same\" "
+            "means its class is bb run's.  Figure: `results/scaling.png`.", ""]
     return out
+
+
+def _quick_text(r: dict) -> str:
+    """The quick run's cost and gap, whether it settled the task and its class agreement."""
+    if r.get("quick_cost") is None:
+        return "—"
+    how = ("settled" if r["quick_settled"] else "five steps ran") + (
+        ", same class" if r.get("quick_same_class") else "")
+    return f"{r['quick_cost']:.6f}, {100 * r['quick_gap']:.3f} % ({how})"
 
 
 def main() -> None:
@@ -216,10 +264,16 @@ def main() -> None:
     ap.add_argument("--timeout", default=600.0, type=float, help="seconds per command")
     ap.add_argument("--crossings", default=",".join(map(str, CROSSINGS)))
     ap.add_argument("--starts", default=STARTS, type=int)
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help=f"which of {', '.join(METHODS)} to time (default: all)")
     args = ap.parse_args()
+    methods = tuple(m for m in args.methods.split(",") if m)
+    if not methods or set(methods) - set(METHODS):
+        ap.error(f"--methods: a comma-separated subset of {', '.join(METHODS)}, got "
+                 f"{args.methods!r}")
     args.out.mkdir(parents=True, exist_ok=True)
     result = run(args.out, args.timeout, tuple(int(c) for c in args.crossings.split(",")),
-                 args.starts)
+                 args.starts, methods)
     (args.out / "scaling.json").write_text(json.dumps(result, indent=2))
     (args.out / "scaling.md").write_text("\n".join(lines(result)) + "\n")
     print("\n".join(lines(result)))

@@ -568,3 +568,31 @@ def test_json_output_is_strict_json(capsys):
     out = capsys.readouterr().out
     assert json.loads(out, parse_constant=lambda c: pytest.fail(f"non-JSON {c}")) == {
         "a": None, "b": [1.5, None], "c": {"d": None}}
+
+
+def test_bb_run_quick_certifies_the_grid_dp_path_and_exports_it(tmp_path):
+    """`bb run --quick` on task2: Step 1, then the quick path and its certificate
+    (quick.h5) settle it, Steps 2-5 are not run; `bb quick` alone reuses it, `bb export`
+    writes its path (rank 1 only), and the reported class is Step 5's (benchmarks/golden)."""
+    rd = tmp_path / "run"
+    res = bb("run", str(TASKS / "task2.yaml"), "--run-dir", str(rd), "--quick", "--json")
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    golden = json.loads((TASKS.parent / "benchmarks" / "golden.json").read_text())["task2"]
+    assert s["quick"] is True and s["certified"] is True
+    assert s["best_class"] == golden["best_class"]
+    assert s["best_cost"] == pytest.approx(golden["best_cost"], rel=1e-6)
+    assert set(s["stage_times"]) == {"roadmap", "quick"} and s["promising_classes"] is None
+    assert s["certificate"]["lower_bound"] <= s["best_cost"]
+    assert s["certificate"]["best_source"] == "quick"
+    assert (rd / "quick.h5").is_file() and not (rd / "optimal.h5").exists()
+    again = bb("quick", str(rd), "--json")
+    assert again.exit_code == 0 and json.loads(again.stdout)["cached"] is True
+    out = tmp_path / "p.csv"
+    exp = bb("export", str(rd), "--out", str(out))
+    assert exp.exit_code == 0, exp.output
+    assert out.is_file() and f"cost {s['best_cost']:.8g}" in exp.stdout
+    one_line_error(bb("export", str(rd), "--rank", "2", "--out", str(out)), "--rank",
+                   "quick")
+    one_line_error(bb("run", str(TASKS / "task2.yaml"), "--run-dir", str(rd), "--quick",
+                      "--no-certify"), "--quick", "--no-certify")

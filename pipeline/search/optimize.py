@@ -263,6 +263,31 @@ def class_problems(task: Task, space: SolutionSpace, net: RefinedNetwork,
         return ClassBuild([], c0, str(exc))
 
 
+def polish_problem(space: SolutionSpace, d: Deformed) -> Problem:
+    """A complete class path ``d`` (key ("class", *route)) as the problem that polishes it:
+    its nodes, each one nearest a coregular instant pinned to the class's bifurcation
+    branch there."""
+    route = d.key[1:]
+    nodes = edge_nodes(space)
+    branches = {}
+    for layer in range(1, len(space.structure.subtasks)):
+        i = int(np.argmin(np.abs(d.t - space.layer_times[layer])))
+        branches[i] = NodeBranch(space.nodes[(layer, nodes[layer][route[layer]][0])])
+    return Problem(d.t, d.q, branches, d.bc, d.shift)
+
+
+def search_params(deform: DeformParams, n_subtasks: int) -> DeformParams:
+    """The deformation settings of the search's complete and block classes (no node
+    doubling, room for 200 nodes per sub-task): polishing refines the best few."""
+    return replace(deform, cost_tol=0.0, max_nodes=max(deform.max_nodes, 200 * n_subtasks))
+
+
+def polish_params(deform: DeformParams, n_subtasks: int) -> DeformParams:
+    """The deformation settings of a polish (node doubling on, room for 400 nodes per
+    sub-task)."""
+    return replace(deform, max_nodes=max(deform.max_nodes, 400 * n_subtasks))
+
+
 def fixed_end_nodes(task: Task, space: SolutionSpace) -> tuple[list[int], list[int]] | None:
     """Fixed ends: the start bb-nodes (layer 0) containing boundary.start and the end bb-nodes
     (last layer) containing boundary.end; None for other boundary conditions."""
@@ -521,7 +546,7 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
     ends = fixed_end_nodes(task, space)
     G = boundary_graph(space.graph, ends)  # fixed ends: only the classes that can meet them
     feasible = None if ends is None else roadmap.count_routes(G)
-    coarse = replace(deform, cost_tol=0.0, max_nodes=max(deform.max_nodes, 200 * K))
+    coarse = search_params(deform, K)
 
     def ok_cost(d: Deformed) -> float:
         return d.cost if d.task_error <= deform.task_tol else np.inf
@@ -679,17 +704,9 @@ def optimize(task: Task, space: SolutionSpace, net: RefinedNetwork,
         reasons.pop(route, None)
     complete = sorted((d for k, d in done.items() if k[0] == "class" and d.in_class
                        and np.isfinite(ok_cost(d))), key=lambda d: (d.cost, d.key))
-    nodes = edge_nodes(space)
-    items = []
-    for d in complete[:p.polish]:
-        route = d.key[1:]
-        branches = {}
-        for layer in range(1, K):
-            i = int(np.argmin(np.abs(d.t - space.layer_times[layer])))
-            branches[i] = NodeBranch(space.nodes[(layer, nodes[layer][route[layer]][0])])
-        items.append((("polish", *route), Problem(d.t, d.q, branches, d.bc, d.shift), d.cost,
-                      list(range(K))))
-    fine = replace(deform, max_nodes=max(deform.max_nodes, 400 * K))
+    items = [(("polish", *d.key[1:]), polish_problem(space, d), d.cost, list(range(K)))
+             for d in complete[:p.polish]]
+    fine = polish_params(deform, K)
     _run(executor, task, space, fine, items, 1, done, checkpoint, say,
          f"polishing the best {len(items)} paths (node doubling)")
     polished = {}

@@ -59,17 +59,27 @@ def require_current_certificate(run_dir: Path) -> None:
                          "holds now: run `bb certify` again (or `bb run`)")
 
 
-def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndarray = 2001
-                ) -> dict[str, Any]:
+def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndarray = 2001,
+                source: str = "optimize") -> dict[str, Any]:
     """The rank-th best complete path sampled densely (``samples`` points, or at the given
     normalised times): t, q, q̇, q̈, x and the cost rate ½ q̇ᵀ W q̇, with its class and cost
     (for export to controllers and tools; in normalised time, D = 1).
 
     Rank 1 is the best path known.  When the certificate's repair found a path cheaper than
     Step 5's, that path is rank 1 and Step 5's ranking follows it (rank K + 1 is Step 5's
-    K-th, so every path stays exportable); otherwise the ranks are Step 5's."""
+    K-th, so every path stays exportable); otherwise the ranks are Step 5's.  ``source``
+    "quick": the best path of ``quick.h5`` (``bb quick``, no ranking: rank 1 only)."""
     from pipeline.deform.spline import node_spline
 
+    if source == "quick":
+        if rank != 1:
+            raise InputError("--rank", f"must be 1 for a quick run (quick.h5 holds one path, "
+                             f"no ranking: `bb run` makes Step 5's), got {rank}")
+        best = R.load(run_dir, "quick")[1].best
+        sp = PPoly(best.spline_c, best.spline_x)
+        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": best.cost, "rank": 1,
+                "class": [int(e) for e in best.class_], "labels": best.labels,
+                "task": task.name, "source": "quick"}
     _, rec = R.load(run_dir, "optimize")
     ranking = rec.ranking
     fixed = repaired_best(run_dir)
@@ -327,6 +337,59 @@ def compute_certify(ctx: Context) -> Computed:
         summary = certificate_summary(task, space, rep, elapsed, final_q)
         summary["cheapest_cost"] = chord_cost(*seed, task.robot.W, task.path.drift)
         return summary
+
+    return record, summarise
+
+
+def check_quick(ctx: Context) -> None:
+    """The certificate's options (a robot the seed does not model is no error here: the
+    computation says so, and ``bb run --quick`` then runs the five steps)."""
+    o = ctx.options
+    gap = o.get("gap")
+    if gap is not None and not 0 < gap < 1:
+        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+
+
+def quick_params(ctx: Context) -> dict[str, Any]:
+    """What the quick path and its certificate depend on (their cache key): the seed's and
+    polish's settings (``params.optimize``, ``params.deform``) and the certificate's, as
+    :func:`certify_params` (without the wall-clock budget)."""
+    return {"optimize": params_dict(ctx.task.params.optimize),
+            "deform": params_dict(ctx.task.params.deform), "certify": certify_params(ctx)}
+
+
+def compute_quick(ctx: Context) -> Computed:
+    """The grid DP's path deformed in its class and polished, then certified (with repair)
+    -> ``quick.h5``, a certificate file whose ``best/`` is the quick path (or repair's)."""
+    from pipeline.search.quick import quick_path
+
+    task = ctx.task
+    space = load_solution_space(task, ctx.run_dir)
+    ctx.say("seeding: grid DP, its path deformed in its class and polished")
+    deform = deform_params(task.params.deform)
+    quick = quick_path(task, space, task.params.optimize, deform)
+    if quick.best is None:
+        raise InputError("quick", f"no quick path: the grid DP seed gave none ({quick.reason}); "
+                         "run the five steps instead (bb run without --quick)")
+    best = quick.best
+    rep = certify_with_repair(task, space, best.cost, best.spline(), _certify_params(ctx),
+                              deform, progress=ctx.progress)
+    seed = cheapest_path(rep.certificate, task.robot, task.path)
+    record = certificate_record(rep, seed, task.robot.W, task.path.drift)
+    final = rep.best if rep.best is not None else best
+    record.best = best_path_record(task, space, final, task.params.optimize.samples)
+    labels = record.best.labels or None
+
+    def summarise(elapsed: float) -> dict[str, Any]:
+        summary = certificate_summary(task, space, rep, elapsed, final.spline())
+        summary.update(
+            cheapest_cost=chord_cost(*seed, task.robot.W, task.path.drift),
+            best_source="repair" if rep.best is not None else "quick",
+            best_class=labels, best_class_numbers=[int(c) for c in record.best.class_],
+            homotopy_classes=int(space.homotopy_classes), max_task_error=final.task_error,
+            quick={"seed": quick.seed.summary(), "polished": quick.polished,
+                   "quick_cost": best.cost})
+        return summary | {"statement": certified_statement(summary)}
 
     return record, summarise
 

@@ -49,12 +49,12 @@ from pipeline.store.digest import DIGEST_ATTR, content_digest
 # it is recomputed); version 2: every artifact is a typed record written by
 # pipeline.store.codec (version 1 was written group by group by hand).
 SCHEMA_VERSIONS = {"roadmap": 4, "plan": 3, "deform": 3, "refine": 3, "optimize": 3,
-                   "multistart": 3, "dp": 3, "certify": 3}
+                   "multistart": 3, "dp": 3, "certify": 3, "quick": 3}
 DIGEST_SINCE = 3  # the first version with a content digest
 STAGE_FILES = {"roadmap": "roadmap.h5", "plan": "network.h5", "deform": "segments.h5",
                "refine": "refined.h5", "optimize": "optimal.h5",
                "multistart": "multistart-{starts}.h5", "dp": "dp-{steps}x{phi}.h5",
-               "certify": "certificate.h5"}
+               "certify": "certificate.h5", "quick": "quick.h5"}
 
 
 METADATA = frozenset({"schema", "schema_version", "stage", "bb_version", "input_hash",
@@ -94,12 +94,13 @@ STAGE_ENTRY = {"roadmap": ("roadmap.characterize",),
                "refine": ("refine.network", "search.limited"),
                "optimize": ("search.optimize", "search.limited"),
                "multistart": ("baselines.multistart",),
-               "dp": ("baselines.grid_dp",), "certify": ("certify.repair", "certify.bound")}
+               "dp": ("baselines.grid_dp",), "certify": ("certify.repair", "certify.bound"),
+               "quick": ("search.quick", "certify.repair", "certify.bound")}
 # Stage glue: the runner, the per-stage conversions and this store.  Their own code is part
 # of every stage's key; their imports are not followed (the glue imports every stage).
 GLUE = {"roadmap": "store.stages", "plan": "store.stages", "deform": "store.stages",
         "refine": "store.stages", "optimize": "store.stages", "multistart": "store.analysis",
-        "dp": "store.analysis", "certify": "store.analysis"}
+        "dp": "store.analysis", "certify": "store.analysis", "quick": "store.analysis"}
 STORE = ("store.runner", "store.records", "store.codec", "store.artifacts", "store.digest",
          "store.seal", "store.limited_stages")
 PACKAGE = Path(__file__).parents[1]  # the pipeline package

@@ -487,7 +487,7 @@ class CertificateFile:
 FILES: dict[str, type] = {"roadmap": RoadmapFile, "plan": NetworkFile, "deform": SegmentsFile,
                           "refine": RefinedFile, "optimize": OptimalFile,
                           "multistart": MultistartFile, "dp": DPFile,
-                          "certify": CertificateFile}
+                          "certify": CertificateFile, "quick": CertificateFile}
 
 
 def load(run_dir: Path, stage: str, **name: Any) -> tuple[artifacts.ArtifactInfo, Any]:

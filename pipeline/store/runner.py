@@ -1,11 +1,9 @@
 """The cached-stage runner: the one place that knows the stages, their order and their
-upstreams, and reuses a fresh artifact instead of recomputing it.
-
-A :class:`Stage` is a ``compute(ctx)`` returning (record, summarise), its upstream, and how
-its parameters and file name come from the :class:`Context`.  :func:`run_stage` runs any of
-them (the five steps, ``certify``, ``multistart``, ``dp``), :func:`run_all` the five steps and
-the certificate, :func:`status` says what is fresh (computations: :mod:`.stages`, :mod:`.analysis`).
-"""
+upstreams, and reuses a fresh artifact instead of recomputing it (computations: :mod:`.stages`,
+:mod:`.analysis`).  A :class:`Stage` is a ``compute(ctx)`` returning (record, summarise), its
+upstream, and how its parameters and file name come from the :class:`Context`.  :func:`run_stage`
+runs any of them (the five steps, ``certify``, ``multistart``, ``dp``, ``quick``), :func:`run_all`
+the five steps and the certificate (``--quick``: :mod:`.quick_run`), :func:`status` what's fresh."""
 
 from __future__ import annotations
 
@@ -99,6 +97,8 @@ EXTRAS = (
           check=analysis.check_multistart),
     Stage("dp", analysis.compute_dp, params=analysis.dp_params, file_name=analysis.dp_params,
           check=analysis.check_dp),
+    Stage("quick", analysis.compute_quick, "roadmap", params=analysis.quick_params,
+          check=analysis.check_quick),
 )
 REGISTRY = {s.name: s for s in (*STEPS, *EXTRAS)}
 
@@ -124,10 +124,10 @@ def provenance(stage: Stage, ctx: Context) -> artifacts.Provenance:
 def freshness(stage: Stage, ctx: Context) -> tuple[artifacts.ArtifactInfo | None, str | None]:
     """(metadata, None) when ``stage``'s artifact is fresh, else (None, why not).
 
-    The one decision ``bb status``, ``bb run`` and every stage's upstream check share: the
-    file's digest, its record read and checked as its loader checks it (the layout, and the
-    stage's own ``validate``), and its provenance.  So a file ``bb status`` calls fresh is
-    one ``bb run`` reuses and the next stage can read."""
+    The one decision ``bb status``, ``bb run`` and every stage's upstream check share (the
+    file's digest, its record read and checked as its loader and the stage's ``validate`` do,
+    its provenance): a file ``bb status`` calls fresh is one ``bb run`` reuses and the next
+    stage can read."""
     check = (lambda rec: stage.validate(ctx, rec)) if stage.validate else None
     return artifacts.examine(stage.path(ctx), provenance(stage, ctx), R.FILES[stage.name], check)
 
@@ -137,11 +137,12 @@ def _require(ctx: Context, name: str) -> None:
     stage = REGISTRY[name]
     path = stage.path(ctx)
     reason = freshness(stage, ctx)[1]
+    run = "bb run --quick" if name == "quick" else "bb run"
     if reason == "missing":
-        raise InputError(str(path), f"missing: run `bb {name}` first (or `bb run`)")
+        raise InputError(str(path), f"missing: run `bb {name}` first (or `{run}`)")
     if reason is not None:  # a reason with its own fix (a corrupted file's command) as it is
         raise InputError(str(path), reason if "`bb " in reason else f"is stale ({reason}): run "
-                         f"`bb {name}` first (or `bb run`, which reruns every stale stage)")
+                         f"`bb {name}` first (or `{run}`, which reruns every stale stage)")
 
 
 def require_fresh(name: str, task: Task, run_dir: Path) -> None:
@@ -158,8 +159,7 @@ def require_fresh(name: str, task: Task, run_dir: Path) -> None:
 def check_stage(name: str, task: Task, run_dir: Path, force: bool = False,
                 **options: Any) -> None:
     """Option checks, and the upstream if the stage will compute: the CLI's, before writing."""
-    stage, ctx = REGISTRY[name], Context(task, Path(run_dir), False, None, None, "processes",
-                                         None, options)
+    stage, ctx = REGISTRY[name], Context(task, Path(run_dir), options=options)
     if stage.check:
         stage.check(ctx)
     if stage.upstream and (force or freshness(stage, ctx)[1] is not None):
@@ -170,10 +170,9 @@ def run_stage(name: str, task: Task, run_dir: Path, *, force: bool = False,
               progress: Progress | None = None, jobs: int | None = None,
               executor: str = "processes", scheduler: str | None = None,
               **options: Any) -> StageResult:
-    """Reuse the stage's fresh artifact, or compute it and write it atomically.
-
-    ``options`` are the stage's own (``starts`` of multistart; ``steps``, ``phi`` of dp;
-    ``gap``, ``time_budget``, ``max_levels``, ``cell_budget`` of certify)."""
+    """Reuse the stage's fresh artifact, or compute it and write it atomically.  ``options``:
+    the stage's own (``starts`` of multistart; ``steps``, ``phi`` of dp; ``gap``,
+    ``time_budget``, ``max_levels``, ``cell_budget`` of certify and quick)."""
     stage = REGISTRY[name]
     ctx = Context(task, Path(run_dir), force, progress, jobs, executor, scheduler, options)
     if stage.check:
@@ -226,12 +225,12 @@ def run_all(task: Task, run_dir: Path, *, certify: bool = True, force: bool = Fa
     ``certify`` is false, and one summary: the optimize headline, with the certificate the
     best known path and the verdict, every stage's own summary under ``stages``."""
     with run_lock(Path(run_dir)):  # held across the steps: no other bb writes in between
-        return _run_all_locked(task, Path(run_dir), certify, force, jobs, executor,
+        return run_all_locked(task, Path(run_dir), certify, force, jobs, executor,
                                scheduler, progress)
 
 
-def _run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs: int | None,
-                    executor: str, scheduler: str | None, progress: Progress | None) -> RunReport:
+def run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs: int | None,
+                   executor: str, scheduler: str | None, progress: Progress | None) -> RunReport:
     say = progress or silent
     start = time.perf_counter()
     results = {}
@@ -266,8 +265,8 @@ def _run_all_locked(task: Task, run_dir: Path, certify: bool, force: bool, jobs:
 
 
 def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
-    """(stage, state, reason) for every step and the certificate (with the task's own
-    certify parameters, as ``bb run`` makes it): state is fresh, stale or missing.
+    """(stage, state, reason) for every step, the certificate (with the task's own certify
+    parameters, as ``bb run`` makes it) and a quick run's: fresh, stale or missing.
 
     Fresh is what ``bb run`` reuses (:func:`freshness`): a stage whose upstream changed is
     stale in its own right (its provenance names the upstream's inputs), while one whose
@@ -275,7 +274,8 @@ def status(task: Task, run_dir: Path) -> list[tuple[str, str, str]]:
     same inputs leaves it valid."""
     ctx = Context(task, Path(run_dir))
     out = []
-    for stage in (*STEPS, REGISTRY["certify"]):
+    quick = REGISTRY["quick"]  # listed once a quick run made one
+    for stage in (*STEPS, REGISTRY["certify"], *([quick] if quick.path(ctx).exists() else [])):
         path = stage.path(ctx)
         reason = freshness(stage, ctx)[1]
         if reason is None:
