@@ -642,7 +642,8 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
                 "are not run (their counts are then absent), otherwise they run as "
                 "usual.")] = False,
             as_json: JsonOpt = False) -> None:
-    """Run all five stages in order, skipping fresh ones, and print a summary.
+    """Run all five stages in order, skipping fresh ones, and print a summary (--quick: Step 1
+    and bb quick first, the other four only if its certificate misses the gap).
 
     By default the result is then certified (bb certify): the last line says whether the
     best path is within the target gap of a bound that holds for every joint path
@@ -690,6 +691,9 @@ def run_cmd(target: TargetArg, run_dir: RunDirOpt = None, force: ForceOpt = Fals
         _print_certify(cert.summary, cert.path, cert.cached)
     typer.echo("")
     typer.echo(f"summary  {rd}")
+    if report.summary.get("quick") is False:
+        typer.echo(f"  --quick  not settled: {report.summary['quick_reason']}; the five steps "
+                   "ran")
     if task.duration != 1.0:
         typer.echo(f"  costs are for the task's duration, {task.duration:g} s (path.duration; "
                    "a cost scales as 1/duration, the optimal path's shape does not change)")
@@ -801,8 +805,8 @@ def certify_cmd(
         "--gap", help="Stop at this relative gap (best − bound)/best (default: the task's "
         "params.certify.gap, 0.005).")] = None,
     cell_budget: Annotated[int | None, typer.Option(
-        "--cell-budget", help="Cells summed over all levels at most; no level starts that is "
-        "predicted to go beyond (deterministic: the same certificate on any machine) "
+        "--cell-budget", help="Cells summed over all levels; no level after the first starts "
+        "that is predicted to go beyond (deterministic: the same certificate on any machine) "
         "(default: params.certify.cell_budget, 1000000).")] = None,
     time_budget: Annotated[float | None, typer.Option(
         "--time-budget", help="Seconds, a safety net; no level starts that is predicted to "
@@ -920,8 +924,10 @@ def quick_cmd(
     The certificate's bound holds for every joint path of the task, in every homotopy
     class, so when the quick path is within the target gap of it, it is certified exactly
     as Step 5's best path would be: often in seconds, against minutes for Steps 2-5.  When
-    it is not, or there is no seed (periodic ends, a robot the grid DP does not model), run
-    the five steps (bb run); bb run --quick does this choice for you.
+    it is not, or there is no quick path (periodic ends, a robot the grid DP does not model,
+    a seed whose deformation left every class), run the five steps (bb run); bb run --quick
+    makes this choice for you.  The certificate takes params.certify (cell_budget,
+    max_levels, ...) from the task file.
 
     Example:  bb roadmap tasks/general.yaml && bb quick tasks/general.yaml --json
     """
@@ -1083,13 +1089,13 @@ def export_cmd(target: TargetArg,
     dest_fmt = _export_checks(fmt, samples, period, angles, out)
     with handled():
         task, rd = resolve(target, run_dir, create=False)
-        source = "optimize"  # Step 5's ranking, or a quick run's one path
-        if not artifacts.stage_path(rd, "optimize").exists():
-            if not artifacts.stage_path(rd, "quick").exists():
-                raise InputError(str(artifacts.stage_path(rd, "optimize")),
-                                 "missing: run `bb optimize` first (or `bb run`, or `bb run "
-                                 "--quick`)")
-            source = "quick"
+        from pipeline.store.quick_run import export_source
+
+        source = export_source(task, rd)  # Step 5's ranking, or a quick run's one path
+        if source == "optimize" and not artifacts.stage_path(rd, "optimize").exists():
+            raise InputError(str(artifacts.stage_path(rd, "optimize")),
+                             "missing: run `bb optimize` first (or `bb run`, or `bb run "
+                             "--quick`)")
         dest = out or rd / f"path-rank{rank}.{dest_fmt}"
         if dest.is_dir():
             raise InputError("--out", f"{dest} is a directory: give a file name")

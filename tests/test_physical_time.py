@@ -88,6 +88,7 @@ def runs(tmp_path_factory):
             "multistart": _bb("multistart", rd, "--starts", "4", "--jobs", "1", "--json"),
             "dp": _bb("dp", rd, "--steps", "20", "--phi", "60", "--json"),
             "compare": _bb("compare", rd, "--json"),
+            "quick": _bb("quick", rd, "--json"),
         }
     return out
 
@@ -117,7 +118,7 @@ def test_costs_scale_as_one_over_the_duration_and_nothing_is_recomputed(runs):
     one, timed = runs[1.0], runs[D]
     assert all(s["cached"] for s in timed["run"]["stages"].values())
     assert timed["run"]["certificate"]["cached"] and timed["dp"]["cached"]
-    for what in ("run", "multistart", "dp", "compare"):
+    for what in ("run", "multistart", "dp", "compare", "quick"):
         a, b = _numeric_fields(one[what]), _numeric_fields(timed[what])
         assert [k for k, _ in a] == [k for k, _ in b], what
         for (k, x), (_, y) in zip(a, b, strict=True):

@@ -339,9 +339,9 @@ class CertifyParams(StageParams):
     gap: float = param(0.005, fraction)
     """Stop once (best − bound)/best is at most this (`--gap`)."""
     cell_budget: int = param(1_000_000, positive, at_most=10**12)
-    """Cells summed over all levels at most (`--cell-budget`): no level starts whose cells are
-    predicted (`growth` × the last level's) to take the sum beyond it; one budget for the
-    whole of `bb certify`, repair rounds included.
+    """Cells summed over all levels (`--cell-budget`): no level after the first starts whose
+    cells are predicted (`growth` × the last level's) to take the sum beyond it; one budget
+    for the whole of `bb certify`, repair rounds included.
 
     Counted, not timed: the certificate stops at the same level on any machine under any
     load, so its verdict does not depend on how busy the machine was."""

@@ -20,7 +20,7 @@ from typing import Any
 COSTS = frozenset({
     "best_cost", "cost", "costs", "first_upper_bound", "stop_bound", "lower_bound", "upper",
     "lower", "seed_cost", "deformed_cost", "cheapest_cost", "cost_range_before",
-    "cost_range_after", "initial_cost", "bb_discrete", "dp_cost",
+    "cost_range_after", "initial_cost", "bb_discrete", "dp_cost", "quick_cost",
 })
 
 

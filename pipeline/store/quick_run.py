@@ -12,7 +12,7 @@ from pipeline.model.errors import InputError
 from pipeline.model.task import Task
 from pipeline.progress import Progress, silent, tagged
 from pipeline.store.lock import run_lock
-from pipeline.store.runner import HEADLINE, RunReport, run_all_locked, run_stage
+from pipeline.store.runner import HEADLINE, RunReport, require_fresh, run_all_locked, run_stage
 
 
 def run_quick_first(task: Task, run_dir: Path, *, force: bool = False, jobs: int | None = None,
@@ -24,21 +24,25 @@ def run_quick_first(task: Task, run_dir: Path, *, force: bool = False, jobs: int
     (``quick`` false; ``stage_times`` then the five steps', ``elapsed_s`` all of it)."""
     with run_lock(Path(run_dir)):  # one writer across all of it, as bb run
         start = time.perf_counter()
-        report = run_quick(task, Path(run_dir), force, jobs, executor, scheduler, progress,
-                           start)
+        report, reason, road = run_quick(task, Path(run_dir), force, jobs, executor,
+                                         scheduler, progress, start)
         if report is None:  # not enough: the five steps decide
             report = run_all_locked(task, Path(run_dir), True, force, jobs, executor,
-                                     scheduler, progress)
+                                    scheduler, progress)
             report.elapsed_s = time.perf_counter() - start  # the quick part included
-            report.summary.update(quick=False, elapsed_s=round(report.elapsed_s, 3))
+            s = report.summary
+            s.update(quick=False, quick_reason=reason, elapsed_s=round(report.elapsed_s, 3))
+            if not road.cached and "roadmap" in s["cached"]:  # made by this command after all
+                s["cached"].remove("roadmap")
+                s["stage_times"]["roadmap"] = round(road.elapsed_s, 3)
         return report
 
 
 def run_quick(task: Task, run_dir: Path, force: bool, jobs: int | None, executor: str,
               scheduler: str | None, progress: Progress | None, start: float
-              ) -> RunReport | None:
-    """Step 1 and the quick path; its report when its certificate met the gap, else None
-    (the caller runs the five steps)."""
+              ) -> tuple[RunReport | None, str, Any]:
+    """Step 1 and the quick path: (its report when its certificate met the gap, else None
+    and why not — the caller runs the five steps; Step 1's result)."""
     say = progress or silent
     tell = tagged(say, "[1/2 roadmap]")
     tell("starting")
@@ -52,13 +56,15 @@ def run_quick(task: Task, run_dir: Path, force: bool, jobs: int | None, executor
     except InputError as exc:
         if exc.field != "quick":
             raise
-        tell(f"{exc.message.split(';')[0]}: running the five steps", finished=True)
-        return None
+        reason = exc.message.split(";")[0]
+        tell(f"{reason}: running the five steps", finished=True)
+        return None, reason, road
     c = q.summary
     if not c["certified"]:
-        tell(f"not certified (gap {100 * c['gap']:.3g} %): running the five steps",
-             finished=True)
-        return None
+        reason = (f"the quick path's certificate missed the gap ({100 * c['gap']:.3g} %, "
+                  f"target {100 * c['gap_target']:.3g} %; {q.path.name})")
+        tell(f"{reason}: running the five steps", finished=True)
+        return None, reason, road
     tell("reused (fresh)" if q.cached else f"certified in {q.elapsed_s:.1f} s", finished=True)
     head: dict[str, Any] = {key: None for key in HEADLINE}
     head.update(homotopy_classes=c["homotopy_classes"], best_cost=c["best_cost"],
@@ -69,4 +75,23 @@ def run_quick(task: Task, run_dir: Path, force: bool, jobs: int | None, executor
                 cached=[r.stage for r in (road, q) if r.cached],
                 elapsed_s=round(time.perf_counter() - start, 3), duration_s=task.duration,
                 stages={"roadmap": road.summary}, certificate=c)
-    return RunReport({"roadmap": road}, q, head, time.perf_counter() - start)
+    return RunReport({"roadmap": road}, q, head, time.perf_counter() - start), "", road
+
+
+def export_source(task: Task, run_dir: Path) -> str:
+    """Which best path ``bb export`` takes: ``optimize`` (Step 5's ranking) when
+    ``optimal.h5`` is there and fresh, else ``quick`` when a fresh ``quick.h5`` is (a quick
+    run in a directory whose five-step files are missing or older); ``optimize`` otherwise,
+    so that its own error names the fix."""
+    from pipeline.store import artifacts
+
+    def fresh(stage: str) -> bool:
+        try:
+            require_fresh(stage, task, run_dir)
+        except InputError:
+            return False
+        return True
+
+    if artifacts.stage_path(run_dir, "quick").exists() and not fresh("optimize"):
+        return "quick" if fresh("quick") else "optimize"
+    return "optimize"

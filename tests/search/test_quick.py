@@ -51,7 +51,7 @@ def test_the_quick_path_of_general_is_the_recorded_optimum():
 
 def _report(certified: bool):
     return SimpleNamespace(stage="quick", path=Path("quick.h5"), cached=False, elapsed_s=1.0,
-                           summary={"certified": certified, "gap": 0.02})
+                           summary={"certified": certified, "gap": 0.02, "gap_target": 0.005})
 
 
 @pytest.mark.parametrize("outcome", ["no seed", "gap open"])
@@ -63,24 +63,30 @@ def test_bb_run_quick_falls_back_to_the_five_steps(monkeypatch, tmp_path, outcom
     def fake_stage(name, task, run_dir, **kw):
         calls.append(name)
         if name == "quick":
+            assert kw["force"] is False
             if outcome == "no seed":
                 raise InputError("quick", "no quick path: the grid DP seed gave none (periodic "
                                  "ends); run the five steps instead")
             return _report(False)
-        return SimpleNamespace(stage=name, path=Path(f"{name}.h5"), cached=True, elapsed_s=0.0,
-                               summary={})
+        return SimpleNamespace(stage=name, path=Path(f"{name}.h5"), cached=False,
+                               elapsed_s=1.0, summary={})
 
     def fake_full(task, run_dir, certify, *args):
         calls.append("five steps")
         assert certify is True  # the five steps, and their certificate
-        return runner.RunReport({}, None, {"best_cost": 1.0}, 0.0)
+        return runner.RunReport({}, None, {"best_cost": 1.0, "cached": ["roadmap"],
+                                           "stage_times": {"roadmap": 0.0}}, 0.0)
 
     monkeypatch.setattr(quick_run, "run_stage", fake_stage)
     monkeypatch.setattr(quick_run, "run_all_locked", fake_full)
     task = SimpleNamespace(duration=1.0)
     report = quick_run.run_quick_first(task, tmp_path)
     assert calls == ["roadmap", "quick", "five steps"]
-    assert report.summary["quick"] is False
+    s = report.summary
+    assert s["quick"] is False
+    assert ("periodic" if outcome == "no seed" else "missed the gap") in s["quick_reason"]
+    # Step 1 was made by this command (its quick part), not reused
+    assert s["cached"] == [] and s["stage_times"]["roadmap"] == 1.0
 
 
 def test_bb_run_quick_stops_at_a_certified_quick_path(monkeypatch, tmp_path):
@@ -100,3 +106,21 @@ def test_bb_run_quick_stops_at_a_certified_quick_path(monkeypatch, tmp_path):
     s = report.summary
     assert s["quick"] is True and s["certified"] is True and s["best_cost"] == 2.5
     assert s["promising_classes"] is None and set(s["stage_times"]) == {"roadmap", "quick"}
+
+
+@pytest.mark.parametrize(("fresh", "has_quick", "source"), [
+    ({"optimize", "quick"}, True, "optimize"),  # Step 5's ranking first
+    ({"quick"}, True, "quick"),  # a quick run over older (stale or missing) five-step files
+    (set(), True, "optimize"),  # neither fresh: optimize's own error names the fix
+    (set(), False, "optimize"),
+])
+def test_export_takes_the_fresh_quick_path_over_stale_step_5_files(monkeypatch, tmp_path, fresh,
+                                                                   has_quick, source):
+    def require_fresh(stage, task, run_dir):
+        if stage not in fresh:
+            raise InputError(f"{stage}.h5", "is stale")
+
+    monkeypatch.setattr(quick_run, "require_fresh", require_fresh)
+    if has_quick:
+        (tmp_path / "quick.h5").write_bytes(b"")
+    assert quick_run.export_source(SimpleNamespace(), tmp_path) == source
