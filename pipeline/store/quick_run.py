@@ -81,8 +81,8 @@ def run_quick(task: Task, run_dir: Path, force: bool, jobs: int | None, executor
 def export_source(task: Task, run_dir: Path) -> str:
     """Which best path ``bb export`` takes: ``optimize`` (Step 5's ranking) when
     ``optimal.h5`` is there and fresh, else ``quick`` when a fresh ``quick.h5`` is (a quick
-    run in a directory whose five-step files are missing or older); ``optimize`` otherwise,
-    so that its own error names the fix."""
+    run in a directory whose five-step files are missing or older) or when it is the only
+    one; ``optimize`` otherwise.  A stale choice's own error then names the fix."""
     from pipeline.store import artifacts
 
     def fresh(stage: str) -> bool:
@@ -93,5 +93,6 @@ def export_source(task: Task, run_dir: Path) -> str:
         return True
 
     if artifacts.stage_path(run_dir, "quick").exists() and not fresh("optimize"):
-        return "quick" if fresh("quick") else "optimize"
+        alone = not artifacts.stage_path(run_dir, "optimize").exists()
+        return "quick" if alone or fresh("quick") else "optimize"  # whose error names the fix
     return "optimize"

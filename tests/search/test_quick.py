@@ -108,19 +108,21 @@ def test_bb_run_quick_stops_at_a_certified_quick_path(monkeypatch, tmp_path):
     assert s["promising_classes"] is None and set(s["stage_times"]) == {"roadmap", "quick"}
 
 
-@pytest.mark.parametrize(("fresh", "has_quick", "source"), [
-    ({"optimize", "quick"}, True, "optimize"),  # Step 5's ranking first
-    ({"quick"}, True, "quick"),  # a quick run over older (stale or missing) five-step files
-    (set(), True, "optimize"),  # neither fresh: optimize's own error names the fix
-    (set(), False, "optimize"),
+@pytest.mark.parametrize(("fresh", "files", "source"), [
+    ({"optimize", "quick"}, {"optimal", "quick"}, "optimize"),  # Step 5's ranking first
+    ({"quick"}, {"optimal", "quick"}, "quick"),  # a quick run over stale five-step files
+    ({"quick"}, {"quick"}, "quick"),  # a quick run alone
+    (set(), {"quick"}, "quick"),  # alone and stale: its own error says `bb run --quick`
+    (set(), {"optimal", "quick"}, "optimize"),  # neither fresh: Step 5's error names the fix
+    (set(), set(), "optimize"),
 ])
 def test_export_takes_the_fresh_quick_path_over_stale_step_5_files(monkeypatch, tmp_path, fresh,
-                                                                   has_quick, source):
+                                                                   files, source):
     def require_fresh(stage, task, run_dir):
         if stage not in fresh:
             raise InputError(f"{stage}.h5", "is stale")
 
     monkeypatch.setattr(quick_run, "require_fresh", require_fresh)
-    if has_quick:
-        (tmp_path / "quick.h5").write_bytes(b"")
+    for name in files:
+        (tmp_path / f"{name}.h5").write_bytes(b"")
     assert quick_run.export_source(SimpleNamespace(), tmp_path) == source
