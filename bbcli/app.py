@@ -798,12 +798,15 @@ def _print_certificate_limits(lim: dict) -> None:
                    f"{lim['best_path_violation']:.3g} rad at t = {lim['violation_t']:.4g}")
 
 
+GapOpt = Annotated[float | None, typer.Option(
+    "--gap", help="Stop at this relative gap (best − bound)/best (default: the task's "
+    "params.certify.gap, 0.005).")]
+
+
 @command("certify")
 def certify_cmd(
     target: TargetArg,
-    gap: Annotated[float | None, typer.Option(
-        "--gap", help="Stop at this relative gap (best − bound)/best (default: the task's "
-        "params.certify.gap, 0.005).")] = None,
+    gap: GapOpt = None,
     cell_budget: Annotated[int | None, typer.Option(
         "--cell-budget", help="Cells summed over all levels; no level after the first starts "
         "that is predicted to go beyond (deterministic: the same certificate on any machine) "
@@ -913,9 +916,7 @@ def multistart_cmd(target: TargetArg,
 @command("quick")
 def quick_cmd(
     target: TargetArg,
-    gap: Annotated[float | None, typer.Option(
-        "--gap", help="The certificate's target gap (default: params.certify.gap, "
-        "0.005).")] = None,
+    gap: GapOpt = None,
     run_dir: RunDirOpt = None, force: ForceOpt = False, as_json: JsonOpt = False,
 ) -> None:
     """The grid DP's path, deformed in its class and polished, and its certificate ->

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from pipeline.deform.spline import DeformParams
 from pipeline.model.params import OptimizeParams
 from pipeline.model.task import Task
@@ -26,7 +24,7 @@ from pipeline.search.optimize import (
     polish_problem,
     search_params,
 )
-from pipeline.search.seed import Seed, dp_seed
+from pipeline.search.seed import Seed, dp_seed, holds
 
 
 @dataclass
@@ -57,8 +55,6 @@ def quick_path(task: Task, space: SolutionSpace, p: OptimizeParams,
     polished = deform_and_measure(task, space, [(("polish", *d.key[1:]),
                                                  polish_problem(space, d), d.cost,
                                                  list(range(K)))], fine)[0]
-    ok = (polished.in_class and polished.converged and np.isfinite(polished.cost)
-          and polished.task_error <= deform.task_tol)
-    if ok:
+    if polished.in_class and holds(polished, deform):
         return QuickPath(seed, replace(polished, key=d.key), True)
     return QuickPath(seed, d, False)

@@ -111,7 +111,7 @@ def dp_seed(task: Task, space: SolutionSpace, p: OptimizeParams,
                            deform)[0]
     if min(d.measured) < 0:
         return none("its deformed path is in no class", dp.cost)
-    if not _holds(d, deform):
+    if not holds(d, deform):
         return none("its deformation did not converge on the task", dp.cost)
     c = class_path(task, space, d, p, deform)
     if c is None:
@@ -149,9 +149,9 @@ def class_path(task: Task, space: SolutionSpace, d: Deformed, p: OptimizeParams,
     pr.limits = getattr(task, "limits", None)
     c = deform_and_measure(task, space, [(("class", *route), pr, d.initial_cost,
                                           list(range(K)))], deform)[0]
-    return c if c.in_class and _holds(c, deform) else None
+    return c if c.in_class and holds(c, deform) else None
 
 
-def _holds(d: Deformed, deform: DeformParams) -> bool:
+def holds(d: Deformed, deform: DeformParams) -> bool:
     """A deformed path that converged on the task (to its tolerance) at a finite cost."""
     return bool(d.converged and d.task_error <= deform.task_tol and np.isfinite(d.cost))

@@ -59,6 +59,15 @@ def require_current_certificate(run_dir: Path) -> None:
                          "holds now: run `bb certify` again (or `bb run`)")
 
 
+def _stored_best(task: Task, best: R.BestPath, samples: int | np.ndarray, source: str
+                 ) -> dict[str, Any]:
+    """A stored best path (repair's, or a quick run's) as :func:`ranked_path` gives it, rank 1."""
+    sp = PPoly(best.spline_c, best.spline_x)
+    return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": best.cost, "rank": 1,
+            "class": [int(e) for e in best.class_], "labels": best.labels, "task": task.name,
+            "source": source}
+
+
 def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndarray = 2001,
                 source: str = "optimize") -> dict[str, Any]:
     """The rank-th best complete path sampled densely (``samples`` points, or at the given
@@ -75,20 +84,13 @@ def ranked_path(task: Task, run_dir: Path, rank: int = 1, samples: int | np.ndar
         if rank != 1:
             raise InputError("--rank", f"must be 1 for a quick run (quick.h5 holds one path, "
                              f"no ranking: `bb run` makes Step 5's), got {rank}")
-        best = R.load(run_dir, "quick")[1].best
-        sp = PPoly(best.spline_c, best.spline_x)
-        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": best.cost, "rank": 1,
-                "class": [int(e) for e in best.class_], "labels": best.labels,
-                "task": task.name, "source": "quick"}
+        return _stored_best(task, R.load(run_dir, "quick")[1].best, samples, "quick")
     _, rec = R.load(run_dir, "optimize")
     ranking = rec.ranking
     fixed = repaired_best(run_dir)
     shift = int(fixed is not None)
     if fixed is not None and rank == 1:
-        sp = PPoly(fixed.spline_c, fixed.spline_x)
-        return {**sampled_path(task, sp, (0.0, 1.0), samples), "cost": fixed.cost,
-                "rank": 1, "class": [int(e) for e in fixed.class_], "labels": fixed.labels,
-                "task": task.name, "source": "repair"}
+        return _stored_best(task, fixed, samples, "repair")
     if len(ranking) + shift == 0:
         raise InputError(str(run_dir / "optimal.h5"), "holds no complete path: Step 5 could "
                          "not build one (see `bb optimize` and `bb refine`'s summaries), so "
@@ -267,16 +269,22 @@ def dp_params(ctx: Context) -> dict[str, Any]:
     return {k: ctx.options[k] for k in ("steps", "phi")}
 
 
+def _check_gap(gap: float | None) -> None:
+    """``--gap`` of bb certify and bb quick: a fraction of the best cost, 0 < gap < 1."""
+    if gap is not None and not gap > 0:
+        raise InputError("--gap", f"must be positive, got {gap} (e.g. --gap 0.005)")
+    if gap is not None and gap >= 1:
+        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+
+
 def check_certify(ctx: Context) -> None:
     require_planar_3r(ctx.task.robot, CERTIFY)
     o = ctx.options
-    gap, time_budget, max_levels = (o.get(k) for k in ("gap", "time_budget", "max_levels"))
-    for name, v in (("--gap", gap), ("--time-budget", time_budget)):
-        if v is not None and not v > 0:
-            raise InputError(name, f"must be positive, got {v} (e.g. "
-                             f"{'--gap 0.005' if name == '--gap' else '--time-budget 60'})")
-    if gap is not None and gap >= 1:
-        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+    time_budget, max_levels = o.get("time_budget"), o.get("max_levels")
+    _check_gap(o.get("gap"))
+    if time_budget is not None and not time_budget > 0:
+        raise InputError("--time-budget", f"must be positive, got {time_budget} (e.g. "
+                         "--time-budget 60)")
     if max_levels is not None and max_levels < 1:
         raise InputError("--max-levels", f"must be at least 1, got {max_levels}")
     cells = o.get("cell_budget")
@@ -344,10 +352,7 @@ def compute_certify(ctx: Context) -> Computed:
 def check_quick(ctx: Context) -> None:
     """The certificate's options (a robot the seed does not model is no error here: the
     computation says so, and ``bb run --quick`` then runs the five steps)."""
-    o = ctx.options
-    gap = o.get("gap")
-    if gap is not None and not 0 < gap < 1:
-        raise InputError("--gap", f"is a fraction of the best cost (0.005 = 0.5 %), got {gap}")
+    _check_gap(ctx.options.get("gap"))
 
 
 def quick_params(ctx: Context) -> dict[str, Any]:
